@@ -31,6 +31,7 @@ shape is the file decoded generically and validated record by record, rejecting 
 from __future__ import annotations
 
 import gc
+import json
 import re
 from pathlib import Path
 from typing import Any
@@ -407,7 +408,15 @@ def read_bdd(
             frames = _validated_frames(col, generic, source, split)
             del generic
         except msgspec.DecodeError as e:
-            raise ConvertError(f"{ann}: not valid json: {e}") from None
+            # Python's json.dump writes NaN/Infinity, which strict parsers refuse: read such a file
+            # generically (as load_json does for COCO files) so only those boxes are bad_box
+            try:
+                generic = json.loads(data)
+            except (ValueError, RecursionError):
+                raise ConvertError(f"{ann}: not valid json: {e}") from None
+            del data
+            frames = _validated_frames(col, generic, source, split)
+            del generic
         else:
             del data, decoded  # only ``frames`` is needed now, and _collect frees it as it goes
         _collect(col, frames, source, split, size)

@@ -208,6 +208,14 @@ def resolve_inside(root: Path, name: str) -> Path | None:
     return Path(path)
 
 
+def _is_file(path: Path) -> bool:
+    """``path.is_file()``, False also where the name cannot even be looked up (too long, ...)."""
+    try:
+        return path.is_file()
+    except OSError:
+        return False
+
+
 def read_image_size(path: Path) -> tuple[int, int] | None:
     """(width, height) from the image header, or None if it cannot be decoded."""
     from PIL import Image, UnidentifiedImageError
@@ -241,7 +249,7 @@ def _validate_images(raw: pl.DataFrame, root: Path, opts: ConvertOptions) -> pl.
             path = resolve_inside(root, name)
             if path is None:
                 reasons[i] = "path_escape"
-            elif not path.is_file():
+            elif not _is_file(path):
                 reasons[i] = "missing_image" if opts.check_images else "missing_size"
             elif missing_size:
                 size = read_image_size(path)

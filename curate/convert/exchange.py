@@ -288,10 +288,12 @@ def read_vlmr1(
         except OSError as e:
             raise ConvertError(f"{path}: cannot read: {e.strerror or e}") from None
         with fh:
+            records = 0
             for n, raw in enumerate(fh, 1):
                 if not raw.strip():
                     col.notes["blank jsonl lines"] += 1
                     continue
+                records += 1
                 try:
                     rec = decoder.decode(raw)
                 except msgspec.DecodeError as e:
@@ -332,6 +334,8 @@ def read_vlmr1(
                     text=extract_expression(human),
                     split=fsplit,
                 )
+        if not records:  # as for an empty json file: most likely a failed download or copy
+            raise ConvertError(f"{path}: empty file (no jsonl records)")
     targets.emit_images(image_source)
     return col
 

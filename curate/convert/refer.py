@@ -79,6 +79,8 @@ def locate(dataset: str, root: Path | None, ann: Path | None, split_by: str | No
     if not (root / "instances.json").exists() and (root / dataset / "instances.json").exists():
         root = root / dataset
     pickle_path = root / f"refs({split_by}).p"
+    if pickle_path.is_dir():
+        raise ConvertError(f"{pickle_path}: is a directory, expected a refs pickle")
     if not pickle_path.is_file():
         present = sorted(p.name for p in root.glob("refs(*).p"))
         raise ConvertError(
