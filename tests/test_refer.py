@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 from conftest import write_images
-from test_safe_pickle import py2_dumps
+from reliability.test_safe_pickle import py2_dumps
 
 from curate.convert import ConvertError, convert
 
