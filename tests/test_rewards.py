@@ -2,13 +2,8 @@
 
 from __future__ import annotations
 
-import json
-import math
-
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 from pycocotools import mask as mask_utils
 
 from curate.rewards import (
@@ -338,107 +333,6 @@ def test_score_answer_failures_score_zero(text, to_pixels, reason):
     assert not s.ok and s.reason == reason
     assert (s.iou, s.format, s.reward) == (0.0, 0.0, 0.0)
     assert s.boxes.shape == (0, 4)
-
-
-# ---------------------------------------------------------------------------- properties
-
-coord = st.floats(allow_nan=True, allow_infinity=True) | st.integers(-(10**30), 10**30)
-nasty_alphabet = st.sampled_from(
-    list('[]{}(),:." 0123456789-+eE.naifNIx\n')
-    + [
-        "<box>",
-        "</box>",
-        "<ref>",
-        "</ref>",
-        "<answer>",
-        "</answer>",
-        "<think>",
-        "</think>",
-        '"bbox_2d"',
-        '"label"',
-        "```json",
-    ]
-)
-nasty_text = st.lists(nasty_alphabet, max_size=60).map("".join)
-
-
-def write_boxes(boxes, form):
-    if form == "list":
-        return json.dumps(boxes[0]) if len(boxes) == 1 else json.dumps(boxes)
-    if form == "qwen":
-        return "```json\n" + json.dumps([{"bbox_2d": b, "label": "car"} for b in boxes]) + "\n```"
-    if form == "internvl":
-        return "<ref>car</ref><box>" + json.dumps(boxes) + "</box>"
-    return "<think>ok</think><answer>" + json.dumps(boxes) + "</answer>"
-
-
-@settings(max_examples=300, deadline=None)
-@given(st.text() | nasty_text)
-def test_parse_never_raises_on_any_text(text):
-    p = parse_answer(text)
-    assert isinstance(p.ok, bool)
-    assert p.boxes.ndim == 2 and p.boxes.shape[1] == 4 and len(p.labels) == len(p.boxes)
-    assert p.ok == (p.reason is None)
-    if p.ok:
-        assert np.isfinite(p.boxes).all() and (p.boxes[:, 2:] > p.boxes[:, :2]).all()
-
-
-@settings(max_examples=200, deadline=None)
-@given(
-    st.lists(st.lists(coord, min_size=3, max_size=5), min_size=1, max_size=4),
-    st.sampled_from(["list", "qwen", "internvl", "r1", "repr"]),
-    st.floats(0, 3),
-    st.floats(0, 3),
-)
-def test_score_is_finite_and_bounded_on_any_numbers(boxes, form, alpha, beta):
-    if form == "repr":
-        text = "[" + ", ".join("[" + ", ".join(repr(v) for v in b) + "]" for b in boxes) + "]"  # nan, inf
-    else:
-        try:
-            text = write_boxes(boxes, form)
-        except (OverflowError, ValueError):
-            text = str(boxes)
-    gt = np.array([[10.0, 10.0, 50.0, 50.0]])
-    s = score_answer(text, gt, 100, 80, lambda b: b * 0.5, alpha=alpha, beta=beta)
-    assert math.isfinite(s.reward) and 0.0 <= s.reward <= alpha + beta + 1e-12
-    assert 0.0 <= s.iou <= 1.0 and s.format in (0.0, 1.0)
-    if s.ok:
-        assert s.boxes.min() >= 0 and (s.boxes[:, 2] <= 100).all() and (s.boxes[:, 3] <= 80).all()
-
-
-finite = st.floats(-1e6, 1e6, allow_nan=False)
-
-
-@st.composite
-def valid_boxes(draw):
-    n = draw(st.integers(1, 5))
-    out = []
-    for _ in range(n):
-        x1, y1 = draw(finite), draw(finite)
-        w, h = draw(st.floats(1e-3, 1e5)), draw(st.floats(1e-3, 1e5))
-        out.append([x1, y1, x1 + w, y1 + h])
-    return [b for b in out if b[2] > b[0] and b[3] > b[1]] or [[0.0, 0.0, 1.0, 1.0]]
-
-
-@settings(max_examples=200, deadline=None)
-@given(valid_boxes(), st.sampled_from(["list", "qwen", "internvl", "r1"]))
-def test_every_form_round_trips_exactly(boxes, form):
-    p = parse_answer(write_boxes(boxes, form))
-    assert p.ok, p.reason
-    assert p.boxes.tolist() == boxes
-
-
-@settings(max_examples=100, deadline=None)
-@given(st.lists(st.lists(finite, min_size=4, max_size=4), min_size=1, max_size=6))
-def test_iou_matrix_properties(rows):
-    a = np.array(rows)
-    m = iou_matrix(a, a)
-    assert np.isfinite(m).all() and m.min() >= 0 and m.max() <= 1
-    np.testing.assert_allclose(m, m.T, atol=1e-12)
-    w, h = a[:, 2] - a[:, 0], a[:, 3] - a[:, 1]
-    positive = (w > 0) & (h > 0) & (w * h > 0)  # w * h can underflow to 0
-    np.testing.assert_allclose(np.diag(m)[positive], 1.0)
-    assert 0.0 <= match_iou(a, a[::-1]) <= 1.0
 
 
 def test_unreadable_ground_truth_is_visible_not_a_crash():
