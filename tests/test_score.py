@@ -1,13 +1,11 @@
-"""`curate score`: difficulty formulas, durable parts, resume after a crash or kill, locking, sharding."""
+"""`curate score`: difficulty formulas, durable parts, skips, sharding (crashes, kills and locking:
+tests/reliability/test_crashes.py)."""
 
 from __future__ import annotations
 
 import math
 import os
-import signal
 import subprocess
-import sys
-import time
 from pathlib import Path
 
 import duckdb
@@ -18,7 +16,7 @@ import pytest
 import data_schemas as ds
 from curate.difficulty import DifficultyWeights, summarize_frame
 from curate.models.backend import FakeBackend
-from curate.score import RankLock, Run, ScoreConfig, ScoreError, label_agrees, run_score
+from curate.score import Run, ScoreConfig, label_agrees, run_score
 
 REPO = Path(__file__).resolve().parents[1]
 CURATE = str(REPO / ".venv" / "bin" / "curate")
@@ -105,65 +103,6 @@ def test_scores_every_sample_exactly_once_and_rerun_does_nothing(fresh_workspace
     assert again.already_finished
 
 
-class Crash(RuntimeError):
-    pass
-
-
-class CrashingBackend(FakeBackend):
-    def __init__(self, after: int):
-        super().__init__()
-        self.calls, self.after = 0, after
-
-    def sample(self, requests, k, gen):
-        self.calls += 1
-        if self.calls > self.after:
-            raise Crash("power cut")
-        return super().sample(requests, k, gen)
-
-
-def table(ws, name):
-    return sorted(db_rows(ws, f"SELECT * EXCLUDE (run_id) FROM {name} WHERE run_id = 'r'"), key=str)
-
-
-def test_resume_after_a_crash_equals_an_uninterrupted_run(fresh_workspace, sample_workspace, tmp_path):
-    cfg = ScoreConfig(model="fake", n_samples=4, dataset="coda", part_size=16, batch_size=4, run_id="r")
-    with pytest.raises(Crash):
-        run_score(fresh_workspace, cfg, backend=CrashingBackend(after=9))
-    run = Run(fresh_workspace, "r")
-    assert 0 < len(run.done_chunks()) < 20  # some parts are durable, the run is not finished
-    assert db_rows(fresh_workspace, "SELECT count(*) FROM score_runs WHERE run_id = 'r'") == [(0,)]
-    run_score(fresh_workspace, cfg, backend=FakeBackend())
-
-    import shutil
-
-    clean = tmp_path / "clean"
-    clean.mkdir()
-    shutil.copy2(sample_workspace.db_path, clean / "curate.duckdb")
-    from curate.workspace import Workspace
-
-    ref = Workspace(clean)
-    run_score(ref, cfg, backend=FakeBackend())
-    assert table(fresh_workspace, "scores") == table(ref, "scores")
-    assert table(fresh_workspace, "rollouts") == table(ref, "rollouts")
-
-
-def test_a_second_process_on_the_same_run_is_refused(tmp_path):
-    lock = tmp_path / "run" / ".lock-rank0"
-    code = (
-        "import sys, time; from pathlib import Path; from curate.score import RankLock\n"
-        f"with RankLock(Path({str(lock)!r})):\n    print('held', flush=True); time.sleep(30)"
-    )
-    holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=REPO)
-    try:
-        assert holder.stdout.readline().strip() == "held"
-        with pytest.raises(ScoreError, match="already being scored"):
-            with RankLock(lock):
-                pass
-    finally:
-        holder.kill()
-        holder.wait()
-
-
 def test_missing_images_and_empty_prompts_are_skipped_with_a_reason(fresh_workspace):
     ws = fresh_workspace
     con = duckdb.connect(str(ws.db_path))
@@ -195,31 +134,6 @@ def test_garbage_answers_are_format_failures_not_crashes(fresh_workspace):
     assert db_rows(
         fresh_workspace, "SELECT max(format_rate), max(iou_mean), min(s_diff) FROM scores WHERE run_id = 'g'"
     ) == [(0.0, 0.0, 0.75)]
-
-
-@pytest.mark.slow
-def test_kill_9_midway_then_rerun_the_same_command(fresh_workspace):
-    ws = fresh_workspace
-    cmd = [CURATE, "score", "--model", "fake", "--samples", "8", "--part-size", "8", "--batch-size", "2",
-           "--dataset", "bdd100k", "--run-id", "k", "-w", str(ws.root)]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    run = Run(ws, "k")
-    deadline = time.time() + 60
-    while len(run.done_chunks()) < 3 and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.02)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    n_before = len(run.done_chunks())
-    res = subprocess.run(cmd, capture_output=True, text=True)
-    assert res.returncode == 0, res.stderr
-    assert n_before >= 1 and f"{n_before * 8} already scored" in res.stdout  # resumed, not restarted
-    (n,) = db_rows(ws, "SELECT count(*) FROM samples WHERE dataset = 'bdd100k'")[0]
-    assert db_rows(ws, "SELECT count(*), count(DISTINCT sample_id) FROM scores WHERE run_id = 'k'") == [
-        (n, n)
-    ]
-    assert db_rows(
-        ws, "SELECT count(*), count(DISTINCT (sample_id, k)) FROM rollouts WHERE run_id = 'k'"
-    ) == [(8 * n, 8 * n)]
 
 
 @pytest.mark.slow

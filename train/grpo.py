@@ -400,7 +400,13 @@ def _set_rng_state(d: dict) -> None:
 def checkpoints(run_dir: Path) -> list[Path]:
     """Complete checkpoints, oldest first (a folder is complete once its state file exists)."""
     root = run_dir / "checkpoints"
-    found = [p for p in root.glob("step-*") if p.is_dir() and (p / STATE).is_file()] if root.is_dir() else []
+    # exactly step-<digits>: a step-N.tmp folder left by a kill between its state file and the
+    # rename is not a checkpoint (and its name does not parse as a step)
+    found = [
+        p
+        for p in (root.glob("step-*") if root.is_dir() else [])
+        if p.name[5:].isdigit() and p.is_dir() and (p / STATE).is_file()
+    ]
     return sorted(found, key=lambda p: int(p.name.split("-")[1]))
 
 
