@@ -168,10 +168,17 @@ def write_all(out: Path, seed: int = 0, *, noise: float = 0.05, **sizes: int) ->
     An existing ``out`` made by another run is replaced; one holding anything else is refused.
     """
     out = Path(out)
-    p = params(seed, noise, **sizes)
+    materialise(out, params(seed, noise, **sizes), _generate)
+    return entries(out)
+
+
+def materialise(out: Path, p: dict[str, Any], generate) -> None:
+    """Run ``generate(tmp, p)`` into a temporary sibling of ``out`` and rename it into place with a
+    marker holding ``p`` and the file hashes; nothing happens when ``out``'s marker already holds
+    ``p``. A folder without a marker that is not empty is refused (it is not ours to replace)."""
     have = _read_marker(out)
     if have is not None and {k: have.get(k) for k in p} == p:
-        return entries(out)
+        return
     if out.exists() and (not out.is_dir() or (have is None and any(out.iterdir()))):
         raise SynthError(f"{out}: exists and is not a sample-data folder; refusing to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -180,14 +187,14 @@ def write_all(out: Path, seed: int = 0, *, noise: float = 0.05, **sizes: int) ->
         shutil.rmtree(tmp)
     try:
         tmp.mkdir()
-        _generate(tmp, p)
+        generate(tmp, p)
         (tmp / MARKER).write_text(
             json.dumps({**p, "files": file_hashes(tmp)}, indent=1, sort_keys=True) + "\n"
         )
         done = _read_marker(out)
         if done is not None and {k: done.get(k) for k in p} == p:
             shutil.rmtree(tmp)  # another process finished the same work first
-            return entries(out)
+            return
         old = None
         if out.exists():
             old = out.parent / f".{out.name}.old-{os.getpid()}"
@@ -198,7 +205,6 @@ def write_all(out: Path, seed: int = 0, *, noise: float = 0.05, **sizes: int) ->
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return entries(out)
 
 
 def recorded_hashes() -> dict[str, Any]:
@@ -230,6 +236,7 @@ __all__ = [
     "describe",
     "entries",
     "file_hashes",
+    "materialise",
     "params",
     "pick_noisy",
     "record_hashes",

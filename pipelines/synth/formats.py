@@ -37,6 +37,8 @@ from pipelines.synth.scene import KINDS, Conditions, Scene, SceneObject, sample_
 Box = tuple[float, float, float, float]
 
 CODES = {"refer": 1, "coda": 2, "bdd_train": 3, "bdd_val": 4, "cctsdb": 5}
+# the reproduction benchmark's extra splits (pipelines/benchmark.py): their own image generators
+BENCH_CODES = {"coda_train": 6, "coda_test": 7, "bdd_test": 8}
 NOISE_KINDS = ("shift", "rescale", "swap")
 
 
@@ -705,8 +707,14 @@ CODA_MIX = {
 CODA_SIZES = ((320, 180),) * 5 + ((321, 180), (339, 180), (240, 180))  # 1280/1281/1355/958 x 720, scaled
 
 
-def build_coda(out: Path, seed: int, n_images: int) -> list[dict[str, Any]]:
-    root = out / "coda" / "val"
+def build_coda(
+    out: Path, seed: int, n_images: int, *, split: str = "val", code: int | None = None, noise: float = 0.0
+) -> list[dict[str, Any]]:
+    """CODA's layout under ``coda/<split>`` (the real release has only ``val``; the reproduction
+    benchmark also writes ``train`` and ``test``, each from its own ``code``). ``noise``: share of
+    the plain (trap-free) boxes corrupted, as in the other train splits."""
+    root = out / "coda" / split
+    code = CODES["coda"] if code is None else code
 
     def make(rng, i):
         w, h = CODA_SIZES[int(rng.integers(len(CODA_SIZES)))]
@@ -722,12 +730,16 @@ def build_coda(out: Path, seed: int, n_images: int) -> list[dict[str, Any]]:
             scale=scale,
         )
 
-    scenes = _render(seed, CODES["coda"], n_images, make)
+    scenes = _render(seed, code, n_images, make)
     name_of = {cid: n for cid, n, _ in CODA_CATS}
+    cid_of = {n: cid for cid, n, _ in CODA_CATS}
     images, anns, rows = [], [], []
     ann_id = 0
-    trap_rng = rng_for(seed, CODES["coda"], 1_000_000)
+    trap_rng = rng_for(seed, code, 1_000_000)
     bug_done = past_done = False
+    n_objects = sum(len(sc.objects) for sc in scenes)
+    noisy = pick_noisy(rng_for(seed, code, 1_000_003), n_objects, noise) if noise else set()
+    nrng = rng_for(seed, code, 1_000_004)
     for i, sc in enumerate(scenes):
         fn = f"{i + 1:04d}.jpg"
         _write(root / "images" / fn, _bytes_jpeg(sc.image))
@@ -756,7 +768,15 @@ def build_coda(out: Path, seed: int, n_images: int) -> list[dict[str, Any]]:
             elif min(bw, bh) < 4:
                 trap = "tiny"
             crowd: Any = 0 if trap_rng.random() < 0.8 else False  # the boolean false appears in the source
-            cid = CODA_OF_KIND[o.kind]
+            cid = orig_cid = CODA_OF_KIND[o.kind]
+            kind = None
+            if ann_id - 1 in noisy and trap is None:
+                box, name, kind = corrupt(
+                    nrng, (x1, y1, x1 + bw, y1 + bh), name_of[cid], list(cid_of), sc.width, sc.height
+                )
+                x1, y1 = int(round(box[0])), int(round(box[1]))
+                bw, bh = int(round(box[2])) - x1, int(round(box[3])) - y1
+                cid = cid_of[name]
             anns.append(
                 {
                     "id": ann_id,
@@ -771,14 +791,16 @@ def build_coda(out: Path, seed: int, n_images: int) -> list[dict[str, Any]]:
             rows.append(
                 _row(
                     "coda",
-                    "val",
-                    f"coda/val/images/{fn}",
+                    split,
+                    f"coda/{split}/images/{fn}",
                     fn,
                     sc,
                     o,
                     str(ann_id),
                     name_of[cid],
                     [x1, y1, x1 + bw, y1 + bh],
+                    orig_category=name_of[orig_cid],
+                    noise=kind,
                     trap=trap,
                 )
             )
@@ -853,9 +875,16 @@ def _bdd_names(rng: np.random.Generator, n: int) -> list[str]:
     return names
 
 
-def build_bdd(out: Path, seed: int, n_train: int, n_val: int, noise: float) -> list[dict[str, Any]]:
+def build_bdd(
+    out: Path, seed: int, n_train: int, n_val: int, noise: float, n_test: int = 0
+) -> list[dict[str, Any]]:
+    """det_20 train (with ``noise``), 2018-format val and, for the reproduction benchmark, a
+    det_20 ``test`` file (``det_test.json``: the public test set has no labels; ours does)."""
     rows: list[dict[str, Any]] = []
-    for split, n, code in (("train", n_train, CODES["bdd_train"]), ("val", n_val, CODES["bdd_val"])):
+    splits = [("train", n_train, CODES["bdd_train"]), ("val", n_val, CODES["bdd_val"])]
+    if n_test:
+        splits.append(("test", n_test, BENCH_CODES["bdd_test"]))
+    for split, n, code in splits:
         legacy = split == "val"
 
         def make(rng, i, legacy=legacy):
@@ -882,7 +911,7 @@ def build_bdd(out: Path, seed: int, n_train: int, n_val: int, noise: float) -> l
         plain = [k for k in keys if k not in traps]
         noisy = (
             {plain[q] for q in pick_noisy(rng_for(seed, code, 1_000_003), len(plain), noise)}
-            if not legacy
+            if split == "train"
             else set()
         )
         nrng = rng_for(seed, code, 1_000_004)
@@ -985,7 +1014,7 @@ def build_bdd(out: Path, seed: int, n_train: int, n_val: int, noise: float) -> l
         if legacy:
             path = out / "bdd100k" / "labels" / "bdd100k_labels_images_val.json"
         else:
-            path = out / "bdd100k" / "labels" / "det_20" / "det_train.json"
+            path = out / "bdd100k" / "labels" / "det_20" / f"det_{split}.json"
         _write(path, _json(frames, indent=None))
     return rows
 

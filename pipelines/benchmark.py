@@ -1,0 +1,235 @@
+"""The reproduction benchmark: synthetic driving data with known difficulty and known label noise.
+
+``write_benchmark(out)`` renders, with the scene generator of ``pipelines.synth``, a grounding
+stage and a driving stage in the publishers' own formats, each with train / val / test splits:
+
+    refer/refcoco{,+,g}    refer layout (instances.json + refs(unc|umd).p) over coco/train2014:
+                           train / val / testA / testB (refcocog: train / val / test)
+    coda/{train,val,test}  CODA's COCO-style annotations.json + images/ (the real CODA is val-only)
+    bdd100k                det_20 ``det_train.json`` and ``det_test.json``, 2018-format val
+
+Label noise: ``noise`` (default 10%) of the boxes of every *train* split are shifted, rescaled or
+relabelled (``pipelines.synth.corrupt``); val and test are clean. ``latent.parquet`` records, for
+every written object, the truth the generator drew: the true box, size, occlusion, truncation,
+night / fog / rain, clutter, the expressions and their complexity, and whether (and how) the
+annotation was corrupted.
+
+``sample_truth(ws, latent)`` joins the converted samples back to those objects and gives every
+sample its latent difficulty (below) and a ``corrupted`` flag (one of its target boxes carries
+injected noise). Latent difficulty is a definition, made before looking at any score: within each
+(dataset, split) pool each factor becomes a percentile rank in [0, 1] (ties averaged), and
+
+    latent = mean(r(-size), r(occlusion), r(truncation), r(weather), r(clutter), r(expression))
+
+with, per sample, size = the smallest target's box area / image area, occlusion and truncation the
+largest of its targets', weather = night + fog density + 0.5 rain, clutter = objects in the
+frame, expression = the annotated expression's complexity (refer: the generator's count of
+attributes and relations it used; templated CODA / BDD expressions: their spatial and attribute
+words; ``ground`` prompts, a bare category: 0). ``bucket`` cuts it into tertiles per pool:
+easy / medium / hard.
+
+Sizes: ``FULL`` (about 9,000 samples after conversion) and ``QUICK`` (a few hundred).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import polars as pl
+
+from curate.workspace import Workspace
+from pipelines.synth import formats, materialise
+
+BENCH_VERSION = 1
+FULL = {
+    "refer": 120,
+    "coda_train": 200,
+    "coda_val": 40,
+    "coda_test": 80,
+    "bdd_train": 200,
+    "bdd_val": 40,
+    "bdd_test": 80,
+}
+QUICK = {"refer": 4, "coda_train": 6, "coda_val": 4, "coda_test": 4, "bdd_train": 6, "bdd_val": 4, "bdd_test": 4}
+FACTORS = ("size", "occlusion", "truncation", "weather", "clutter", "expression")
+BUCKETS = ("easy", "medium", "hard")
+
+
+class BenchmarkError(Exception):
+    """A benchmark that cannot be written or joined back to its samples (one line)."""
+
+
+def bench_params(seed: int = 1, noise: float = 0.10, sizes: dict[str, int] | None = None) -> dict[str, Any]:
+    sizes = dict(FULL if sizes is None else sizes)
+    unknown = sorted(set(sizes) - set(FULL))
+    if unknown:
+        raise BenchmarkError(f"unknown size(s) {', '.join(unknown)} (known: {', '.join(FULL)})")
+    if any(int(v) < 1 for v in sizes.values()) or sizes.get("bdd_train", 5) < 5:
+        raise BenchmarkError("every size must be >= 1 (bdd_train >= 5: its traps need a few frames)")
+    if not 0.0 <= noise <= 1.0:
+        raise BenchmarkError(f"noise must lie in [0, 1], got {noise!r}")
+    return {"benchmark": BENCH_VERSION, "seed": int(seed), "noise": float(noise), "sizes": sizes}
+
+
+def _generate(root: Path, p: dict[str, Any]) -> None:
+    seed, noise, sz = p["seed"], p["noise"], p["sizes"]
+    rows = formats.build_refer(root, seed, sz["refer"], noise)
+    codes = {"train": formats.BENCH_CODES["coda_train"], "val": formats.CODES["coda"]}
+    codes["test"] = formats.BENCH_CODES["coda_test"]
+    for split, code in codes.items():
+        n = sz[f"coda_{split}"]
+        rows += formats.build_coda(
+            root, seed, n, split=split, code=code, noise=noise if split == "train" else 0.0
+        )
+    rows += formats.build_bdd(root, seed, sz["bdd_train"], sz["bdd_val"], noise, n_test=sz["bdd_test"])
+    formats.write_latent(root / "latent.parquet", rows)
+
+
+def entries(out: Path) -> dict[str, dict[str, Any]]:
+    """{name: keyword arguments of ``curate.convert.convert``} for a benchmark folder."""
+    out = Path(out)
+    coco, bdd = out / "coco" / "train2014", out / "bdd100k"
+    e: dict[str, dict[str, Any]] = {
+        name: {"dataset": name, "root": out / "refer" / name, "images": coco, "split_by": by}
+        for name, by in (("refcoco", "unc"), ("refcoco+", "unc"), ("refcocog", "umd"))
+    }
+    for split in ("train", "val", "test"):
+        e[f"coda-{split}"] = {"dataset": "coda", "root": out / "coda" / split, "split": split}
+    for split, ann in (
+        ("train", "det_20/det_train.json"),
+        ("val", "bdd100k_labels_images_val.json"),
+        ("test", "det_20/det_test.json"),
+    ):
+        e[f"bdd100k-{split}"] = {
+            "dataset": "bdd100k",
+            "ann": bdd / "labels" / ann,
+            "images": bdd / "images" / "100k" / split,
+            "split": split,
+        }
+    return e
+
+
+def write_benchmark(
+    out: Path, seed: int = 1, *, noise: float = 0.10, sizes: dict[str, int] | None = None
+) -> dict[str, dict[str, Any]]:
+    """Write the benchmark under ``out`` (atomic; a rerun with the same parameters does nothing)."""
+    out = Path(out)
+    materialise(out, bench_params(seed, noise, sizes), _generate)
+    return entries(out)
+
+
+# ----------------------------------------------------------------------------------------------
+# samples -> the truth behind them
+
+
+def _pct_rank(col: str) -> pl.Expr:
+    n = pl.len().over("dataset", "split")
+    r = (pl.col(col).rank("average").over("dataset", "split") - 1) / (n - 1)
+    return pl.when(n > 1).then(r).otherwise(0.5)
+
+
+def _frame(con, sql: str) -> pl.DataFrame:
+    return pl.from_arrow(con.sql(sql).to_arrow_table())
+
+
+def sample_truth(ws: Workspace, latent_path: Path) -> pl.DataFrame:
+    """One row per converted sample: its latent factors, ``latent`` difficulty, ``bucket`` and
+    ``corrupted`` / ``noise`` (the injected noise kinds of its targets). Every sample must find
+    every one of its target objects in ``latent_path``; one that does not is an error."""
+    latent = pl.read_parquet(latent_path).select(
+        "dataset", "split", "file_name", "source_id", "corrupted", "noise", "size", "occlusion", "truncation",
+        "night", "fog", "rain", "clutter", "expressions", "expr_complexity",
+    )  # fmt: skip
+    # BDD100K labels are identified by frame name and position (the converter's object id); the
+    # latent rows of a frame are in label order
+    pos = pl.int_range(pl.len()).over("dataset", "split", "file_name").cast(pl.String)
+    latent = latent.with_columns(
+        source_id=pl.when(pl.col("dataset") == "bdd100k")
+        .then(pl.col("file_name") + ":" + pos)
+        .otherwise(pl.col("source_id"))
+    )
+    with ws.connect(read_only=True) as con:
+        samples = _frame(
+            con,
+            "SELECT sample_id, dataset, split, task, prompt_text, expr_source, expr_spatial, expr_attr, "
+            "object_ids FROM samples",
+        )
+        objects = _frame(
+            con,
+            "SELECT o.object_id, o.dataset, o.split, i.file_name, o.source_id FROM objects o JOIN images i USING (image_id)",
+        )
+    targets = (
+        samples.select("sample_id", "object_ids")
+        .explode("object_ids")
+        .rename({"object_ids": "object_id"})
+        .join(objects, on="object_id", how="left")
+        .join(latent, on=["dataset", "split", "file_name", "source_id"], how="left")
+    )
+    lost = targets.filter(pl.col("size").is_null())
+    if lost.height:
+        r = lost.row(0, named=True)
+        raise BenchmarkError(
+            f"{latent_path}: {lost.height} sample target(s) have no latent record "
+            f"(first: sample {r['sample_id']}, object {r['object_id']})"
+        )
+    # the annotated expression's complexity, where the generator wrote expressions (refer)
+    expr = (
+        targets.select("sample_id", "expressions", "expr_complexity")
+        .explode("expressions", "expr_complexity")
+        .join(samples.select("sample_id", "prompt_text"), on="sample_id")
+        .filter(pl.col("expressions") == pl.col("prompt_text"))
+        .group_by("sample_id")
+        .agg(pl.col("expr_complexity").max().alias("latent_expr"))
+    )
+    per = targets.group_by("sample_id").agg(
+        pl.col("size").min(),
+        pl.col("occlusion").max(),
+        pl.col("truncation").max(),
+        (pl.col("night").cast(pl.Float64) + pl.col("fog") + 0.5 * pl.col("rain").cast(pl.Float64))
+        .max()
+        .alias("weather"),
+        pl.col("clutter").max(),
+        pl.col("corrupted").any(),
+        pl.col("noise").drop_nulls().unique().sort().str.join(",").alias("noise"),
+    )
+    df = (
+        samples.drop("object_ids")
+        .join(per, on="sample_id")
+        .join(expr, on="sample_id", how="left")
+        .with_columns(
+            expression=pl.when(pl.col("task") == "ground")
+            .then(0)
+            .when(pl.col("expr_source") == "human")
+            .then(pl.col("latent_expr").fill_null(pl.col("expr_spatial") + pl.col("expr_attr")))
+            .otherwise(pl.col("expr_spatial") + pl.col("expr_attr"))
+            .cast(pl.Float64),
+            noise=pl.when(pl.col("noise") == "").then(None).otherwise(pl.col("noise")),
+        )
+        .with_columns(neg_size=-pl.col("size"))
+    )
+    ranks = [_pct_rank("neg_size" if f == "size" else f).alias(f"r_{f}") for f in FACTORS]
+    df = df.with_columns(ranks).with_columns(latent=pl.mean_horizontal([f"r_{f}" for f in FACTORS]))
+    n = pl.len().over("dataset", "split")
+    q = (pl.col("latent").rank("ordinal").over("dataset", "split") - 1) * 3 // n
+    df = df.with_columns(
+        bucket=pl.when(q == 0)
+        .then(pl.lit(BUCKETS[0]))
+        .when(q == 1)
+        .then(pl.lit(BUCKETS[1]))
+        .otherwise(pl.lit(BUCKETS[2]))
+    )
+    return df.drop("neg_size", "latent_expr").sort("sample_id")
+
+
+__all__ = [
+    "BUCKETS",
+    "FACTORS",
+    "FULL",
+    "QUICK",
+    "BenchmarkError",
+    "bench_params",
+    "entries",
+    "sample_truth",
+    "write_benchmark",
+]

@@ -1,0 +1,434 @@
+"""`make reproduce`: the paper's three claims, tested end to end on the synthetic benchmark.
+
+    python -m pipelines.reproduce [--quick] [--out pipelines/results] [--work DIR] [--jobs N]
+
+Claims (shared docs/paper.txt): (a) GRPO beats SFT on grounding; (b) curriculum ordering beats
+random mixing, easy-only, hard-only and the full set from the start; (c) the multi-sample IoU
+difficulty tracks real difficulty and filters noisy samples. The benchmark
+(``pipelines.benchmark``) knows every sample's latent difficulty and which train labels were
+corrupted, so each claim can be checked against the truth.
+
+Steps (every one resumable: rerunning the command skips what is done):
+
+1. curate   write the benchmark, convert every split, score the train splits with the embedded
+            tiny model (G = 8), tier them by the model and by the heuristic, and write one manifest
+            set per schedule (curriculum, random, easy-only, hard-only, full; plus the curriculum
+            with other stage counts for the stage-length sweep) under ``<work>/manifests/<name>``.
+2. validity S_diff and the heuristic against the latent difficulty (Spearman) and against the
+            injected corruptions (AUROC), on the train splits.
+3. train    at equal steps and equal data, one process per run, ``--jobs`` at a time: SFT and
+            GRPO under each schedule, for every seed; then the four sweeps of the paper's ablation
+            (learning rate, IoU reward weight, KL coefficient, stage length) around the default,
+            seed 0, curriculum schedule. Every model is evaluated greedily on the test splits
+            (methods) and the val splits (sweeps: hyper-parameters are chosen on val).
+4. report   ``<out>/report.md`` (claim by claim, with the numbers), ``results.json`` and the
+            tables as CSV, curves as PNG (``pipelines.repro_report``).
+
+``--quick`` runs the same steps on a tiny benchmark with a few optimizer steps and one seed: it
+shows that the pipeline runs and the report is complete (CI runs it), not that any claim holds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+
+from curate.workspace import Workspace, now
+from pipelines import benchmark
+
+SCHEDULES = ("curriculum", "random", "easy-only", "hard-only", "full")
+METHODS = ("sft", *SCHEDULES)
+TEST_SETS = (
+    ("refcoco", "val"),
+    ("refcoco", "testA"),
+    ("refcoco", "testB"),
+    ("coda", "test"),
+    ("bdd100k", "test"),
+)
+VAL_SETS = (("refcoco", "val"), ("coda", "val"), ("bdd100k", "val"))
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Everything an experiment depends on (stored in results.json)."""
+
+    quick: bool = False
+    bench_seed: int = 1
+    noise: float = 0.10
+    sizes: dict[str, int] = field(default_factory=lambda: dict(benchmark.FULL))
+    seeds: tuple[int, ...] = (0, 1, 2)
+    steps: int = 200
+    batch_size: int = 32  # completions per step (4 prompts x G = 8)
+    group_size: int = 8
+    micro_batch_size: int = 16
+    max_new_tokens: int = 48
+    temperature: float = 1.0
+    lr: float = 2e-4  # the tiny model's scale (the paper's 5e-7 is for a 1B-parameter model)
+    beta: float = 0.04
+    iou_weight: float = 1.0
+    format_weight: float = 1.0
+    stages: int = 3
+    sft_lr: float = 2e-4
+    sweeps: dict[str, tuple[float, ...]] = field(
+        default_factory=lambda: {
+            "lr": (5e-5, 2e-4, 8e-4),
+            "iou_weight": (0.5, 1.0, 2.0),
+            "beta": (0.0, 0.04, 0.4),
+            "stages": (2, 3, 6),
+        }
+    )
+    score_samples: int = 8
+    eval_batch: int = 16
+
+    @property
+    def prompts_per_step(self) -> int:
+        return self.batch_size // self.group_size
+
+
+FULL = Settings()
+QUICK = Settings(quick=True, sizes=dict(benchmark.QUICK), seeds=(0,), steps=8, micro_batch_size=16)
+
+
+# ----------------------------------------------------------------------------------------------
+# 1. curate
+
+
+def _convert(ws: Workspace, entries: dict[str, dict[str, Any]]) -> dict[str, dict[str, int]]:
+    from curate.convert import ConvertOptions, convert, write
+
+    opts, counts = ConvertOptions(), {}
+    for name, entry in entries.items():
+        entry = dict(entry)
+        dataset = entry.pop("dataset")
+        started = now()
+        result = convert(
+            dataset, options=opts, extra={"workspace_images": ws.root / "images" / dataset}, **entry
+        )
+        write(ws, result, opts, started)
+        counts[name] = {k: dict(v) for k, v in result.counts.items() if v["in"]}
+    return counts
+
+
+def _manifest_dir(work: Path, name: str) -> Path:
+    return work / "manifests" / name
+
+
+def curate(work: Path, s: Settings, console: Console) -> dict[str, Any]:
+    """Benchmark -> workspace -> score run -> tiers -> one manifest folder per schedule."""
+    from curate.manifest import ManifestConfig, run_manifest
+    from curate.score import ScoreConfig, run_score
+    from curate.tier import TierConfig, run_tier
+
+    ws = Workspace(work / "ws")
+    t0 = time.perf_counter()
+    with console.status("writing the benchmark and converting every split ..."):
+        entries = benchmark.write_benchmark(work / "data", s.bench_seed, noise=s.noise, sizes=s.sizes)
+        counts = _convert(ws, entries)
+    console.print(f"benchmark converted in {time.perf_counter() - t0:.1f} s", highlight=False)
+    cfg = ScoreConfig(model="tiny", n_samples=s.score_samples, split="train")
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    with Progress(
+        "score (G = 8)", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=console
+    ) as bar:
+        task = bar.add_task("score", total=None)
+        out = run_score(ws, cfg, progress=lambda done, total: bar.update(task, completed=done, total=total))
+    run_id = out.run_id
+    tiers = {by: run_tier(ws, TierConfig(by=by), run_id).summary for by in ("model", "heuristic")}
+    grounding = max(1, s.steps // 10)  # the paper: 500 of 5,000 steps on RefCOCO first
+    recompose = max(1, (s.steps - grounding) // 9)
+    plans = {}
+    variants = {name: {"schedule": name} for name in SCHEDULES}
+    for k in s.sweeps.get("stages", ()):
+        if int(k) != s.stages:
+            variants[f"curriculum-stages{int(k)}"] = {"schedule": "curriculum", "stages": int(k)}
+    for name, extra in variants.items():
+        mcfg = ManifestConfig(
+            run_ids=(run_id,), total_steps=s.steps, grounding_steps=grounding, recompose_every=recompose,
+            **{"stages": s.stages, **extra},
+        )  # fmt: skip
+        built = run_manifest(ws, mcfg)
+        dest = _manifest_dir(work, name)
+        if dest.exists():
+            shutil.rmtree(dest)
+        shutil.copytree(built.out_dir, dest)
+        plans[name] = {"file": str(dest / "plan.json"), "stages": [st["rows"] for st in built.plan["stages"]]}
+    console.print(f"curated in {time.perf_counter() - t0:.1f} s: score run {run_id}", highlight=False)
+    return {
+        "score_run": run_id,
+        "convert": counts,
+        "tiers": tiers,
+        "manifests": plans,
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# 3. train: one job = one model trained and evaluated, in its own process
+
+
+@dataclass(frozen=True)
+class Job:
+    name: str
+    kind: str  # "grpo" | "sft"
+    plan: str  # manifest folder name under <work>/manifests
+    seed: int
+    overrides: dict[str, Any] = field(default_factory=dict)  # GRPO settings that differ from Settings
+    evals: tuple[str, ...] = ("test",)
+
+
+def jobs(s: Settings) -> list[Job]:
+    out = []
+    for seed in s.seeds:
+        out.append(
+            Job(
+                f"sft-s{seed}",
+                "sft",
+                "full",
+                seed,
+                evals=("test", "val") if seed == s.seeds[0] else ("test",),
+            )
+        )
+        for sched in SCHEDULES:
+            evals = ("test", "val") if sched == "curriculum" and seed == s.seeds[0] else ("test",)
+            out.append(Job(f"{sched}-s{seed}", "grpo", sched, seed, evals=evals))
+    base = {"lr": s.lr, "iou_weight": s.iou_weight, "beta": s.beta, "stages": s.stages}
+    for knob, values in s.sweeps.items():
+        for v in values:
+            if v == base[knob]:
+                continue  # the default point is the curriculum run of the first seed
+            plan = f"curriculum-stages{int(v)}" if knob == "stages" else "curriculum"
+            over = {} if knob == "stages" else {knob: v}
+            out.append(Job(f"sweep-{knob}-{v:g}", "grpo", plan, s.seeds[0], over, evals=("val",)))
+    return out
+
+
+def _examples(ws: Workspace, sets) -> list:
+    from train.data import from_workspace
+
+    return [e for d, sp in sets for e in from_workspace(ws, d, sp)]
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=str, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+
+
+def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
+    """Train and evaluate one model (in a worker process); the result is also written to
+    ``<work>/jobs/<name>.json``, which makes a rerun skip the job."""
+    import torch
+
+    torch.set_num_threads(1)
+    from curate.models.backend import load_backend
+    from train.evaluate import conditions_from_workspace, evaluate
+
+    ws = Workspace(work / "ws")
+    log_path = work / "logs" / f"{job.name}.log"
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with open(log_path, "w") as logf:
+
+        def log(msg: str) -> None:
+            logf.write(f"{msg}\n")
+            logf.flush()
+
+        run_dir = ws.root / "runs" / job.name
+        if job.kind == "sft":
+            from train.curriculum import all_examples, from_plan
+            from train.sft import SFTConfig, train_sft
+
+            examples = all_examples(from_plan(_manifest_dir(work, job.plan) / "plan.json", s.steps))
+            cfg = SFTConfig(
+                model="tiny", out=str(run_dir), steps=s.steps, batch_size=s.prompts_per_step, lr=s.sft_lr,
+                seed=job.seed,
+            )  # fmt: skip
+            model_dir = train_sft(examples, cfg, log=log)
+            metrics_file = run_dir / "metrics.jsonl"
+        else:
+            from train.grpo import load_config, train_grpo
+
+            knobs = {"lr": s.lr, "iou_weight": s.iou_weight, "beta": s.beta, **job.overrides}
+            cfg = load_config(
+                None, model="tiny", plan=str(_manifest_dir(work, job.plan) / "plan.json"), run_id=job.name,
+                runs_dir=str(ws.root / "runs"), max_steps=s.steps, batch_size=s.batch_size,
+                micro_batch_size=s.micro_batch_size, group_size=s.group_size, max_new_tokens=s.max_new_tokens,
+                temperature=s.temperature, format_weight=s.format_weight, seed=job.seed,
+                checkpoint_every=max(1, s.steps // 4), log_every=max(1, s.steps // 10), **knobs,
+            )  # fmt: skip
+            from train.grpo import checkpoints
+
+            resume = bool(checkpoints(run_dir)) if run_dir.is_dir() else False
+            if run_dir.exists() and not resume:
+                shutil.rmtree(run_dir)  # a run killed before its first checkpoint starts over
+            train_grpo(cfg, resume=resume, log=log, progress=False)
+            model_dir = run_dir / "model"
+            metrics_file = run_dir / "metrics.jsonl"
+        train_s = time.perf_counter() - t0
+        backend = load_backend(str(model_dir), batch_size=s.eval_batch)
+        evals = {}
+        for which in job.evals:
+            sets = TEST_SETS if which == "test" else VAL_SETS
+            examples = _examples(ws, sets)
+            res = evaluate(
+                backend, examples, batch_size=s.eval_batch, max_new_tokens=s.max_new_tokens, seed=0,
+                conditions=conditions_from_workspace(ws, [e.sample_id for e in examples]),
+            )  # fmt: skip
+            path = res.to_json(work / "evals" / f"{job.name}-{which}.json")
+            evals[which] = str(path)
+            log(f"eval {which}: {res.overall}")
+    metrics = [json.loads(line) for line in metrics_file.read_text().splitlines() if line.strip()]
+    out = {
+        "job": asdict(job),
+        "metrics": metrics,
+        "evals": evals,
+        "train_s": train_s,
+        "total_s": time.perf_counter() - t0,
+    }
+    _write_json(work / "jobs" / f"{job.name}.json", out)
+    return out
+
+
+def base_eval(work: Path, s: Settings) -> dict[str, str]:
+    """The starting model (embedded tiny, no fine-tuning) on test and val: the step-0 row."""
+    import torch
+
+    torch.set_num_threads(1)
+    from curate.models.backend import load_backend
+    from train.evaluate import conditions_from_workspace, evaluate
+
+    ws = Workspace(work / "ws")
+    backend = load_backend("tiny", batch_size=s.eval_batch)
+    out = {}
+    for which, sets in (("test", TEST_SETS), ("val", VAL_SETS)):
+        path = work / "evals" / f"base-{which}.json"
+        if not path.exists():
+            examples = _examples(ws, sets)
+            res = evaluate(
+                backend, examples, batch_size=s.eval_batch, max_new_tokens=s.max_new_tokens, seed=0,
+                conditions=conditions_from_workspace(ws, [e.sample_id for e in examples]),
+            )  # fmt: skip
+            res.to_json(path)
+        out[which] = str(path)
+    return out
+
+
+def train_all(work: Path, s: Settings, n_jobs: int, console: Console) -> dict[str, dict[str, Any]]:
+    """Every job, ``n_jobs`` processes at a time; finished jobs (their json exists) are skipped."""
+    import multiprocessing as mp
+
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    todo, results = [], {}
+    for job in jobs(s):
+        done = work / "jobs" / f"{job.name}.json"
+        if done.exists():
+            results[job.name] = json.loads(done.read_text())
+        else:
+            todo.append(job)
+    if todo:
+        ctx = mp.get_context("spawn")  # a clean interpreter per run: no torch state shared
+        with (
+            Progress(
+                TextColumn("train + eval"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                TimeRemainingColumn(), TextColumn("{task.fields[last]}"), console=console,
+            ) as bar,
+            ProcessPoolExecutor(max_workers=n_jobs, mp_context=ctx, max_tasks_per_child=1) as pool,
+        ):  # fmt: skip
+            task = bar.add_task("jobs", total=len(todo), last="")
+            futures = {pool.submit(run_job, job, s, work): job for job in todo}
+            for fut in as_completed(futures):
+                job = futures[fut]
+                try:
+                    results[job.name] = fut.result()
+                except Exception as e:  # one failed run is reported, the others go on
+                    first = (str(e).splitlines() or [type(e).__name__])[0]
+                    results[job.name] = {"job": asdict(job), "error": f"{type(e).__name__}: {first}"}
+                    console.print(
+                        f"[red]job {job.name} failed: {first} (log: {work / 'logs' / job.name}.log)"
+                    )
+                bar.update(task, advance=1, last=job.name)
+    return results
+
+
+# ----------------------------------------------------------------------------------------------
+# the command
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m pipelines.reproduce", description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="tiny benchmark, few steps, one seed (CI)")
+    ap.add_argument("--out", type=Path, default=None, help="report folder (default pipelines/results, or "
+                    "workspace/reproduce-quick/results with --quick)")  # fmt: skip
+    ap.add_argument(
+        "--work",
+        type=Path,
+        default=None,
+        help="data, workspace and runs (default workspace/reproduce[-quick])",
+    )
+    ap.add_argument("--jobs", type=int, default=max(1, min(4, os.cpu_count() or 1)), help="runs at a time")
+    ap.add_argument("--seeds", type=int, default=None, help="number of seeds (default 3, quick 1)")
+    ap.add_argument("--steps", type=int, default=None, help="optimizer steps per run")
+    a = ap.parse_args(argv)
+    s = QUICK if a.quick else FULL
+    if a.seeds is not None:
+        s = replace(s, seeds=tuple(range(a.seeds)))
+    if a.steps is not None:
+        s = replace(s, steps=a.steps)
+    work = a.work or Path("workspace") / ("reproduce-quick" if s.quick else "reproduce")
+    out = a.out or (work / "results" if s.quick else Path("pipelines") / "results")
+    console = Console(stderr=True)
+    return reproduce(s, work, out, a.jobs, console)
+
+
+def reproduce(s: Settings, work: Path, out: Path, n_jobs: int, console: Console) -> int:
+    from pipelines import repro_report
+
+    t0 = time.perf_counter()
+    work.mkdir(parents=True, exist_ok=True)
+    settings_file = work / "settings.json"
+    mine = json.loads(json.dumps(asdict(s)))
+    if settings_file.exists() and json.loads(settings_file.read_text()) != mine:
+        console.print(f"[red]{work}: made with other settings; remove it or pass another --work")
+        return 2
+    _write_json(settings_file, mine)
+    cur = curate(work, s, console)
+    truth = benchmark.sample_truth(Workspace(work / "ws"), work / "data" / "latent.parquet")
+    truth.write_parquet(work / "truth.parquet")
+    with console.status("evaluating the starting model ..."):
+        base = base_eval(work, s)
+    results = train_all(work, s, n_jobs, console)
+    failed = sorted(k for k, v in results.items() if "error" in v)
+    elapsed = time.perf_counter() - t0
+    report = repro_report.write(
+        out, settings=mine, curation=cur, truth=truth, ws=Workspace(work / "ws"), base=base,
+        results=results, elapsed_s=elapsed, command=" ".join(["python -m pipelines.reproduce", *sys.argv[1:]]),
+    )  # fmt: skip
+    console.print(f"report: {report} ({elapsed / 60:.1f} min)", highlight=False)
+    if failed:
+        console.print(f"[red]{len(failed)} run(s) failed: {', '.join(failed)}")
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
