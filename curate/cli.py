@@ -33,6 +33,12 @@ def fail(msg: str, code: int = 1):
     raise typer.Exit(code)
 
 
+def os_error(e: OSError) -> str:
+    """One line for a failed file operation (permission denied, disk full, ...): file and reason."""
+    where = f"{e.filename}: " if e.filename else ""
+    return f"{where}{e.strerror or str(e).splitlines()[0] or type(e).__name__}"
+
+
 # ----------------------------------------------------------------------------------------------
 @app.command()
 def convert(
@@ -104,6 +110,8 @@ def convert(
             write(Workspace(workspace), result, opts, started)
     except (ConvertError, WorkspaceError) as e:
         fail(str(e))
+    except OSError as e:
+        fail(os_error(e))
     print_counts(result)
 
 
@@ -191,6 +199,8 @@ def score(
             out = run_score(Workspace(workspace), cfg, progress=on_progress, on_start=on_start)
     except (ScoreError, BackendError, WorkspaceError, ValueError) as e:
         fail(str(e))
+    except OSError as e:
+        fail(os_error(e))
     if out.already_finished:
         console.print(f"run {out.run_id} already finished: nothing to do")
         return
@@ -306,6 +316,8 @@ def tier(
         outs = [run_tier(Workspace(workspace), cfg, r) for r in (run_id or [None])]
     except (TierError, WorkspaceError) as e:
         fail(str(e))
+    except OSError as e:
+        fail(os_error(e))
     for out in outs:
         print_tier_summary(out)
 
@@ -386,6 +398,8 @@ def manifest(
         out = run_manifest(Workspace(workspace), cfg)
     except (ManifestError, WorkspaceError) as e:
         fail(str(e))
+    except OSError as e:
+        fail(os_error(e))
     print_plan(out)
 
 
@@ -430,6 +444,8 @@ def report(
         out = run_report(Workspace(workspace), tuple(run_id or ()))
     except (ReportError, WorkspaceError) as e:
         fail(str(e))
+    except OSError as e:
+        fail(os_error(e))
     for f in out.files:
         console.print(f"{'written ' if f.name in out.changed else 'unchanged'} {f}", highlight=False)
     console.print(f"open {out.out_dir / 'index.html'}", highlight=False)

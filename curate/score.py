@@ -379,7 +379,13 @@ def _write_meta(run: Run, cfg: ScoreConfig, backend, started) -> dict:
 
 
 def _read_meta(run: Run) -> dict:
-    return json.loads((run.dir / "run.json").read_text())
+    path = run.dir / "run.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ScoreError(
+            f"{path}: unreadable run record ({e}); delete the run folder to start over"
+        ) from None
 
 
 def _finished(ws: Workspace, run_id: str) -> bool:

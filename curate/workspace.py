@@ -48,12 +48,15 @@ class Workspace:
     def connect(self, read_only: bool = False) -> Iterator[duckdb.DuckDBPyConnection]:
         if read_only and not self.db_path.exists():
             raise WorkspaceError(f"{self.db_path}: no database yet (run `curate convert` first)")
+        created = not self.db_path.exists()
         try:
             self.root.mkdir(parents=True, exist_ok=True)
             con = duckdb.connect(str(self.db_path), read_only=read_only)
         except (duckdb.IOException, OSError) as e:
-            first = str(e).splitlines()[0] if str(e) else type(e).__name__
-            raise WorkspaceError(f"{self.db_path}: cannot open database: {first}") from None
+            if created:  # a database file cut short while being created (disk full) holds nothing
+                for p in (self.db_path, self.db_path.with_name(self.db_path.name + ".wal")):
+                    p.unlink(missing_ok=True)
+            raise WorkspaceError(f"{self.db_path}: cannot open database: {_first_line(e)}") from None
         try:
             if read_only:
                 yield con
@@ -64,6 +67,8 @@ class Workspace:
 
             with views.maintained(con):
                 yield con
+        except duckdb.IOException as e:  # the write itself failed (disk full): transactions rolled back
+            raise WorkspaceError(f"{self.db_path}: cannot write database: {_first_line(e)}") from None
         finally:
             con.close()
 
@@ -96,13 +101,18 @@ class Workspace:
                     keep = pa.compute.and_(keep, pa.compute.is_valid(old.column("split")))
                 new = pa.concat_tables([old.filter(keep), new])
             merged[name] = new
-        staged = [
-            (write_parquet_staged(t, self.table_path(dataset, n), ds.TABLES[n]), n) for n, t in merged.items()
-        ]
-        for tmp, name in staged:
-            os.replace(tmp, self.table_path(dataset, name))
-        with self.connect() as con:
-            replace_rows(con, {"dataset": dataset}, merged)
+        staged: list[tuple[Path, str]] = []
+        try:  # every file staged, then the database, then the renames: a failure on the way (disk
+            # full, locked database) leaves the old files, the old rows and no temp file
+            for n, t in merged.items():
+                staged.append((write_parquet_staged(t, self.table_path(dataset, n), ds.TABLES[n]), n))
+            with self.connect() as con:
+                replace_rows(con, {"dataset": dataset}, merged)
+            for tmp, name in staged:
+                _replace(tmp, self.table_path(dataset, name))
+        finally:
+            for tmp, _ in staged:
+                tmp.unlink(missing_ok=True)
 
 
 def replace_rows(con: duckdb.DuckDBPyConnection, where: dict[str, str], tables: dict[str, pa.Table]) -> None:
@@ -125,23 +135,47 @@ def replace_rows(con: duckdb.DuckDBPyConnection, where: dict[str, str], tables: 
 def write_parquet_staged(table: pa.Table, path: Path, schema: pa.Schema) -> Path:
     """Write ``table`` (conformed to ``schema``) to a temporary file beside ``path``; return it."""
     table = ds.conform(table, schema)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs are ordinary shared files
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as e:
+        raise WorkspaceError(f"{path}: cannot write: {_os_reason(e)}") from None
+    try:
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs are ordinary shared files
         with os.fdopen(fd, "wb") as f:
             pq.write_table(table, f, compression="zstd")
             f.flush()
             os.fsync(f.fileno())
-    except BaseException:
+    except BaseException as e:
         os.unlink(tmp)
+        if isinstance(e, OSError):  # disk full, file too large, I/O error: the user's to fix
+            raise WorkspaceError(f"{path}: cannot write: {_os_reason(e)}") from None
         raise
     return Path(tmp)
 
 
 def write_parquet(table: pa.Table, path: Path, schema: pa.Schema) -> None:
     """Atomic write: readers see the old file or the complete new one, never a partial one."""
-    os.replace(write_parquet_staged(table, path, schema), path)
+    tmp = write_parquet_staged(table, path, schema)
+    try:
+        _replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _replace(tmp: Path, path: Path) -> None:
+    try:
+        os.replace(tmp, path)
+    except OSError as e:
+        raise WorkspaceError(f"{path}: cannot write: {_os_reason(e)}") from None
+
+
+def _first_line(e: BaseException) -> str:
+    return str(e).splitlines()[0] if str(e) else type(e).__name__
+
+
+def _os_reason(e: OSError) -> str:
+    return e.strerror or str(e).splitlines()[0] or type(e).__name__
 
 
 def read_parquet(path: Path, schema: pa.Schema) -> pa.Table:

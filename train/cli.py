@@ -7,7 +7,12 @@ from typing import Annotated
 
 import typer
 
-from curate.cli import WorkspaceOpt, console, fail  # one CLI style: the same options and one-line errors
+from curate.cli import (  # one CLI style: the same options and one-line errors
+    WorkspaceOpt,
+    console,
+    fail,
+    os_error,
+)
 from curate.workspace import Workspace, WorkspaceError
 
 app = typer.Typer(
@@ -58,6 +63,8 @@ def sft(
         path = train_sft(examples, cfg, log=console.print)
     except (DataError, BackendError, WorkspaceError, ValueError, FloatingPointError) as e:
         fail(str(e))
+    except OSError as e:
+        fail(os_error(e))
     console.print(f"saved {path}")
 
 
@@ -155,6 +162,8 @@ def run(
         )
     except (DataError, BackendError, WorkspaceError, TrainingError, ValueError) as e:
         fail(str(e))
+    except OSError as e:
+        fail(os_error(e))
     last = result.last
     if last and result.main:
         console.print(
@@ -202,10 +211,15 @@ def eval_(
             )  # fmt: skip
     except (DataError, BackendError, WorkspaceError, ValueError) as e:
         fail(str(e))
+    except OSError as e:
+        fail(os_error(e))
     folder = out or ws.root / "runs" / "eval" / (Path(model.rstrip("/")).name or "model")
-    folder.mkdir(parents=True, exist_ok=True)
-    res.to_json(folder / "eval.json")
-    (folder / "eval.md").write_text(res.to_markdown() + "\n")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        res.to_json(folder / "eval.json")
+        (folder / "eval.md").write_text(res.to_markdown() + "\n")
+    except OSError as e:
+        fail(os_error(e))
     console.print(res.to_markdown())
     console.print(f"wrote {folder / 'eval.json'} and eval.md")
 

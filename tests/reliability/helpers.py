@@ -31,18 +31,17 @@ def train(*args: str):
 
 
 def assert_one_line_error(res, *needles: str) -> str:
-    """Exit code non-zero, no traceback, exactly one line ``error: ...`` holding every needle."""
-    out = (res.output if hasattr(res, "output") else (res.stdout or "") + (res.stderr or "")).strip()
-    code = res.exit_code if hasattr(res, "exit_code") else res.returncode
-    assert code != 0, out
-    assert getattr(res, "exception", None) is None or isinstance(res.exception, SystemExit), repr(
-        res.exception
-    )
+    """Exit code non-zero, no traceback, and the error is exactly one line ``error: ...`` holding
+    every needle (progress printed on stdout before it is allowed; stderr is that one line)."""
+    out = res.output.strip()
+    assert res.exit_code != 0, out
+    assert res.exception is None or isinstance(res.exception, SystemExit), repr(res.exception)
     assert "Traceback" not in out, out
-    assert out.startswith("error:") and "\n" not in out, out
+    err = (res.stderr or "").strip() if res.stderr is not None else out
+    assert err.startswith("error:") and "\n" not in err, err
     for n in needles:
-        assert n in out, f"{n!r} not in {out!r}"
-    return out
+        assert n in err, f"{n!r} not in {err!r}"
+    return err
 
 
 def entry_args(entry: dict) -> list[str]:
