@@ -5,7 +5,7 @@ STAMP := $(VENV)/.installed
 WS ?= workspace
 SAMPLE ?= $(WS)/sample_data
 
-.PHONY: setup test lint format curate sample bench clean
+.PHONY: setup test lint format curate sample bench reproduce clean
 
 setup: $(STAMP)
 
@@ -37,6 +37,10 @@ bench: $(STAMP)
 	$(PY) -m bench.bench_sampling
 	$(PY) -m bench.bench_sql
 	$(PY) -m bench.bench_grpo
+
+# the paper's claims on the synthetic benchmark (pipelines/reproduce.py); QUICK=1 for the CI-sized run
+reproduce: $(STAMP)
+	$(PY) -m pipelines.reproduce $(if $(QUICK),--quick,)
 
 clean:
 	rm -rf $(WS) .pytest_cache

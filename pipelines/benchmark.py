@@ -28,7 +28,7 @@ attributes and relations it used; templated CODA / BDD expressions: their spatia
 words; ``ground`` prompts, a bare category: 0). ``bucket`` cuts it into tertiles per pool:
 easy / medium / hard.
 
-Sizes: ``FULL`` (about 9,000 samples after conversion) and ``QUICK`` (a few hundred).
+Sizes: ``FULL`` (about 5,000 samples after conversion) and ``QUICK`` (a few hundred).
 """
 
 from __future__ import annotations
@@ -43,15 +43,23 @@ from pipelines.synth import formats, materialise
 
 BENCH_VERSION = 1
 FULL = {
-    "refer": 120,
-    "coda_train": 200,
-    "coda_val": 40,
-    "coda_test": 80,
-    "bdd_train": 200,
-    "bdd_val": 40,
-    "bdd_test": 80,
+    "refer": 100,
+    "coda_train": 150,
+    "coda_val": 25,
+    "coda_test": 40,
+    "bdd_train": 150,
+    "bdd_val": 25,
+    "bdd_test": 40,
 }
-QUICK = {"refer": 4, "coda_train": 6, "coda_val": 4, "coda_test": 4, "bdd_train": 6, "bdd_val": 4, "bdd_test": 4}
+QUICK = {
+    "refer": 4,
+    "coda_train": 6,
+    "coda_val": 4,
+    "coda_test": 4,
+    "bdd_train": 6,
+    "bdd_val": 4,
+    "bdd_test": 4,
+}
 FACTORS = ("size", "occlusion", "truncation", "weather", "clutter", "expression")
 BUCKETS = ("easy", "medium", "hard")
 

@@ -33,7 +33,7 @@ from curate.tier import spearman
 from curate.workspace import Workspace
 
 METHOD_NAMES = {
-    "base": "starting model (no fine-tuning)",
+    "base": "starting model",
     "sft": "SFT",
     "random": "GRPO, random mixing",
     "easy-only": "GRPO, easy only",
@@ -453,7 +453,8 @@ def write(
         f"Produced by `{command}` in {elapsed_s / 60:.1f} min on this machine. Benchmark: "
         f"`pipelines.benchmark` seed {settings['bench_seed']}, {100 * settings['noise']:.0f}% corrupted train "
         f"boxes; {truth.height} samples ({truth.filter(pl.col('split') == 'train').height} train). Starting "
-        f"model: the embedded tiny InternVL (1.5M parameters). Every run: {settings['steps']} optimizer steps of "
+        f"model: the embedded tiny InternVL (1.5M parameters) after {settings['pretrain_steps']} SFT steps on a "
+        f"clean corpus of other scenes (benchmark seed + 1000; `reproduce.base_model`). Every run: {settings['steps']} optimizer steps of "
         f"{settings['batch_size'] // settings['group_size']} prompts (GRPO: G = {settings['group_size']} "
         f"answers each; SFT: the same prompts with their labels), AdamW, 10% warm-up then cosine, "
         f"lr {settings['lr']:g} (SFT {settings['sft_lr']:g}), KL beta {settings['beta']:g}, reward "

@@ -34,6 +34,7 @@ import argparse
 import json
 import os
 import shutil
+import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -46,6 +47,9 @@ from rich.console import Console
 from curate.workspace import Workspace, now
 from pipelines import benchmark
 
+PRETRAIN = {"refer": 300, "coda_train": 300, "coda_val": 1, "coda_test": 1, "bdd_train": 300, "bdd_val": 1,
+            "bdd_test": 1}  # fmt: skip
+PRETRAIN_SEED_OFFSET = 1000  # the corpus seed is the benchmark's + this: other scenes, same generator
 SCHEDULES = ("curriculum", "random", "easy-only", "hard-only", "full")
 METHODS = ("sft", *SCHEDULES)
 TEST_SETS = (
@@ -67,7 +71,7 @@ class Settings:
     noise: float = 0.10
     sizes: dict[str, int] = field(default_factory=lambda: dict(benchmark.FULL))
     seeds: tuple[int, ...] = (0, 1, 2)
-    steps: int = 200
+    steps: int = 120
     batch_size: int = 32  # completions per step (4 prompts x G = 8)
     group_size: int = 8
     micro_batch_size: int = 16
@@ -89,6 +93,12 @@ class Settings:
     )
     score_samples: int = 8
     eval_batch: int = 16
+    # the starting model: the embedded tiny model, fine-tuned (SFT) on a separate, clean synthetic
+    # corpus (its own seed, never the benchmark's images) so that it localises unseen scenes a little
+    pretrain_sizes: dict[str, int] = field(default_factory=lambda: dict(PRETRAIN))
+    pretrain_steps: int = 1500
+    pretrain_lr: float = 1e-3
+    pretrain_batch: int = 16
 
     @property
     def prompts_per_step(self) -> int:
@@ -96,7 +106,10 @@ class Settings:
 
 
 FULL = Settings()
-QUICK = Settings(quick=True, sizes=dict(benchmark.QUICK), seeds=(0,), steps=8, micro_batch_size=16)
+QUICK = Settings(
+    quick=True, sizes=dict(benchmark.QUICK), seeds=(0,), steps=8, micro_batch_size=16,
+    pretrain_sizes=dict(benchmark.QUICK), pretrain_steps=4,
+)  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------
@@ -119,14 +132,69 @@ def _convert(ws: Workspace, entries: dict[str, dict[str, Any]]) -> dict[str, dic
     return counts
 
 
+def base_model(work: Path, s: Settings, console: Console) -> Path:
+    """The starting model of every run: ``<work>/base`` (built once; a rerun finds it)."""
+    from train.data import from_workspace
+    from train.sft import SFTConfig, train_sft
+
+    dest = work / "base"
+    if (dest / "config.json").is_file():
+        return dest
+    t0 = time.perf_counter()
+    ws = Workspace(work / "pretrain" / "ws")
+    entries = benchmark.write_benchmark(
+        work / "pretrain" / "data", s.bench_seed + PRETRAIN_SEED_OFFSET, noise=0.0, sizes=s.pretrain_sizes
+    )
+    _convert(ws, entries)
+    examples = [
+        e
+        for d in ("refcoco", "refcoco+", "refcocog", "coda", "bdd100k")
+        for e in from_workspace(ws, d, "train")
+    ]
+    tmp = work / "pretrain" / "model"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    cfg = SFTConfig(
+        model="tiny", out=str(tmp), steps=s.pretrain_steps, batch_size=s.pretrain_batch, lr=s.pretrain_lr,
+        seed=s.bench_seed, log_every=max(1, s.pretrain_steps // 10),
+    )  # fmt: skip
+    console.print(
+        f"pre-training the starting model: SFT on {len(examples)} clean samples of another seed ..."
+    )
+    train_sft(examples, cfg, log=lambda m: console.print(m, highlight=False))
+    (tmp / "pretrain.json").write_text(
+        json.dumps({"from": "embedded tiny", "examples": len(examples), **asdict(cfg)}, indent=1) + "\n"
+    )
+    os.replace(tmp, dest)
+    console.print(f"starting model ready in {time.perf_counter() - t0:.0f} s: {dest}", highlight=False)
+    return dest
+
+
 def _manifest_dir(work: Path, name: str) -> Path:
     return work / "manifests" / name
 
 
-def curate(work: Path, s: Settings, console: Console) -> dict[str, Any]:
+def score_train(work: Path, s: Settings, n_procs: int, console: Console) -> str:
+    """`curate score` of every train split with the starting model, G answers each; with more than
+    one process under torchrun (the scorer deals its parts out by RANK / WORLD_SIZE)."""
+    run_id = f"bench-train-g{s.score_samples}"
+    args = ["-m", "curate.cli", "score", "-w", str(work / "ws"), "--samples", str(s.score_samples),
+            "--split", "train", "--model", str(work / "base"), "--run-id", run_id]  # fmt: skip
+    launcher = [sys.executable]
+    if n_procs > 1:
+        launcher += ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(n_procs)]
+    cmd = launcher + args
+    console.print(f"scoring the train splits: {' '.join(cmd[1:])}", highlight=False, soft_wrap=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(cmd, env=env, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"curate score exited with {done.returncode}")
+    return run_id
+
+
+def curate(work: Path, s: Settings, n_procs: int, console: Console) -> dict[str, Any]:
     """Benchmark -> workspace -> score run -> tiers -> one manifest folder per schedule."""
     from curate.manifest import ManifestConfig, run_manifest
-    from curate.score import ScoreConfig, run_score
     from curate.tier import TierConfig, run_tier
 
     ws = Workspace(work / "ws")
@@ -135,15 +203,7 @@ def curate(work: Path, s: Settings, console: Console) -> dict[str, Any]:
         entries = benchmark.write_benchmark(work / "data", s.bench_seed, noise=s.noise, sizes=s.sizes)
         counts = _convert(ws, entries)
     console.print(f"benchmark converted in {time.perf_counter() - t0:.1f} s", highlight=False)
-    cfg = ScoreConfig(model="tiny", n_samples=s.score_samples, split="train")
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
-
-    with Progress(
-        "score (G = 8)", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=console
-    ) as bar:
-        task = bar.add_task("score", total=None)
-        out = run_score(ws, cfg, progress=lambda done, total: bar.update(task, completed=done, total=total))
-    run_id = out.run_id
+    run_id = score_train(work, s, n_procs, console)
     tiers = {by: run_tier(ws, TierConfig(by=by), run_id).summary for by in ("model", "heuristic")}
     grounding = max(1, s.steps // 10)  # the paper: 500 of 5,000 steps on RefCOCO first
     recompose = max(1, (s.steps - grounding) // 9)
@@ -214,9 +274,18 @@ def jobs(s: Settings) -> list[Job]:
 
 
 def _examples(ws: Workspace, sets) -> list:
-    from train.data import from_workspace
+    """The samples of every (dataset, split) of ``sets`` that has any (a tiny --quick benchmark
+    can leave a RefCOCO test split empty)."""
+    from train.data import DataError, from_workspace
 
-    return [e for d, sp in sets for e in from_workspace(ws, d, sp)]
+    out = []
+    for d, sp in sets:
+        try:
+            out += from_workspace(ws, d, sp)
+        except DataError as e:
+            if "no samples" not in str(e):
+                raise
+    return out
 
 
 def _write_json(path: Path, obj: Any) -> None:
@@ -252,7 +321,7 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
 
             examples = all_examples(from_plan(_manifest_dir(work, job.plan) / "plan.json", s.steps))
             cfg = SFTConfig(
-                model="tiny", out=str(run_dir), steps=s.steps, batch_size=s.prompts_per_step, lr=s.sft_lr,
+                model=str(work / "base"), out=str(run_dir), steps=s.steps, batch_size=s.prompts_per_step, lr=s.sft_lr,
                 seed=job.seed,
             )  # fmt: skip
             model_dir = train_sft(examples, cfg, log=log)
@@ -262,7 +331,7 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
 
             knobs = {"lr": s.lr, "iou_weight": s.iou_weight, "beta": s.beta, **job.overrides}
             cfg = load_config(
-                None, model="tiny", plan=str(_manifest_dir(work, job.plan) / "plan.json"), run_id=job.name,
+                None, model=str(work / "base"), plan=str(_manifest_dir(work, job.plan) / "plan.json"), run_id=job.name,
                 runs_dir=str(ws.root / "runs"), max_steps=s.steps, batch_size=s.batch_size,
                 micro_batch_size=s.micro_batch_size, group_size=s.group_size, max_new_tokens=s.max_new_tokens,
                 temperature=s.temperature, format_weight=s.format_weight, seed=job.seed,
@@ -302,7 +371,7 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
 
 
 def base_eval(work: Path, s: Settings) -> dict[str, str]:
-    """The starting model (embedded tiny, no fine-tuning) on test and val: the step-0 row."""
+    """The starting model (``base_model``) on test and val: the step-0 row."""
     import torch
 
     torch.set_num_threads(1)
@@ -310,7 +379,7 @@ def base_eval(work: Path, s: Settings) -> dict[str, str]:
     from train.evaluate import conditions_from_workspace, evaluate
 
     ws = Workspace(work / "ws")
-    backend = load_backend("tiny", batch_size=s.eval_batch)
+    backend = load_backend(str(work / "base"), batch_size=s.eval_batch)
     out = {}
     for which, sets in (("test", TEST_SETS), ("val", VAL_SETS)):
         path = work / "evals" / f"base-{which}.json"
@@ -411,7 +480,8 @@ def reproduce(s: Settings, work: Path, out: Path, n_jobs: int, console: Console)
         console.print(f"[red]{work}: made with other settings; remove it or pass another --work")
         return 2
     _write_json(settings_file, mine)
-    cur = curate(work, s, console)
+    base_model(work, s, console)
+    cur = curate(work, s, n_jobs, console)
     truth = benchmark.sample_truth(Workspace(work / "ws"), work / "data" / "latent.parquet")
     truth.write_parquet(work / "truth.parquet")
     with console.status("evaluating the starting model ..."):
