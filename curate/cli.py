@@ -172,7 +172,7 @@ def score(
 
     from curate.difficulty import DifficultyWeights
     from curate.models.backend import BackendError
-    from curate.score import ScoreConfig, ScoreError, run_score
+    from curate.score import ScoreConfig, ScoreError, dist_env, run_score
 
     cfg = ScoreConfig(
         model=model, n_samples=samples, temperature=temperature, top_p=top_p, seed=seed, batch_size=batch_size,
@@ -185,8 +185,10 @@ def score(
     )  # fmt: skip
     state: dict = {}
 
-    def on_start(rid, n_total, n_todo):
-        console.print(f"run {rid}: {n_total} samples, {n_total - n_todo} already scored")
+    def on_start(rid, n_total, n_mine, n_todo):
+        rank, world = dist_env()
+        share = f" (rank {rank} of {world}: {n_mine} of them)" if world > 1 else ""
+        console.print(f"run {rid}: {n_total} samples{share}, {n_mine - n_todo} already scored")
         state["task"] = progress.add_task("score", total=n_todo, rate="")
         state["t0"] = __import__("time").perf_counter()
 

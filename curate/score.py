@@ -318,10 +318,11 @@ def run_score(
     cfg: ScoreConfig,
     backend=None,
     progress: Callable[[int, int], None] | None = None,
-    on_start: Callable[[str, int, int], None] | None = None,
+    on_start: Callable[[str, int, int, int], None] | None = None,
 ) -> Outcome:
     """Score (or resume) a run; fold it into DuckDB when complete. ``backend`` defaults to
-    ``load_backend(cfg.model)``; ``progress(n_done, n_total)`` is called after each chunk."""
+    ``load_backend(cfg.model)``; ``progress(n_done, n_total)`` is called after each chunk and
+    ``on_start(run_id, n_selected, n_this_rank, n_to_do)`` once the selection is known."""
     from curate.models.backend import load_backend
 
     if backend is None:
@@ -341,7 +342,7 @@ def run_score(
         mine = [c for c in range(len(chunks)) if c % world == rank]
         todo = [c for c in mine if c not in run.done_chunks()]
         if on_start:
-            on_start(run_id, len(rows), sum(len(chunks[c]) for c in todo))
+            on_start(run_id, len(rows), sum(len(chunks[c]) for c in mine), sum(len(chunks[c]) for c in todo))
         done = 0
         for c in todo:
             part = score_chunk(chunks[c], backend, cfg, run_id)
