@@ -42,12 +42,11 @@ TINY_SUBSET = (("coda", None, 320), ("bdd100k", "train", 200), ("refcoco", "trai
                ("refcocog", "train", 60))  # fmt: skip
 
 
-def convert_all(ws: Workspace, data: Path, console: Console) -> Table:
-    table = Table(title="converted (records in = out + rejected)", title_justify="left")
-    for c in ("entry", "kind", "in", "out", "rejected", "samples"):
-        table.add_column(c, justify="left" if c in ("entry", "kind") else "right")
+def convert_entries(ws: Workspace, entries: dict[str, dict]):
+    """``curate convert`` of every ``{name: convert keyword arguments}`` entry into ``ws``; yields
+    (name, ConvertResult) as each is written."""
     opts = ConvertOptions()
-    for name, entry in synth.write_all(data).items():
+    for name, entry in entries.items():
         entry = dict(entry)
         dataset = entry.pop("dataset")
         started = now()
@@ -55,6 +54,14 @@ def convert_all(ws: Workspace, data: Path, console: Console) -> Table:
             dataset, options=opts, extra={"workspace_images": ws.root / "images" / dataset}, **entry
         )
         write(ws, result, opts, started)
+        yield name, result
+
+
+def convert_all(ws: Workspace, data: Path, console: Console) -> Table:
+    table = Table(title="converted (records in = out + rejected)", title_justify="left")
+    for c in ("entry", "kind", "in", "out", "rejected", "samples"):
+        table.add_column(c, justify="left" if c in ("entry", "kind") else "right")
+    for name, result in convert_entries(ws, synth.write_all(data)):
         for i, (kind, c) in enumerate(k for k in result.counts.items() if k[1]["in"]):
             table.add_row(
                 name if i == 0 else "",

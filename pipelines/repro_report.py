@@ -146,6 +146,10 @@ def validity(ws: Workspace, truth: pl.DataFrame, run_id: str) -> dict[str, Any]:
         .sort("noise")
     )
     out["by_noise_kind"] = by_kind.to_dicts()
+    # what the scores can see: a sample's answers spread only where the model is sometimes right
+    out["model_iou_mean"] = float(df["iou_mean"].mean())
+    out["share_ever_right"] = float((df["iou_max"] >= 0.5).mean())
+    out["filtered"] = {r: int(n) for r, n in df.group_by("filter_reason").len().iter_rows() if r is not None}
     out["rows"] = rows
     return out
 
@@ -287,7 +291,7 @@ def verdicts(runs: dict[str, Any], val: dict[str, Any], settings: dict[str, Any]
     # the paper: lower policy-gradient variance with the curriculum (a lower value is "better")
     out["b_pg_var"] = {
         m: {"curriculum": pg["curriculum"], "baseline": pg[m],
-            "verdict": _verdict((-(pg[m][0] or 0), pg[m][1]), (-(pg["curriculum"][0] or 0), pg["curriculum"][1]))
+            "verdict": _verdict((-pg["curriculum"][0], pg["curriculum"][1]), (-pg[m][0], pg[m][1]))
             if pg[m][0] is not None and pg["curriculum"][0] is not None else "not measured"}
         for m in ("random", "full")
     }  # fmt: skip
@@ -434,10 +438,17 @@ def _f(x: float | None, pct: bool = False, nd: int = 3) -> str:
 
 def write(
     out: Path, *, settings: dict[str, Any], curation: dict[str, Any], truth: pl.DataFrame, ws: Workspace,
-    base: dict[str, str], results: dict[str, dict[str, Any]], elapsed_s: float, command: str,
+    base: dict[str, str], results: dict[str, dict[str, Any]], timings: list[dict[str, Any]], command: str,
+    jobs: int = 1,
 ) -> Path:  # fmt: skip
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    spent = {
+        k: sum(t["seconds"] for t in timings if t["phase"] == k)
+        for k in dict.fromkeys(t["phase"] for t in timings)
+    }
+    n_calls = sum(t["phase"] == "invocation" for t in timings)
+    elapsed_s = spent.get("invocation", 0.0) + spent.get("pretrain", 0.0)
     val = validity(ws, truth, curation["score_run"])
     runs = collect(results, truth, base)
     verdict = verdicts(runs, val, settings)
@@ -449,12 +460,17 @@ def write(
     if quick:
         md.append("**QUICK MODE**: a tiny benchmark and a few optimizer steps, one seed. These numbers show "
                   "that the pipeline runs; they say nothing about the claims.\n")  # fmt: skip
+    start = (
+        f"`{settings['base_model']}`" if settings.get("base_model") else
+        f"the embedded tiny InternVL (1.5M parameters) after {settings['pretrain_steps']} SFT steps on a clean "
+        "corpus of other scenes (benchmark seed + 1; `reproduce.base_model`)"
+    )  # fmt: skip
     md.append(
-        f"Produced by `{command}` in {elapsed_s / 60:.1f} min on this machine. Benchmark: "
+        f"Produced by `{command}`: {elapsed_s / 60:.1f} min on this machine over {n_calls} invocation(s), "
+        f"pre-training included (see Cost). Benchmark: "
         f"`pipelines.benchmark` seed {settings['bench_seed']}, {100 * settings['noise']:.0f}% corrupted train "
         f"boxes; {truth.height} samples ({truth.filter(pl.col('split') == 'train').height} train). Starting "
-        f"model: the embedded tiny InternVL (1.5M parameters) after {settings['pretrain_steps']} SFT steps on a "
-        f"clean corpus of other scenes (benchmark seed + 1000; `reproduce.base_model`). Every run: {settings['steps']} optimizer steps of "
+        f"model: {start}. Every run: {settings['steps']} optimizer steps of "
         f"{settings['batch_size'] // settings['group_size']} prompts (GRPO: G = {settings['group_size']} "
         f"answers each; SFT: the same prompts with their labels), AdamW, 10% warm-up then cosine, "
         f"lr {settings['lr']:g} (SFT {settings['sft_lr']:g}), KL beta {settings['beta']:g}, reward "
@@ -557,6 +573,14 @@ def write(
         f"model {_f(val['corrupted_in_hard']['model'])}, heuristic {_f(val['corrupted_in_hard']['heuristic'])} "
         "(30% would be chance).\n"
     )
+    md.append(
+        f"What the scores could see: the starting model's answers on these samples have a mean IoU of "
+        f"{_f(val['model_iou_mean'])}, and on {_f(100 * val['share_ever_right'], nd=1)}% of the samples at least one "
+        f"of the G answers reaches IoU 0.5; the filters set aside "
+        + (", ".join(f"{n} as {r}" for r, n in sorted(val["filtered"].items())) or "nothing")
+        + ". Where every answer misses, IoU mean and variance cannot rank samples (they are all 0), which caps "
+        "the correlation S_diff can reach with a weak starting model.\n"
+    )
     c = verdict["c"]
     md.append(
         f"Verdict: S_diff rho {_f(c['spearman'])} (target >= 0.5: **{'met' if c['spearman_target_met'] else 'missed'}**; "
@@ -596,11 +620,16 @@ def write(
         md.append("\n".join(f"- {k}: {v}" for k, v in sorted(failed.items())) + "\n")
     md.append("## Cost\n")
     train_s = [r.get("train_s", 0.0) for r in results.values() if "train_s" in r]
-    md.append(f"Curation {curation['seconds']:.0f} s; {len(train_s)} runs, {sum(train_s) / 60:.1f} min of training "
-              f"in all (each run one process, one thread); the whole command {elapsed_s / 60:.1f} min.\n")  # fmt: skip
+    md.append(
+        f"Wall time, summed over the {n_calls} invocation(s) that made this report (`timings.json` in the work "
+        "folder): "
+        + ", ".join(f"{k} {v / 60:.1f} min" for k, v in spent.items() if k != "invocation")
+        + f"; in all {elapsed_s / 60:.1f} min. {len(train_s)} runs, {sum(train_s) / 60:.1f} min of training summed "
+        f"over runs (each run one process with one thread, {jobs} at a time).\n"
+    )
     report = out / "report.md"
     payload = {
-        "command": command, "elapsed_s": elapsed_s, "settings": settings, "curation": curation,
+        "command": command, "elapsed_s": elapsed_s, "timings": timings, "settings": settings, "curation": curation,
         "validity": val, "verdicts": verdict, "runs": runs, "sweeps": sweeps, "failed": failed,
     }  # fmt: skip
     tmp = out / f".results.json.{os.getpid()}.tmp"

@@ -31,6 +31,7 @@ shows that the pipeline runs and the report is complete (CI runs it), not that a
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -49,7 +50,7 @@ from pipelines import benchmark
 
 PRETRAIN = {"refer": 300, "coda_train": 300, "coda_val": 1, "coda_test": 1, "bdd_train": 300, "bdd_val": 1,
             "bdd_test": 1}  # fmt: skip
-PRETRAIN_SEED_OFFSET = 1000  # the corpus seed is the benchmark's + this: other scenes, same generator
+PRETRAIN_SEED_OFFSET = 1  # the corpus seed is the benchmark's + this: other scenes, same generator
 SCHEDULES = ("curriculum", "random", "easy-only", "hard-only", "full")
 METHODS = ("sft", *SCHEDULES)
 TEST_SETS = (
@@ -99,6 +100,8 @@ class Settings:
     pretrain_steps: int = 1500
     pretrain_lr: float = 1e-3
     pretrain_batch: int = 16
+    pretrain_seed: int = 0  # of the SFT (sampler and torch)
+    base_model: str | None = None  # a model folder or hub id to start from instead (no pre-training)
 
     @property
     def prompts_per_step(self) -> int:
@@ -117,19 +120,12 @@ QUICK = Settings(
 
 
 def _convert(ws: Workspace, entries: dict[str, dict[str, Any]]) -> dict[str, dict[str, int]]:
-    from curate.convert import ConvertOptions, convert, write
+    from pipelines.curate_sample import convert_entries
 
-    opts, counts = ConvertOptions(), {}
-    for name, entry in entries.items():
-        entry = dict(entry)
-        dataset = entry.pop("dataset")
-        started = now()
-        result = convert(
-            dataset, options=opts, extra={"workspace_images": ws.root / "images" / dataset}, **entry
-        )
-        write(ws, result, opts, started)
-        counts[name] = {k: dict(v) for k, v in result.counts.items() if v["in"]}
-    return counts
+    return {
+        name: {k: dict(v) for k, v in result.counts.items() if v["in"]}
+        for name, result in convert_entries(ws, entries)
+    }
 
 
 def base_model(work: Path, s: Settings, console: Console) -> Path:
@@ -137,6 +133,8 @@ def base_model(work: Path, s: Settings, console: Console) -> Path:
     from train.data import from_workspace
     from train.sft import SFTConfig, train_sft
 
+    if s.base_model:
+        return Path(s.base_model)
     dest = work / "base"
     if (dest / "config.json").is_file():
         return dest
@@ -156,7 +154,7 @@ def base_model(work: Path, s: Settings, console: Console) -> Path:
         shutil.rmtree(tmp)
     cfg = SFTConfig(
         model="tiny", out=str(tmp), steps=s.pretrain_steps, batch_size=s.pretrain_batch, lr=s.pretrain_lr,
-        seed=s.bench_seed, log_every=max(1, s.pretrain_steps // 10),
+        seed=s.pretrain_seed, log_every=max(1, s.pretrain_steps // 10),
     )  # fmt: skip
     console.print(
         f"pre-training the starting model: SFT on {len(examples)} clean samples of another seed ..."
@@ -166,8 +164,24 @@ def base_model(work: Path, s: Settings, console: Console) -> Path:
         json.dumps({"from": "embedded tiny", "examples": len(examples), **asdict(cfg)}, indent=1) + "\n"
     )
     os.replace(tmp, dest)
+    record(work, "pretrain", time.perf_counter() - t0)
     console.print(f"starting model ready in {time.perf_counter() - t0:.0f} s: {dest}", highlight=False)
     return dest
+
+
+def record(work: Path, phase: str, seconds: float) -> list[dict[str, Any]]:
+    """Append a phase's wall time to ``<work>/timings.json`` (one entry per invocation and phase:
+    a resumed reproduction reports the time of every invocation that made it); returns them all."""
+    path = work / "timings.json"
+    rows = json.loads(path.read_text()) if path.exists() else []
+    rows.append({"phase": phase, "seconds": round(seconds, 1), "at": now().isoformat(timespec="seconds")})
+    _write_json(path, rows)
+    return rows
+
+
+def model_path(work: Path, s: Settings) -> str:
+    """What every run starts from: ``--base-model``, or the pre-trained ``<work>/base``."""
+    return s.base_model or str(work / "base")
 
 
 def _manifest_dir(work: Path, name: str) -> Path:
@@ -179,7 +193,7 @@ def score_train(work: Path, s: Settings, n_procs: int, console: Console) -> str:
     one process under torchrun (the scorer deals its parts out by RANK / WORLD_SIZE)."""
     run_id = f"bench-train-g{s.score_samples}"
     args = ["-m", "curate.cli", "score", "-w", str(work / "ws"), "--samples", str(s.score_samples),
-            "--split", "train", "--model", str(work / "base"), "--run-id", run_id]  # fmt: skip
+            "--split", "train", "--model", model_path(work, s), "--run-id", run_id]  # fmt: skip
     launcher = [sys.executable]
     if n_procs > 1:
         launcher += ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(n_procs)]
@@ -308,7 +322,7 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
     log_path = work / "logs" / f"{job.name}.log"
     log_path.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    with open(log_path, "w") as logf:
+    with open(log_path, "w") as logf, contextlib.redirect_stdout(logf), contextlib.redirect_stderr(logf):
 
         def log(msg: str) -> None:
             logf.write(f"{msg}\n")
@@ -321,7 +335,7 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
 
             examples = all_examples(from_plan(_manifest_dir(work, job.plan) / "plan.json", s.steps))
             cfg = SFTConfig(
-                model=str(work / "base"), out=str(run_dir), steps=s.steps, batch_size=s.prompts_per_step, lr=s.sft_lr,
+                model=model_path(work, s), out=str(run_dir), steps=s.steps, batch_size=s.prompts_per_step, lr=s.sft_lr,
                 seed=job.seed,
             )  # fmt: skip
             model_dir = train_sft(examples, cfg, log=log)
@@ -331,7 +345,7 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
 
             knobs = {"lr": s.lr, "iou_weight": s.iou_weight, "beta": s.beta, **job.overrides}
             cfg = load_config(
-                None, model=str(work / "base"), plan=str(_manifest_dir(work, job.plan) / "plan.json"), run_id=job.name,
+                None, model=model_path(work, s), plan=str(_manifest_dir(work, job.plan) / "plan.json"), run_id=job.name,
                 runs_dir=str(ws.root / "runs"), max_steps=s.steps, batch_size=s.batch_size,
                 micro_batch_size=s.micro_batch_size, group_size=s.group_size, max_new_tokens=s.max_new_tokens,
                 temperature=s.temperature, format_weight=s.format_weight, seed=job.seed,
@@ -379,7 +393,7 @@ def base_eval(work: Path, s: Settings) -> dict[str, str]:
     from train.evaluate import conditions_from_workspace, evaluate
 
     ws = Workspace(work / "ws")
-    backend = load_backend(str(work / "base"), batch_size=s.eval_batch)
+    backend = load_backend(model_path(work, s), batch_size=s.eval_batch)
     out = {}
     for which, sets in (("test", TEST_SETS), ("val", VAL_SETS)):
         path = work / "evals" / f"base-{which}.json"
@@ -457,12 +471,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=max(1, min(4, os.cpu_count() or 1)), help="runs at a time")
     ap.add_argument("--seeds", type=int, default=None, help="number of seeds (default 3, quick 1)")
     ap.add_argument("--steps", type=int, default=None, help="optimizer steps per run")
+    ap.add_argument("--base-model", default=None, help="start every run from this model folder or hub id "
+                    "instead of pre-training the embedded tiny model (e.g. a real InternVL checkpoint on GPUs)")  # fmt: skip
     a = ap.parse_args(argv)
     s = QUICK if a.quick else FULL
     if a.seeds is not None:
         s = replace(s, seeds=tuple(range(a.seeds)))
     if a.steps is not None:
         s = replace(s, steps=a.steps)
+    if a.base_model is not None:
+        s = replace(s, base_model=a.base_model)
     work = a.work or Path("workspace") / ("reproduce-quick" if s.quick else "reproduce")
     out = a.out or (work / "results" if s.quick else Path("pipelines") / "results")
     console = Console(stderr=True)
@@ -486,12 +504,16 @@ def reproduce(s: Settings, work: Path, out: Path, n_jobs: int, console: Console)
     truth.write_parquet(work / "truth.parquet")
     with console.status("evaluating the starting model ..."):
         base = base_eval(work, s)
+    t1 = time.perf_counter()
     results = train_all(work, s, n_jobs, console)
     failed = sorted(k for k, v in results.items() if "error" in v)
+    record(work, "curate", cur["seconds"])
+    record(work, "train + evaluate", time.perf_counter() - t1)
     elapsed = time.perf_counter() - t0
+    timings = record(work, "invocation", elapsed)
     report = repro_report.write(
         out, settings=mine, curation=cur, truth=truth, ws=Workspace(work / "ws"), base=base,
-        results=results, elapsed_s=elapsed, command=" ".join(["python -m pipelines.reproduce", *sys.argv[1:]]),
+        results=results, timings=timings, jobs=n_jobs, command=" ".join(["python -m pipelines.reproduce", *sys.argv[1:]]),
     )  # fmt: skip
     console.print(f"report: {report} ({elapsed / 60:.1f} min)", highlight=False)
     if failed:
