@@ -581,6 +581,23 @@ def write(
         + ". Where every answer misses, IoU mean and variance cannot rank samples (they are all 0), which caps "
         "the correlation S_diff can reach with a weak starting model.\n"
     )
+    # dose-response: the same scores from the base trained longer (only claim (c) uses these)
+    extra = {label: validity(ws, truth, rid) for label, rid in curation.get("extra_score_runs", {}).items()}
+    if extra:
+        head = ["scorer", "mean IoU of its answers", "share with an answer >= 0.5", "rho S_diff vs latent",
+                "S_diff noise AUROC", "noise-evidence AUROC", "label_noise flags (precision)"]  # fmt: skip
+        rows = []
+        for label, v in {"starting model (the curriculum's scorer)": val, **extra}.items():
+            sd = next(r for r in v["rows"] if r["scorer"].startswith("model (S_diff)"))
+            ev = next(r for r in v["rows"] if r["scorer"].startswith("model noise"))
+            rows.append([label, _f(v["model_iou_mean"]), _f(v["share_ever_right"]), _f(sd["spearman_latent"]),
+                         _f(sd["auroc_noise"]), _f(ev["auroc_noise"]),
+                         f"{v['flag']['flagged']} ({_f(v['flag']['precision'])})"])  # fmt: skip
+        md.append("Does the validity of S_diff grow with the scorer's competence? The same train samples scored by "
+                  "the starting model trained longer on the same clean corpus (scoring only: every training run "
+                  "above uses the starting model's tiers):\n")  # fmt: skip
+        md.append(_md_table(head, rows) + "\n")
+        _csv(out / "tables" / "claim_c_scorers.csv", head, rows)
     c = verdict["c"]
     md.append(
         f"Verdict: S_diff rho {_f(c['spearman'])} (target >= 0.5: **{'met' if c['spearman_target_met'] else 'missed'}**; "
@@ -630,7 +647,7 @@ def write(
     report = out / "report.md"
     payload = {
         "command": command, "elapsed_s": elapsed_s, "timings": timings, "settings": settings, "curation": curation,
-        "validity": val, "verdicts": verdict, "runs": runs, "sweeps": sweeps, "failed": failed,
+        "validity": val, "validity_stronger_scorers": extra, "verdicts": verdict, "runs": runs, "sweeps": sweeps, "failed": failed,
     }  # fmt: skip
     tmp = out / f".results.json.{os.getpid()}.tmp"
     tmp.write_text(json.dumps(_finite(payload), indent=1, default=str, allow_nan=False) + "\n")

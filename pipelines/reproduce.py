@@ -102,6 +102,7 @@ class Settings:
     pretrain_batch: int = 16
     pretrain_seed: int = 0  # of the SFT (sampler and torch)
     base_model: str | None = None  # a model folder or hub id to start from instead (no pre-training)
+    scorer_steps: tuple[int, ...] = (4500,)  # claim (c) also scored by the base trained this much longer
 
     @property
     def prompts_per_step(self) -> int:
@@ -111,7 +112,7 @@ class Settings:
 FULL = Settings()
 QUICK = Settings(
     quick=True, sizes=dict(benchmark.QUICK), seeds=(0,), steps=8, micro_batch_size=16,
-    pretrain_sizes=dict(benchmark.QUICK), pretrain_steps=4,
+    pretrain_sizes=dict(benchmark.QUICK), pretrain_steps=4, scorer_steps=(4,),
 )  # fmt: skip
 
 
@@ -128,45 +129,73 @@ def _convert(ws: Workspace, entries: dict[str, dict[str, Any]]) -> dict[str, dic
     }
 
 
-def base_model(work: Path, s: Settings, console: Console) -> Path:
-    """The starting model of every run: ``<work>/base`` (built once; a rerun finds it)."""
+def _pretrain_examples(work: Path, s: Settings) -> list:
+    """The clean pre-training corpus (written and converted once; a rerun finds it)."""
     from train.data import from_workspace
-    from train.sft import SFTConfig, train_sft
 
-    if s.base_model:
-        return Path(s.base_model)
-    dest = work / "base"
-    if (dest / "config.json").is_file():
-        return dest
-    t0 = time.perf_counter()
     ws = Workspace(work / "pretrain" / "ws")
+    data = work / "pretrain" / "data"
     entries = benchmark.write_benchmark(
-        work / "pretrain" / "data", s.bench_seed + PRETRAIN_SEED_OFFSET, noise=0.0, sizes=s.pretrain_sizes
+        data, s.bench_seed + PRETRAIN_SEED_OFFSET, noise=0.0, sizes=s.pretrain_sizes
     )
-    _convert(ws, entries)
-    examples = [
+    if not ws.db_path.exists():
+        _convert(ws, entries)
+    return [
         e
         for d in ("refcoco", "refcoco+", "refcocog", "coda", "bdd100k")
         for e in from_workspace(ws, d, "train")
     ]
-    tmp = work / "pretrain" / "model"
+
+
+def _sft_model(
+    work: Path, s: Settings, dest: Path, start: str, steps: int, what: str, console: Console
+) -> Path:
+    """SFT ``start`` for ``steps`` on the pre-training corpus into ``dest`` (atomic: a folder
+    appears complete or not at all; a finished one is reused)."""
+    from train.sft import SFTConfig, train_sft
+
+    if (dest / "config.json").is_file():
+        return dest
+    t0 = time.perf_counter()
+    examples = _pretrain_examples(work, s)
+    tmp = dest.with_name(f".{dest.name}.tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
     cfg = SFTConfig(
-        model="tiny", out=str(tmp), steps=s.pretrain_steps, batch_size=s.pretrain_batch, lr=s.pretrain_lr,
-        seed=s.pretrain_seed, log_every=max(1, s.pretrain_steps // 10),
+        model=start, out=str(tmp), steps=steps, batch_size=s.pretrain_batch, lr=s.pretrain_lr,
+        seed=s.pretrain_seed, log_every=max(1, steps // 10),
     )  # fmt: skip
     console.print(
-        f"pre-training the starting model: SFT on {len(examples)} clean samples of another seed ..."
+        f"{what}: SFT of {start} for {steps} steps on {len(examples)} clean samples of other scenes ..."
     )
     train_sft(examples, cfg, log=lambda m: console.print(m, highlight=False))
     (tmp / "pretrain.json").write_text(
-        json.dumps({"from": "embedded tiny", "examples": len(examples), **asdict(cfg)}, indent=1) + "\n"
+        json.dumps({"from": start, "examples": len(examples), **asdict(cfg)}, indent=1) + "\n"
     )
     os.replace(tmp, dest)
-    record(work, "pretrain", time.perf_counter() - t0)
-    console.print(f"starting model ready in {time.perf_counter() - t0:.0f} s: {dest}", highlight=False)
+    record(work, what, time.perf_counter() - t0)
+    console.print(f"{what} ready in {time.perf_counter() - t0:.0f} s: {dest}", highlight=False)
     return dest
+
+
+def base_model(work: Path, s: Settings, console: Console) -> Path:
+    """The starting model of every run: ``--base-model``, or the embedded tiny model after
+    ``pretrain_steps`` of SFT on a clean corpus of other scenes, in ``<work>/base``."""
+    if s.base_model:
+        return Path(s.base_model)
+    return _sft_model(work, s, work / "base", "tiny", s.pretrain_steps, "pretrain", console)
+
+
+def stronger_scorers(work: Path, s: Settings, console: Console) -> dict[str, Path]:
+    """Claim (c)'s dose-response check: the starting model trained ``k`` more SFT steps on the same
+    corpus, for each ``k`` of ``scorer_steps``; these only score (the curriculum uses the base)."""
+    if s.base_model:
+        return {}
+    base = str(work / "base")
+    return {
+        f"+{k} SFT steps": _sft_model(work, s, work / f"scorer-plus{k}", base, k, f"scorer +{k}", console)
+        for k in s.scorer_steps
+    }
 
 
 def record(work: Path, phase: str, seconds: float) -> list[dict[str, Any]]:
@@ -188,12 +217,11 @@ def _manifest_dir(work: Path, name: str) -> Path:
     return work / "manifests" / name
 
 
-def score_train(work: Path, s: Settings, n_procs: int, console: Console) -> str:
-    """`curate score` of every train split with the starting model, G answers each; with more than
-    one process under torchrun (the scorer deals its parts out by RANK / WORLD_SIZE)."""
-    run_id = f"bench-train-g{s.score_samples}"
+def score_train(work: Path, s: Settings, n_procs: int, console: Console, model: str, run_id: str) -> str:
+    """`curate score` of every train split with ``model``, G answers each; with more than one
+    process under torchrun (the scorer deals its parts out by RANK / WORLD_SIZE)."""
     args = ["-m", "curate.cli", "score", "-w", str(work / "ws"), "--samples", str(s.score_samples),
-            "--split", "train", "--model", model_path(work, s), "--run-id", run_id]  # fmt: skip
+            "--split", "train", "--model", model, "--run-id", run_id]  # fmt: skip
     launcher = [sys.executable]
     if n_procs > 1:
         launcher += ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(n_procs)]
@@ -217,8 +245,16 @@ def curate(work: Path, s: Settings, n_procs: int, console: Console) -> dict[str,
         entries = benchmark.write_benchmark(work / "data", s.bench_seed, noise=s.noise, sizes=s.sizes)
         counts = _convert(ws, entries)
     console.print(f"benchmark converted in {time.perf_counter() - t0:.1f} s", highlight=False)
-    run_id = score_train(work, s, n_procs, console)
+    run_id = score_train(work, s, n_procs, console, model_path(work, s), f"bench-train-g{s.score_samples}")
     tiers = {by: run_tier(ws, TierConfig(by=by), run_id).summary for by in ("model", "heuristic")}
+    extra_runs = {}
+    for label, model in stronger_scorers(work, s, console).items():
+        rid = score_train(
+            work, s, n_procs, console, str(model), f"bench-train-g{s.score_samples}-{model.name}"
+        )
+        for by in ("model", "heuristic"):
+            run_tier(ws, TierConfig(by=by), rid)
+        extra_runs[label] = rid
     grounding = max(1, s.steps // 10)  # the paper: 500 of 5,000 steps on RefCOCO first
     recompose = max(1, (s.steps - grounding) // 9)
     plans = {}
@@ -240,6 +276,7 @@ def curate(work: Path, s: Settings, n_procs: int, console: Console) -> dict[str,
     console.print(f"curated in {time.perf_counter() - t0:.1f} s: score run {run_id}", highlight=False)
     return {
         "score_run": run_id,
+        "extra_score_runs": extra_runs,
         "convert": counts,
         "tiers": tiers,
         "manifests": plans,

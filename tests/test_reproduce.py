@@ -175,7 +175,7 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
         t = res["runs"][meth]["test"]
         assert {"coda/test", "bdd100k/test", "refcoco/val", "driving/easy"} <= set(t)
     assert res["validity"]["rows"][0]["spearman_latent"] is not None
-    for csv in ("claim_a", "claim_b", "claim_c", "sweep_lr", "sweep_beta"):
+    for csv in ("claim_a", "claim_b", "claim_c", "claim_c_scorers", "sweep_lr", "sweep_beta"):
         assert pl.read_csv(out / "tables" / f"{csv}.csv").height >= 2
     # a rerun resumes: every job is found done, nothing retrains
     mtime = (work / "jobs" / "sft-s0.json").stat().st_mtime
