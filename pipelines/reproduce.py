@@ -1,6 +1,7 @@
 """`make reproduce`: the paper's three claims, tested end to end on the synthetic benchmark.
 
     python -m pipelines.reproduce [--quick] [--out pipelines/results] [--work DIR] [--jobs N]
+                                  [--seeds N] [--steps N] [--base-model PATH]
 
 Claims (shared docs/paper.txt): (a) GRPO beats SFT on grounding; (b) curriculum ordering beats
 random mixing, easy-only, hard-only and the full set from the start; (c) the multi-sample IoU
@@ -8,21 +9,26 @@ difficulty tracks real difficulty and filters noisy samples. The benchmark
 (``pipelines.benchmark``) knows every sample's latent difficulty and which train labels were
 corrupted, so each claim can be checked against the truth.
 
-Steps (every one resumable: rerunning the command skips what is done):
+Steps (every one resumable: rerunning the command skips what is done; ``<work>`` defaults to
+``workspace/reproduce``):
 
-1. curate   write the benchmark, convert every split, score the train splits with the embedded
-            tiny model (G = 8), tier them by the model and by the heuristic, and write one manifest
-            set per schedule (curriculum, random, easy-only, hard-only, full; plus the curriculum
-            with other stage counts for the stage-length sweep) under ``<work>/manifests/<name>``.
-2. validity S_diff and the heuristic against the latent difficulty (Spearman) and against the
-            injected corruptions (AUROC), on the train splits.
-3. train    at equal steps and equal data, one process per run, ``--jobs`` at a time: SFT and
+0. start    the starting model of every run, ``<work>/base``: the embedded tiny model after
+            ``pretrain_steps`` of SFT on a clean corpus of other scenes (benchmark seed + 1), so
+            that it has seen more than the few hundred images it was built on; or ``--base-model``.
+1. curate   write the benchmark, convert every split, score the train splits with the starting
+            model (G = 8, ``curate score`` under torchrun with ``--jobs`` processes), tier them by
+            the model and by the heuristic, and write one manifest set per schedule (curriculum,
+            random, easy-only, hard-only, full; plus the curriculum with other stage counts for
+            the stage-length sweep) under ``<work>/manifests/<name>``. For claim (c) only, the same
+            samples are scored again by the starting model trained ``scorer_steps`` longer.
+2. train    at equal steps and equal data, one process per run, ``--jobs`` at a time: SFT and
             GRPO under each schedule, for every seed; then the four sweeps of the paper's ablation
             (learning rate, IoU reward weight, KL coefficient, stage length) around the default,
             seed 0, curriculum schedule. Every model is evaluated greedily on the test splits
             (methods) and the val splits (sweeps: hyper-parameters are chosen on val).
-4. report   ``<out>/report.md`` (claim by claim, with the numbers), ``results.json`` and the
-            tables as CSV, curves as PNG (``pipelines.repro_report``).
+3. report   ``<out>/report.md`` (claim by claim, with the numbers: S_diff and the heuristic against
+            the latent difficulty and the injected corruptions, the method and sweep tables),
+            ``results.json``, the tables as CSV and the curves as PNG (``pipelines.repro_report``).
 
 ``--quick`` runs the same steps on a tiny benchmark with a few optimizer steps and one seed: it
 shows that the pipeline runs and the report is complete (CI runs it), not that any claim holds.
@@ -248,7 +254,10 @@ def curate(work: Path, s: Settings, n_procs: int, console: Console) -> dict[str,
     run_id = score_train(work, s, n_procs, console, model_path(work, s), f"bench-train-g{s.score_samples}")
     tiers = {by: run_tier(ws, TierConfig(by=by), run_id).summary for by in ("model", "heuristic")}
     extra_runs = {}
-    for label, model in stronger_scorers(work, s, console).items():
+    t_sft = time.perf_counter()
+    scorers = stronger_scorers(work, s, console)  # their SFT time is recorded as its own phase
+    t_sft = time.perf_counter() - t_sft
+    for label, model in scorers.items():
         rid = score_train(
             work, s, n_procs, console, str(model), f"bench-train-g{s.score_samples}-{model.name}"
         )
@@ -280,7 +289,7 @@ def curate(work: Path, s: Settings, n_procs: int, console: Console) -> dict[str,
         "convert": counts,
         "tiers": tiers,
         "manifests": plans,
-        "seconds": time.perf_counter() - t0,
+        "seconds": time.perf_counter() - t0 - t_sft,
     }
 
 
