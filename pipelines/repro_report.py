@@ -40,6 +40,7 @@ METHOD_NAMES = {
     "hard-only": "GRPO, hard only",
     "full": "GRPO, full set",
     "curriculum": "GRPO, curriculum",
+    "oracle": "GRPO, curriculum by true difficulty (control)",
 }
 SWEEP_NAMES = {
     "lr": "learning rate",
@@ -277,11 +278,18 @@ def verdicts(runs: dict[str, Any], val: dict[str, Any], settings: dict[str, Any]
     drive = method_table(runs, ("sft", "curriculum"), "test", ("driving",), "miou")
     out["a_driving"] = _verdict(drive["curriculum"]["driving"][:2], drive["sft"]["driving"][:2])
     mi = method_table(
-        runs, ("curriculum", "random", "easy-only", "hard-only", "full"), "test", ("driving",), "miou"
+        runs,
+        ("curriculum", "random", "easy-only", "hard-only", "full", "oracle"),
+        "test",
+        ("driving",),
+        "miou",
     )
     cur = mi["curriculum"]["driving"][:2]
     out["b"] = {m: {"curriculum": cur, "baseline": mi[m]["driving"][:2], "verdict": _verdict(cur, mi[m]["driving"][:2])}
                 for m in ("random", "easy-only", "hard-only", "full")}  # fmt: skip
+    orc = mi["oracle"]["driving"][:2]
+    out["b_oracle"] = {m: {"oracle": orc, "other": mi[m]["driving"][:2], "verdict": _verdict(orc, mi[m]["driving"][:2])}
+                       for m in ("curriculum", "random")}  # fmt: skip
     pg = {
         m: mean_std(
             [r["curve"].get("pg_var") for r in runs.values() if r.get("method") == m and r.get("curve")]
@@ -359,7 +367,7 @@ def plot_curves(results: dict[str, dict[str, Any]], path: Path) -> Path:
 
     keys = (("reward", "reward"), ("iou", "IoU of the rollouts"), ("pg_var", "policy-gradient variance"))
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
-    for meth in ("curriculum", "random", "easy-only", "hard-only", "full"):
+    for meth in ("curriculum", "random", "easy-only", "hard-only", "full", "oracle"):
         runs = [r for n, r in results.items() if n.startswith(f"{meth}-s") and "metrics" in r]
         if not runs:
             continue
@@ -448,7 +456,15 @@ def write(
         for k in dict.fromkeys(t["phase"] for t in timings)
     }
     n_calls = sum(t["phase"] == "invocation" for t in timings)
-    elapsed_s = spent.get("invocation", 0.0) + spent.get("pretrain", 0.0)
+    # the phases whose output this report uses (a superseded setting's phase stays in timings.json)
+    used = {
+        "pretrain",
+        "curate",
+        "train + evaluate",
+        *(f"scorer +{k}" for k in settings.get("scorer_steps", ())),
+    }
+    elapsed_s = sum(v for k, v in spent.items() if k in used)
+    all_s = spent.get("invocation", 0.0) + spent.get("pretrain", 0.0)
     val = validity(ws, truth, curation["score_run"])
     runs = collect(results, truth, base)
     verdict = verdicts(runs, val, settings)
@@ -466,8 +482,8 @@ def write(
         "corpus of other scenes (benchmark seed + 1; `reproduce.base_model`)"
     )  # fmt: skip
     md.append(
-        f"Produced by `{command}`: {elapsed_s / 60:.1f} min on this machine over {n_calls} invocation(s), "
-        f"pre-training included (see Cost). Benchmark: "
+        f"Produced by `{command}`: {elapsed_s / 60:.1f} min of work on this machine, pre-training included, "
+        f"over {n_calls} invocation(s) (see Cost). Benchmark: "
         f"`pipelines.benchmark` seed {settings['bench_seed']}, {100 * settings['noise']:.0f}% corrupted train "
         f"boxes; {truth.height} samples ({truth.filter(pl.col('split') == 'train').height} train). Starting "
         f"model: {start}. Every run: {settings['steps']} optimizer steps of "
@@ -507,7 +523,7 @@ def write(
     )  # fmt: skip
     # ---- claim (b)
     md.append("## Claim (b): the curriculum beats random mixing, easy-only, hard-only and the full set\n")
-    methods = ("sft", "random", "easy-only", "hard-only", "full", "curriculum")
+    methods = ("sft", "random", "easy-only", "hard-only", "full", "curriculum", "oracle")
     groups = ("coda/test", "bdd100k/test", "driving", "driving/easy", "driving/medium", "driving/hard")
     mt = method_table(runs, methods, "test", groups, "miou")
     at = method_table(runs, methods, "test", ("coda/test", "bdd100k/test"), "acc50")
@@ -526,6 +542,17 @@ def write(
     b = verdict["b"]
     md.append("Verdict (driving mIoU, curriculum vs each): " + "; ".join(
         f"{m}: {fmt_ms(*b[m]['curriculum'])} vs {fmt_ms(*b[m]['baseline'])}, **{b[m]['verdict']}**" for m in b) + ".\n")  # fmt: skip
+    bo = verdict["b_oracle"]
+    md.append(
+        "Control: the same curriculum with its tiers cut from the benchmark's true difficulty instead of S_diff "
+        "(same rows, same steps) — does ordering by real difficulty help where the scorer's ordering does not? "
+        + "; ".join(
+            f"vs {m}: {fmt_ms(*bo[m]['oracle'])} vs {fmt_ms(*bo[m]['other'])}, "
+            f"**{bo[m]['verdict'].replace('does not reproduce', 'not better').replace('agrees', 'better')}**"
+            for m in bo
+        )
+        + ".\n"
+    )
     pgt = verdict["b_pg_var"]
     md.append("Policy-gradient variance over training (the paper: lower with the curriculum): " + "; ".join(
         f"curriculum {fmt_ms(*pgt[m]['curriculum'], pct=False)} vs {m} {fmt_ms(*pgt[m]['baseline'], pct=False)}, "
@@ -638,11 +665,12 @@ def write(
     md.append("## Cost\n")
     train_s = [r.get("train_s", 0.0) for r in results.values() if "train_s" in r]
     md.append(
-        f"Wall time, summed over the {n_calls} invocation(s) that made this report (`timings.json` in the work "
-        "folder): "
-        + ", ".join(f"{k} {v / 60:.1f} min" for k, v in spent.items() if k != "invocation")
-        + f"; in all {elapsed_s / 60:.1f} min. {len(train_s)} runs, {sum(train_s) / 60:.1f} min of training summed "
-        f"over runs (each run one process with one thread, {jobs} at a time).\n"
+        f"Wall time of the phases this report uses, summed over the {n_calls} invocation(s) that made it "
+        "(`timings.json` in the work folder): "
+        + ", ".join(f"{k} {v / 60:.1f} min" for k, v in spent.items() if k in used)
+        + f"; in all {elapsed_s / 60:.1f} min ({all_s / 60:.1f} min with report-only reruns and superseded "
+        f"phases). {len(train_s)} runs, {sum(train_s) / 60:.1f} min of training summed over runs (each run one "
+        f"process with one thread, {jobs} at a time).\n"
     )
     report = out / "report.md"
     payload = {

@@ -49,6 +49,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import polars as pl
 from rich.console import Console
 
 from curate.workspace import Workspace, now
@@ -58,7 +59,10 @@ PRETRAIN = {"refer": 300, "coda_train": 300, "coda_val": 1, "coda_test": 1, "bdd
             "bdd_test": 1}  # fmt: skip
 PRETRAIN_SEED_OFFSET = 1  # the corpus seed is the benchmark's + this: other scenes, same generator
 SCHEDULES = ("curriculum", "random", "easy-only", "hard-only", "full")
-METHODS = ("sft", *SCHEDULES)
+# the control of claim (b): the same curriculum with its tiers cut from the benchmark's true
+# (latent) difficulty instead of the scorer's S_diff; same rows, same steps
+ORACLE = "oracle"
+METHODS = ("sft", *SCHEDULES, ORACLE)
 TEST_SETS = (
     ("refcoco", "val"),
     ("refcoco", "testA"),
@@ -108,7 +112,7 @@ class Settings:
     pretrain_batch: int = 16
     pretrain_seed: int = 0  # of the SFT (sampler and torch)
     base_model: str | None = None  # a model folder or hub id to start from instead (no pre-training)
-    scorer_steps: tuple[int, ...] = (4500,)  # claim (c) also scored by the base trained this much longer
+    scorer_steps: tuple[int, ...] = (1500,)  # claim (c) also scored by the base trained this much longer
 
     @property
     def prompts_per_step(self) -> int:
@@ -282,6 +286,14 @@ def curate(work: Path, s: Settings, n_procs: int, console: Console) -> dict[str,
             shutil.rmtree(dest)
         shutil.copytree(built.out_dir, dest)
         plans[name] = {"file": str(dest / "plan.json"), "stages": [st["rows"] for st in built.plan["stages"]]}
+    mcfg = ManifestConfig(run_ids=(run_id,), total_steps=s.steps, grounding_steps=grounding,
+                          recompose_every=recompose, stages=s.stages)  # fmt: skip
+    built = oracle_manifest(ws, mcfg, benchmark.sample_truth(ws, work / "data" / "latent.parquet"))
+    dest = _manifest_dir(work, ORACLE)
+    if dest.exists():
+        shutil.rmtree(dest)
+    shutil.copytree(built.out_dir, dest)
+    plans[ORACLE] = {"file": str(dest / "plan.json"), "stages": [st["rows"] for st in built.plan["stages"]]}
     console.print(f"curated in {time.perf_counter() - t0:.1f} s: score run {run_id}", highlight=False)
     return {
         "score_run": run_id,
@@ -291,6 +303,29 @@ def curate(work: Path, s: Settings, n_procs: int, console: Console) -> dict[str,
         "manifests": plans,
         "seconds": time.perf_counter() - t0 - t_sft,
     }
+
+
+def oracle_manifest(ws: Workspace, mcfg, truth):
+    """The curriculum's manifests with tiers from the latent difficulty: the rows the model's tiers
+    keep (equal data), cut into easy / medium / hard at the same quantiles by ``truth.latent``
+    within each dataset. Built with the manifest writer's own ``build``; nothing is written to
+    the database (no fake score run appears in the tables users query)."""
+    from curate.manifest import build, load_rows, write
+    from curate.tier import TierConfig, assign_tiers
+
+    with ws.connect(read_only=True) as con:
+        rows, source = load_rows(con, mcfg)
+    cols = rows.columns
+    t = TierConfig()
+    rows = (
+        rows.filter(pl.col("kept"))
+        .drop("tier", "rank", "s_diff")
+        .join(truth.select("sample_id", pl.col("latent").alias("s_diff")), on="sample_id", how="left")
+    )
+    if rows["s_diff"].null_count():
+        raise RuntimeError("oracle manifest: some kept rows have no latent difficulty")
+    rows = assign_tiers(rows, "s_diff", t.easy, t.hard).select(cols).sort("sample_id")
+    return write(ws, build(rows, mcfg, {**source, "tiers": "latent difficulty of the benchmark (oracle)"}))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -319,7 +354,7 @@ def jobs(s: Settings) -> list[Job]:
                 evals=("test", "val") if seed == s.seeds[0] else ("test",),
             )
         )
-        for sched in SCHEDULES:
+        for sched in (*SCHEDULES, ORACLE):
             evals = ("test", "val") if sched == "curriculum" and seed == s.seeds[0] else ("test",)
             out.append(Job(f"{sched}-s{seed}", "grpo", sched, seed, evals=evals))
     base = {"lr": s.lr, "iou_weight": s.iou_weight, "beta": s.beta, "stages": s.stages}

@@ -141,7 +141,15 @@ def test_mean_std_and_split_metrics():
 def test_jobs_cover_methods_seeds_and_sweeps():
     js = jobs(QUICK)
     names = {j.name for j in js}
-    assert {"sft-s0", "curriculum-s0", "random-s0", "easy-only-s0", "hard-only-s0", "full-s0"} <= names
+    assert {
+        "sft-s0",
+        "curriculum-s0",
+        "random-s0",
+        "easy-only-s0",
+        "hard-only-s0",
+        "full-s0",
+        "oracle-s0",
+    } <= names
     sweeps = [j for j in js if j.name.startswith("sweep-")]
     # 4 knobs x 3 values, the default value of each shared with curriculum-s0
     assert len(sweeps) == 8 and all(j.evals == ("val",) for j in sweeps)
@@ -171,7 +179,15 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
     res = json.loads((out / "results.json").read_text())
     assert not res["failed"]
     assert {"sft-s0", "curriculum-s0", "sweep-lr-5e-05"} <= set(res["runs"])
-    for meth in ("sft-s0", "curriculum-s0", "random-s0", "easy-only-s0", "hard-only-s0", "full-s0"):
+    for meth in (
+        "sft-s0",
+        "curriculum-s0",
+        "random-s0",
+        "easy-only-s0",
+        "hard-only-s0",
+        "full-s0",
+        "oracle-s0",
+    ):
         t = res["runs"][meth]["test"]
         assert {"coda/test", "bdd100k/test", "refcoco/val", "driving/easy"} <= set(t)
     assert res["validity"]["rows"][0]["spearman_latent"] is not None
