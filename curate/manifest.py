@@ -43,7 +43,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -53,7 +52,7 @@ import polars as pl
 
 import data_schemas as ds
 from curate.tier import TierError, resolve_run
-from curate.workspace import Workspace, now, write_parquet_staged
+from curate.workspace import Workspace, now, write_file_atomic, write_parquet_staged
 
 SCHEDULES = ("curriculum", "full", "random", "easy-only", "hard-only")
 GROUNDING = ("refcoco", "refcoco+", "refcocog")
@@ -478,11 +477,7 @@ def write(ws: Workspace, built: Plan) -> ManifestOutcome:
     ):
         return ManifestOutcome(out, old, changed)
     plan["created_at"] = now().isoformat()
-    fd, tmp = tempfile.mkstemp(prefix=".plan.json.", suffix=".tmp", dir=out)
-    with os.fdopen(fd, "w") as f:
-        f.write(json.dumps(plan, indent=2, sort_keys=True, default=str) + "\n")
-    os.chmod(tmp, 0o644)  # mkstemp makes it private; a plan is meant to be read by others
-    os.replace(tmp, plan_path)
+    write_file_atomic(plan_path, json.dumps(plan, indent=2, sort_keys=True, default=str) + "\n")
     changed.append("plan.json")
     return ManifestOutcome(out, plan, changed)
 

@@ -16,8 +16,6 @@ from __future__ import annotations
 import html
 import io
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,7 +24,7 @@ import numpy as np
 import polars as pl
 
 from curate.tier import TierError, resolve_run
-from curate.workspace import Workspace
+from curate.workspace import Workspace, write_file_atomic
 
 TIER_COLORS = {"easy": "#2a9d8f", "medium": "#e9c46a", "hard": "#e76f51"}
 FLAGGED = "#8d99ae"
@@ -281,11 +279,7 @@ FIGURES = {
 def _write_if_changed(path: Path, data: bytes) -> bool:
     if path.exists() and path.read_bytes() == data:
         return False
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    write_file_atomic(path, data)
     return True
 
 

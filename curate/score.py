@@ -36,7 +36,15 @@ import pyarrow as pa
 import data_schemas as ds
 from curate.difficulty import DifficultyWeights, summarize_frame
 from curate.rewards import match_iou, sanitize
-from curate.workspace import Workspace, WorkspaceError, now, read_parquet, replace_rows, write_parquet
+from curate.workspace import (
+    Workspace,
+    WorkspaceError,
+    now,
+    read_parquet,
+    replace_rows,
+    write_file_atomic,
+    write_parquet,
+)
 
 
 class ScoreError(Exception):
@@ -372,10 +380,7 @@ def _write_meta(run: Run, cfg: ScoreConfig, backend, started) -> dict:
         started_at=started.isoformat(),
         formulas=cfg.weights.as_dict(),
     )
-    run.dir.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str))
-    os.replace(tmp, path)
+    write_file_atomic(path, json.dumps(meta, indent=2, sort_keys=True, default=str))
     return meta
 
 

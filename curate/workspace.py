@@ -154,6 +154,24 @@ def write_parquet_staged(table: pa.Table, path: Path, schema: pa.Schema) -> Path
     return Path(tmp)
 
 
+def write_file_atomic(path: Path, data: bytes | str) -> Path:
+    """Write ``data`` (str: UTF-8) to ``path`` through a temporary sibling and a rename: a reader
+    sees the old file or the whole new one, and the temporary file never outlives a failure. The
+    file gets the ordinary mode (not mkstemp's 0600). ``OSError`` propagates to the caller."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.encode("utf-8") if isinstance(data, str) else data)
+        os.chmod(tmp, 0o666 & ~_UMASK)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
 def write_parquet(table: pa.Table, path: Path, schema: pa.Schema) -> None:
     """Atomic write: readers see the old file or the complete new one, never a partial one."""
     tmp = write_parquet_staged(table, path, schema)

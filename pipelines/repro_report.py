@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -30,7 +29,7 @@ import numpy as np
 import polars as pl
 
 from curate.tier import spearman
-from curate.workspace import Workspace
+from curate.workspace import Workspace, write_file_atomic
 
 METHOD_NAMES = {
     "base": "starting model",
@@ -677,10 +676,8 @@ def write(
         "command": command, "elapsed_s": elapsed_s, "timings": timings, "settings": settings, "curation": curation,
         "validity": val, "validity_stronger_scorers": extra, "verdicts": verdict, "runs": runs, "sweeps": sweeps, "failed": failed,
     }  # fmt: skip
-    tmp = out / f".results.json.{os.getpid()}.tmp"
-    tmp.write_text(json.dumps(_finite(payload), indent=1, default=str, allow_nan=False) + "\n")
-    os.replace(tmp, out / "results.json")
-    tmp = out / f".report.md.{os.getpid()}.tmp"
-    tmp.write_text("\n".join(md))
-    os.replace(tmp, report)
+    write_file_atomic(
+        out / "results.json", json.dumps(_finite(payload), indent=1, default=str, allow_nan=False) + "\n"
+    )
+    write_file_atomic(report, "\n".join(md))
     return report

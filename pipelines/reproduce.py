@@ -52,7 +52,7 @@ from typing import Any
 import polars as pl
 from rich.console import Console
 
-from curate.workspace import Workspace, now
+from curate.workspace import Workspace, now, write_file_atomic
 from pipelines import benchmark
 
 PRETRAIN = {"refer": 300, "coda_train": 300, "coda_val": 1, "coda_test": 1, "bdd_train": 300, "bdd_val": 1,
@@ -384,10 +384,7 @@ def _examples(ws: Workspace, sets) -> list:
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=str, allow_nan=False) + "\n")
-    os.replace(tmp, path)
+    write_file_atomic(path, json.dumps(obj, indent=1, default=str, allow_nan=False) + "\n")
 
 
 def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
