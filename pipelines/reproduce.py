@@ -244,8 +244,9 @@ def score_train(work: Path, s: Settings, n_procs: int, console: Console, model: 
     return run_id
 
 
-def curate(work: Path, s: Settings, n_procs: int, console: Console) -> dict[str, Any]:
-    """Benchmark -> workspace -> score run -> tiers -> one manifest folder per schedule."""
+def curate(work: Path, s: Settings, n_procs: int, console: Console) -> tuple[dict[str, Any], pl.DataFrame]:
+    """Benchmark -> workspace -> score run -> tiers -> one manifest folder per schedule. Returns
+    the curation record and the benchmark's per-sample truth (``benchmark.sample_truth``)."""
     from curate.manifest import ManifestConfig, run_manifest
     from curate.tier import TierConfig, run_tier
 
@@ -254,6 +255,7 @@ def curate(work: Path, s: Settings, n_procs: int, console: Console) -> dict[str,
     with console.status("writing the benchmark and converting every split ..."):
         entries = benchmark.write_benchmark(work / "data", s.bench_seed, noise=s.noise, sizes=s.sizes)
         counts = _convert(ws, entries)
+    truth = benchmark.sample_truth(ws, work / "data" / "latent.parquet")
     console.print(f"benchmark converted in {time.perf_counter() - t0:.1f} s", highlight=False)
     run_id = score_train(work, s, n_procs, console, model_path(work, s), f"bench-train-g{s.score_samples}")
     tiers = {by: run_tier(ws, TierConfig(by=by), run_id).summary for by in ("model", "heuristic")}
@@ -271,31 +273,25 @@ def curate(work: Path, s: Settings, n_procs: int, console: Console) -> dict[str,
     grounding = max(1, s.steps // 10)  # the paper: 500 of 5,000 steps on RefCOCO first
     recompose = max(1, (s.steps - grounding) // 9)
     plans = {}
-    variants = {name: {"schedule": name} for name in SCHEDULES}
-    for k in s.sweeps.get("stages", ()):
-        if int(k) != s.stages:
-            variants[f"curriculum-stages{int(k)}"] = {"schedule": "curriculum", "stages": int(k)}
-    for name, extra in variants.items():
-        mcfg = ManifestConfig(
-            run_ids=(run_id,), total_steps=s.steps, grounding_steps=grounding, recompose_every=recompose,
-            **{"stages": s.stages, **extra},
-        )  # fmt: skip
-        built = run_manifest(ws, mcfg)
+
+    def keep(name: str, built) -> None:  # the manifest folder of one schedule, out of ws/manifests
         dest = _manifest_dir(work, name)
         if dest.exists():
             shutil.rmtree(dest)
         shutil.copytree(built.out_dir, dest)
         plans[name] = {"file": str(dest / "plan.json"), "stages": [st["rows"] for st in built.plan["stages"]]}
-    mcfg = ManifestConfig(run_ids=(run_id,), total_steps=s.steps, grounding_steps=grounding,
-                          recompose_every=recompose, stages=s.stages)  # fmt: skip
-    built = oracle_manifest(ws, mcfg, benchmark.sample_truth(ws, work / "data" / "latent.parquet"))
-    dest = _manifest_dir(work, ORACLE)
-    if dest.exists():
-        shutil.rmtree(dest)
-    shutil.copytree(built.out_dir, dest)
-    plans[ORACLE] = {"file": str(dest / "plan.json"), "stages": [st["rows"] for st in built.plan["stages"]]}
+
+    common = {"run_ids": (run_id,), "total_steps": s.steps, "grounding_steps": grounding,
+              "recompose_every": recompose, "stages": s.stages}  # fmt: skip
+    variants = {name: {"schedule": name} for name in SCHEDULES}
+    for k in s.sweeps.get("stages", ()):
+        if int(k) != s.stages:
+            variants[f"curriculum-stages{int(k)}"] = {"schedule": "curriculum", "stages": int(k)}
+    for name, extra in variants.items():
+        keep(name, run_manifest(ws, ManifestConfig(**{**common, **extra})))
+    keep(ORACLE, oracle_manifest(ws, ManifestConfig(**common), truth))
     console.print(f"curated in {time.perf_counter() - t0:.1f} s: score run {run_id}", highlight=False)
-    return {
+    done = {
         "score_run": run_id,
         "extra_score_runs": extra_runs,
         "convert": counts,
@@ -303,6 +299,7 @@ def curate(work: Path, s: Settings, n_procs: int, console: Console) -> dict[str,
         "manifests": plans,
         "seconds": time.perf_counter() - t0 - t_sft,
     }
+    return done, truth
 
 
 def oracle_manifest(ws: Workspace, mcfg, truth):
@@ -387,6 +384,19 @@ def _write_json(path: Path, obj: Any) -> None:
     write_file_atomic(path, json.dumps(obj, indent=1, default=str, allow_nan=False) + "\n")
 
 
+def _evaluate(backend, ws: Workspace, s: Settings, which: str, path: Path):
+    """Greedy evaluation of ``backend`` on the test or val sets, written to ``path``."""
+    from train.evaluate import conditions_from_workspace, evaluate
+
+    examples = _examples(ws, TEST_SETS if which == "test" else VAL_SETS)
+    res = evaluate(
+        backend, examples, batch_size=s.eval_batch, max_new_tokens=s.max_new_tokens, seed=0,
+        conditions=conditions_from_workspace(ws, [e.sample_id for e in examples]),
+    )  # fmt: skip
+    res.to_json(path)
+    return res
+
+
 def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
     """Train and evaluate one model (in a worker process); the result is also written to
     ``<work>/jobs/<name>.json``, which makes a rerun skip the job."""
@@ -394,7 +404,6 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
 
     torch.set_num_threads(1)
     from curate.models.backend import load_backend
-    from train.evaluate import conditions_from_workspace, evaluate
 
     ws = Workspace(work / "ws")
     log_path = work / "logs" / f"{job.name}.log"
@@ -417,9 +426,8 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
                 seed=job.seed,
             )  # fmt: skip
             model_dir = train_sft(examples, cfg, log=log)
-            metrics_file = run_dir / "metrics.jsonl"
         else:
-            from train.grpo import load_config, train_grpo
+            from train.grpo import checkpoints, load_config, train_grpo
 
             knobs = {"lr": s.lr, "iou_weight": s.iou_weight, "beta": s.beta, **job.overrides}
             cfg = load_config(
@@ -429,27 +437,20 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
                 temperature=s.temperature, format_weight=s.format_weight, seed=job.seed,
                 checkpoint_every=max(1, s.steps // 4), log_every=max(1, s.steps // 10), **knobs,
             )  # fmt: skip
-            from train.grpo import checkpoints
-
             resume = bool(checkpoints(run_dir)) if run_dir.is_dir() else False
             if run_dir.exists() and not resume:
                 shutil.rmtree(run_dir)  # a run killed before its first checkpoint starts over
             train_grpo(cfg, resume=resume, log=log, progress=False)
             model_dir = run_dir / "model"
-            metrics_file = run_dir / "metrics.jsonl"
         train_s = time.perf_counter() - t0
         backend = load_backend(str(model_dir), batch_size=s.eval_batch)
         evals = {}
         for which in job.evals:
-            sets = TEST_SETS if which == "test" else VAL_SETS
-            examples = _examples(ws, sets)
-            res = evaluate(
-                backend, examples, batch_size=s.eval_batch, max_new_tokens=s.max_new_tokens, seed=0,
-                conditions=conditions_from_workspace(ws, [e.sample_id for e in examples]),
-            )  # fmt: skip
-            path = res.to_json(work / "evals" / f"{job.name}-{which}.json")
+            path = work / "evals" / f"{job.name}-{which}.json"
+            res = _evaluate(backend, ws, s, which, path)
             evals[which] = str(path)
             log(f"eval {which}: {res.overall}")
+    metrics_file = run_dir / "metrics.jsonl"  # SFT and GRPO both write one
     metrics = [json.loads(line) for line in metrics_file.read_text().splitlines() if line.strip()]
     out = {
         "job": asdict(job),
@@ -468,20 +469,16 @@ def base_eval(work: Path, s: Settings) -> dict[str, str]:
 
     torch.set_num_threads(1)
     from curate.models.backend import load_backend
-    from train.evaluate import conditions_from_workspace, evaluate
 
     ws = Workspace(work / "ws")
-    backend = load_backend(model_path(work, s), batch_size=s.eval_batch)
+    backend = None  # loaded only when an evaluation is missing (a rerun finds both)
     out = {}
-    for which, sets in (("test", TEST_SETS), ("val", VAL_SETS)):
+    for which in ("test", "val"):
         path = work / "evals" / f"base-{which}.json"
         if not path.exists():
-            examples = _examples(ws, sets)
-            res = evaluate(
-                backend, examples, batch_size=s.eval_batch, max_new_tokens=s.max_new_tokens, seed=0,
-                conditions=conditions_from_workspace(ws, [e.sample_id for e in examples]),
-            )  # fmt: skip
-            res.to_json(path)
+            if backend is None:
+                backend = load_backend(model_path(work, s), batch_size=s.eval_batch)
+            _evaluate(backend, ws, s, which, path)
         out[which] = str(path)
     return out
 
@@ -577,8 +574,7 @@ def reproduce(s: Settings, work: Path, out: Path, n_jobs: int, console: Console)
         return 2
     _write_json(settings_file, mine)
     base_model(work, s, console)
-    cur = curate(work, s, n_jobs, console)
-    truth = benchmark.sample_truth(Workspace(work / "ws"), work / "data" / "latent.parquet")
+    cur, truth = curate(work, s, n_jobs, console)
     truth.write_parquet(work / "truth.parquet")
     with console.status("evaluating the starting model ..."):
         base = base_eval(work, s)
