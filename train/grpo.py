@@ -59,6 +59,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from curate.models.sampling import prefix_logprobs  # the policy forward (shared-prefix teacher forcing)
 from curate.rewards import score_answer
 from train import losses
 from train.common import lr_at, requests_for
@@ -296,59 +297,6 @@ def rollout(
         rewards=rewards.to(device), iou=stats[..., 1].to(device), fmt=stats[..., 2].to(device),
         advantages=adv.reshape(-1).to(device), zero_spread=zero.to(device), ref_logp=ref_logp, inputs=inputs,
     )  # fmt: skip
-
-
-# ----------------------------------------------------------------------------------------------
-# policy forward
-def prefix_logprobs(
-    model, inputs, completions: torch.Tensor, mask: torch.Tensor, k: int, call=None
-) -> torch.Tensor:
-    """[B*k, T] raw-policy log-prob of each completion token, the prompt run once per prompt.
-
-    The same numbers as ``sampling.completion_logprobs`` (tests hold them equal), with the work of
-    the rollout's shared prefix: the vision tower and the prompt's layers run on B rows with the
-    KV cache kept, the cache is repeated to B*k rows, and only the completion tokens run on B*k
-    rows. Gradients flow through the repeated cache back into the prompt and the image. ``call``:
-    the module to run the completion forward through (the DDP wrapper, so that gradients are
-    synchronised; a second forward through it before one backward would upset DDP's bookkeeping).
-    """
-    from curate.models.sampling import (
-        _forward,
-        _pixel_kwargs,
-        _step_positions,
-        _uses_mrope,
-        encode_images,
-        prompt_positions,
-    )
-
-    ids, pmask = inputs["input_ids"], inputs["attention_mask"]
-    if completions.shape[0] != ids.shape[0] * k:
-        raise ValueError(f"{completions.shape[0]} completions for {ids.shape[0]} prompts x {k}")
-    t = completions.shape[1]
-    if t == 0:
-        return torch.zeros(completions.shape, dtype=torch.float32, device=completions.device)
-    pos, nxt = prompt_positions(model, inputs)  # [B, L] or [3, B, L]; [B]
-    mm = encode_images(model, inputs)
-    extra = {} if mm is not None else _pixel_kwargs(model, inputs, 1)
-    out = _forward(
-        model, mm, input_ids=ids, attention_mask=pmask, position_ids=pos, use_cache=True, logits_to_keep=1,
-        **extra,
-    )  # fmt: skip
-    first = out.logits[:, -1].float().repeat_interleave(k, 0)  # [B*k, V]: predicts completion token 0
-    cache = out.cache
-    cache.batch_repeat_interleave(k)  # [B, ...] -> [B*k, ...], differentiable
-    steps = torch.arange(t, device=ids.device)
-    rest = (call or model)(
-        input_ids=completions,
-        attention_mask=torch.cat([pmask.repeat_interleave(k, 0), mask.to(pmask.dtype)], -1),
-        position_ids=_step_positions(nxt.repeat_interleave(k, 0), steps, _uses_mrope(model)),
-        cache=cache,
-        use_cache=True,
-        logits_to_keep=t,
-    )
-    logits = torch.cat([first[:, None], rest.logits[:, :-1].float()], 1)  # [B*k, T, V]
-    lp = logits.log_softmax(-1).gather(-1, completions[..., None]).squeeze(-1)  # [B*k, T]
-    return lp * mask.to(lp.dtype)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -9,7 +9,8 @@ Log-probs. ``Rollout.logprobs`` holds, for every sampled token, the log-probabil
 policy: ``log_softmax`` of the model's logits at temperature 1, over the full vocabulary, before
 suppression, temperature and top-p. That is the quantity a policy-gradient trainer and its KL term
 need, and what ``completion_logprobs`` recomputes from a fresh forward (tests hold the two equal to
-1e-4 in float32). Sampling itself draws from the processed distribution.
+1e-4 in float32). ``prefix_logprobs`` gives the same numbers with the rollout's shared prefix (the
+GRPO policy and reference forwards). Sampling itself draws from the processed distribution.
 
 Positions. Prompts are left-padded. Text positions count real tokens only (``cumsum(mask) - 1``),
 as ``generate`` does. Qwen2.5-VL uses 3-D mrope positions: the prompt's come from the model's own
@@ -286,6 +287,13 @@ def sample(
 
 # ----------------------------------------------------------------------------------------------
 # teacher forcing
+def _check_completions(ids: torch.Tensor, completions: torch.Tensor, k: int) -> int:
+    """The completions' length T, once their rows are checked to be k per prompt."""
+    if completions.shape[0] != ids.shape[0] * k:
+        raise ValueError(f"{completions.shape[0]} completions for {ids.shape[0]} prompts x {k}")
+    return completions.shape[1]
+
+
 def completion_logprobs(
     model,
     inputs: dict[str, Any],
@@ -300,9 +308,7 @@ def completion_logprobs(
     policy forward); wrap in ``torch.no_grad()`` for scoring.
     """
     ids, pmask = inputs["input_ids"], inputs["attention_mask"]
-    if completions.shape[0] != ids.shape[0] * k:
-        raise ValueError(f"{completions.shape[0]} completions for {ids.shape[0]} prompts x {k}")
-    t = completions.shape[1]
+    t = _check_completions(ids, completions, k)
     if t == 0:
         return torch.zeros(completions.shape, dtype=torch.float32, device=completions.device)
     mrope = _uses_mrope(model)
@@ -330,3 +336,43 @@ def completion_logprobs(
     logits = out.logits[:, :-1].float()  # position L-1+j predicts completion token j
     lp = logits.log_softmax(-1).gather(-1, completions[..., None]).squeeze(-1)
     return lp * completion_mask.to(lp.dtype)
+
+
+def prefix_logprobs(
+    model, inputs, completions: torch.Tensor, mask: torch.Tensor, k: int, call=None
+) -> torch.Tensor:
+    """[B*k, T] raw-policy log-prob of each completion token, the prompt run once per prompt.
+
+    The same numbers as ``completion_logprobs`` (tests hold them equal), with the work of
+    the rollout's shared prefix: the vision tower and the prompt's layers run on B rows with the
+    KV cache kept, the cache is repeated to B*k rows, and only the completion tokens run on B*k
+    rows. Gradients flow through the repeated cache back into the prompt and the image. ``call``:
+    the module to run the completion forward through (the DDP wrapper, so that gradients are
+    synchronised; a second forward through it before one backward would upset DDP's bookkeeping).
+    """
+    ids, pmask = inputs["input_ids"], inputs["attention_mask"]
+    t = _check_completions(ids, completions, k)
+    if t == 0:
+        return torch.zeros(completions.shape, dtype=torch.float32, device=completions.device)
+    pos, nxt = prompt_positions(model, inputs)  # [B, L] or [3, B, L]; [B]
+    mm = encode_images(model, inputs)
+    extra = {} if mm is not None else _pixel_kwargs(model, inputs, 1)
+    out = _forward(
+        model, mm, input_ids=ids, attention_mask=pmask, position_ids=pos, use_cache=True, logits_to_keep=1,
+        **extra,
+    )  # fmt: skip
+    first = out.logits[:, -1].float().repeat_interleave(k, 0)  # [B*k, V]: predicts completion token 0
+    cache = out.cache
+    cache.batch_repeat_interleave(k)  # [B, ...] -> [B*k, ...], differentiable
+    steps = torch.arange(t, device=ids.device)
+    rest = (call or model)(
+        input_ids=completions,
+        attention_mask=torch.cat([pmask.repeat_interleave(k, 0), mask.to(pmask.dtype)], -1),
+        position_ids=_step_positions(nxt.repeat_interleave(k, 0), steps, _uses_mrope(model)),
+        cache=cache,
+        use_cache=True,
+        logits_to_keep=t,
+    )
+    logits = torch.cat([first[:, None], rest.logits[:, :-1].float()], 1)  # [B*k, T, V]
+    lp = logits.log_softmax(-1).gather(-1, completions[..., None]).squeeze(-1)  # [B*k, T]
+    return lp * mask.to(lp.dtype)
