@@ -15,6 +15,8 @@ from pipelines import benchmark
 from pipelines.repro_report import auroc, mean_std, split_metrics
 from pipelines.reproduce import QUICK, Job, _convert, jobs
 
+# every method of the comparison, seed 0 (the quick run's one seed)
+METHOD_RUNS = ("sft-s0", "curriculum-s0", "random-s0", "easy-only-s0", "hard-only-s0", "full-s0", "oracle-s0")
 SMALL = {
     "refer": 8,
     "coda_train": 8,
@@ -141,15 +143,7 @@ def test_mean_std_and_split_metrics():
 def test_jobs_cover_methods_seeds_and_sweeps():
     js = jobs(QUICK)
     names = {j.name for j in js}
-    assert {
-        "sft-s0",
-        "curriculum-s0",
-        "random-s0",
-        "easy-only-s0",
-        "hard-only-s0",
-        "full-s0",
-        "oracle-s0",
-    } <= names
+    assert set(METHOD_RUNS) <= names
     sweeps = [j for j in js if j.name.startswith("sweep-")]
     # 4 knobs x 3 values, the default value of each shared with curriculum-s0
     assert len(sweeps) == 8 and all(j.evals == ("val",) for j in sweeps)
@@ -179,15 +173,7 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
     res = json.loads((out / "results.json").read_text())
     assert not res["failed"]
     assert {"sft-s0", "curriculum-s0", "sweep-lr-5e-05"} <= set(res["runs"])
-    for meth in (
-        "sft-s0",
-        "curriculum-s0",
-        "random-s0",
-        "easy-only-s0",
-        "hard-only-s0",
-        "full-s0",
-        "oracle-s0",
-    ):
+    for meth in METHOD_RUNS:
         t = res["runs"][meth]["test"]
         assert {"coda/test", "bdd100k/test", "refcoco/val", "driving/easy"} <= set(t)
     assert res["validity"]["rows"][0]["spearman_latent"] is not None
