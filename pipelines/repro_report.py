@@ -255,15 +255,21 @@ def method_table(
 # verdicts
 
 
-def _verdict(better: tuple[float | None, float | None], worse: tuple[float | None, float | None]) -> str:
+def _verdict(
+    better: tuple[float | None, float | None],
+    worse: tuple[float | None, float | None],
+    words: tuple[str, str] = ("agrees", "does not reproduce"),
+) -> str:
+    """``words[0]`` when ``better``'s mean exceeds ``worse``'s, else ``words[1]``; "(within noise)"
+    when the gap is no larger than the larger of the two standard deviations."""
     (mb, sb), (mw, sw) = better, worse
     if mb is None or mw is None:
         return "not measured"
     gap = mb - mw
     noise = max(sb or 0.0, sw or 0.0)
     if gap > 0:
-        return "agrees" + (" (within noise)" if gap <= noise else "")
-    return "does not reproduce" + (" (within noise)" if -gap <= noise else "")
+        return words[0] + (" (within noise)" if gap <= noise else "")
+    return words[1] + (" (within noise)" if -gap <= noise else "")
 
 
 def verdicts(runs: dict[str, Any], val: dict[str, Any], settings: dict[str, Any]) -> dict[str, Any]:
@@ -287,7 +293,7 @@ def verdicts(runs: dict[str, Any], val: dict[str, Any], settings: dict[str, Any]
     out["b"] = {m: {"curriculum": cur, "baseline": mi[m]["driving"][:2], "verdict": _verdict(cur, mi[m]["driving"][:2])}
                 for m in ("random", "easy-only", "hard-only", "full")}  # fmt: skip
     orc = mi["oracle"]["driving"][:2]
-    out["b_oracle"] = {m: {"oracle": orc, "other": mi[m]["driving"][:2], "verdict": _verdict(orc, mi[m]["driving"][:2])}
+    out["b_oracle"] = {m: {"oracle": orc, "other": mi[m]["driving"][:2], "verdict": _verdict(orc, mi[m]["driving"][:2], ("better", "not better"))}
                        for m in ("curriculum", "random")}  # fmt: skip
     pg = {
         m: mean_std(
@@ -546,8 +552,7 @@ def write(
         "Control: the same curriculum with its tiers cut from the benchmark's true difficulty instead of S_diff "
         "(same rows, same steps) — does ordering by real difficulty help where the scorer's ordering does not? "
         + "; ".join(
-            f"vs {m}: {fmt_ms(*bo[m]['oracle'])} vs {fmt_ms(*bo[m]['other'])}, "
-            f"**{bo[m]['verdict'].replace('does not reproduce', 'not better').replace('agrees', 'better')}**"
+            f"vs {m}: {fmt_ms(*bo[m]['oracle'])} vs {fmt_ms(*bo[m]['other'])}, **{bo[m]['verdict']}**"
             for m in bo
         )
         + ".\n"
