@@ -217,7 +217,13 @@ def sample_truth(ws: Workspace, latent_path: Path) -> pl.DataFrame:
         .with_columns(neg_size=-pl.col("size"))
     )
     ranks = [_pct_rank("neg_size" if f == "size" else f).alias(f"r_{f}") for f in FACTORS]
-    df = df.with_columns(ranks).with_columns(latent=pl.mean_horizontal([f"r_{f}" for f in FACTORS]))
+    # joins and SQL leave rows in no fixed order: sort first, so that tied latent values fall into
+    # buckets by sample id and the same data always gives the same buckets
+    df = (
+        df.sort("sample_id")
+        .with_columns(ranks)
+        .with_columns(latent=pl.mean_horizontal([f"r_{f}" for f in FACTORS]))
+    )
     n = pl.len().over("dataset", "split")
     q = (pl.col("latent").rank("ordinal").over("dataset", "split") - 1) * 3 // n
     df = df.with_columns(

@@ -76,6 +76,11 @@ def test_every_sample_finds_its_truth(bench):
         if g.height >= 9:
             share = g["bucket"].value_counts(normalize=True)
             assert share["proportion"].max() < 0.45
+    # buckets are a function of (latent, sample id): tied values never split at random
+    order = {"easy": 0, "medium": 1, "hard": 2}
+    for (_, _), g in truth.group_by("dataset", "split"):
+        seq = [order[b] for b in g.sort("latent", "sample_id")["bucket"]]
+        assert seq == sorted(seq)
     # a corrupted sample's annotated box differs from the truth, a clean one's does not (much)
     lat = pl.read_parquet(root / "data" / "latent.parquet")
     moved = lat.filter(pl.col("corrupted") & (pl.col("noise") != "swap"))
