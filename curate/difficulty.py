@@ -12,8 +12,9 @@ For one sample with G answers k = 1..G:
     iou_var  V   = mean_k (iou_k - iou_mean)^2        (population variance, in [0, 0.25])
     iou_max      = max_k iou_k
     format_rate  = mean_k ok_k
-    P_sem        = sum_k p_k ok_k agree_k / sum_k p_k  (probability-weighted share of well-formed,
-                   label-consistent answers; plain share when no log-probs are available)
+    P_sem        = mean_k p_k ok_k agree_k            (the model's own probability of its well-formed,
+                   label-consistent answers: high only when the answers are valid *and* confident;
+                   the plain share of such answers when no log-probs are available, p_k = 1)
     S_diff       = (w_iou (1 - iou_mean) + w_var min(1, 4 V) + w_sem (1 - P_sem)) / (w_iou + w_var + w_sem)
 
 S_diff lies in [0, 1]; higher is harder. Low mean IoU, high disagreement between the G answers and
@@ -38,7 +39,7 @@ class DifficultyWeights:
         return {
             **asdict(self),
             "s_diff": "(w_iou*(1-iou_mean) + w_var*min(1, 4*iou_var) + w_sem*(1-p_sem)) / (w_iou+w_var+w_sem)",
-            "p_sem": "sum_k exp(mean_logprob_k)*parsed_ok_k*label_ok_k / sum_k exp(mean_logprob_k)",
+            "p_sem": "mean_k exp(mean_logprob_k)*parsed_ok_k*label_ok_k (missing log-prob: exp = 1)",
             "iou_var": "population variance of the G IoUs (unusable answers count as IoU 0)",
         }
 
@@ -56,7 +57,7 @@ def summarize_frame(rollouts: pl.DataFrame, weights: DifficultyWeights = Difficu
         iou.var(ddof=0).alias("iou_var"),
         iou.max().alias("iou_max"),
         pl.col("parsed_ok").cast(pl.Float64).mean().alias("format_rate"),
-        ((p * good).sum() / p.sum()).alias("p_sem"),
+        (p * good).mean().alias("p_sem"),
     )
     s_diff = (
         w.w_iou * (1 - pl.col("iou_mean"))

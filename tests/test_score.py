@@ -12,6 +12,8 @@ import duckdb
 import numpy as np
 import polars as pl
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import data_schemas as ds
 from curate.difficulty import DifficultyWeights, summarize_frame
@@ -44,9 +46,9 @@ def test_difficulty_formulas_by_hand():
     a = out["a"]
     assert a["iou_mean"] == 0.5 and a["iou_var"] == 0.25 and a["iou_max"] == 1.0
     assert a["format_rate"] == 0.75
-    # weights exp(lp): 1, 1, 0.5, 1 (missing log-prob counts as 1); good answers are the first two
-    assert math.isclose(a["p_sem"], 2 / 3.5)
-    assert math.isclose(a["s_diff"], (0.5 * 0.5 + 0.25 * 1.0 + 0.25 * (1 - 2 / 3.5)) / 1.0)
+    # p_k = exp(lp): 1, 1, 0.5, 1 (missing log-prob counts as 1); good answers are the first two
+    assert math.isclose(a["p_sem"], (1 + 1 + 0 + 0) / 4)
+    assert math.isclose(a["s_diff"], (0.5 * 0.5 + 0.25 * 1.0 + 0.25 * (1 - 0.5)) / 1.0)
     b = out["b"]
     assert b["iou_var"] == 0.0 and b["p_sem"] == 1.0
     assert math.isclose(b["s_diff"], 0.5 * 0.2)
@@ -54,6 +56,37 @@ def test_difficulty_formulas_by_hand():
     w = DifficultyWeights(w_iou=0.0, w_var=1.0, w_sem=0.0)
     s = {r["sample_id"]: r["s_diff"] for r in summarize_frame(df, w).to_dicts()}
     assert s["a"] == 1.0 and s["b"] == 0.0
+
+
+def test_p_sem_carries_the_models_confidence():
+    """Eight valid answers at p = 0.9 and at p = 0.007 are not equally plausible (issue 14, item 2)."""
+    sure = rows("sure", [0.8] * 8, [True] * 8, [True] * 8, [math.log(0.9)] * 8)
+    unsure = rows("unsure", [0.8] * 8, [True] * 8, [True] * 8, [math.log(0.007)] * 8)
+    out = {r["sample_id"]: r for r in summarize_frame(pl.DataFrame(sure + unsure)).to_dicts()}
+    assert math.isclose(out["sure"]["p_sem"], 0.9) and math.isclose(out["unsure"]["p_sem"], 0.007)
+    assert out["unsure"]["s_diff"] > out["sure"]["s_diff"]
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(st.tuples(st.booleans(), st.booleans(), st.floats(-6.0, 0.0)), min_size=1, max_size=8),
+    st.floats(0.01, 0.99),
+)
+def test_scaling_every_answer_probability_down_lowers_p_sem(answers, scale):
+    ok = [o for o, _, _ in answers]
+    agree = [o and a for o, a, _ in answers]
+    lps = [lp for _, _, lp in answers]
+
+    def p_sem(lp):
+        df = pl.DataFrame(rows("s", [0.5] * len(ok), ok, agree, lp))
+        return summarize_frame(df)["p_sem"].item()
+
+    before, after = p_sem(lps), p_sem([lp + math.log(scale) for lp in lps])
+    if any(agree):
+        assert after < before
+        assert math.isclose(after, scale * before, rel_tol=1e-9)
+    else:
+        assert after == before == 0.0
 
 
 @pytest.mark.parametrize(
