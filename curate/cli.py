@@ -161,8 +161,10 @@ def score(
         str | None, typer.Option(help="Run id (default: derived from model and settings).")
     ] = None,
     part_size: Annotated[int, typer.Option(help="Samples per durable Parquet part.")] = 64,
-    w_iou: Annotated[float, typer.Option(help="S_diff weight of 1 - mean IoU.")] = 0.5,
-    w_var: Annotated[float, typer.Option(help="S_diff weight of 4 * IoU variance.")] = 0.25,
+    w_iou: Annotated[float, typer.Option(help="S_diff weight of the miss 1 - mean IoU + w_var * V.")] = 0.75,
+    w_var: Annotated[
+        float, typer.Option(help="Coefficient of the IoU variance V inside the miss, 0 to 0.5.")
+    ] = 0.5,
     w_sem: Annotated[float, typer.Option(help="S_diff weight of 1 - P_sem.")] = 0.25,
     trust_remote_code: Annotated[bool, typer.Option(help="Allow the model repo's own code to run.")] = False,
     workspace: WorkspaceOpt = Path("workspace"),
@@ -174,10 +176,14 @@ def score(
     from curate.models.backend import BackendError
     from curate.score import ScoreConfig, ScoreError, dist_env, run_score
 
+    try:
+        weights = DifficultyWeights(w_iou, w_var, w_sem)
+    except ValueError as e:
+        fail(str(e))
     cfg = ScoreConfig(
         model=model, n_samples=samples, temperature=temperature, top_p=top_p, seed=seed, batch_size=batch_size,
         max_new_tokens=max_new_tokens, dataset=dataset, split=split, task=task, limit=limit, run_id=run_id,
-        part_size=part_size, weights=DifficultyWeights(w_iou, w_var, w_sem), trust_remote_code=trust_remote_code,
+        part_size=part_size, weights=weights, trust_remote_code=trust_remote_code,
     )  # fmt: skip
     progress = Progress(
         TextColumn("[bold]scoring"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),

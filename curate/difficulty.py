@@ -15,11 +15,26 @@ For one sample with G answers k = 1..G:
     P_sem        = mean_k p_k ok_k agree_k            (the model's own probability of its well-formed,
                    label-consistent answers: high only when the answers are valid *and* confident;
                    the plain share of such answers when no log-probs are available, p_k = 1)
-    S_diff       = (w_iou (1 - iou_mean) + w_var min(1, 4 V) + w_sem (1 - P_sem)) / (w_iou + w_var + w_sem)
+    miss         = 1 - iou_mean + w_var V             (variance-penalised miss, in [0, 1])
+    S_diff       = (w_iou miss + w_sem (1 - P_sem)) / (w_iou + w_sem)
 
-S_diff lies in [0, 1]; higher is harder. Low mean IoU, high disagreement between the G answers and
-low semantic plausibility each make a sample harder; the weights (default 0.5 / 0.25 / 0.25) are
-configurable and recorded in the score run.
+S_diff lies in [0, 1]; higher is harder. Why this D: the paper names its ingredients (higher
+variance and lower semantic confidence mean more ambiguity; Fig. 2-1 reads difficulty off the mean
+*and* the variance of the IoUs) but not the function. Two orderings must hold:
+
+1. More correct answers never make a sample harder: raising any one answer's IoU lowers S_diff.
+2. At equal mean IoU, answers that disagree more (higher V) make it harder.
+
+A sum of separate mean and variance terms breaks 1: for k of G answers at IoU 1 and the rest at 0,
+V = k/G (1 - k/G) grows with k up to G/2, and with 4V weighted 0.25 against 0.5 (1 - mean) one
+right answer ranked harder than none. In the miss term the variance is a penalty on the mean IoU
+(a mean-variance utility): d miss / d iou_j = (-1 + 2 w_var (iou_j - iou_mean)) / G, negative for
+every answer because iou_j - iou_mean < 1, so 1 holds for any G when 0 <= w_var <= 1/2; 2 holds
+for w_var > 0. The penalty is at most w_var iou_mean (1 - iou_mean) <= 1/8: it orders samples of
+similar mean IoU and never outranks the IoU itself. P_sem enters as a separate term so that, at
+equal IoUs, less confident or less well-formed answers mean a harder sample (and all-wrong samples
+still differ by how sure the model was). Defaults w_iou 0.75, w_var 0.5, w_sem 0.25, recorded in
+the score run.
 """
 
 from __future__ import annotations
@@ -31,14 +46,22 @@ import polars as pl
 
 @dataclass(frozen=True)
 class DifficultyWeights:
-    w_iou: float = 0.5
-    w_var: float = 0.25
-    w_sem: float = 0.25
+    w_iou: float = 0.75  # weight of the miss term
+    w_var: float = 0.5  # the IoU variance's coefficient inside the miss term: 0 to 1/2 (see above)
+    w_sem: float = 0.25  # weight of 1 - P_sem
+
+    def __post_init__(self):
+        if not 0 <= self.w_var <= 0.5:
+            raise ValueError(
+                f"w_var {self.w_var}: must lie in [0, 0.5] (above 0.5 a right answer can make a sample harder)"
+            )
+        if min(self.w_iou, self.w_sem) < 0 or self.w_iou + self.w_sem <= 0:
+            raise ValueError(f"w_iou {self.w_iou}, w_sem {self.w_sem}: must be >= 0 and not both 0")
 
     def as_dict(self) -> dict:
         return {
             **asdict(self),
-            "s_diff": "(w_iou*(1-iou_mean) + w_var*min(1, 4*iou_var) + w_sem*(1-p_sem)) / (w_iou+w_var+w_sem)",
+            "s_diff": "(w_iou*(1 - iou_mean + w_var*iou_var) + w_sem*(1 - p_sem)) / (w_iou + w_sem)",
             "p_sem": "mean_k exp(mean_logprob_k)*parsed_ok_k*label_ok_k (missing log-prob: exp = 1)",
             "iou_var": "population variance of the G IoUs (unusable answers count as IoU 0)",
         }
@@ -59,9 +82,6 @@ def summarize_frame(rollouts: pl.DataFrame, weights: DifficultyWeights = Difficu
         pl.col("parsed_ok").cast(pl.Float64).mean().alias("format_rate"),
         (p * good).mean().alias("p_sem"),
     )
-    s_diff = (
-        w.w_iou * (1 - pl.col("iou_mean"))
-        + w.w_var * (4 * pl.col("iou_var")).clip(upper_bound=1.0)
-        + w.w_sem * (1 - pl.col("p_sem"))
-    ) / (w.w_iou + w.w_var + w.w_sem)
-    return stats.with_columns(s_diff.alias("s_diff"))
+    miss = 1 - pl.col("iou_mean") + w.w_var * pl.col("iou_var")
+    s_diff = (w.w_iou * miss + w.w_sem * (1 - pl.col("p_sem"))) / (w.w_iou + w.w_sem)
+    return stats.with_columns(s_diff.clip(0.0, 1.0).alias("s_diff"))  # float error only

@@ -41,6 +41,7 @@ def test_difficulty_formulas_by_hand():
             [0.0, 0.0, math.log(0.5), None],
         )
         + rows("b", [0.8] * 4, [True] * 4, [True] * 4, [None] * 4)
+        + rows("c", [0.5] * 4, [True, True, True, False], [True, True, False, False], [0.0] * 4)
     )
     out = {r["sample_id"]: r for r in summarize_frame(df).to_dicts()}
     a = out["a"]
@@ -48,14 +49,75 @@ def test_difficulty_formulas_by_hand():
     assert a["format_rate"] == 0.75
     # p_k = exp(lp): 1, 1, 0.5, 1 (missing log-prob counts as 1); good answers are the first two
     assert math.isclose(a["p_sem"], (1 + 1 + 0 + 0) / 4)
-    assert math.isclose(a["s_diff"], (0.5 * 0.5 + 0.25 * 1.0 + 0.25 * (1 - 0.5)) / 1.0)
+    # miss = 1 - 0.5 + 0.5 * 0.25; S_diff = (0.75 miss + 0.25 (1 - P_sem)) / (0.75 + 0.25)
+    assert math.isclose(a["s_diff"], 0.75 * 0.625 + 0.25 * 0.5)
     b = out["b"]
     assert b["iou_var"] == 0.0 and b["p_sem"] == 1.0
-    assert math.isclose(b["s_diff"], 0.5 * 0.2)
-    # harder when the answers disagree
-    w = DifficultyWeights(w_iou=0.0, w_var=1.0, w_sem=0.0)
+    assert math.isclose(b["s_diff"], 0.75 * 0.2)
+    # c: a's mean IoU and P_sem, answers that agree: easier than a
+    assert out["c"]["p_sem"] == a["p_sem"] and out["c"]["iou_var"] == 0.0
+    assert math.isclose(out["c"]["s_diff"], 0.75 * 0.5 + 0.25 * 0.5) and out["c"]["s_diff"] < a["s_diff"]
+    # other weights: IoU only, and the variance's coefficient
+    w = DifficultyWeights(w_iou=1.0, w_var=0.0, w_sem=0.0)
     s = {r["sample_id"]: r["s_diff"] for r in summarize_frame(df, w).to_dicts()}
-    assert s["a"] == 1.0 and s["b"] == 0.0
+    assert s == {"a": 0.5, "b": pytest.approx(0.2), "c": 0.5}
+
+
+def s_diff_of(ious, p=0.5):
+    """S_diff of one sample whose answers are all valid and agreeing, at probability p each."""
+    df = pl.DataFrame(
+        rows("s", list(ious), [True] * len(ious), [True] * len(ious), [math.log(p)] * len(ious))
+    )
+    return summarize_frame(df)["s_diff"].item()
+
+
+def test_more_right_answers_always_make_a_sample_easier():
+    """k of 8 answers at IoU 1, the rest at 0 (issue 14, item 1): the old sum gave 0.500, 0.547,
+    0.5625, 0.547, 0.500, ... for k = 0, 1, 2, 3, 4: one right answer ranked harder than none."""
+    s = [s_diff_of([1.0] * k + [0.0] * (8 - k)) for k in range(9)]
+    assert (np.diff(s) < 0).all(), s
+
+
+iou_lists = st.lists(st.floats(0.0, 1.0), min_size=2, max_size=8)
+
+
+@settings(max_examples=300, deadline=None)
+@given(iou_lists, st.integers(0, 7), st.floats(0.0, 1.0), st.floats(0.01, 1.0))
+def test_raising_any_answers_iou_never_makes_a_sample_harder(ious, j, to, p):
+    j %= len(ious)
+    raised = list(ious)
+    raised[j] = max(ious[j], to)
+    before, after = s_diff_of(ious, p), s_diff_of(raised, p)
+    assert after <= before + 1e-12
+    if raised[j] > ious[j] + 1e-6:
+        assert after < before
+
+
+@settings(max_examples=300, deadline=None)
+@given(iou_lists, st.floats(0.0, 0.9), st.floats(0.01, 1.0))
+def test_at_equal_mean_iou_more_disagreement_is_harder(ious, c, p):
+    """Pulling every answer towards the mean by c keeps the mean and lowers the variance."""
+    m = float(np.mean(ious))
+    tighter = [m + c * (x - m) for x in ious]
+    if np.var(ious) - np.var(tighter) > 1e-9:
+        assert s_diff_of(ious, p) > s_diff_of(tighter, p)
+    else:
+        assert s_diff_of(ious, p) == pytest.approx(s_diff_of(tighter, p))
+
+
+def test_weights_that_would_break_the_ordering_are_refused(fresh_workspace):
+    with pytest.raises(ValueError, match="w_var"):
+        DifficultyWeights(w_var=0.6)
+    with pytest.raises(ValueError, match="w_iou"):
+        DifficultyWeights(w_iou=0.0, w_sem=0.0)
+    from typer.testing import CliRunner
+
+    from curate.cli import app
+
+    res = CliRunner().invoke(
+        app, ["score", "--model", "fake", "--w-var", "0.7", "-w", str(fresh_workspace.root)]
+    )
+    assert res.exit_code == 1 and "w_var" in res.output and len(res.output.strip().splitlines()) == 1
 
 
 def test_p_sem_carries_the_models_confidence():
@@ -163,10 +225,10 @@ def test_garbage_answers_are_format_failures_not_crashes(fresh_workspace):
     run_score(
         fresh_workspace, ScoreConfig(model="fake", n_samples=3, dataset="cctsdb", run_id="g"), backend=garbage
     )
-    # every answer wrong: no IoU, no spread, no plausibility -> S_diff = (0.5 + 0 + 0.25) / 1
+    # every answer wrong: no IoU, no spread, no plausibility -> S_diff = (0.75 * 1 + 0.25 * 1) / 1
     assert db_rows(
         fresh_workspace, "SELECT max(format_rate), max(iou_mean), min(s_diff) FROM scores WHERE run_id = 'g'"
-    ) == [(0.0, 0.0, 0.75)]
+    ) == [(0.0, 0.0, 1.0)]
 
 
 @pytest.mark.slow
