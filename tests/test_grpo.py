@@ -458,3 +458,27 @@ def test_a_reused_rollout_batch_is_scored_against_the_policy_that_sampled_it(ref
     second = grpo_loss(backend.model, batch, cfg, normaliser=8, autocast=_nullcontext)
     assert torch.equal(batch.old_logp, sampled)  # still the sampling policy's
     assert second.clipped_sum > 0  # tokens whose ratio fell below 1 - epsilon are clipped
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])  # bf16: float32 weights under bf16 autocast
+def test_kl_to_the_reference_is_zero_at_step_0(precision, refcoco_rows, tmp_path, monkeypatch):
+    # On CUDA, dtype "auto" loads bfloat16 weights. Act as if it did here too: a reference loaded
+    # any other way than the policy then shows as a KL above 0 before the first update.
+    import curate.models.backend as be
+
+    real = be.load_backend
+
+    def as_on_cuda(spec, *, dtype="auto", **kw):
+        return real(spec, dtype="bfloat16" if dtype == "auto" else dtype, **kw)
+
+    monkeypatch.setattr(be, "load_backend", as_on_cuda)
+    m = write_manifest(refcoco_rows[:4], tmp_path / "m.parquet")
+    cfg = small(
+        tmp_path, m, max_steps=1, batch_size=8, micro_batch_size=8, max_new_tokens=16, precision=precision
+    )
+    rows = read_metrics(train_grpo(cfg, progress=False, log=lambda *_: None).run_dir)
+    assert cfg.beta > 0 and rows[0]["completion_len"] > 0
+    # Same weights run the same way give exactly 0. A bfloat16 reference gives 7e-9 with this
+    # 1.5M-parameter model (its logits barely move when rounded), so the bound is tighter than 1e-6.
+    assert rows[0]["kl"] == pytest.approx(0.0, abs=1e-12)

@@ -171,6 +171,24 @@ def test_beta_needs_a_reference():
         )
 
 
+def test_old_and_reference_log_probs_get_no_gradient_whatever_the_caller_passes():
+    # a caller that hands over the policy's own log-probs (undetached) as old and reference:
+    # the gradient must still be that of the objective with both held constant
+    torch.manual_seed(1)
+    mask = torch.rand(4, 6) > 0.2
+    adv = torch.randn(4)
+    base = torch.randn(4, 6)
+    grads = []
+    for detach in (True, False):
+        logp = base.clone().requires_grad_(True)
+        old = (logp + 0.05).detach() if detach else logp + 0.05
+        ref = (logp - 0.1).detach() if detach else logp - 0.1
+        grpo_loss(logp, old, ref, adv, mask, beta=0.1, level="token").loss.backward()
+        grads.append(logp.grad)
+    assert torch.allclose(grads[0], grads[1], atol=1e-7)
+    assert grads[0].abs().sum() > 0
+
+
 # ----------------------------------------------------------------------------------------------
 # against TRL
 class _Accel:

@@ -30,7 +30,8 @@ completion_len, truncated (share cut at max_new_tokens), loss, lr, stage, sample
 
 Precision: the policy keeps float32 master weights; on CUDA its forwards run under bfloat16
 autocast (pure bf16 weights would round away the paper's 5e-7 updates: bf16 has 8 bits of
-mantissa). The reference model is never updated and loads in the backend's default dtype.
+mantissa). The reference model is never updated; it is loaded and run exactly like the policy
+(float32 weights, the same autocast), so that the KL at step 0, with identical weights, is 0.
 
 Deliberately left out: vLLM generation, LoRA, gradient checkpointing, sequence packing, entropy
 bonuses and the other loss variants of TRL (DAPO-style token averaging and the higher upper clip
@@ -608,8 +609,10 @@ def train_grpo(
     def autocast():
         return torch.autocast(device.type, dtype=torch.bfloat16) if use_bf16 else contextlib.nullcontext()
 
-    kw = dict(trust_remote_code=cfg.trust_remote_code, device=str(device))
-    backend = load_backend(str(latest / "model") if latest is not None else cfg.model, dtype="float32", **kw)
+    # one way to load both: dtype "auto" would give the reference bfloat16 weights on CUDA, and a
+    # KL that is not 0 at step 0 although the weights are the same
+    kw = dict(trust_remote_code=cfg.trust_remote_code, device=str(device), dtype="float32")
+    backend = load_backend(str(latest / "model") if latest is not None else cfg.model, **kw)
     if not isinstance(backend, TransformersBackend):
         raise BackendError("train run needs a transformers model (the fake backend cannot be trained)")
     ref_model = None

@@ -152,8 +152,8 @@ def grpo_loss(
     """The GRPO objective on one micro-batch.
 
     logp: [N, T] current policy (grads flow); old_logp: [N, T] the policy that sampled (equal to
-    ``logp.detach()`` when each rollout is used once); ref_logp: [N, T] or None (no KL term, needed
-    only when beta > 0); advantages: [N]; mask: [N, T] bool. ``normaliser``: the denominator of the
+    ``logp`` when each rollout is used once; detached here); ref_logp: [N, T] or None (no KL term,
+    needed only when beta > 0; detached here); advantages: [N]; mask: [N, T] bool. ``normaliser``: the denominator of the
     whole batch (``masked_sum_and_count`` summed over micro-batches and processes); None uses this
     micro-batch's own count, i.e. a plain mean. ``kl_ratio``: see the module docstring. The reported
     ``kl_sum`` is always the plain k3 sum.
@@ -161,6 +161,10 @@ def grpo_loss(
     if beta and ref_logp is None:
         raise ValueError("beta > 0 needs reference log-probs")
     mask = mask.bool()
+    # The sampling policy and the reference are constants of the objective: no gradient flows into
+    # them, whatever the caller passes.
+    old_logp = old_logp.detach()
+    ref_logp = ref_logp.detach() if ref_logp is not None else None
     # Zero the padded positions of the inputs first: a where() on the output alone still sends
     # NaN gradients back through a NaN it discarded.
     logp = torch.where(mask, logp, torch.zeros_like(logp))
