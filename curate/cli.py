@@ -166,6 +166,12 @@ def score(
         float, typer.Option(help="Coefficient of the IoU variance V inside the miss, 0 to 0.5.")
     ] = 0.5,
     w_sem: Annotated[float, typer.Option(help="S_diff weight of 1 - P_sem.")] = 0.25,
+    difficulty: Annotated[
+        str,
+        typer.Option(
+            help="S_diff function: paper (default), pass-rate or mean-iou (formulas in the README)."
+        ),
+    ] = "paper",
     trust_remote_code: Annotated[bool, typer.Option(help="Allow the model repo's own code to run.")] = False,
     workspace: WorkspaceOpt = Path("workspace"),
 ):
@@ -177,14 +183,14 @@ def score(
     from curate.score import ScoreConfig, ScoreError, dist_env, run_score
 
     try:
-        weights = DifficultyWeights(w_iou, w_var, w_sem)
+        cfg = ScoreConfig(
+            model=model, n_samples=samples, temperature=temperature, top_p=top_p, seed=seed,
+            batch_size=batch_size, max_new_tokens=max_new_tokens, dataset=dataset, split=split, task=task,
+            limit=limit, run_id=run_id, part_size=part_size, weights=DifficultyWeights(w_iou, w_var, w_sem),
+            difficulty=difficulty, trust_remote_code=trust_remote_code,
+        )  # fmt: skip
     except ValueError as e:
         fail(str(e))
-    cfg = ScoreConfig(
-        model=model, n_samples=samples, temperature=temperature, top_p=top_p, seed=seed, batch_size=batch_size,
-        max_new_tokens=max_new_tokens, dataset=dataset, split=split, task=task, limit=limit, run_id=run_id,
-        part_size=part_size, weights=weights, trust_remote_code=trust_remote_code,
-    )  # fmt: skip
     progress = Progress(
         TextColumn("[bold]scoring"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
         TimeRemainingColumn(), console=console, transient=True,

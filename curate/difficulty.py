@@ -35,13 +35,24 @@ similar mean IoU and never outranks the IoU itself. P_sem enters as a separate t
 equal IoUs, less confident or less well-formed answers mean a harder sample (and all-wrong samples
 still differ by how sure the model was). Defaults w_iou 0.75, w_var 0.5, w_sem 0.25, recorded in
 the score run.
+
+Other difficulty functions to compare against (``DIFFICULTIES``, ``curate score --difficulty``;
+the one used and its formula are recorded in ``score_runs.difficulty`` / ``formulas`` and in
+``tier_runs``):
+
+    paper        the S_diff above (default)
+    pass-rate    1 - mean_k [iou_k >= 0.5]     (the share of answers that miss at Acc@0.5)
+    mean-iou     1 - iou_mean                   (the mean alone: no variance, no confidence)
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import polars as pl
+
+PASS_IOU = 0.5  # an answer "passes" at IoU >= 0.5 (Acc@0.5, as train eval reports)
 
 
 @dataclass(frozen=True)
@@ -53,7 +64,7 @@ class DifficultyWeights:
     def __post_init__(self):
         if not 0 <= self.w_var <= 0.5:
             raise ValueError(
-                f"w_var {self.w_var}: must lie in [0, 0.5] (above 0.5 a right answer can make a sample harder)"
+                f"w_var {self.w_var}: must lie in [0, 0.5] (above, a right answer can make a sample harder)"
             )
         if min(self.w_iou, self.w_sem) < 0 or self.w_iou + self.w_sem <= 0:
             raise ValueError(f"w_iou {self.w_iou}, w_sem {self.w_sem}: must be >= 0 and not both 0")
@@ -61,16 +72,59 @@ class DifficultyWeights:
     def as_dict(self) -> dict:
         return {
             **asdict(self),
-            "s_diff": "(w_iou*(1 - iou_mean + w_var*iou_var) + w_sem*(1 - p_sem)) / (w_iou + w_sem)",
+            "s_diff": DIFFICULTIES[DEFAULT].formula,
             "p_sem": "mean_k exp(mean_logprob_k)*parsed_ok_k*label_ok_k (missing log-prob: exp = 1)",
             "iou_var": "population variance of the G IoUs (unusable answers count as IoU 0)",
         }
 
 
-def summarize_frame(rollouts: pl.DataFrame, weights: DifficultyWeights = DifficultyWeights()) -> pl.DataFrame:
+@dataclass(frozen=True)
+class Difficulty:
+    """One difficulty function: its formula as recorded, and the expression over the per-sample
+    statistics (iou_mean, iou_var, p_sem, pass_rate) that computes it."""
+
+    name: str
+    formula: str
+    expr: Callable[[DifficultyWeights], pl.Expr]
+
+
+def _paper(w: DifficultyWeights) -> pl.Expr:
+    miss = 1 - pl.col("iou_mean") + w.w_var * pl.col("iou_var")
+    return (w.w_iou * miss + w.w_sem * (1 - pl.col("p_sem"))) / (w.w_iou + w.w_sem)
+
+
+DIFFICULTIES: dict[str, Difficulty] = {
+    d.name: d
+    for d in (
+        Difficulty(
+            "paper", "(w_iou*(1 - iou_mean + w_var*iou_var) + w_sem*(1 - p_sem)) / (w_iou + w_sem)", _paper
+        ),
+        Difficulty("pass-rate", f"1 - mean_k [iou_k >= {PASS_IOU}]", lambda w: 1 - pl.col("pass_rate")),
+        Difficulty("mean-iou", "1 - iou_mean", lambda w: 1 - pl.col("iou_mean")),
+    )
+}
+DEFAULT = "paper"
+
+
+def get_difficulty(name: str) -> Difficulty:
+    try:
+        return DIFFICULTIES[name]
+    except KeyError:
+        raise ValueError(f"--difficulty {name!r}: choose one of {', '.join(DIFFICULTIES)}") from None
+
+
+def formulas(name: str, weights: DifficultyWeights) -> dict:
+    """What a score run records of how its S_diff was computed (``score_runs.formulas``)."""
+    return {**weights.as_dict(), "difficulty": name, "s_diff": get_difficulty(name).formula}
+
+
+def summarize_frame(
+    rollouts: pl.DataFrame, weights: DifficultyWeights = DifficultyWeights(), difficulty: str = DEFAULT
+) -> pl.DataFrame:
     """One row per sample_id (``SCORES`` columns but run_id) from rollout rows with iou,
-    parsed_ok, label_ok and mean_logprob (see the module docstring for the formulas)."""
-    w = weights
+    parsed_ok, label_ok and mean_logprob; ``s_diff`` by the named difficulty function (see the
+    module docstring for the formulas)."""
+    fn = get_difficulty(difficulty)
     p = pl.col("mean_logprob").clip(-50.0, 0.0).exp().fill_null(1.0).fill_nan(1.0)
     iou = pl.col("iou").fill_nan(0.0).clip(0.0, 1.0)
     good = (pl.col("parsed_ok") & pl.col("label_ok")).cast(pl.Float64)
@@ -81,7 +135,7 @@ def summarize_frame(rollouts: pl.DataFrame, weights: DifficultyWeights = Difficu
         iou.max().alias("iou_max"),
         pl.col("parsed_ok").cast(pl.Float64).mean().alias("format_rate"),
         (p * good).mean().alias("p_sem"),
+        (iou >= PASS_IOU).cast(pl.Float64).mean().alias("pass_rate"),
     )
-    miss = 1 - pl.col("iou_mean") + w.w_var * pl.col("iou_var")
-    s_diff = (w.w_iou * miss + w.w_sem * (1 - pl.col("p_sem"))) / (w.w_iou + w.w_sem)
-    return stats.with_columns(s_diff.clip(0.0, 1.0).alias("s_diff"))  # float error only
+    s_diff = fn.expr(weights).clip(0.0, 1.0)  # the clip only removes float error
+    return stats.with_columns(s_diff.alias("s_diff")).drop("pass_rate")

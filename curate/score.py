@@ -34,7 +34,8 @@ import polars as pl
 import pyarrow as pa
 
 import data_schemas as ds
-from curate.difficulty import DifficultyWeights, summarize_frame
+from curate.difficulty import DEFAULT as DEFAULT_DIFFICULTY
+from curate.difficulty import DifficultyWeights, formulas, get_difficulty, summarize_frame
 from curate.rewards import match_iou, sanitize
 from curate.workspace import (
     Workspace,
@@ -67,7 +68,11 @@ class ScoreConfig:
     run_id: str | None = None
     part_size: int = 64
     weights: DifficultyWeights = field(default_factory=DifficultyWeights)
+    difficulty: str = DEFAULT_DIFFICULTY  # the S_diff function (curate.difficulty.DIFFICULTIES)
     trust_remote_code: bool = False
+
+    def __post_init__(self):
+        get_difficulty(self.difficulty)  # an unknown name fails before any model loads
 
     def run_key(self, fingerprint: str, prompt_version: str) -> dict[str, Any]:
         """What makes two runs the same run (the default run id hashes it)."""
@@ -81,6 +86,7 @@ class ScoreConfig:
             "split",
             "task",
             "limit",
+            "difficulty",
         )
         return {
             "fingerprint": fingerprint,
@@ -364,7 +370,7 @@ def run_score(
     missing = sorted(set(range(len(chunks))) - run.done_chunks())
     if missing:
         raise ScoreError(f"run {run_id}: chunks {missing[:5]} missing after scoring (another rank failed?)")
-    return fold(ws, run, meta or _read_meta(run), sel, cfg.weights, started)
+    return fold(ws, run, meta or _read_meta(run), sel, cfg.weights, started, cfg.difficulty)
 
 
 def _write_meta(run: Run, cfg: ScoreConfig, backend, started) -> dict:
@@ -378,7 +384,7 @@ def _write_meta(run: Run, cfg: ScoreConfig, backend, started) -> dict:
         model_fingerprint=backend.fingerprint,
         prompt_version=backend.prompt_version,
         started_at=started.isoformat(),
-        formulas=cfg.weights.as_dict(),
+        formulas=formulas(cfg.difficulty, cfg.weights),
     )
     write_file_atomic(path, json.dumps(meta, indent=2, sort_keys=True, default=str))
     return meta
@@ -412,8 +418,18 @@ def _finished(ws: Workspace, run_id: str) -> bool:
 # fold
 
 
-def fold(ws: Workspace, run: Run, meta: dict, sel: pa.Table, weights: DifficultyWeights, started) -> Outcome:
-    """All parts -> rollouts / scores / score_skips / score_runs in DuckDB (one transaction)."""
+def fold(
+    ws: Workspace,
+    run: Run,
+    meta: dict,
+    sel: pa.Table,
+    weights: DifficultyWeights,
+    started,
+    difficulty: str = DEFAULT_DIFFICULTY,
+) -> Outcome:
+    """All parts -> rollouts / scores / score_skips / score_runs in DuckDB (one transaction).
+    S_diff is the run's own difficulty function (run.json), else ``difficulty``."""
+    difficulty = meta.get("formulas", {}).get("difficulty", difficulty)
     parts = []
     for p in sorted(run.dir.glob("part-*.parquet")):
         try:
@@ -429,7 +445,7 @@ def fold(ws: Workspace, run: Run, meta: dict, sel: pa.Table, weights: Difficulty
         raise ScoreError(
             f"run {run.run_id}: parts cover {len(seen)} samples, selection has {len(selected)} (or duplicates)"
         )
-    scores = summarize_frame(rollouts, weights).with_columns(pl.lit(run.run_id).alias("run_id"))
+    scores = summarize_frame(rollouts, weights, difficulty).with_columns(pl.lit(run.run_id).alias("run_id"))
     finished = now()
     run_row = dict(
         run_id=run.run_id,
@@ -444,6 +460,7 @@ def fold(ws: Workspace, run: Run, meta: dict, sel: pa.Table, weights: Difficulty
         finished_at=finished,
         n_scored=scores.height,
         formulas=json.dumps(meta["formulas"], sort_keys=True),
+        difficulty=difficulty,
     )
     tables = {
         "rollouts": ds.conform(rollouts.to_arrow(), ds.ROLLOUTS),

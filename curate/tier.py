@@ -51,6 +51,10 @@ from curate.rewards import match_iou
 from curate.workspace import Workspace, now, replace_rows
 
 BY = ("model", "heuristic")
+H_DIFF_FORMULA = (
+    "(w_size*pct(-rel_size) + w_occ*pct(occlusion) + w_expr*pct(expr_tokens + expr_spatial + expr_attr))"
+    " / (w_size + w_occ + w_expr), pct = percentile rank within the pool"
+)
 TIERS = ("easy", "medium", "hard")
 REASONS = ("label_noise", "no_signal_right", "no_signal_wrong")
 
@@ -384,6 +388,10 @@ def run_tier(ws: Workspace, cfg: TierConfig, run_id: str | None = None) -> TierO
         old = con.execute(
             "SELECT digest FROM tier_runs WHERE run_id = ? AND scorer = ?", [run_id, cfg.by]
         ).fetchall()
+        difficulty, formulas = con.execute(
+            "SELECT difficulty, formulas FROM score_runs WHERE run_id = ?", [run_id]
+        ).fetchone()
+        s_diff_formula = json.loads(formulas).get("s_diff") if formulas else None
         result = tier(scores, samples, answer_evidence(rollouts), cfg, run_id)
         dig = digest(result.table, cfg, run_id)
         if old and old[0][0] == dig:
@@ -393,7 +401,8 @@ def run_tier(ws: Workspace, cfg: TierConfig, run_id: str | None = None) -> TierO
             run_id=run_id, scorer=cfg.by, created_at=now(), easy=cfg.easy, hard=cfg.hard,
             per_dataset=cfg.per_dataset, n_in=s["n_in"], n_kept=s["n_kept"], n_flagged=s["n_flagged"],
             flagged_by_reason=json.dumps(s["flagged_by_reason"], sort_keys=True), spearman=s["spearman"],
-            params=json.dumps(cfg.as_dict(), sort_keys=True), digest=dig,
+            params=json.dumps(cfg.as_dict(), sort_keys=True), digest=dig, difficulty=difficulty,
+            formula=s_diff_formula if cfg.by == "model" else H_DIFF_FORMULA,
         )  # fmt: skip
         tables = {
             "tiers": ds.conform(result.table.to_arrow(), ds.TIERS),

@@ -63,6 +63,9 @@ class Workspace:
                 return
             for name in ds.TABLES:
                 con.execute(ds.duckdb_ddl(name))
+                cols = [r[0] for r in con.execute(f'DESCRIBE "{name}"').fetchall()]
+                for alter in ds.duckdb_add_columns(name, cols):  # a database of an older version
+                    con.execute(alter)
             from curate import views  # the difficulty view, kept current around every write
 
             with views.maintained(con):

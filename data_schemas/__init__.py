@@ -144,6 +144,7 @@ SCORE_RUNS = _schema(
         _f("finished_at", TS),
         _f("n_scored", pa.int64(), False),
         _f("formulas", S),  # JSON: the exact P_sem / S_diff definitions and their parameters
+        _f("difficulty", S),  # the S_diff function (curate.difficulty.DIFFICULTIES); null: older runs
     ],
 )
 
@@ -226,6 +227,8 @@ TIER_RUNS = _schema(
         _f("spearman", F64),  # rank correlation of model S_diff and heuristic h_diff (all rows)
         _f("params", S, False),  # JSON of the resolved TierConfig
         _f("digest", S, False),  # hash of the inputs and params: a rerun with the same digest is a no-op
+        _f("difficulty", S),  # the score run's S_diff function (score_runs.difficulty)
+        _f("formula", S),  # what ranked the tiers: the run's S_diff formula, or h_diff's (--by heuristic)
     ],
 )
 
@@ -310,6 +313,20 @@ def _duck_type(t: pa.DataType) -> str:
     if t in simple:
         return simple[t]
     raise TypeError(f"no DuckDB type for {t}")
+
+
+def duckdb_add_columns(name: str, existing: list[str]) -> list[str]:
+    """``ALTER TABLE`` statements that bring a table created by an older version up to its schema:
+    columns are only ever appended, nullable, so an old table whose columns are a prefix of the
+    schema gets the missing ones (null in its old rows). Anything else is left alone (and fails on
+    write with the table's name)."""
+    schema = TABLES[name]
+    if len(existing) >= len(schema) or existing != schema.names[: len(existing)]:
+        return []
+    new = list(schema)[len(existing) :]
+    if any(not f.nullable for f in new):
+        return []
+    return [f'ALTER TABLE "{name}" ADD COLUMN "{f.name}" {_duck_type(f.type)}' for f in new]
 
 
 def duckdb_ddl(name: str) -> str:

@@ -3,6 +3,7 @@ tests/reliability/test_crashes.py)."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import subprocess
@@ -14,11 +15,14 @@ import polars as pl
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from typer.testing import CliRunner
 
 import data_schemas as ds
-from curate.difficulty import DifficultyWeights, summarize_frame
+from curate.cli import app
+from curate.difficulty import DIFFICULTIES, DifficultyWeights, summarize_frame
 from curate.models.backend import FakeBackend
 from curate.score import Run, ScoreConfig, label_agrees, run_score
+from curate.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]
 CURATE = str(REPO / ".venv" / "bin" / "curate")
@@ -110,10 +114,6 @@ def test_weights_that_would_break_the_ordering_are_refused(fresh_workspace):
         DifficultyWeights(w_var=0.6)
     with pytest.raises(ValueError, match="w_iou"):
         DifficultyWeights(w_iou=0.0, w_sem=0.0)
-    from typer.testing import CliRunner
-
-    from curate.cli import app
-
     res = CliRunner().invoke(
         app, ["score", "--model", "fake", "--w-var", "0.7", "-w", str(fresh_workspace.root)]
     )
@@ -149,6 +149,64 @@ def test_scaling_every_answer_probability_down_lowers_p_sem(answers, scale):
         assert math.isclose(after, scale * before, rel_tol=1e-9)
     else:
         assert after == before == 0.0
+
+
+def test_difficulty_functions_by_hand():
+    df = pl.DataFrame(rows("a", [1.0, 0.6, 0.4, 0.0], [True] * 4, [True] * 4, [0.0] * 4))
+    got = {name: summarize_frame(df, difficulty=name)["s_diff"].item() for name in DIFFICULTIES}
+    assert got["pass-rate"] == 0.5  # two of four answers at IoU >= 0.5
+    assert got["mean-iou"] == 0.5
+    assert got["paper"] == pytest.approx(0.75 * (1 - 0.5 + 0.5 * 0.13))  # P_sem 1
+    with pytest.raises(ValueError, match="pass-rate"):
+        summarize_frame(df, difficulty="vibes")
+    with pytest.raises(ValueError, match="--difficulty"):
+        ScoreConfig(difficulty="vibes")
+
+
+def test_each_run_records_its_difficulty_function_and_formula(fresh_workspace):
+    ws = fresh_workspace
+    cfg = dict(model="fake", n_samples=4, dataset="cctsdb")
+    paper = run_score(ws, ScoreConfig(**cfg), backend=FakeBackend())
+    passes = run_score(ws, ScoreConfig(**cfg, difficulty="pass-rate"), backend=FakeBackend())
+    assert paper.run_id != passes.run_id  # a variant is its own run (the same answers: same seed)
+    recorded = {
+        r[0]: (r[1], json.loads(r[2])["s_diff"])
+        for r in db_rows(ws, "SELECT run_id, difficulty, formulas FROM score_runs")
+    }
+    assert recorded[paper.run_id] == ("paper", DIFFICULTIES["paper"].formula)
+    assert recorded[passes.run_id] == ("pass-rate", "1 - mean_k [iou_k >= 0.5]")
+    (bad,) = db_rows(
+        ws,
+        "SELECT count(*) FROM scores s JOIN (SELECT run_id, sample_id, avg((iou >= 0.5)::INT) AS passed "
+        "FROM rollouts GROUP BY ALL) r USING (run_id, sample_id) "
+        f"WHERE run_id = '{passes.run_id}' AND abs(s.s_diff - (1 - r.passed)) > 1e-12",
+    )[0]
+    assert bad == 0
+    from curate.tier import TierConfig, run_tier
+
+    for by in ("model", "heuristic"):
+        run_tier(ws, TierConfig(by=by), passes.run_id)
+    tiered = db_rows(
+        ws, f"SELECT scorer, difficulty, formula FROM tier_runs WHERE run_id = '{passes.run_id}'"
+    )
+    assert sorted(tiered)[1] == ("model", "pass-rate", "1 - mean_k [iou_k >= 0.5]")
+    assert sorted(tiered)[0][:2] == ("heuristic", "pass-rate") and "rel_size" in sorted(tiered)[0][2]
+    res = CliRunner().invoke(app, ["score", "--model", "fake", "--difficulty", "vibes", "-w", str(ws.root)])
+    assert res.exit_code == 1 and "pass-rate" in res.output and len(res.output.strip().splitlines()) == 1
+
+
+def test_a_database_of_an_older_version_gets_the_new_columns(tmp_path):
+    con = duckdb.connect(str(tmp_path / "curate.duckdb"))
+    old = [f for f in ds.SCORE_RUNS if f.name != "difficulty"]
+    con.execute(ds.duckdb_ddl("score_runs").replace(',\n  "difficulty" VARCHAR', ""))
+    assert [r[0] for r in con.execute("DESCRIBE score_runs").fetchall()] == [f.name for f in old]
+    con.execute(
+        "INSERT INTO score_runs VALUES ('old', 'm', 'fp', 'v1', 8, 1.0, 1.0, 0, now(), now(), 3, '{}')"
+    )
+    con.close()
+    with Workspace(tmp_path).connect() as con:
+        assert [r[0] for r in con.execute("DESCRIBE score_runs").fetchall()] == ds.SCORE_RUNS.names
+        assert con.execute("SELECT run_id, difficulty FROM score_runs").fetchall() == [("old", None)]
 
 
 @pytest.mark.parametrize(
