@@ -52,7 +52,8 @@ def convert(
     ann: Annotated[
         Path | None,
         typer.Option(
-            help="One annotation file instead of a root (bdd100k, coda, vlmr1-jsonl 'a.jsonl:b.jsonl', lmms-parquet)."
+            help="One annotation file (or folder) instead of a root: a COCO/CODA json, a BDD100K/Scalabel json "
+            "or folder of per-video jsons, a CCTSDB TXT or VOC XML folder, VLM-R1 'a.jsonl:b.json', a parquet."
         ),
     ] = None,
     images: Annotated[Path | None, typer.Option(help="Image folder, if not the dataset's default.")] = None,
@@ -62,11 +63,18 @@ def convert(
     split: Annotated[
         str | None, typer.Option(help="Split to convert (refer) or that the file holds.")
     ] = None,
+    label_format: Annotated[
+        str | None,
+        typer.Option("--format", help="bdd100k --root: which labels to read: det_20, 2018 or box_track_20."),
+    ] = None,
     check_images: Annotated[
         bool, typer.Option(help="Stat every image file; missing ones are rejected.")
     ] = True,
     image_size: Annotated[
-        str | None, typer.Option(help="WxH for every frame whose labels lack a size (BDD100K: 1280x720).")
+        str | None,
+        typer.Option(
+            help="WxH for every image whose labels lack a size (BDD100K: 1280x720, CCTSDB TXT, ...)."
+        ),
     ] = None,
     min_overlap: Annotated[
         float, typer.Option(help="Keep (clipped) a box crossing the border if this share lies inside.")
@@ -88,9 +96,13 @@ def convert(
         min_overlap=min_overlap, min_side=min_side, check_images=check_images, templated=templated
     )
     extra: dict = {"workspace_images": Workspace(workspace).root / "images" / dataset}
+    if label_format is not None:
+        if dataset != "bdd100k":
+            fail(f"--format picks BDD100K's label release; {dataset} has one format")
+        extra["label_format"] = label_format
     if image_size:
         try:
-            w, h = (int(v) for v in image_size.lower().split("x"))
+            w, h = (float(v) for v in image_size.lower().split("x"))
         except ValueError:
             fail(f"--image-size {image_size!r}: expected WxH, e.g. 1280x720")
         extra["image_size"] = (w, h)
@@ -107,6 +119,8 @@ def convert(
                 options=opts,
                 extra=extra,
             )
+            for line in result.messages:
+                console.print(line, highlight=False, soft_wrap=True)
             write(Workspace(workspace), result, opts, started)
     except (ConvertError, WorkspaceError) as e:
         fail(str(e))

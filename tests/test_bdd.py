@@ -425,3 +425,104 @@ def test_reconversion_gives_the_same_ids(tmp_path):
         b.samples.column("sample_id").to_pylist()
     )
     assert len(set(a.objects.column("object_id").to_pylist())) == 6
+
+
+def test_root_with_two_releases_of_one_split_names_the_file_and_takes_format(tmp_path):
+    root = tmp_path / "bdd100k"
+    write(root / "labels" / "bdd100k_labels_images_val.json", [frame("old.jpg")])
+    write(root / "labels" / "det_20" / "det_val.json", [frame("new.jpg")])
+    for split in (None, "val"):  # both are val: no "choose --split", det_20 read and said so
+        res = convert("bdd100k", root, split=split, options=NO_CHECK, extra=SIZE)
+        assert res.images.column("file_name").to_pylist() == ["new.jpg"]
+        assert any("det_val.json (det_20)" in m for m in res.messages)
+        assert any("--format 2018" in m for m in res.messages)
+    res = convert("bdd100k", root, options=NO_CHECK, extra={**SIZE, "label_format": "2018"})
+    assert res.images.column("file_name").to_pylist() == ["old.jpg"]
+    assert res.images.column("split").to_pylist() == ["val"]
+    with pytest.raises(ConvertError, match="choose one of det_20, 2018, box_track_20"):
+        convert("bdd100k", root, options=NO_CHECK, extra={**SIZE, "label_format": "det20"})
+    with pytest.raises(ConvertError, match="no box_track_20 labels"):
+        convert("bdd100k", root, options=NO_CHECK, extra={**SIZE, "label_format": "box_track_20"})
+    with pytest.raises(ConvertError, match="with --ann that file is read"):
+        bdd(root / "labels" / "det_20" / "det_val.json", extra={**SIZE, "label_format": "2018"})
+
+
+@pytest.mark.parametrize(
+    "fields, file_name",
+    [
+        ({}, "a.jpg"),
+        ({"url": "training/image_2/000.png"}, "training/image_2/000.png"),  # Scalabel's image location
+        ({"url": "https://host/bucket/val/a.jpg"}, "a.jpg"),  # a web URL: the name is used
+        ({"videoName": "v1"}, "v1/a.jpg"),  # tracking: images/track/<split>/<video>/<name>
+        ({"video_name": "v1"}, "v1/a.jpg"),  # the older per-video files
+        ({"videoName": "a"}, "a.jpg"),  # a 100k image named after its video
+        ({"videoName": ""}, "a.jpg"),
+    ],
+)
+def test_image_file_of_a_frame(tmp_path, fields, file_name):
+    res = bdd(write(tmp_path / "det_val.json", [frame("a.jpg", [label("car", (1, 1, 9, 9))], **fields)]))
+    assert res.images.column("file_name").to_pylist() == [file_name]
+    assert res.objects.num_rows == 1
+
+
+def test_web_url_names_and_flat_images_of_video_frames(tmp_path):
+    res = bdd(write(tmp_path / "det_val.json", [frame("https://s3.example.com/bdd/val/x.jpg?v=2")]))
+    assert res.images.column("file_name").to_pylist() == ["x.jpg"]
+    # images checked: a videoName frame whose image sits directly in the folder is found there
+    write_images(tmp_path / "imgs", ["v1-0001.jpg"], size=(64, 48))
+    ann = write(
+        tmp_path / "det_val.json", [frame("v1-0001.jpg", [label("car", (1, 1, 9, 9))], videoName="v1")]
+    )
+    res = convert("bdd100k", ann=ann, images=tmp_path / "imgs")
+    assert res.images.column("file_name").to_pylist() == ["v1-0001.jpg"]
+    assert res.notes == {"frames with a videoName found directly in the image folder": 1}
+
+
+def test_config_image_size_frame_size_and_image_size_option(tmp_path):
+    data = {
+        "frames": [frame("a.jpg"), frame("b.jpg", size={"width": 320, "height": 180})],
+        "config": {"imageSize": {"width": 1242, "height": 375}, "categories": [{"name": "car"}]},
+    }
+    ann = tmp_path / "det_val.json"
+    ann.write_text(json.dumps(data))
+    res = bdd(ann, extra={"image_size": (100, 60)})
+    sizes = {i["file_name"]: (i["width"], i["height"]) for i in res.images.to_pylist()}
+    assert sizes == {"a.jpg": (1242, 375), "b.jpg": (320, 180)}  # frame size > config > --image-size
+
+
+def test_unknown_category_keeps_its_name_and_scores_are_counted(tmp_path):
+    labels = [label("cyclist", (1, 1, 9, 9)), {**label("car", (20, 1, 29, 9), id="1"), "score": 0.5}]
+    res = bdd(write(tmp_path / "det_val.json", [frame("a.jpg", labels)]))
+    (rej,) = res.rejects.to_pylist()
+    assert rej["reason"] == "unknown_category"
+    assert json.loads(rej["detail"])["source_category"] == "cyclist"
+    assert res.notes["labels with a score (predictions, not ground truth?)"] == 1
+
+
+def test_folder_of_per_video_files_shares_one_image_set(tmp_path):
+    folder = tmp_path / "labels" / "box_track_20" / "train"
+    write(folder / "v1.json", [frame("v1-1.jpg", [label("car", (1, 1, 9, 9))], videoName="v1")])
+    write(folder / "v2.json", [frame("v2-1.jpg", [label("bus", (1, 1, 9, 9))], videoName="v2")])
+    (folder / "notes.txt").write_text("not labels")
+    res = bdd(folder)
+    balanced(res)
+    assert res.images.column("file_name").to_pylist() == ["v1/v1-1.jpg", "v2/v2-1.jpg"]
+    assert set(res.images.column("split").to_pylist()) == {"train"}  # the folder's name
+    assert sorted(res.objects.column("category").to_pylist()) == ["bus", "car"] and res.rejects.num_rows == 0
+    # a frame repeated in a second file is a duplicate image, its boxes go with it
+    write(folder / "v3.json", [frame("v1-1.jpg", [label("car", (1, 1, 9, 9))], videoName="v1")])
+    res = bdd(folder)
+    assert reasons(res, "image") == {"v1/v1-1.jpg": "duplicate_id"}
+    assert reasons(res) == {"v1/v1-1.jpg:0": "image_rejected"}
+    balanced(res)
+
+
+def test_format_flag_is_for_bdd100k_only(tmp_path):
+    from typer.testing import CliRunner
+
+    from curate.cli import app
+
+    res = CliRunner().invoke(
+        app, ["convert", "coda", "--ann", "x.json", "--format", "2018", "-w", str(tmp_path)]
+    )
+    assert res.exit_code != 0 and "--format picks BDD100K's label release" in res.stderr

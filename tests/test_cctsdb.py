@@ -368,3 +368,51 @@ def test_undecodable_txt_is_one_line_error(tmp_path):
     ann.write_bytes(b"\xff\xfe\x00\x81\x30" * 10)
     with pytest.raises(ConvertError, match="bin.txt"):
         convert("cctsdb", ann=ann)
+
+
+def test_txt_without_a_label_line_is_refused(tmp_path):
+    for text in ("We will upload it later!!", "filename;x1;y1;x2;y2;class\n", "a.png 1 2\nnot labels\n"):
+        ann = tmp_path / "groundtruth.txt"
+        ann.write_text(text)
+        with pytest.raises(ConvertError, match="groundtruth.txt: no label line") as e:
+            convert("cctsdb", ann=ann, options=ConvertOptions(check_images=False))
+        assert "\n" not in str(e.value)
+
+
+def test_image_size_option_for_txt_and_xml_without_sizes(tmp_path):
+    ann = tmp_path / "gt.txt"
+    ann.write_text("a.png;10;10;40;40;warning\nb.png;5;5;30;30;mandatory\n")
+    no_check = ConvertOptions(check_images=False)
+    res = convert("cctsdb", ann=ann, options=no_check, extra={"image_size": (1280, 768)})
+    assert {(i["width"], i["height"]) for i in rows(res.images)} == {(1280, 768)}
+    assert res.counts["object"]["out"] == 2
+    root = xml_root(tmp_path, {"a.xml": voc("a.png", [("warning", 1, 1, 9, 9)], size=None)}, [])
+    res = convert("cctsdb", root, options=no_check, extra={"image_size": (64, 48)})
+    assert [(i["width"], i["height"]) for i in rows(res.images)] == [(64, 48)]
+
+
+def test_pascal_voc_layout_jpegimages_and_filename_fallback(tmp_path):
+    root = tmp_path / "VOC2012"
+    (root / "Annotations").mkdir(parents=True)
+    (root / "Annotations" / "000001.xml").write_text(voc("000002.jpg", [("warning", 11, 21, 50, 60)]))
+    (root / "Annotations" / "000003.xml").write_text(voc("000003.jpg", [("dog", 11, 21, 50, 60)]))
+    write_image(root / "JPEGImages" / "000001.jpg")
+    write_image(root / "JPEGImages" / "000003.jpg")
+    for res in (convert("cctsdb", root), convert("cctsdb", ann=root / "Annotations")):
+        assert_balanced(res)
+        assert sorted(i["file_name"] for i in rows(res.images)) == ["000001.jpg", "000003.jpg"]
+        assert {i["image_root"] for i in rows(res.images)} == {str((root / "JPEGImages").resolve())}
+        assert res.notes == {"voc_filename_from_stem": 1}
+        assert any("000002.jpg" in m for m in res.messages)
+        (rej,) = rows(res.rejects)
+        assert rej["reason"] == "unknown_category" and '"source_category":"dog"' in rej["detail"]
+    # no image folder to ask: the XML's stem, with <filename>'s extension
+    (tmp_path / "no_images").mkdir()
+    no_check = ConvertOptions(check_images=False)
+    res = convert("cctsdb", ann=root / "Annotations", images=tmp_path / "no_images", options=no_check)
+    assert sorted(i["file_name"] for i in rows(res.images)) == ["000001.jpg", "000003.jpg"]
+    # a <filename> that exists is kept even when it disagrees with the XML's name
+    write_image(root / "JPEGImages" / "000002.jpg")
+    res = convert("cctsdb", root)
+    assert sorted(i["file_name"] for i in rows(res.images)) == ["000002.jpg", "000003.jpg"]
+    assert res.notes == {}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 
@@ -146,7 +147,10 @@ def test_samples_ground_and_templated_rec(coda_root):
     assert ground["car"]["n_targets"] == 1  # crowd boxes are never targets
     assert math.isclose(ground["car"]["rel_size"], 60 * 40 / (320 * 180))
     rec = sorted(s["prompt_text"] for s in samples if s["task"] == "rec")
-    assert rec == ["the car", "the pedestrian on the far left", "the pedestrian on the far right"]
+    # the crowd car is never a target, but a reader sees two cars: not "the car", the largest one
+    assert rec == ["the largest car", "the pedestrian on the far left", "the pedestrian on the far right"]
+    (largest,) = (s for s in samples if s["prompt_text"] == "the largest car")
+    assert largest["boxes"] == [[100.0, 50.0, 160.0, 90.0]] and largest["expr_attr"] == 1
     far_left = next(s for s in samples if s["prompt_text"].endswith("far left"))
     assert far_left["boxes"] == [[10.0, 10.0, 40.0, 70.0]]
     assert far_left["expr_spatial"] == 2 and far_left["expr_tokens"] == 6
@@ -217,3 +221,61 @@ def test_conform_refuses_nulls_in_required_columns():
         ds.conform(t, ds.REJECTS)
     with pytest.raises(ValueError, match="missing columns"):
         ds.conform(t.drop(["detail"]), ds.REJECTS)
+
+
+# ----------------------------------------------------------------------------------------------
+# --ann alone, splits, optional COCO keys, what a reject keeps
+
+
+def test_ann_alone_finds_images_beside_it_and_takes_the_split_from_names(coda_root, tmp_path):
+    root = coda_root(
+        [coda_image(0)], [coda_ann(1, 0, [10, 10, 30, 60])]
+    )  # CODA/val/{annotations.json,images}
+    res = convert("coda", ann=root / "annotations.json")
+    assert res.images.column("image_root").to_pylist() == [str((root / "images").resolve())]
+    assert res.images.column("split").to_pylist() == ["val"]  # the folder is a split word
+    elsewhere = tmp_path / "downloads" / "instances_val2017.json"
+    elsewhere.parent.mkdir()
+    elsewhere.write_text((root / "annotations.json").read_text())
+    no_check = ConvertOptions(check_images=False)
+    res = convert("coda", ann=elsewhere, options=no_check)
+    assert res.images.column("split").to_pylist() == ["val"]  # from the file name, not "downloads"
+    plain = elsewhere.with_name("coco.json")
+    plain.write_text(elsewhere.read_text())
+    res = convert("coda", ann=plain, options=no_check)
+    assert res.images.column("split").to_pylist() == ["all"]
+    assert res.images.column("image_root").to_pylist() == [str(plain.parent.resolve())]
+    assert convert("coda", ann=plain, split="test", options=no_check).images.column("split").to_pylist() == [
+        "test"
+    ]
+    # images checked and absent: every image is missing_image (the command then says so in one line)
+    assert convert("coda", ann=plain).by_reason["image"] == {"missing_image": 1}
+
+
+def test_occluded_truncated_and_mmdet_ignore_are_kept(coda_root):
+    anns = [
+        coda_ann(1, 0, [10, 10, 30, 60], occluded=True, truncated=False),
+        coda_ann(2, 0, [100, 10, 30, 60], ignore=1),
+        coda_ann(3, 0, [200, 10, 30, 60], category_id=7),
+    ]
+    res = convert("coda", coda_root([coda_image(0)], anns))
+    objs = {o["source_id"]: o for o in res.objects.to_pylist()}
+    assert (objs["1"]["occluded"], objs["1"]["truncated"], objs["1"]["ignored"]) == (True, False, False)
+    assert (objs["2"]["occluded"], objs["2"]["ignored"]) == (None, True)
+    (ground,) = (s for s in res.samples.to_pylist() if s["task"] == "ground")
+    assert ground["boxes"] == [[10.0, 10.0, 40.0, 70.0]]  # the ignored box is no target
+    (rej,) = res.rejects.to_pylist()
+    assert rej["reason"] == "unknown_category"
+    detail = json.loads(rej["detail"])
+    assert detail["category"] is None and detail["source_category"] == "7"  # the id stays
+
+
+def test_image_size_fills_sizes_the_labels_lack(coda_root):
+    root = coda_root([{"id": 0, "file_name": "missing0.jpg"}], [coda_ann(1, 0, [10, 10, 30, 60])])
+    no_check = ConvertOptions(check_images=False)
+    assert convert("coda", root, options=no_check).by_reason["image"] == {"missing_size": 1}
+    res = convert("coda", root, options=no_check, extra={"image_size": (640, 360)})
+    assert [(i["width"], i["height"]) for i in res.images.to_pylist()] == [(640, 360)]
+    assert json.loads(res.options.as_json())["image_size"] == [640.0, 360.0]
+    with pytest.raises(ConvertError, match="--image-size must be two positive numbers"):
+        convert("coda", root, options=no_check, extra={"image_size": (640, float("nan"))})

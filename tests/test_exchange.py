@@ -12,7 +12,7 @@ import pytest
 from conftest import write_images
 from PIL import Image
 
-from curate.convert import ConvertError, convert
+from curate.convert import ConvertError, ConvertOptions, convert
 from curate.convert.exchange import extract_expression, parse_box, safe_image_name, split_from_name
 
 VLMR1_PROMPT = (
@@ -361,3 +361,57 @@ def test_vlmr1_image_lists_and_ids(tmp_path):
     assert reasons(res) == {("mine.jsonl", "line 2"): "multi_image"}
     assert set(res.samples.column("prompt_text").to_pylist()) == {"one image in a list", "no id"}
     assert set(res.samples.column("split").to_pylist()) == {"all"}  # no split in the name
+
+
+def rec_record(image, caption, solution, **kw) -> dict:
+    """One record of VLM-R1's released ``rec_jsons_processed/*.json`` (their field names)."""
+    problem = f"Please provide the bounding box coordinate of the region this sentence describes: {caption}."
+    return {"image": image, "problem": problem, "normal_caption": caption, "solution": solution, **kw}
+
+
+def test_vlmr1_released_rec_json_problem_solution_normal_caption(tmp_path):
+    write_images(tmp_path / "coco" / "train2014", ["a.jpg", "b.jpg"], size=(640, 480))
+    records = [
+        rec_record("train2014/a.jpg", "man in red", [10, 20, 110, 220], width=640, height=480),
+        # the expression cut out of the problem when normal_caption is absent; the box as an answer
+        {**rec_record("train2014/b.jpg", "x", "<answer>[5, 5, 50, 60]</answer>"), "normal_caption": None},
+        rec_record("train2014/a.jpg", "two boxes", "[1, 1, 9, 9] [20, 20, 30, 30]"),
+        {"image": "train2014/a.jpg", "normal_caption": "no box"},
+        rec_record(["train2014/a.jpg", "train2014/b.jpg"], "two images", [1, 1, 9, 9]),
+    ]
+    ann = tmp_path / "refcoco_val.json"
+    ann.write_text(json.dumps(records))
+    res = convert("vlmr1-jsonl", ann=ann, images=tmp_path / "coco")
+    balanced(res)
+    samples = {s["prompt_text"]: s for s in res.samples.to_pylist()}
+    assert set(samples) == {"man in red", "x"}
+    assert samples["man in red"]["boxes"] == [[10.0, 20.0, 110.0, 220.0]]
+    assert samples["x"]["boxes"] == [[5.0, 5.0, 50.0, 60.0]]
+    assert set(res.samples.column("split").to_pylist()) == {"val"}  # from the file name
+    assert reasons(res) == {
+        ("refcoco_val.json", "[2]"): "multiple_boxes",
+        ("refcoco_val.json", "[3]"): "malformed_record",
+        ("refcoco_val.json", "[4]"): "multi_image",
+    }
+    # a json file that is not an array of records is one line
+    (tmp_path / "bad.json").write_text('{"problem": 1}')
+    with pytest.raises(ConvertError, match="bad.json: expected a json array"):
+        convert("vlmr1-jsonl", ann=tmp_path / "bad.json")
+
+
+def test_vlmr1_sizes_from_records_or_image_size(tmp_path):
+    """No image files: sizes come from the records' width/height, else --image-size."""
+    recs = [
+        rec_record("a.jpg", "car", [1, 1, 90, 50], width=100, height=60),
+        rec_record("b.jpg", "cat", [1, 1, 9, 9]),
+    ]
+    jsonl = tmp_path / "rec.jsonl"
+    jsonl.write_text("\n".join(json.dumps(r) for r in recs))
+    no_check = ConvertOptions(check_images=False)
+    res = convert("vlmr1-jsonl", ann=jsonl, options=no_check)
+    assert {i["file_name"]: (i["width"], i["height"]) for i in res.images.to_pylist()} == {"a.jpg": (100, 60)}
+    assert res.by_reason["image"] == {"missing_size": 1}
+    res = convert("vlmr1-jsonl", ann=jsonl, options=no_check, extra={"image_size": (320, 240)})
+    sizes = {i["file_name"]: (i["width"], i["height"]) for i in res.images.to_pylist()}
+    assert sizes == {"a.jpg": (100, 60), "b.jpg": (320, 240)}  # the record's own size wins
+    balanced(res)

@@ -1,9 +1,11 @@
 """CCTSDB (Chinese traffic signs): Pascal VOC XML files or the semicolon TXT label file.
 
-Layout: ``--root R`` with ``R/XML/*.xml`` (one VOC file per image), or a TXT label file (``--ann
-file.txt``, else ``R/*.txt`` / ``R/labels/*.txt`` when there is no ``XML/``). Images live in
-``--images`` (default ``R/images``, searched recursively). ``--ann`` wins over ``R``'s own labels and
-``XML/`` wins over TXT files, so the same boxes are never read twice.
+Layout: ``--root R`` with ``R/XML/*.xml`` (one VOC file per image; ``R/Annotations/`` as in
+Pascal VOC), or a TXT label file (``--ann file.txt``, else ``R/*.txt`` / ``R/labels/*.txt`` when
+there is no XML folder). Images live in ``--images`` (default ``R/images``, else VOC's
+``R/JPEGImages``; searched recursively). ``--ann`` wins over ``R``'s own labels and XML wins over
+TXT files, so the same boxes are never read twice. A TXT file with no label line at all (the
+publisher's placeholder ``groundtruth.txt``: "We will upload it later!!") is refused with one line.
 
 Conventions, decided here once:
 
@@ -29,7 +31,14 @@ Conventions, decided here once:
 - XML is untrusted: a file declaring a DOCTYPE or an entity is refused (``xml_doctype_refused``)
   before any entity is expanded (no billion-laughs), external entities are never fetched, and a
   broken file is one ``malformed_xml`` reject, not the end of a 17,856-file conversion.
-- Image ``source_id`` is the file stem; object ids are ``<stem>:<index in its image>``.
+- A bare VOC ``<filename>`` (no folder part) that names no image while the XML's own stem does (mmyolo's VOC2012 fixture:
+  ``000001.xml`` says ``000002.jpg``) takes the stem, as the VOC devkit and mmdet do (they never read
+  ``<filename>``); without an image folder to ask, a ``<filename>`` whose stem disagrees with the
+  XML's is replaced the same way. Each such file is counted in ``notes``
+  (``voc_filename_from_stem``, stored with the run in ``convert_runs.options``) and named in
+  ``messages``.
+- Image ``source_id`` is the file stem; object ids are ``<stem>:<index in its image>``. Class names
+  outside the three keep their source spelling in the reject's ``source_category``.
 """
 
 from __future__ import annotations
@@ -203,6 +212,33 @@ def _xml_files(folder: Path) -> list[Path]:
     return sorted(p for p in folder.rglob("*") if p.suffix.lower() == ".xml" and p.is_file())
 
 
+def _voc_image(
+    col: Collector, named: str | None, path: Path, source: str, index: ImageIndex
+) -> tuple[str, dict[str, str]]:
+    """(image file, folder conditions) of one VOC file: ``<filename>``, else the XML's own stem."""
+    if named is None:
+        return index.resolve(path.stem)
+    file_name, cond = index.resolve(named)
+    if _stem(file_name) == path.stem or re.search(r"[\\/]|^\.\.?$|^[A-Za-z]:", named):
+        return file_name, cond  # agrees, or a path rather than a name: the core judges paths
+    found = file_name in index.paths
+    if found or (index.paths and path.stem not in index.by_stem):
+        return file_name, cond  # <filename> exists, or the stem names no image either
+    # the devkit's and mmdet's reading: the image is the annotation's stem
+    by_stem = index.resolve(path.stem) if index.paths else None
+    if by_stem is not None:
+        file_name, cond = by_stem
+    else:  # no image folder to ask: the stem, with <filename>'s extension
+        file_name, cond = path.stem + os.path.splitext(named)[1], {}
+    col.notes["voc_filename_from_stem"] += 1
+    if col.notes["voc_filename_from_stem"] <= 3:
+        col.messages.append(
+            f"{source}: <filename> {named} disagrees with the file's own name; read {file_name} as the "
+            "VOC devkit and mmdet do"
+        )
+    return file_name, cond
+
+
 def read_voc_file(col: Collector, path: Path, source: str, split: str, index: ImageIndex) -> None:
     """One VOC file: one image row and its object rows, or one image reject."""
     try:
@@ -223,7 +259,7 @@ def read_voc_file(col: Collector, path: Path, source: str, split: str, index: Im
         col.reject("image", source, source, "malformed_xml", detail, split)
         return
 
-    file_name, cond = index.resolve(_text(root, "filename") or path.stem)
+    file_name, cond = _voc_image(col, _text(root, "filename"), path, source, index)
     stem = _stem(file_name)
     size = root.find("size")
     col.add_image(
@@ -250,6 +286,7 @@ def read_voc_file(col: Collector, path: Path, source: str, split: str, index: Im
             source_id=key,
             image_source_id=stem,
             category=normalise_class(_text(obj, "name")),
+            source_category=_text(obj, "name"),
             x1=xmin - 1.0,  # 1-based inclusive -> 0-based exclusive (module docstring)
             y1=ymin - 1.0,
             x2=xmax,
@@ -336,6 +373,7 @@ def read_txt_file(
     text = _read_text(path)
     seen = {} if seen is None else seen
     first = True
+    parsed_any = False
     for n, line in _content_lines(text):
         parsed = _parse_line(line)
         if parsed is None:
@@ -346,6 +384,7 @@ def read_txt_file(
             first = False
             continue
         first = False
+        parsed_any = True
         name, (x1, y1, x2, y2), cls = parsed
         file_name, cond = index.resolve(name)
         if file_name not in seen:
@@ -366,12 +405,19 @@ def read_txt_file(
             source_id=f"{stem}:{k}",
             image_source_id=stem,
             category=normalise_class(cls),
+            source_category=cls,
             x1=x1,  # verbatim: see the module docstring for the TXT convention
             y1=y1,
             x2=x2,
             y2=y2,
             iscrowd=False,
             ignored=False,
+        )
+    lines = list(_content_lines(text))
+    if lines and not parsed_any:  # a placeholder or some other text: not a label file
+        shown = lines[0][1][:80]
+        raise ConvertError(
+            f"{path}: no label line (expected file;x1;y1;x2;y2;class), {len(lines)} other line(s): {shown!r}"
         )
 
 
@@ -412,6 +458,16 @@ def _label_source(root: Path | None, ann: Path | None) -> tuple[str, list[Path],
     )
 
 
+def _default_images(root: Path | None, base: Path) -> Path:
+    """``images/`` of the root (or beside the labels), else Pascal VOC's ``JPEGImages/`` beside
+    ``Annotations/``; the first candidate when none exists (the core then says what is missing)."""
+    up = root if root is not None else (base.parent if base.name in XML_DIRS else base)
+    cands = [up / "images", up / "JPEGImages"]
+    if root is None and up != base:
+        cands.insert(1, base / "images")
+    return next((c for c in cands if c.is_dir()), cands[0])
+
+
 def read_cctsdb(
     root: Path | None,
     images: Path | None,
@@ -425,7 +481,7 @@ def read_cctsdb(
     kind, files, base = _label_source(root, ann)
     if images is not None and not images.is_dir():
         raise ConvertError(f"{images}: image folder is not a directory")
-    image_root = images or (root if root is not None else base) / "images"
+    image_root = images or _default_images(root, base)
     col = Collector(DATASET, image_root)
     index = ImageIndex(image_root)
     split = split or "all"

@@ -3,19 +3,29 @@
 CODA specifics (formats.md): ``period`` (day/night) becomes ``timeofday``; ``weather`` and
 ``corner_case`` are kept; CODA Base frames have no ``corner_case`` (null). Category names always come
 from the file's own ``categories`` (lower-cased; the source's misspelling ``suitcace`` is shown as
-``suitcase``). ``iscrowd`` may be the boolean ``false``. Boxes are xywh pixels -> xyxy.
+``suitcase``); an id absent from them is ``unknown_category`` with the id in the reject's detail.
+``iscrowd`` may be the boolean ``false``. Boxes are xywh pixels -> xyxy. Optional annotation keys
+other COCO writers add are kept: ``occluded`` / ``truncated`` (BDD100K's COCO export) and mmdet's
+``ignore`` flag (as ``ignored``: never a target).
+
+Where things are: ``--root R`` holds ``annotations.json`` (or ``corner_case.json``) and ``images/``;
+with ``--ann FILE`` alone the images default to ``images/`` beside the file, else the file's folder.
+The split is ``--split``, else with ``--root`` the folder's name (``CODA/val``), else with ``--ann``
+the split the file name names (``instances_val2017.json``), else its folder's name when that whole
+name is a split word (``CODA/val/annotations.json``), else ``all``.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 
 import msgspec
 
-from curate.convert.core import Collector, ConvertError
+from curate.convert.core import Collector, ConvertError, ConvertOptions
 
 CATEGORY_FIXES = {"suitcace": "suitcase", "mandatoty": "mandatory"}
 
@@ -147,33 +157,80 @@ def read_coco(
             source_id=str(a["id"]),
             image_source_id=str(a["image_id"]),
             category=cats.get(a.get("category_id")),
+            source_category=None if a.get("category_id") is None else str(a.get("category_id")),
             x1=box[0],
             y1=box[1],
             x2=box[2],
             y2=box[3],
             iscrowd=bool(as_bool(a.get("iscrowd")) or False),
+            occluded=as_bool(a.get("occluded")),
+            truncated=as_bool(a.get("truncated")),
             corner_case=as_bool(a.get("corner_case")) if corner_case else None,
-            ignored=False,
+            ignored=bool(as_bool(a.get("ignore")) or as_bool(a.get("ignored"))),
         )
     return cats
+
+
+_SPLIT_WORDS = {"train": "train", "val": "val", "validation": "val", "test": "test"}
+_SPLIT_WORDS |= {"testa": "testA", "testb": "testB"}
+
+
+def split_from_name(name: str) -> str | None:
+    """The split a file or folder name names (first matching word of its stem: ``refcoco_testA``,
+    ``val-00000-of-00002``, ``instances_val2017``, ``base-val-1500``), or None."""
+    stem = name.split(".", 1)[0]
+    for token in re.split(r"[^A-Za-z0-9]+", stem):
+        word = re.sub(r"(?<=[a-z])(19|20)\d\d$", "", token.lower())  # val2017 -> val
+        if word in _SPLIT_WORDS:
+            return _SPLIT_WORDS[word]
+    return None
 
 
 def split_from_root(root: Path, split: str | None) -> str:
     return split or root.resolve().name or "all"
 
 
-def read_coda(root: Path, images: Path | None, split: str | None, ann: Path | None = None, **_) -> Collector:
+def split_from_folder(folder: Path) -> str | None:
+    """The split a folder *is* (``CODA/val``, ``box_track_20/train``, ``val2017``): its whole name
+    must be a split word, so ``test_run_3`` or ``downloads`` name none."""
+    word = re.sub(r"(?<=[a-z])(19|20)\d\d$", "", folder.resolve().name.lower())
+    return _SPLIT_WORDS.get(word)
+
+
+def split_for_ann(ann: Path, split: str | None) -> str:
+    """``--ann`` without ``--split``: what the file name says, else its folder when that is a split
+    word, else ``all`` (never an arbitrary folder name such as ``downloads``)."""
+    return split or split_from_name(ann.name) or split_from_folder(ann.parent) or "all"
+
+
+def read_coda(
+    root: Path | None,
+    images: Path | None,
+    split: str | None,
+    ann: Path | None = None,
+    options: ConvertOptions | None = None,
+    **_,
+) -> Collector:
     """``--root CODA/val`` (annotations.json + images/), or ``--ann`` a CODA json directly."""
     if ann is None:
+        assert root is not None  # convert() demands --root or --ann
         ann = next((root / n for n in ("annotations.json", "corner_case.json") if (root / n).exists()), None)
         if ann is None:
             raise ConvertError(f"{root}: no annotations.json (or corner_case.json) in the CODA root")
-    col = Collector("coda", images or root / "images")
+        split = split_from_root(root, split)
+    else:
+        split = split_for_ann(ann, split)
+    base = root if root is not None else ann.parent
+    if images is None:
+        images = base / "images" if (base / "images").is_dir() or root is not None else base
+    elif not images.is_dir() and (options is None or options.check_images):
+        raise ConvertError(f"{images}: image folder is not a directory")
+    col = Collector("coda", images)
     read_coco(
         col,
         load_json(ann),
         ann.name,
-        split_from_root(root if root else ann.parent, split),
+        split,
         image_fields={"weather": "weather", "timeofday": "period"},
         corner_case=True,
     )

@@ -19,7 +19,8 @@ objects
   ``dangling_image``    refers to an image id the file does not define
   ``image_rejected``    refers to an image that was itself rejected
   ``duplicate_id``      the source id was already seen
-  ``unknown_category``  the category id is not in the file's categories / name unknown
+  ``unknown_category``  the category id is not in the file's categories / name unknown (the
+                        source's own name or id stays in the reject's detail as ``source_category``)
   ``bad_box``           a coordinate is missing, NaN or infinite
   ``degenerate_box``    x2 <= x1 or y2 <= y1 (zero-width, reversed or negative size)
   ``out_of_image``      less than ``min_overlap`` (default 50%) of the box lies inside the image;
@@ -30,6 +31,11 @@ expressions
   ``dangling_object`` / ``object_rejected``   the referred box is unknown or was rejected
   ``duplicate_id``      the sentence id was already seen
   ``empty_expression``  empty or whitespace-only text
+
+samples
+  templated ``rec`` expressions are chosen among every box a reader sees: ``ignored`` and crowd
+  boxes are never targets, but they are in the picture, so "the occluded pedestrian" is never
+  emitted beside an ignored ``other person`` box (it may become "... on the far left").
 
 Accounting: for every kind, records in = records out + records rejected, checked before writing.
 """
@@ -61,6 +67,7 @@ class ConvertOptions:
     min_side: float = 1.0  # smallest width/height in pixels after clipping
     check_images: bool = True  # stat every image file (and read sizes the labels lack)
     templated: bool = True  # detection datasets: also emit templated ``rec`` samples
+    image_size: tuple[float, float] | None = None  # (w, h) of every image whose labels lack a size
 
     def as_json(self) -> str:
         return json.dumps(self.__dict__, sort_keys=True)
@@ -72,6 +79,7 @@ OBJECT_COLS = (
     "source_id",
     "image_source_id",
     "category",
+    "source_category",  # the source's own name or id, kept for the reject's detail
     "x1",
     "y1",
     "x2",
@@ -97,6 +105,7 @@ _RAW_TYPES: dict[str, pl.DataType] = {
     "timeofday": pl.String,
     "scene": pl.String,
     "category": pl.String,
+    "source_category": pl.String,
     "x1": pl.Float64,
     "y1": pl.Float64,
     "x2": pl.Float64,
@@ -119,6 +128,8 @@ class Collector:
     """
 
     def __init__(self, dataset: str, image_root: Path):
+        if image_root is None:  # a reader bug, not the user's: say so instead of a TypeError later
+            raise TypeError(f"{dataset}: Collector needs an image root")
         self.dataset = dataset
         self.image_root = Path(image_root)
         self.images: dict[str, list] = {c: [] for c in IMAGE_COLS}
@@ -126,6 +137,7 @@ class Collector:
         self.exprs: dict[str, list] = {c: [] for c in EXPR_COLS}
         self.rejects: list[dict[str, Any]] = []
         self.notes: Counter[str] = Counter()  # informational counts (e.g. labels without box2d)
+        self.messages: list[str] = []  # lines for the user: which file was read, fallbacks taken
 
     def add_image(self, **row: Any) -> None:
         for c in IMAGE_COLS:
@@ -174,6 +186,13 @@ class ConvertResult:
     by_reason: dict[str, dict[str, int]]  # kind -> reason -> count
     notes: dict[str, int] = field(default_factory=dict)
     sources: list[str] = field(default_factory=list)  # the annotation files read
+    messages: list[str] = field(default_factory=list)
+    options: ConvertOptions | None = None  # what the conversion ran with (--image-size included)
+
+    @property
+    def usable(self) -> bool:
+        """Whether any record was kept: a conversion that keeps nothing must never be written."""
+        return any(c["out"] for k, c in self.counts.items() if k in ("image", "object", "expression"))
 
     @property
     def splits(self) -> list[str]:
@@ -228,6 +247,9 @@ def read_image_size(path: Path) -> tuple[int, int] | None:
 
 
 def _validate_images(raw: pl.DataFrame, root: Path, opts: ConvertOptions) -> pl.DataFrame:
+    if opts.image_size is not None:  # --image-size: for every image whose labels lack a size
+        w, h = opts.image_size
+        raw = raw.with_columns(pl.col("width").fill_null(float(w)), pl.col("height").fill_null(float(h)))
     df = raw.with_row_index("_row").with_columns(
         pl.when(~pl.col("source_id").is_first_distinct())  # the same duplicate rule as objects
         .then(pl.lit("duplicate_id"))
@@ -469,6 +491,8 @@ def build(col: Collector, opts: ConvertOptions, detection: bool) -> ConvertResul
     )
 
     samples = features.build_samples(dataset, objects, exprs, detection=detection and opts.templated)
+    if detection and opts.templated:
+        samples = _templates_over_visible_boxes(samples, objects, dataset)
 
     parts = [
         _rejects_of(img, dataset, "image", "source_id", IMAGE_COLS),
@@ -508,4 +532,41 @@ def build(col: Collector, opts: ConvertOptions, detection: bool) -> ConvertResul
         by_reason=by_reason,
         notes=dict(col.notes),
         sources=sources,
+        messages=list(col.messages),
+        options=opts,
     )
+
+
+def _templates_over_visible_boxes(samples: pl.DataFrame, objects: pl.DataFrame, dataset: str) -> pl.DataFrame:
+    """Templated ``rec`` samples chosen among every box a reader sees, not only the targets.
+
+    ``build_samples`` picks a template ("the occluded pedestrian", "the car on the far left") among
+    the target boxes, but a reader of it also sees the ignored ``other person`` or the crowd box
+    beside it. In the (image, category) groups that hold such a box, the templated samples are built
+    again with every box counted as a candidate, and kept only where their target is a real target;
+    other groups (most) are untouched.
+    """
+    group = ["image_id", "category"]
+    hidden = objects.filter(pl.col("ignored") | pl.col("iscrowd")).select(group).unique()
+    if hidden.height == 0 or samples.height == 0:
+        return samples
+    affected = objects.join(hidden, on=group, how="semi", maintain_order="left")
+    targets = affected.filter(~pl.col("ignored") & ~pl.col("iscrowd")).select("object_id")
+    visible = affected.with_columns(pl.lit(False).alias("ignored"), pl.lit(False).alias("iscrowd"))
+    no_exprs = pl.DataFrame(
+        schema={
+            "source_id": pl.String,
+            "object_source_id": pl.String,
+            "text": pl.String,
+            "expr_split": pl.String,
+        }
+    )
+    templated = (pl.col("task") == "rec") & (pl.col("expr_source") == "template")
+    redone = (
+        features.build_samples(dataset, visible, no_exprs, detection=True)
+        .filter(templated)
+        .filter(pl.col("object_ids").list.first().is_in(targets["object_id"].implode()))
+    )
+    in_affected = pl.struct(group).is_in(hidden.select(pl.struct(group)).to_series().implode())
+    kept = samples.filter(~(templated & in_affected))
+    return pl.concat([kept, redone.select(kept.columns)], how="vertical")

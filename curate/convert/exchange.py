@@ -10,8 +10,15 @@ token), else ``all``. With ``--root`` (a folder of files) and ``--split``, only 
 name names that split are read (all of them if no file name names any split). An image used by
 files of different splits gets the split ``mixed``; each expression keeps its own file's split.
 
-vlmr1-jsonl (``--ann a.jsonl:b.jsonl`` or ``--root`` folder of ``*.jsonl``; ``--images``, default
-the first file's folder, is what the relative ``image`` paths are under). A line is
+vlmr1-jsonl (``--ann a.jsonl:b.json`` or ``--root`` folder of ``*.jsonl`` / ``*.json``; ``--images``,
+default the first file's folder, is what the relative ``image`` paths are under). Two record shapes,
+one per JSONL line or as one json array (a ``.json`` file: VLM-R1's released
+``rec_jsons_processed/refcoco_val.json`` and the like). A VLM-R1 REC record is ``{"image",
+"problem": "Please provide the bounding box coordinate of the region this sentence describes: X.",
+"normal_caption": "X", "solution": [x1, y1, x2, y2] (or "<answer>[...]</answer>"), "width",
+"height"}``: the expression is ``normal_caption`` (else cut out of ``problem``), the box
+``solution`` in pixels, the size ``width``/``height`` when present (``normalized_solution`` is the
+0-1000 copy and is not read). A conversation record is
 ``{"id", "image", "conversations": [{"from": "human", "value": "<image>..."}, {"from": "gpt",
 "value": "[x1, y1, x2, y2]"}]}`` with the box in pixels of the original image. The answer may be
 wrapped (``<answer>...</answer>``, ```` ```json ```` fences, ``{"bbox_2d": [...]}``); exactly one
@@ -28,7 +35,7 @@ instruction around it (``extract_expression``):
      / Ground X [in the image]", "Output / Give / Provide the bounding box of X [in the image]",
      "Where is X?"; quotes and one final period of a wrapped expression are dropped;
   4. else the whole remaining text is the expression.
-Bad lines are rejected as expressions with the line number as key: ``invalid_json``,
+Bad records are rejected as expressions keyed ``line N`` (JSONL) or ``[i]`` (json array): ``invalid_json``,
 ``malformed_record`` (missing / mistyped keys), ``unparseable_box``, ``multiple_boxes``,
 ``normalised_box``, ``multi_image``.
 
@@ -55,7 +62,7 @@ from typing import Any
 
 import msgspec
 
-from curate.convert.coco import as_bool, as_id, as_number, xywh_to_xyxy
+from curate.convert.coco import as_bool, as_id, as_number, load_json, split_from_name, xywh_to_xyxy
 from curate.convert.core import Collector, ConvertError, stable_id
 
 CATEGORY = "object"  # neither format names categories
@@ -63,18 +70,6 @@ MIXED = "mixed"
 
 # ----------------------------------------------------------------------------------------------
 # shared helpers
-
-_SPLIT_TOKENS = {"train": "train", "val": "val", "validation": "val", "test": "test"}
-_SPLIT_TOKENS |= {"testa": "testA", "testb": "testB"}
-
-
-def split_from_name(name: str) -> str | None:
-    """The split a file name names (first matching token of its stem), or None."""
-    stem = name.split(".", 1)[0]
-    for token in re.split(r"[^A-Za-z0-9]+", stem):
-        if token.lower() in _SPLIT_TOKENS:
-            return _SPLIT_TOKENS[token.lower()]
-    return None
 
 
 def _files_with_splits(
@@ -107,6 +102,7 @@ class _Targets:
         self.col = col
         self.image_splits: dict[str, set[str]] = {}
         self.image_files: dict[str, str] = {}
+        self.sizes: dict[str, tuple[float, float]] = {}  # records that carry width/height
         self.objects: set[str] = set()
 
     def object_for(self, image: str, box, split: str, source: str, iscrowd: bool = False) -> str:
@@ -129,15 +125,16 @@ class _Targets:
         return key
 
     def emit_images(self, source_of: dict[str, str]) -> None:
-        # sizes are left to the core, which reads them from the image headers
+        # sizes the records lack are left to the core (--image-size, else the image headers)
         for image, splits in self.image_splits.items():
+            w, h = self.sizes.get(image, (None, None))
             self.col.add_image(
                 source=source_of[image],
                 source_id=image,
                 split=_split_of(splits),
                 file_name=self.image_files.get(image, image),
-                width=None,
-                height=None,
+                width=w,
+                height=h,
             )
 
 
@@ -257,9 +254,9 @@ def _jsonl_files(root: Path | None, ann: Path | None) -> list[Path]:
             raise ConvertError("vlmr1-jsonl: --ann names no file")
     else:
         assert root is not None
-        files = sorted(root.glob("*.jsonl"))
+        files = sorted(p for p in root.iterdir() if p.suffix.lower() in (".jsonl", ".json") and p.is_file())
         if not files:
-            raise ConvertError(f"{root}: no *.jsonl files in the folder")
+            raise ConvertError(f"{root}: no *.jsonl or *.json files in the folder")
     for f in files:
         if f.is_dir():
             raise ConvertError(f"{f}: is a directory, expected a jsonl file")
@@ -268,9 +265,81 @@ def _jsonl_files(root: Path | None, ann: Path | None) -> list[Path]:
     return files
 
 
-def _reject_line(col: Collector, source: str, n: int, reason: str, why: str, raw: bytes, split: str):
-    text = raw.decode("utf-8", errors="replace").rstrip("\n")
-    col.reject("expression", source, f"line {n}", reason, f"{why}: {text[:500]}", split)
+def _records(path: Path, col: Collector, decoder: msgspec.json.Decoder):
+    """(key, record or None, raw text, why-not) for each record of one file: JSONL lines, or one
+    json array (VLM-R1's released ``rec_jsons_processed/*.json``)."""
+    try:
+        fh = path.open("rb")
+    except OSError as e:
+        raise ConvertError(f"{path}: cannot read: {e.strerror or e}") from None
+    with fh:
+        head = fh.read(4096).lstrip().removeprefix(b"\xef\xbb\xbf").lstrip()
+        fh.seek(0)
+        if path.suffix.lower() == ".json" or head.startswith(b"["):
+            data = load_json(path)
+            if isinstance(data, dict):  # {"data": [...]} / {"annotations": [...]} wrappers
+                data = next(
+                    (v for k, v in data.items() if k in ("data", "annotations") and isinstance(v, list)), data
+                )
+            if not isinstance(data, list):
+                raise ConvertError(f"{path}: expected a json array of REC records, got {type(data).__name__}")
+            for i, rec in enumerate(data):
+                yield f"[{i}]", rec, None, None
+            return
+        for n, raw in enumerate(fh, 1):
+            if not raw.strip():
+                col.notes["blank jsonl lines"] += 1
+                continue
+            try:
+                yield f"line {n}", decoder.decode(raw), raw, None
+            except msgspec.DecodeError as e:
+                yield f"line {n}", None, raw, f"not valid json ({e})"
+
+
+def _reject_record(
+    col: Collector, source: str, split: str, key: str, reason: str, why: str, raw: Any
+) -> None:
+    text = raw.decode("utf-8", errors="replace").rstrip("\n") if isinstance(raw, bytes) else _json(raw)
+    col.reject("expression", source, key, reason, f"{why}: {text[:500]}", split)
+
+
+def _image_of(rec: dict) -> tuple[str | None, str | None, str]:
+    """(image path, None) or (None, reason, why) of one record."""
+    image = rec.get("image")
+    if isinstance(image, list):
+        if len(image) != 1:
+            return None, "multi_image", f"{len(image)} images; REC needs one"
+        image = image[0]
+    if not isinstance(image, str) or not image.strip():
+        return None, "malformed_record", "no 'image' path"
+    return posixpath.normpath(image.strip()), None, ""  # "./a.jpg" and "a.jpg" are one image
+
+
+def _expression_and_box(rec: dict) -> tuple[str | None, Any, str | None, str]:
+    """(expression, box, None, "") or (None, None, reason, why): a ``conversations`` record, or a
+    VLM-R1 REC record (``problem`` / ``solution``, the expression in ``normal_caption``)."""
+    if "conversations" in rec:
+        human, answer = _turns(rec.get("conversations"))
+        if human is None or answer is None:
+            return None, None, "malformed_record", "'conversations' lacks a human turn followed by an answer"
+        text, answer_of = extract_expression(human), answer
+    elif "problem" in rec or "solution" in rec:
+        caption, problem = rec.get("normal_caption"), rec.get("problem")
+        if isinstance(caption, str) and caption.strip():
+            text = caption.strip()
+        elif isinstance(problem, str):
+            text = extract_expression(problem)
+        else:
+            return None, None, "malformed_record", "neither 'normal_caption' nor a 'problem' text"
+        if "solution" not in rec:
+            return None, None, "malformed_record", "no 'solution' box"
+        answer_of = rec["solution"]
+    else:
+        return None, None, "malformed_record", "neither 'conversations' nor 'problem'/'solution'"
+    box, problem = parse_box(answer_of)
+    if box is None:
+        return None, None, problem or "unparseable_box", "no single [x1, y1, x2, y2] box in the answer"
+    return text, box, None, ""
 
 
 def read_vlmr1(
@@ -283,59 +352,41 @@ def read_vlmr1(
     decoder = msgspec.json.Decoder()
     for path, fsplit in files:
         source = path.name
-        try:
-            fh = path.open("rb")
-        except OSError as e:
-            raise ConvertError(f"{path}: cannot read: {e.strerror or e}") from None
-        with fh:
-            records = 0
-            for n, raw in enumerate(fh, 1):
-                if not raw.strip():
-                    col.notes["blank jsonl lines"] += 1
-                    continue
-                records += 1
-                try:
-                    rec = decoder.decode(raw)
-                except msgspec.DecodeError as e:
-                    _reject_line(col, source, n, "invalid_json", f"not valid json ({e})", raw, fsplit)
-                    continue
-                if not isinstance(rec, dict):
-                    _reject_line(col, source, n, "malformed_record", "line is not a json object", raw, fsplit)
-                    continue
-                image = rec.get("image")
-                if isinstance(image, list):
-                    if len(image) != 1:
-                        why = f"{len(image)} images; REC needs one"
-                        _reject_line(col, source, n, "multi_image", why, raw, fsplit)
-                        continue
-                    image = image[0]
-                if not isinstance(image, str) or not image.strip():
-                    _reject_line(col, source, n, "malformed_record", "no 'image' path", raw, fsplit)
-                    continue
-                human, answer = _turns(rec.get("conversations"))
-                if human is None or answer is None:
-                    why = "'conversations' lacks a human turn followed by an answer"
-                    _reject_line(col, source, n, "malformed_record", why, raw, fsplit)
-                    continue
-                box, problem = parse_box(answer)
-                if box is None:
-                    why = "no single [x1, y1, x2, y2] box in the answer"
-                    _reject_line(col, source, n, problem or "unparseable_box", why, raw, fsplit)
-                    continue
-                image = posixpath.normpath(image.strip())  # "./a.jpg" and "a.jpg" are one image
-                image_source.setdefault(image, source)
-                obj = targets.object_for(image, box, fsplit, source)
-                rid = as_id(rec.get("id"))
-                col.add_expr(
-                    source=source,
-                    source_id=f"{source}:{rid if rid is not None else f'line {n}'}",
-                    image_source_id=image,
-                    object_source_id=obj,
-                    text=extract_expression(human),
-                    split=fsplit,
-                )
+        reject = functools.partial(_reject_record, col, source, fsplit)
+        records = 0
+        for key, rec, raw, bad_json in _records(path, col, decoder):
+            records += 1
+            shown = raw if raw is not None else rec
+            if bad_json is not None:
+                reject(key, "invalid_json", bad_json, shown)
+                continue
+            if not isinstance(rec, dict):
+                reject(key, "malformed_record", "record is not a json object", shown)
+                continue
+            image, reason, why = _image_of(rec)
+            if image is None:
+                reject(key, reason, why, shown)
+                continue
+            text, box, reason, why = _expression_and_box(rec)
+            if text is None:
+                reject(key, reason, why, shown)
+                continue
+            image_source.setdefault(image, source)
+            w, h = as_number(rec.get("width")), as_number(rec.get("height"))
+            if w is not None and h is not None:
+                targets.sizes.setdefault(image, (w, h))
+            obj = targets.object_for(image, box, fsplit, source)
+            rid = as_id(rec.get("id"))
+            col.add_expr(
+                source=source,
+                source_id=f"{source}:{rid if rid is not None else key}",
+                image_source_id=image,
+                object_source_id=obj,
+                text=text,
+                split=fsplit,
+            )
         if not records:  # as for an empty json file: most likely a failed download or copy
-            raise ConvertError(f"{path}: empty file (no jsonl records)")
+            raise ConvertError(f"{path}: empty file (no records)")
     targets.emit_images(image_source)
     return col
 

@@ -563,10 +563,11 @@ CASES: list[Case] = [
     Case("lmms-parquet", "bbox NaN", lmms_edit(lmms_add(False, bbox=[float("nan"), 2.0, 3.0, 4.0], file_name="nanbox.jpg")),
          reject=("object", "bad_box")),
     Case("lmms-parquet", "no expression", lmms_edit(lmms_add(answer=[])), reject=("expression", "no_expression")),
-    Case("lmms-parquet", "answer column of numbers",
+    Case("lmms-parquet", "answer column of numbers",  # every row rejected: nothing may be written
          lmms_edit(lambda rows: [r.update(answer=len(r["answer"])) for r in rows] and None,
                    schema_fn=lambda s: s.set(s.get_field_index("answer"), pa.field("answer", pa.int64()))),
-         reject=("expression", "malformed_record"), delta=None),
+         error="no usable record",
+         names="val-00000-of-00001.parquet"),
     Case("lmms-parquet", "duplicate question_id", lmms_edit(lambda rows: rows.append(dict(rows[0])) or {"expression": len(rows[0]["answer"])}),
          reject=("expression", "duplicate_id")),
     Case("lmms-parquet", "corrupt image bytes",
