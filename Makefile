@@ -2,7 +2,7 @@
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-WS ?= workspace
+WS ?= $(or $(CURATE_WORKSPACE),workspace)
 SAMPLE ?= $(WS)/sample_data
 
 .PHONY: setup test lint format curate sample bench reproduce clean
