@@ -99,6 +99,7 @@ def test_config_from_toml_then_flags_and_back(tmp_path):
         ('manifests = ["a"]\nbatch_size = 30\n', "multiples of group_size 8"),
         ('manifests = ["a"]\nplan = "p.json"\n', "not both"),
         ('manifests = ["a"]\nloss_level = "batch"\n', "loss_level must be one of"),
+        ('manifests = ["a"]\ntop_p = 0.9\n', "top_p 0.9: train run samples from the full distribution"),
         ("manifests = [", "not a readable TOML"),
     ],
 )
@@ -315,6 +316,8 @@ def test_bad_inputs_fail_at_start_with_one_line(refcoco_rows, tmp_path):
     pq.write_table(pq.read_table(good).drop(["boxes"]), cols)
     gone = write_manifest(refcoco_rows[:2], tmp_path / "gone.parquet", image_path="/nowhere/x.jpg")
     ws = ["-w", str(tmp_path / "ws"), "--no-progress", "--max-steps", "2"]
+    nucleus = tmp_path / "top_p.toml"
+    nucleus.write_text("top_p = 0.95\n")
     cases = [
         (["--manifest", str(cols)], ["lacks columns boxes"]),
         (["--manifest", str(gone)], ["2 of 2 images missing", "/nowhere/x.jpg"]),
@@ -324,6 +327,7 @@ def test_bad_inputs_fail_at_start_with_one_line(refcoco_rows, tmp_path):
         ([], ["--manifest", "--plan"]),
         (["--plan", str(tmp_path / "plan.json")], ["plan not found"]),
         (["--manifest", str(good), "--batch-size", "12"], ["multiples of group_size"]),
+        (["--manifest", str(good), "--config", str(nucleus)], ["top_p 0.95", "not modelled"]),
         (["--resume"], ["no run with a checkpoint"]),
     ]
     for args, needles in cases:
@@ -482,3 +486,34 @@ def test_kl_to_the_reference_is_zero_at_step_0(precision, refcoco_rows, tmp_path
     # Same weights run the same way give exactly 0. A bfloat16 reference gives 7e-9 with this
     # 1.5M-parameter model (its logits barely move when rounded), so the bound is tighter than 1e-6.
     assert rows[0]["kl"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_the_ratio_and_kl_use_the_log_probs_of_the_distribution_that_sampled(refcoco_rows):
+    # 2,000 answers to one prompt at temperature 2: the share of the most frequent first token is
+    # what the log-probs of the policy (old policy) and the reference say, not what temperature 1 says
+    from curate.models.backend import load_backend
+    from train.grpo import grpo_loss, rollout
+
+    backend = load_backend("tiny", dtype="float32")
+    n = 2000
+    cfg = GRPOConfig(
+        manifests=("m",), group_size=n, batch_size=n, micro_batch_size=n, max_new_tokens=1, temperature=2.0,
+        num_iterations=2, beta=0.04,
+    )  # fmt: skip
+    batch = rollout(backend, backend.model, refcoco_rows[:1], 0, 0, cfg, autocast=_nullcontext)
+    grpo_loss(backend.model, batch, cfg, normaliser=n, autocast=_nullcontext)  # records the old log-probs
+    first = batch.tokens[:, 0]
+    top = first.mode().values
+    share = (first == top).float().mean().item()
+    rows = first == top
+    p_old, p_ref = batch.old_logp[rows, 0].exp(), batch.ref_logp[rows, 0].exp()
+    assert torch.allclose(p_old, p_old[0]) and torch.allclose(p_ref, p_old, atol=1e-6)
+    # binomial standard error sqrt(0.83 * 0.17 / 2000) = 0.008
+    assert share == pytest.approx(p_old[0].item(), abs=0.03), (share, p_old[0].item())
+    from curate.models.sampling import completion_logprobs, prefix_logprobs
+
+    with torch.no_grad():
+        raw = prefix_logprobs(backend.model, batch.inputs, batch.tokens, batch.mask, n)[rows, 0].exp()
+        plain = completion_logprobs(backend.model, batch.inputs, batch.tokens[:8], batch.mask[:8], 8, 2.0)
+    assert raw[0].item() > share + 0.1  # temperature 1 puts about 0.9998 on it
+    assert torch.allclose(plain, batch.old_logp[:8], atol=1e-5)  # the plain forward agrees at temperature 2

@@ -102,7 +102,10 @@ def run(
     max_new_tokens: Annotated[
         int | None, typer.Option(help="Longest answer in tokens (default 128).")
     ] = None,
-    temperature: Annotated[float | None, typer.Option(help="Sampling temperature (default 1.0).")] = None,
+    temperature: Annotated[
+        float | None,
+        typer.Option(help="Sampling temperature; the ratio and KL use log-probs at it too (default 1.0)."),
+    ] = None,
     beta: Annotated[
         float | None, typer.Option(help="KL coefficient; 0 loads no reference (default 0.04).")
     ] = None,

@@ -7,7 +7,9 @@ uses (``curate.rewards.score_answer``: alpha * IoU + beta * format, through the 
 coordinate map), standardises rewards within each group, and takes one AdamW step on the clipped
 importance-ratio objective with a k3 KL penalty to the frozen starting model (train/losses.py).
 ``num_iterations > 1`` reuses a rollout batch for that many steps, the first step's log-probs
-serving as the old policy of the later ones.
+serving as the old policy of the later ones. Every log-prob (policy, old policy, reference) is that
+of the distribution the answers were sampled from: logits divided by ``temperature``, as TRL does;
+``top_p < 1`` is refused (a truncated distribution's log-probs are not modelled).
 
 Run: ``train run --manifest workspace/manifests/stage2.parquet --model tiny`` (or ``--plan
 workspace/manifests/plan.json``). Data parallel: ``accelerate launch --multi_gpu --num_processes N
@@ -101,8 +103,8 @@ class GRPOConfig:
     # rollouts
     group_size: int = 8
     max_new_tokens: int = 128
-    temperature: float = 1.0
-    top_p: float = 1.0
+    temperature: float = 1.0  # the policy, old policy and reference log-probs are taken at it too
+    top_p: float = 1.0  # only 1: the log-probs of a truncated distribution are not modelled
     # reward = iou_weight * IoU + format_weight * format (the paper's alpha and beta)
     iou_weight: float = 1.0
     format_weight: float = 1.0
@@ -145,8 +147,13 @@ class GRPOConfig:
             p.append(f"loss_level must be one of {', '.join(losses.LEVELS)}")
         if self.precision not in ("auto", "fp32", "bf16"):
             p.append("precision must be auto, fp32 or bf16")
-        if not (self.temperature > 0 and 0 < self.top_p <= 1):
-            p.append("temperature must be > 0 (GRPO needs varied answers) and top_p in (0, 1]")
+        if not self.temperature > 0:
+            p.append("temperature must be > 0 (GRPO needs varied answers)")
+        if self.top_p != 1:
+            p.append(
+                f"top_p {self.top_p}: train run samples from the full distribution (top_p 1); the ratio "
+                "and KL would need the log-probs of the truncated one, which are not modelled (use temperature)"
+            )
         if p:
             raise ValueError("; ".join(p))
 
@@ -292,7 +299,9 @@ def rollout(
     ref_logp = None
     if ref_model is not None:
         with torch.no_grad(), autocast():
-            ref_logp = prefix_logprobs(ref_model, inputs, roll.tokens, roll.mask, g)  # [B*G, T]
+            ref_logp = prefix_logprobs(
+                ref_model, inputs, roll.tokens, roll.mask, g, temperature=cfg.temperature
+            )  # [B*G, T]
     return RolloutBatch(
         examples=list(examples), tokens=roll.tokens, mask=roll.mask, finished=roll.finished,
         rewards=rewards.to(device), iou=stats[..., 1].to(device), fmt=stats[..., 2].to(device),
@@ -305,10 +314,11 @@ def rollout(
 def grpo_loss(
     model, batch: RolloutBatch, cfg: GRPOConfig, normaliser: float, autocast, call=None
 ) -> losses.LossOut:
-    """The micro-batch's share of the step's loss (its sum / the whole batch's count)."""
+    """The micro-batch's share of the step's loss (its sum / the whole batch's count). Log-probs
+    are those of the distribution that sampled: logits / temperature, like the reference's."""
     with autocast():
         logp = prefix_logprobs(
-            model, batch.inputs, batch.tokens, batch.mask, cfg.group_size, call
+            model, batch.inputs, batch.tokens, batch.mask, cfg.group_size, call, temperature=cfg.temperature
         )  # [B*G, T]
     if cfg.num_iterations > 1 and batch.old_logp is None:
         batch.old_logp = logp.detach()  # first use: the weights that sampled are the weights here

@@ -7,10 +7,14 @@ prefilling) and G separate ``generate`` calls repeat entirely (vision tower incl
 
 Log-probs. ``Rollout.logprobs`` holds, for every sampled token, the log-probability under the *raw*
 policy: ``log_softmax`` of the model's logits at temperature 1, over the full vocabulary, before
-suppression, temperature and top-p. That is the quantity a policy-gradient trainer and its KL term
-need, and what ``completion_logprobs`` recomputes from a fresh forward (tests hold the two equal to
-1e-4 in float32). ``prefix_logprobs`` gives the same numbers with the rollout's shared prefix (the
-GRPO policy and reference forwards). Sampling itself draws from the processed distribution.
+suppression, temperature and top-p (what scoring records), and what ``completion_logprobs``
+recomputes from a fresh forward (tests hold the two equal to 1e-4 in float32). Both teacher-forced
+functions take ``temperature``: the log-probs of ``log_softmax(logits / temperature)``, the
+distribution a sampler at that temperature draws from (as TRL computes them for its policy and
+reference). ``prefix_logprobs`` gives the same numbers with the rollout's shared prefix (the GRPO
+policy and reference forwards, at the run's sampling temperature). Top-p truncation is not
+modelled: its renormalised log-probs are -inf for a token outside another model's nucleus, so the
+GRPO trainer refuses ``top_p < 1``.
 
 Positions. Prompts are left-padded. Text positions count real tokens only (``cumsum(mask) - 1``),
 as ``generate`` does. Qwen2.5-VL uses 3-D mrope positions: the prompt's come from the model's own
@@ -300,8 +304,10 @@ def completion_logprobs(
     completions: torch.Tensor,
     completion_mask: torch.Tensor,
     k: int,
+    temperature: float = 1.0,
 ) -> torch.Tensor:
-    """[B*k, T] raw-policy log-prob of each completion token given its prompt (0 where masked).
+    """[B*k, T] log-prob of each completion token given its prompt at ``temperature`` (1: the raw
+    policy), 0 where masked.
 
     ``completions`` [B*k, T] are right-padded, rows prompt-major like ``Rollout``; the vision tower
     runs once per prompt and its features are repeated. Gradients flow when enabled (the trainer's
@@ -334,14 +340,14 @@ def completion_logprobs(
         **extra,
     )
     logits = out.logits[:, :-1].float()  # position L-1+j predicts completion token j
-    lp = logits.log_softmax(-1).gather(-1, completions[..., None]).squeeze(-1)
+    lp = (logits / temperature).log_softmax(-1).gather(-1, completions[..., None]).squeeze(-1)
     return lp * completion_mask.to(lp.dtype)
 
 
 def prefix_logprobs(
-    model, inputs, completions: torch.Tensor, mask: torch.Tensor, k: int, call=None
+    model, inputs, completions: torch.Tensor, mask: torch.Tensor, k: int, call=None, temperature: float = 1.0
 ) -> torch.Tensor:
-    """[B*k, T] raw-policy log-prob of each completion token, the prompt run once per prompt.
+    """[B*k, T] log-prob of each completion token at ``temperature``, the prompt run once per prompt.
 
     The same numbers as ``completion_logprobs`` (tests hold them equal), with the work of
     the rollout's shared prefix: the vision tower and the prompt's layers run on B rows with the
@@ -374,5 +380,5 @@ def prefix_logprobs(
         logits_to_keep=t,
     )
     logits = torch.cat([first[:, None], rest.logits[:, :-1].float()], 1)  # [B*k, T, V]
-    lp = logits.log_softmax(-1).gather(-1, completions[..., None]).squeeze(-1)  # [B*k, T]
+    lp = (logits / temperature).log_softmax(-1).gather(-1, completions[..., None]).squeeze(-1)  # [B*k, T]
     return lp * mask.to(lp.dtype)
