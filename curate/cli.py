@@ -310,9 +310,12 @@ def tier(
     per_dataset: Annotated[
         bool, typer.Option("--per-dataset/--pooled", help="Quantiles per dataset, or over all samples.")
     ] = True,
-    flat_var: Annotated[
-        float, typer.Option(help="no_signal: IoU variance at or below this means the answers score alike.")
-    ] = 1e-3,
+    iou_weight: Annotated[
+        float, typer.Option(help="no_signal: the trainer's reward weight of IoU (train run --iou-weight).")
+    ] = 1.0,
+    format_weight: Annotated[
+        float, typer.Option(help="no_signal: the trainer's reward weight of format (--format-weight).")
+    ] = 1.0,
     right_iou: Annotated[
         float, typer.Option(help="no_signal_right: every answer's IoU at least this.")
     ] = 0.5,
@@ -337,8 +340,8 @@ def tier(
 
     try:
         cfg = TierConfig(
-            easy=easy, hard=hard, per_dataset=per_dataset, by=by, flat_var=flat_var, right_iou=right_iou,
-            wrong_iou=wrong_iou, noise_agree=noise_agree, noise_conf=noise_conf, noise_miss=noise_miss,
+            easy=easy, hard=hard, per_dataset=per_dataset, by=by, iou_weight=iou_weight,
+            format_weight=format_weight, right_iou=right_iou, wrong_iou=wrong_iou, noise_agree=noise_agree, noise_conf=noise_conf, noise_miss=noise_miss,
             noise_min_parsed=noise_min_parsed, heuristic=HeuristicWeights(w_size, w_occlusion, w_expression),
         )  # fmt: skip
         outs = [run_tier(Workspace(workspace), cfg, r) for r in (run_id or [None])]

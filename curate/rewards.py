@@ -405,7 +405,8 @@ def iou_reward(pred: np.ndarray, gt: np.ndarray) -> float:
 
 
 def total_reward(iou: float, fmt: float, alpha: float = 1.0, beta: float = 1.0) -> float:
-    """alpha * IoU + beta * format (VLM-R1's weights default to 1 and 1)."""
+    """alpha * IoU + beta * format (VLM-R1's weights default to 1 and 1). Elementwise on arrays,
+    tensors and polars expressions too."""
     return alpha * iou + beta * fmt
 
 
@@ -453,3 +454,26 @@ def score_answer(
         None if len(gt) else "bad_gt",
         tuple(parsed.labels),
     )
+
+
+# ---------------------------------------------------------------------------- group signal
+
+ZERO_SPREAD = 1e-6  # a group's reward std below this: no spread, every GRPO advantage 0
+
+
+def no_spread(std, n):
+    """The trainer's zero-spread rule, defined once: a group with fewer than two scorable answers,
+    or whose rewards' sample standard deviation (Bessel-corrected, as the advantages divide by) is
+    below ``ZERO_SPREAD``, gives every answer advantage 0. Elementwise on numpy arrays, torch
+    tensors and polars expressions alike (``train.losses.group_advantages`` and ``curate tier``)."""
+    return (n < 2) | (std < ZERO_SPREAD)
+
+
+def no_signal(iou, fmt, alpha: float = 1.0, beta: float = 1.0) -> bool:
+    """Whether GRPO sees no signal in one group of answers: their rewards ``total_reward(iou, fmt)``
+    (the trainer's own, with its alpha and beta) do not spread (``no_spread``). IoUs 0.27-0.33 do
+    spread (advantages up to +-1.5), and so do all-IoU-0 answers of which some fail the format."""
+    r = total_reward(np.asarray(iou, dtype=np.float64), np.asarray(fmt, dtype=np.float64), alpha, beta)
+    r = r[np.isfinite(r)]
+    std = float(np.std(r, ddof=1)) if r.size >= 2 else 0.0
+    return bool(no_spread(std, r.size))

@@ -24,12 +24,16 @@ reason; the first rule that matches wins):
                       >= noise_agree), confidently (mean exp(mean_logprob) >= noise_conf), at least
                       noise_min_parsed of them parsed, and every one misses the annotation
                       (max IoU < noise_miss): the annotation is the likelier mistake
-    no_signal_right   every answer equally right: IoU variance <= flat_var and min IoU >= right_iou
-    no_signal_wrong   every answer equally wrong: IoU variance <= flat_var and max IoU < wrong_iou
+    no_signal_right   no signal, and every answer right: min IoU >= right_iou
+    no_signal_wrong   no signal, and every answer wrong: max IoU < wrong_iou
 
-GRPO normalises rewards within a group; a group whose answers all score alike has zero advantage
-and teaches nothing, and a confidently "wrong" group that contradicts a bad label teaches the
-label's mistake. Without log-probs confidence is unknown and nothing is flagged as label noise.
+"No signal" is what the trainer sees: the answers' GRPO rewards alpha * IoU + beta * format
+(``iou_weight``, ``format_weight``: give ``train run``'s) do not spread by the trainer's own rule,
+``curate.rewards.no_spread`` (sample std below ``ZERO_SPREAD`` = 1e-6), under which every
+advantage is 0. Advantages are divided by the group's std, so any spread above that is a signal:
+IoUs of 0.27-0.33, or all-IoU-0 answers of which some fail the format, move the policy. A
+confidently "wrong" group that contradicts a bad label teaches the label's mistake. Without
+log-probs confidence is unknown and nothing is flagged as label noise.
 
 The core (``answer_evidence``, ``tier``) is pure: frames in, frames out. ``run_tier`` reads the
 run from DuckDB and writes ``tiers`` / ``tier_runs`` (a rerun with the same result is a no-op).
@@ -47,7 +51,7 @@ import polars as pl
 import pyarrow as pa
 
 import data_schemas as ds
-from curate.rewards import match_iou
+from curate.rewards import match_iou, no_spread, total_reward
 from curate.workspace import Workspace, now, replace_rows
 
 BY = ("model", "heuristic")
@@ -76,7 +80,8 @@ class TierConfig:
     hard: float = 0.3
     per_dataset: bool = True
     by: str = "model"
-    flat_var: float = 1e-3  # IoU variance at or below this: the answers score alike (std <~ 0.03)
+    iou_weight: float = 1.0  # the trainer's reward weights (train run --iou-weight/--format-weight):
+    format_weight: float = 1.0  # "no signal" is judged on its alpha * IoU + beta * format
     right_iou: float = 0.5
     wrong_iou: float = 0.5
     noise_agree: float = 0.7
@@ -102,13 +107,16 @@ class TierConfig:
 # the pure core
 
 
-def answer_evidence(rollouts: pl.DataFrame) -> pl.DataFrame:
+def answer_evidence(rollouts: pl.DataFrame, alpha: float = 1.0, beta: float = 1.0) -> pl.DataFrame:
     """Per sample, what the filters read from its G answers: n_answers, parsed_share, iou_min,
-    consensus (mean pairwise IoU of the parsed answers' boxes, one-to-one matched as the reward is;
-    null with fewer than 2 parsed) and confidence (mean exp(mean_logprob) of the parsed answers;
-    null when no parsed answer has a log-prob)."""
+    reward_std (sample std of the trainer's rewards alpha * IoU + beta * format, a parsed answer
+    scoring format 1; 0 with one answer), consensus (mean pairwise IoU of the parsed answers' boxes,
+    one-to-one matched as the reward is; null with fewer than 2 parsed) and confidence (mean
+    exp(mean_logprob) of the parsed answers; null when no parsed answer has a log-prob)."""
+    reward = total_reward(pl.col("iou").fill_nan(0.0), pl.col("parsed_ok").cast(pl.Float64), alpha, beta)
     base = rollouts.group_by("sample_id").agg(
         pl.len().alias("n_answers"),
+        reward.std(ddof=1).fill_null(0.0).alias("reward_std"),
         pl.col("parsed_ok").cast(pl.Float64).mean().alias("parsed_share"),
         pl.col("iou").fill_nan(0.0).min().alias("iou_min"),
         pl.col("mean_logprob").filter(pl.col("parsed_ok")).clip(-50.0, 0.0).exp().mean().alias("confidence"),
@@ -192,7 +200,7 @@ def heuristic_difficulty(samples: pl.DataFrame, pool: str, w: HeuristicWeights) 
 
 def filter_reason(cfg: TierConfig) -> pl.Expr:
     """The first matching filter's name, or null (kept)."""
-    flat = pl.col("iou_var") <= cfg.flat_var
+    flat = no_spread(pl.col("reward_std"), pl.col("n_answers"))
     noise = (
         (pl.col("parsed_share") >= cfg.noise_min_parsed)
         & (pl.col("consensus") >= cfg.noise_agree)
@@ -284,11 +292,13 @@ def tier(
     df = (
         scores.select("sample_id", "iou_mean", "iou_var", "iou_max", "s_diff")
         .join(samples.select(feats), on="sample_id", how="inner")
-        .join(evidence.select("sample_id", "parsed_share", "iou_min", "consensus", "confidence"),
-              on="sample_id", how="left")
+        .join(evidence.select("sample_id", "n_answers", "parsed_share", "iou_min", "reward_std", "consensus",
+                              "confidence"), on="sample_id", how="left")
         .with_columns(
             pl.col("iou_min").fill_null(pl.col("iou_mean")),
             pl.col("parsed_share").fill_null(0.0),
+            pl.col("n_answers").fill_null(0),
+            pl.col("reward_std").fill_null(0.0),
             (pl.col("dataset") if cfg.per_dataset else pl.lit("all")).alias("pool"),
         )
     )  # fmt: skip
@@ -392,7 +402,8 @@ def run_tier(ws: Workspace, cfg: TierConfig, run_id: str | None = None) -> TierO
             "SELECT difficulty, formulas FROM score_runs WHERE run_id = ?", [run_id]
         ).fetchone()
         s_diff_formula = json.loads(formulas).get("s_diff") if formulas else None
-        result = tier(scores, samples, answer_evidence(rollouts), cfg, run_id)
+        evidence = answer_evidence(rollouts, cfg.iou_weight, cfg.format_weight)
+        result = tier(scores, samples, evidence, cfg, run_id)
         dig = digest(result.table, cfg, run_id)
         if old and old[0][0] == dig:
             return TierOutcome(run_id, False, result.summary)

@@ -208,6 +208,7 @@ TIERS = _schema(
         _f("iou_min", F64, False),
         _f("consensus", F64),  # mean pairwise IoU between the parsed answers; null if < 2 parsed
         _f("confidence", F64),  # mean exp(mean_logprob) of the parsed answers; null if unknown
+        _f("reward_std", F64),  # std of the answers' GRPO rewards (no signal: below ZERO_SPREAD)
     ],
 )
 

@@ -13,6 +13,7 @@ from curate.rewards import (
     iou_matrix,
     iou_reward,
     match_iou,
+    no_signal,
     parse_answer,
     sanitize,
     score_answer,
@@ -338,3 +339,32 @@ def test_score_answer_failures_score_zero(text, to_pixels, reason):
 def test_unreadable_ground_truth_is_visible_not_a_crash():
     s = score_answer("[0, 0, 10, 10]", [[0, 0, 10]], 100, 100)
     assert s.ok and s.format == 1.0 and s.iou == 0.0 and s.reason == "bad_gt"
+
+
+# ---------------------------------------------------------------------------- no signal: what GRPO sees
+
+NO_SIGNAL_CASES = [
+    # (IoUs, format rewards, alpha, beta, no signal?)
+    ([0.6] * 8, [1.0] * 8, 1.0, 1.0, True),  # every answer alike
+    ([0.0] * 8, [0.0] * 8, 1.0, 1.0, True),  # every answer unparsed
+    ([0.9], [1.0], 1.0, 1.0, True),  # one answer: nothing to compare
+    # issue 14's examples, which a variance threshold of 1e-3 on the IoUs called "no signal":
+    (list(np.linspace(0.27, 0.33, 8)), [1.0] * 8, 1.0, 1.0, False),  # IoU variance 3.9e-4, advantages +-1.42
+    ([0.0] * 8, [1.0] * 6 + [0.0] * 2, 1.0, 1.0, False),  # all IoU 0, 2 of 8 format failures
+    ([0.0] * 8, [1.0] * 6 + [0.0] * 2, 1.0, 0.0, True),  # ... unless the trainer ignores format
+    ([0.2, 0.4] * 4, [1.0] * 8, 0.0, 1.0, True),  # ... or IoU
+]
+
+
+@pytest.mark.parametrize("iou, fmt, alpha, beta, expected", NO_SIGNAL_CASES)
+def test_no_signal_is_the_trainers_zero_spread(iou, fmt, alpha, beta, expected):
+    import torch
+
+    from train.losses import group_advantages
+
+    assert no_signal(iou, fmt, alpha, beta) is expected
+    # the trainer's advantages of the same group, from its own reward: all 0 exactly when no signal
+    rewards = torch.tensor([[total_reward(i, f, alpha, beta) for i, f in zip(iou, fmt, strict=True)]])
+    adv, zero = group_advantages(rewards.float())
+    assert bool(zero[0]) is expected
+    assert bool((adv == 0).all()) is expected

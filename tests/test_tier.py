@@ -52,8 +52,11 @@ def rollouts_for(sid, ious, boxes=None, lp=-0.2, parsed=None):
     ]
 
 
-def frames(groups: dict[str, list[dict]], samples: list[dict] | None = None, s_diff=None):
-    """scores, samples and evidence frames from rollouts per sample (S_diff = 1 - mean IoU unless given)."""
+def frames(
+    groups: dict[str, list[dict]], samples: list[dict] | None = None, s_diff=None, alpha=1.0, beta=1.0
+):
+    """scores, samples and evidence frames from rollouts per sample (S_diff = 1 - mean IoU unless
+    given; evidence with the trainer's reward weights alpha, beta)."""
     ro = pl.DataFrame(
         [r for g in groups.values() for r in g],
         schema={"sample_id": pl.String, "k": pl.Int32, "parsed_ok": pl.Boolean,
@@ -65,7 +68,7 @@ def frames(groups: dict[str, list[dict]], samples: list[dict] | None = None, s_d
         rows.append(dict(sample_id=sid, iou_mean=ious.mean(), iou_var=ious.var(), iou_max=ious.max(),
                          s_diff=s_diff[sid] if s_diff else 1 - ious.mean()))  # fmt: skip
     samples = samples or [sample_row(sid) for sid in groups]
-    return pl.DataFrame(rows), pl.DataFrame(samples), answer_evidence(ro)
+    return pl.DataFrame(rows), pl.DataFrame(samples), answer_evidence(ro, alpha, beta)
 
 
 def mixed(sid, level):
@@ -169,8 +172,35 @@ def test_all_equal_groups_have_no_signal_and_keep_their_reason():
     assert got["wrong_parsed"]["filter_reason"] == "no_signal_wrong"
     for sid in ("signal", "almost_right"):
         assert got[sid]["kept"] and got[sid]["filter_reason"] is None
-    # thresholds are parameters: a looser right_iou still flags, a tighter flat_var frees
+    # thresholds are parameters: a stricter right_iou frees
     assert by_id(tier(*frames(groups), TierConfig(right_iou=0.99), "r"))["right"]["kept"]
+
+
+def test_no_signal_means_no_grpo_advantage_under_the_trainers_reward():
+    """Issue 14, item 4: an IoU variance under 1e-3 is not "no signal": GRPO divides by the
+    group's std, so IoUs of 0.27-0.33 give advantages up to +-1.5, and all-IoU-0 answers of which 2
+    of 8 fail the format give +0.54 / -1.62."""
+    groups = {
+        "close": rollouts_for("close", list(np.linspace(0.27, 0.33, G))),
+        "format_split": rollouts_for("format_split", [0.0] * G, parsed=[True] * 6 + [False] * 2, lp=-3.0),
+        "tied": rollouts_for("tied", [0.3] * G),
+    }
+    got = by_id(tier(*frames(groups), TierConfig(), "r"))
+    assert got["close"]["kept"] and got["close"]["filter_reason"] is None
+    assert got["format_split"]["kept"] and got["format_split"]["filter_reason"] is None
+    assert got["format_split"]["reward_std"] == pytest.approx(np.std([1] * 6 + [0] * 2, ddof=1))
+    assert got["tied"]["filter_reason"] == "no_signal_wrong" and got["tied"]["reward_std"] == 0.0
+    # the same rule as the trainer's: the flag is exactly "every advantage is 0"
+    import torch
+
+    from train.losses import group_advantages
+
+    for sid, g in groups.items():
+        rewards = torch.tensor([[r["iou"] + float(r["parsed_ok"]) for r in g]], dtype=torch.float32)
+        assert bool(group_advantages(rewards)[1][0]) is (got[sid]["filter_reason"] is not None)
+    # with the trainer's weights: a run that ignores the format sees no signal in format_split
+    no_fmt = by_id(tier(*frames(groups, alpha=1.0, beta=0.0), TierConfig(format_weight=0.0), "r"))
+    assert no_fmt["format_split"]["filter_reason"] == "no_signal_wrong"
 
 
 def test_consistent_confident_misses_are_suspected_label_noise():
@@ -192,7 +222,7 @@ def test_consistent_confident_misses_are_suspected_label_noise():
     # answers that disagree, or are unsure, or mostly unparsed are "wrong", not evidence against the label
     assert got["scattered"]["filter_reason"] == "no_signal_wrong" and got["scattered"]["consensus"] < 0.1
     assert got["unsure"]["filter_reason"] == "no_signal_wrong"
-    assert got["half_parsed"]["filter_reason"] == "no_signal_wrong"
+    assert got["half_parsed"]["filter_reason"] is None  # half the answers fail the format: a signal
     # without log-probs confidence is unknown: never flagged as label noise
     groups["noisy"] = rollouts_for("noisy", [0.0] * G, boxes=jitter, lp=None)
     got = by_id(tier(*frames(groups), TierConfig(), "r"))

@@ -37,9 +37,10 @@ from dataclasses import dataclass
 
 import torch
 
+from curate.rewards import no_spread  # the zero-spread rule, shared with `curate tier`'s no-signal filter
+
 LEVELS = ("sequence", "token")
 ADV_EPS = 1e-4  # TRL's epsilon in (r - mean) / (std + eps)
-ZERO_SPREAD = 1e-6  # a group std below this is "no spread"
 
 
 def group_advantages(
@@ -56,7 +57,7 @@ def group_advantages(
     mean = r.sum(-1, keepdim=True) / n.clamp(min=1)  # [B, 1]
     dev = torch.where(valid, rewards - mean, torch.zeros_like(rewards))  # [B, G]
     std = (dev.pow(2).sum(-1, keepdim=True) / (n - 1).clamp(min=1)).sqrt()  # [B, 1]
-    zero = (n < 2) | (std < ZERO_SPREAD)  # [B, 1]
+    zero = no_spread(std, n)  # [B, 1]: fewer than 2 finite rewards, or std < ZERO_SPREAD
     adv = dev / (std + eps) if scale else dev  # [B, G]
     adv = torch.where(valid & ~zero, adv, torch.zeros_like(adv))
     return adv, zero.squeeze(-1)
