@@ -320,6 +320,13 @@ def tier(
         float, typer.Option(help="no_signal_right: every answer's IoU at least this.")
     ] = 0.5,
     wrong_iou: Annotated[float, typer.Option(help="no_signal_wrong: every answer's IoU below this.")] = 0.5,
+    drop_all_wrong: Annotated[
+        bool,
+        typer.Option(
+            "--drop-all-wrong/--keep-all-wrong",
+            help="Flag (no_signal_wrong) samples no answer gets right, without signal (default: kept).",
+        ),
+    ] = False,
     noise_agree: Annotated[
         float, typer.Option(help="label_noise: mean pairwise IoU between the answers at least this.")
     ] = 0.7,
@@ -341,8 +348,10 @@ def tier(
     try:
         cfg = TierConfig(
             easy=easy, hard=hard, per_dataset=per_dataset, by=by, iou_weight=iou_weight,
-            format_weight=format_weight, right_iou=right_iou, wrong_iou=wrong_iou, noise_agree=noise_agree, noise_conf=noise_conf, noise_miss=noise_miss,
-            noise_min_parsed=noise_min_parsed, heuristic=HeuristicWeights(w_size, w_occlusion, w_expression),
+            format_weight=format_weight, right_iou=right_iou, wrong_iou=wrong_iou,
+            drop_all_wrong=drop_all_wrong, noise_agree=noise_agree, noise_conf=noise_conf,
+            noise_miss=noise_miss, noise_min_parsed=noise_min_parsed,
+            heuristic=HeuristicWeights(w_size, w_occlusion, w_expression),
         )  # fmt: skip
         outs = [run_tier(Workspace(workspace), cfg, r) for r in (run_id or [None])]
     except (TierError, WorkspaceError) as e:
@@ -368,6 +377,13 @@ def print_tier_summary(out) -> None:
         f"model vs heuristic difficulty Spearman {_num(s['spearman'])}"
         + ("" if out.changed else " (unchanged: nothing written)")
     )
+    if s.get("all_wrong_kept_by_tier"):
+        kept = s["all_wrong_kept_by_tier"]
+        console.print(
+            f"{sum(kept.values())} samples no answer gets right are kept ("
+            + ", ".join(f"{t} {n}" for t, n in kept.items())
+            + "); --drop-all-wrong flags them"
+        )
     if s["n_missing_samples"]:
         console.print(f"note: {s['n_missing_samples']} scored samples no longer exist in samples")
 

@@ -25,7 +25,13 @@ reason; the first rule that matches wins):
                       noise_min_parsed of them parsed, and every one misses the annotation
                       (max IoU < noise_miss): the annotation is the likelier mistake
     no_signal_right   no signal, and every answer right: min IoU >= right_iou
-    no_signal_wrong   no signal, and every answer wrong: max IoU < wrong_iou
+    no_signal_wrong   only with ``drop_all_wrong``: no signal, and every answer wrong (max IoU
+                      < wrong_iou)
+
+All-wrong samples are kept by default: they are the hardest the model meets, what a curriculum's
+last stage is for, and they rank at the hard end by their S_diff (the miss is largest at mean IoU
+0), so they are tiered ``hard`` like any kept sample there (quantiles stay quantiles: where they
+are more than the ``hard`` share, the least hard of them fall in ``medium``).
 
 "No signal" is what the trainer sees: the answers' GRPO rewards alpha * IoU + beta * format
 (``iou_weight``, ``format_weight``: give ``train run``'s) do not spread by the trainer's own rule,
@@ -88,6 +94,7 @@ class TierConfig:
     noise_conf: float = 0.6
     noise_miss: float = 0.3
     noise_min_parsed: float = 0.75
+    drop_all_wrong: bool = False  # flag (no_signal_wrong) the samples no answer gets right, without signal
     heuristic: HeuristicWeights = field(default_factory=HeuristicWeights)
 
     def __post_init__(self):
@@ -212,7 +219,7 @@ def filter_reason(cfg: TierConfig) -> pl.Expr:
         .then(pl.lit("label_noise"))
         .when(flat & (pl.col("iou_min") >= cfg.right_iou))
         .then(pl.lit("no_signal_right"))
-        .when(flat & (pl.col("iou_max") < cfg.wrong_iou))
+        .when(flat & (pl.col("iou_max") < cfg.wrong_iou) & pl.lit(cfg.drop_all_wrong))
         .then(pl.lit("no_signal_wrong"))
         .otherwise(pl.lit(None, pl.String))
     )
@@ -321,6 +328,8 @@ def _summary(df: pl.DataFrame, n_scored: int, cfg: TierConfig) -> dict[str, Any]
         d = per_ds.setdefault(r["dataset"], {"easy": 0, "medium": 0, "hard": 0, "flagged": 0})
         d[key] += r["len"]
     reasons = df.filter(~pl.col("kept")).group_by("filter_reason").len()
+    all_wrong = no_spread(pl.col("reward_std"), pl.col("n_answers")) & (pl.col("iou_max") < cfg.wrong_iou)
+    kept_wrong = df.filter(all_wrong & pl.col("kept")).group_by("tier").len()
     rho_ds = {}
     for (name,), g in df.group_by("dataset", maintain_order=True):
         rho_ds[name] = spearman(g["s_diff"], g["h_diff"])
@@ -331,6 +340,7 @@ def _summary(df: pl.DataFrame, n_scored: int, cfg: TierConfig) -> dict[str, Any]
         "n_kept": int(df["kept"].sum()),
         "n_flagged": int((~df["kept"]).sum()),
         "flagged_by_reason": {r: n for r, n in sorted(reasons.iter_rows())},
+        "all_wrong_kept_by_tier": {t: n for t, n in sorted(kept_wrong.iter_rows())},
         "per_dataset": dict(sorted(per_ds.items())),
         "spearman": spearman(df["s_diff"], df["h_diff"]),
         "spearman_per_dataset": dict(sorted(rho_ds.items())),

@@ -199,7 +199,7 @@ TIERS = _schema(
         _f("s_diff", F64, False),  # the model's S_diff (whichever scorer ranked the tiers)
         _f("rank", pa.int64(), False),  # 1 = easiest in its pool, by the scorer's difficulty
         _f("kept", B, False),
-        _f("filter_reason", S),  # null when kept; no_signal_right / no_signal_wrong / label_noise
+        _f("filter_reason", S),  # null when kept; label_noise, no_signal_right, no_signal_wrong (a flag)
         _f("scorer", S, False),  # "model" (S_diff) or "heuristic" (h_diff): one row set per (run_id, scorer)
         _f("dataset", S, False),
         _f("pool", S, False),  # the quantiles' population: the dataset, or "all" when pooled

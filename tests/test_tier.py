@@ -138,13 +138,22 @@ def test_quantiles_are_cut_over_kept_rows_and_flagged_rows_get_the_tier_of_their
     s_diff = {f"k{i}": 0.1 + 0.05 * i for i in range(10)}
     groups["solved"] = rollouts_for("solved", [0.97] * G)  # no signal, easiest
     s_diff["solved"] = 0.01
-    groups["hopeless"] = rollouts_for("hopeless", [0.0] * G)  # no signal, hardest
+    groups["hopeless"] = rollouts_for("hopeless", [0.0] * G, lp=-3.0)  # no signal, hardest, unsure
     s_diff["hopeless"] = 0.9
-    got = by_id(tier(*frames(groups, s_diff=s_diff), TierConfig(), "r"))
+    got = by_id(tier(*frames(groups, s_diff=s_diff), TierConfig(drop_all_wrong=True), "r"))
     kept = [got[f"k{i}"]["tier"] for i in range(10)]
     assert kept == ["easy"] * 4 + ["medium"] * 3 + ["hard"] * 3  # exactly 40/30/30 of the kept
     assert (got["solved"]["tier"], got["solved"]["kept"], got["solved"]["rank"]) == ("easy", False, 1)
     assert (got["hopeless"]["tier"], got["hopeless"]["kept"], got["hopeless"]["rank"]) == ("hard", False, 12)
+    # by default the sample no answer gets right stays, the hardest of the kept: 4 easy, 4 medium, 3 hard
+    got = by_id(tier(*frames(groups, s_diff=s_diff), TierConfig(), "r"))
+    assert (got["hopeless"]["tier"], got["hopeless"]["kept"], got["hopeless"]["filter_reason"]) == (
+        "hard",
+        True,
+        None,
+    )
+    kept = [got[f"k{i}"]["tier"] for i in range(10)]
+    assert kept == ["easy"] * 4 + ["medium"] * 4 + ["hard"] * 2
 
 
 def test_bad_fractions_and_scorers_are_refused():
@@ -168,10 +177,12 @@ def test_all_equal_groups_have_no_signal_and_keep_their_reason():
     }
     got = by_id(tier(*frames(groups), TierConfig(), "r"))
     assert got["right"]["filter_reason"] == "no_signal_right" and not got["right"]["kept"]
-    assert got["wrong"]["filter_reason"] == "no_signal_wrong" and not got["wrong"]["kept"]
-    assert got["wrong_parsed"]["filter_reason"] == "no_signal_wrong"
-    for sid in ("signal", "almost_right"):
+    for sid in ("signal", "almost_right", "wrong", "wrong_parsed"):  # all-wrong samples stay by default
         assert got[sid]["kept"] and got[sid]["filter_reason"] is None
+    dropped = by_id(tier(*frames(groups), TierConfig(drop_all_wrong=True), "r"))
+    assert dropped["wrong"]["filter_reason"] == "no_signal_wrong" and not dropped["wrong"]["kept"]
+    assert dropped["wrong_parsed"]["filter_reason"] == "no_signal_wrong"
+    assert dropped["signal"]["kept"] and dropped["right"]["filter_reason"] == "no_signal_right"
     # thresholds are parameters: a stricter right_iou frees
     assert by_id(tier(*frames(groups), TierConfig(right_iou=0.99), "r"))["right"]["kept"]
 
@@ -189,7 +200,10 @@ def test_no_signal_means_no_grpo_advantage_under_the_trainers_reward():
     assert got["close"]["kept"] and got["close"]["filter_reason"] is None
     assert got["format_split"]["kept"] and got["format_split"]["filter_reason"] is None
     assert got["format_split"]["reward_std"] == pytest.approx(np.std([1] * 6 + [0] * 2, ddof=1))
+    # (all wrong: kept unless --drop-all-wrong, which flags exactly the groups without signal)
+    got = by_id(tier(*frames(groups), TierConfig(drop_all_wrong=True), "r"))
     assert got["tied"]["filter_reason"] == "no_signal_wrong" and got["tied"]["reward_std"] == 0.0
+    assert got["close"]["filter_reason"] is None and got["format_split"]["filter_reason"] is None
     # the same rule as the trainer's: the flag is exactly "every advantage is 0"
     import torch
 
@@ -199,7 +213,9 @@ def test_no_signal_means_no_grpo_advantage_under_the_trainers_reward():
         rewards = torch.tensor([[r["iou"] + float(r["parsed_ok"]) for r in g]], dtype=torch.float32)
         assert bool(group_advantages(rewards)[1][0]) is (got[sid]["filter_reason"] is not None)
     # with the trainer's weights: a run that ignores the format sees no signal in format_split
-    no_fmt = by_id(tier(*frames(groups, alpha=1.0, beta=0.0), TierConfig(format_weight=0.0), "r"))
+    no_fmt = by_id(
+        tier(*frames(groups, alpha=1.0, beta=0.0), TierConfig(format_weight=0.0, drop_all_wrong=True), "r")
+    )
     assert no_fmt["format_split"]["filter_reason"] == "no_signal_wrong"
 
 
@@ -216,16 +232,21 @@ def test_consistent_confident_misses_are_suspected_label_noise():
             "half_parsed", [0.0] * G, boxes=[off] * G, lp=-0.1, parsed=[True, False] * 4
         ),
     }
-    got = by_id(tier(*frames(groups), TierConfig(), "r"))
+    cfg = TierConfig(drop_all_wrong=True)
+    got = by_id(tier(*frames(groups), cfg, "r"))
     assert got["noisy"]["filter_reason"] == "label_noise"
     assert got["noisy"]["consensus"] > 0.9 and got["noisy"]["confidence"] > 0.85
     # answers that disagree, or are unsure, or mostly unparsed are "wrong", not evidence against the label
     assert got["scattered"]["filter_reason"] == "no_signal_wrong" and got["scattered"]["consensus"] < 0.1
     assert got["unsure"]["filter_reason"] == "no_signal_wrong"
     assert got["half_parsed"]["filter_reason"] is None  # half the answers fail the format: a signal
+    # label noise stays a filter when all-wrong samples are kept (the default)
+    default = by_id(tier(*frames(groups), TierConfig(), "r"))
+    assert default["noisy"]["filter_reason"] == "label_noise" and not default["noisy"]["kept"]
+    assert default["scattered"]["kept"] and default["unsure"]["kept"]
     # without log-probs confidence is unknown: never flagged as label noise
     groups["noisy"] = rollouts_for("noisy", [0.0] * G, boxes=jitter, lp=None)
-    got = by_id(tier(*frames(groups), TierConfig(), "r"))
+    got = by_id(tier(*frames(groups), cfg, "r"))
     assert got["noisy"]["confidence"] is None and got["noisy"]["filter_reason"] == "no_signal_wrong"
 
 
@@ -357,7 +378,7 @@ def test_run_tier_writes_every_scored_sample_once_per_scorer(tiered):
     reasons = dict(
         rows(tiered, "SELECT filter_reason, count(*) FROM tiers WHERE run_id = 't' AND NOT kept GROUP BY 1")
     )
-    assert reasons.get("no_signal_right", 0) > 0
+    assert reasons.get("no_signal_right", 0) > 0 and "no_signal_wrong" not in reasons  # all-wrong stay
     assert rows(tiered, "SELECT count(*) FROM tiers WHERE kept = (filter_reason IS NOT NULL)") == [(0,)]
 
 
@@ -381,6 +402,13 @@ def test_tier_cli_prints_the_summary_and_fails_in_one_line(tiered, tmp_path):
     res = runner.invoke(app, ["tier", "-w", str(tiered.root)])
     assert res.exit_code == 0, res.output
     assert "Spearman" in res.output and "kept" in res.output and "coda" in res.output
+    ws = Workspace(tmp_path / "drop")
+    ws.root.mkdir()
+    shutil.copy2(tiered.db_path, ws.db_path)
+    res = runner.invoke(app, ["tier", "--drop-all-wrong", "-w", str(ws.root)])
+    assert res.exit_code == 0, res.output
+    (params,) = rows(ws, "SELECT params FROM tier_runs WHERE run_id = 't' AND scorer = 'model'")[0]
+    assert '"drop_all_wrong": true' in params
     for args, msg in (
         (["--easy", "0.8"], "easy + hard"),
         (["--run-id", "nope"], "no finished score run"),
