@@ -482,20 +482,69 @@ def report(
         list[str] | None,
         typer.Option(help="Score run to picture (repeatable; default: the latest finished one)."),
     ] = None,
+    cards: Annotated[
+        int,
+        typer.Option(help="Gallery: at most this many sample cards a page, picked in SQL (0: no gallery)."),
+    ] = 48,
     workspace: WorkspaceOpt = Path("workspace"),
 ):
-    """Difficulty pictures (PNG) and a one-page HTML under workspace/reports/."""
+    """Difficulty pictures (PNG), the sample gallery and a one-page HTML under workspace/reports/."""
     from curate.report import ReportError, run_report
 
+    if cards < 0:
+        fail(f"--cards {cards}: expected 0 or more")
     try:
-        out = run_report(Workspace(workspace), tuple(run_id or ()))
+        out = run_report(Workspace(workspace), tuple(run_id or ()), cards=cards)
     except (ReportError, WorkspaceError) as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
     for f in out.files:
         console.print(f"{'written ' if f.name in out.changed else 'unchanged'} {f}", highlight=False)
+    if out.gallery:
+        g = out.gallery
+        for f in g.pages:
+            console.print(f"{'written ' if f.name in g.changed else 'unchanged'} {f}", highlight=False)
+        drawn = sum(1 for n in g.changed if n.startswith("card-"))
+        console.print(
+            f"gallery: {g.n_cards} cards (at most {cards} a page), {drawn} images drawn, {len(g.removed)} removed",
+            highlight=False,
+        )
     console.print(f"open {out.out_dir / 'index.html'}", highlight=False)
+
+
+@app.command()
+def show(
+    sample_id: Annotated[str, typer.Argument(help="The sample's id (as `curate sql` shows it).")],
+    run_id: Annotated[
+        str | None, typer.Option(help="Score run whose answers to draw (default: the latest that scored it).")
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", "-o", help="PNG to write (default: workspace/reports/sample-ID.png)."),
+    ] = None,
+    workspace: WorkspaceOpt = Path("workspace"),
+):
+    """Draw one sample's card (image, ground truth, the G answers) as a PNG and print its numbers."""
+    from curate.gallery import GalleryError, answer_line, card_png, load_card, numbers
+    from curate.workspace import write_file_atomic
+
+    ws = Workspace(workspace)
+    try:
+        card = load_card(ws, sample_id, run_id)
+        path = out or ws.root / "reports" / f"sample-{sample_id.replace('/', '_').replace(':', '_')}.png"
+        write_file_atomic(path, card_png(card))
+    except (GalleryError, WorkspaceError) as e:
+        fail(str(e))
+    except OSError as e:
+        fail(os_error(e))
+    t = Table(show_header=False, box=None)
+    for label, value in numbers(card):
+        t.add_row(label, value)
+    for a in card.answers:
+        t.add_row(f"answer {a.k}", answer_line(a))
+    console.print(t)
+    console.print(f"written {path}", highlight=False)
 
 
 # ----------------------------------------------------------------------------------------------

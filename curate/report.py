@@ -7,6 +7,8 @@
     heuristic_vs_model.png   heuristic h_diff vs model S_diff, and the tier confusion matrix
     stages.png               tier and dataset composition of each manifest stage (if manifests exist)
     index.html               one page showing all of them, with the tier counts and the source run
+    gallery-*.html, card-*   the sample gallery: cards of chosen samples with their boxes drawn
+                             (curate/gallery.py; at most gallery.CAP cards a page, picked in SQL)
 
 A file whose bytes would not change is left alone, so a rerun touches nothing.
 """
@@ -23,6 +25,8 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from curate import gallery
+from curate.gallery import CAP, GalleryOutcome
 from curate.tier import TierError, resolve_run
 from curate.workspace import Workspace, write_file_atomic
 
@@ -306,7 +310,7 @@ def summary_table(d: ReportData) -> list[tuple]:
     return [tuple(t.columns), *t.iter_rows()]
 
 
-def render_html(d: ReportData, images: list[tuple[str, str]]) -> str:
+def render_html(d: ReportData, images: list[tuple[str, str]], gallery_html: str = "") -> str:
     rows = summary_table(d)
     head = "".join(f"<th>{html.escape(str(c))}</th>" for c in rows[0])
     body = "".join("<tr>" + "".join(f"<td>{html.escape(str(v))}</td>" for v in r) + "</tr>" for r in rows[1:])
@@ -335,7 +339,7 @@ figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; }} figcaption {{ color: #5
 <p>Score run(s) <code>{html.escape(", ".join(d.run_ids))}</code>: {d.rows.height} tiered samples. Flagged (kept = false): {html.escape(flagged)}.</p>
 {plan}
 <table><tr>{head}</tr>{body}</table>
-{figs}
+{gallery_html}{figs}
 </body></html>
 """
 
@@ -345,9 +349,10 @@ class ReportOutcome:
     out_dir: Path
     files: list[Path]
     changed: list[str]
+    gallery: GalleryOutcome | None = None
 
 
-def write(ws: Workspace, d: ReportData) -> ReportOutcome:
+def write(ws: Workspace, d: ReportData, cards: int = CAP) -> ReportOutcome:
     out = ws.root / "reports"
     out.mkdir(parents=True, exist_ok=True)
     files, changed, shown = [], [], []
@@ -359,12 +364,14 @@ def write(ws: Workspace, d: ReportData) -> ReportOutcome:
             changed.append(name)
         files.append(path)
         shown.append((name, caption))
+    g = gallery.write(ws, d.run_ids, out, cards) if cards > 0 else None
     index = out / "index.html"
-    if _write_if_changed(index, render_html(d, shown).encode()):
+    if _write_if_changed(index, render_html(d, shown, gallery.index_html(g, cards) if g else "").encode()):
         changed.append(index.name)
     files.append(index)
-    return ReportOutcome(out, files, changed)
+    return ReportOutcome(out, files, changed, g)
 
 
-def run_report(ws: Workspace, run_ids: list[str] | tuple[str, ...] = ()) -> ReportOutcome:
-    return write(ws, load(ws, run_ids))
+def run_report(ws: Workspace, run_ids: list[str] | tuple[str, ...] = (), cards: int = CAP) -> ReportOutcome:
+    """The pictures, the gallery (``cards`` a page at most; 0: none) and index.html."""
+    return write(ws, load(ws, run_ids), cards)

@@ -1,0 +1,654 @@
+"""The sample gallery of `curate report` and the card of `curate show`: what the scorer saw.
+
+Under ``workspace/reports/``, beside the report's pictures (static files, no server):
+
+    gallery-hardest.html      the hardest kept samples (highest S_diff)
+    gallery-label-noise.html  samples flagged label_noise, drawn at random (fixed seed)
+    gallery-no-signal.html    samples flagged no_signal_right / no_signal_wrong, at random, reasons interleaved
+    gallery-random.html       a random sample (fixed seed) of the kept samples of each tier
+    card-<digest>.jpg         a card's thumbnail with its boxes drawn; card-<digest>-full.jpg at full size
+
+A card is the image with the ground-truth boxes (solid green) and the G answers (dashed, one colour
+each, labelled with their IoU) drawn over it, and the sample's numbers. Every page holds at most
+``CAP`` cards (48), picked in DuckDB with ``ORDER BY ... LIMIT``: only the picked samples' rows and
+rollouts reach Python, so the cost is the same on a thousand samples or a million. Cards are shown
+by S_diff, hardest first; the filters (dataset, tier, reason, category) are plain JavaScript.
+
+Image files are named by a digest of everything drawn on them, so a rerun draws nothing it drew
+before and a changed score gets a new file; card files no page uses any more are removed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import html
+import io
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pyarrow as pa
+
+from curate.workspace import Workspace, write_file_atomic
+
+CAP = 48  # cards per page (the random page: CAP // 3 per tier)
+SEED = "gallery-v1"  # the "random" picks: md5(seed || sample_id) order, the same on every run
+STYLE_VERSION = 1  # bump when the drawing changes: every card file is redrawn
+THUMB_WIDTH = 360
+FULL_MIN_WIDTH = 640  # small images are enlarged to this width for the full-size view
+GT_COLOR = (0, 200, 0)
+ANSWER_COLORS = (
+    (230, 25, 75),
+    (67, 99, 216),
+    (245, 130, 49),
+    (145, 30, 180),
+    (66, 212, 244),
+    (240, 50, 230),
+    (255, 225, 25),
+    (154, 99, 36),
+)
+TIERS = ("easy", "medium", "hard")
+
+
+class GalleryError(Exception):
+    pass
+
+
+@dataclass(frozen=True)
+class Section:
+    key: str
+    file: str
+    title: str
+    picks: str  # how the cards are chosen, for the page
+
+
+SECTIONS = (
+    Section("hardest", "gallery-hardest.html", "Hardest kept samples",
+            f"the {CAP} kept samples with the highest S_diff"),
+    Section("label_noise", "gallery-label-noise.html", "Flagged label_noise",
+            f"up to {CAP} samples flagged label_noise (the answers agree with each other, confidently, "
+            "and all miss the annotation), drawn at random with a fixed seed"),
+    Section("no_signal", "gallery-no-signal.html", "No learning signal",
+            f"up to {CAP} samples flagged no_signal_right or no_signal_wrong (all G answers score alike), "
+            "drawn at random with a fixed seed, the two reasons interleaved"),
+    Section("random", "gallery-random.html", "Random sample per tier",
+            f"up to {CAP // 3} kept samples of each tier, drawn at random with a fixed seed"),
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Answer:
+    k: int
+    text: str
+    parsed_ok: bool
+    boxes: list[list[float]]
+    iou: float
+    fail_reason: str | None = None
+
+
+@dataclass
+class Card:
+    sample_id: str
+    dataset: str
+    split: str
+    task: str
+    prompt_text: str
+    category: str | None
+    condition: str
+    image_path: str | None
+    width: int
+    height: int
+    gt_boxes: list[list[float]]
+    run_id: str | None = None  # None: the sample was never scored
+    iou_mean: float | None = None
+    iou_var: float | None = None
+    p_sem: float | None = None
+    s_diff: float | None = None
+    tier: str | None = None  # None: scored, not tiered
+    kept: bool | None = None
+    filter_reason: str | None = None
+    answers: list[Answer] = field(default_factory=list)
+
+    @property
+    def reason(self) -> str:
+        """The filter value: the flag, 'kept', or 'untiered'."""
+        if self.kept is None:
+            return "untiered"
+        return self.filter_reason or "kept"
+
+
+# ----------------------------------------------------------------------------------------------
+# selection: every pick is made in SQL, with a LIMIT
+
+
+def _tiered_sql(n_runs: int) -> str:
+    """The model tiers of the runs, one row per sample (its latest run when several scored it)."""
+    sql = """
+SELECT t.run_id, t.sample_id, t.tier, t.s_diff, t.kept, t.filter_reason, t.dataset
+FROM tiers t {join}
+WHERE t.run_id IN (SELECT unnest($runs)) AND t.scorer = 'model'"""
+    if n_runs == 1:  # nothing to deduplicate: skip the window over every row
+        return sql.format(join="")
+    return sql.format(join="JOIN score_runs r USING (run_id)") + (
+        "\nQUALIFY row_number() OVER (PARTITION BY t.sample_id ORDER BY r.finished_at DESC, t.run_id DESC) = 1"
+    )
+
+
+def picks_sql(n_runs: int) -> str:
+    """Each section's (section, run_id, sample_id) picks. Every pick is a top-N (``ORDER BY ... LIMIT``,
+    which DuckDB keeps in a heap of N rows), never a sort or a window over all rows."""
+    rnd = "md5($seed || sample_id)"
+
+    def top(where: str, order: str, limit: str = "$cap", group: str = "") -> str:
+        return (f"(SELECT run_id, sample_id, {order} AS o, '{group}' AS g FROM t WHERE {where} "
+                f"ORDER BY o, sample_id LIMIT {limit})")  # fmt: skip
+
+    def interleaved(parts: list[str]) -> str:  # the first of each part, then the second, ...: at most $cap
+        rows = " UNION ALL ".join(parts)
+        return (f"(SELECT run_id, sample_id FROM (SELECT *, row_number() OVER (PARTITION BY g ORDER BY o, sample_id) "
+                f"AS n FROM ({rows})) ORDER BY n, g LIMIT $cap)")  # fmt: skip
+
+    flat = interleaved(
+        [top(f"filter_reason = '{r}'", rnd, group=r) for r in ("no_signal_right", "no_signal_wrong")]
+    )
+    tiers = interleaved([top(f"kept AND tier = '{t}'", rnd, "$per_tier", t) for t in TIERS])
+    return f"""
+WITH t AS ({_tiered_sql(n_runs)})
+SELECT 'hardest' AS section, run_id, sample_id FROM {top("kept", "-s_diff")}
+UNION ALL SELECT 'label_noise', run_id, sample_id FROM {top("filter_reason = 'label_noise'", rnd)}
+UNION ALL SELECT 'no_signal', * FROM {flat}
+UNION ALL SELECT 'random', * FROM {tiers}
+"""
+
+
+def totals_sql(n_runs: int) -> str:
+    return f"""
+WITH t AS ({_tiered_sql(n_runs)})
+SELECT count(*) FILTER (kept) AS hardest, count(*) FILTER (filter_reason = 'label_noise') AS label_noise,
+       count(*) FILTER (filter_reason IN ('no_signal_right', 'no_signal_wrong')) AS no_signal,
+       count(*) FILTER (kept) AS random
+FROM t
+"""
+
+
+# the picked samples' rows; `_picked` is a registered (run_id, sample_id) table of at most 4 CAP rows
+CARDS_SQL = """
+SELECT p.run_id, p.sample_id, s.dataset, s.split, s.task, s.prompt_text, s.category, s.condition, s.boxes,
+       i.image_root || '/' || i.file_name AS image_path, i.width, i.height,
+       sc.iou_mean, sc.iou_var, sc.p_sem, sc.s_diff, t.tier, t.kept, t.filter_reason
+FROM _picked p
+JOIN samples s ON s.sample_id = p.sample_id
+LEFT JOIN images i ON i.image_id = s.image_id
+LEFT JOIN scores sc ON sc.run_id = p.run_id AND sc.sample_id = p.sample_id
+LEFT JOIN tiers t ON t.run_id = p.run_id AND t.sample_id = p.sample_id AND t.scorer = 'model'
+"""
+
+ANSWERS_SQL = """
+SELECT r.run_id, r.sample_id, r.k, r.text, r.parsed_ok, r.boxes, r.iou, r.fail_reason
+FROM rollouts r JOIN _picked p ON r.run_id = p.run_id AND r.sample_id = p.sample_id
+ORDER BY r.run_id, r.sample_id, r.k
+"""
+
+# `curate show`: the sample, and the latest finished run that scored it (or the one asked for)
+SHOW_RUN_SQL = """
+SELECT s.run_id FROM scores s JOIN score_runs r USING (run_id)
+WHERE s.sample_id = $sid AND r.finished_at IS NOT NULL AND ($run IS NULL OR s.run_id = $run)
+ORDER BY r.finished_at DESC, s.run_id DESC LIMIT 1
+"""
+
+
+def _load_cards(con, picked: list[tuple[str | None, str]]) -> dict[tuple[str | None, str], Card]:
+    """Cards of the ``(run_id, sample_id)`` pairs (run None: the sample alone), with their answers."""
+    pairs = sorted(set(picked), key=lambda p: (p[0] or "", p[1]))
+    con.register(
+        "_picked",
+        pa.table({"run_id": pa.array([r for r, _ in pairs], pa.string()),
+                  "sample_id": pa.array([s for _, s in pairs], pa.string())}),
+    )  # fmt: skip
+    try:
+        rel = con.execute(CARDS_SQL)
+        cols = [d[0] for d in rel.description]
+        cards: dict[tuple[str | None, str], Card] = {}
+        for row in rel.fetchall():
+            r = dict(zip(cols, row, strict=True))
+            scored = r["iou_mean"] is not None
+            cards[(r["run_id"], r["sample_id"])] = Card(
+                sample_id=r["sample_id"], dataset=r["dataset"], split=r["split"], task=r["task"],
+                prompt_text=r["prompt_text"], category=r["category"], condition=r["condition"],
+                image_path=r["image_path"], width=int(r["width"] or 0), height=int(r["height"] or 0),
+                gt_boxes=[list(b) for b in r["boxes"]], run_id=r["run_id"] if scored else None,
+                iou_mean=r["iou_mean"], iou_var=r["iou_var"], p_sem=r["p_sem"], s_diff=r["s_diff"],
+                tier=r["tier"], kept=r["kept"], filter_reason=r["filter_reason"],
+            )  # fmt: skip
+        for run_id, sid, k, text, ok, boxes, iou, reason in con.execute(ANSWERS_SQL).fetchall():
+            card = cards.get((run_id, sid))
+            if card is not None:
+                card.answers.append(Answer(k, text, ok, [list(b) for b in boxes or []], iou, reason))
+    finally:
+        con.unregister("_picked")
+    return cards
+
+
+def select(con, run_ids: list[str], cap: int = CAP) -> tuple[dict[str, list[Card]], dict[str, int]]:
+    """The cards of every section (each sorted by S_diff, hardest first) and each section's total."""
+    params = {"runs": list(run_ids), "cap": cap, "per_tier": max(1, cap // 3), "seed": SEED}
+    picks = con.execute(picks_sql(len(run_ids)), params).fetchall()
+    (total_row,) = con.execute(totals_sql(len(run_ids)), {"runs": list(run_ids)}).fetchall()
+    totals = dict(zip([s.key for s in SECTIONS], total_row, strict=True))
+    cards = _load_cards(con, [(r, s) for _, r, s in picks])
+    out: dict[str, list[Card]] = {s.key: [] for s in SECTIONS}
+    for section, r, s in picks:
+        if (r, s) in cards:
+            out[section].append(cards[(r, s)])
+    for v in out.values():
+        v.sort(key=lambda c: (-(c.s_diff if c.s_diff is not None else -1.0), c.sample_id))
+    return out, totals
+
+
+def load_card(ws: Workspace, sample_id: str, run_id: str | None = None) -> Card:
+    """One sample's card, scored by ``run_id`` or by the latest finished run that scored it."""
+    import duckdb
+
+    with ws.connect(read_only=True) as con:
+        try:
+            if not con.execute("SELECT count(*) FROM samples WHERE sample_id = ?", [sample_id]).fetchall()[0][
+                0
+            ]:
+                raise GalleryError(f"no sample {sample_id!r} in {ws.db_path} (find ids with `curate sql`)")
+            found = con.execute(SHOW_RUN_SQL, {"sid": sample_id, "run": run_id}).fetchall()
+            if run_id is not None and not found:
+                raise GalleryError(
+                    f"score run {run_id!r} did not score sample {sample_id} (or is not finished)"
+                )
+            run = found[0][0] if found else None
+            return _load_cards(con, [(run, sample_id)])[(run, sample_id)]
+        except duckdb.Error as e:
+            raise GalleryError(f"{ws.db_path}: {str(e).splitlines()[0]}") from None
+
+
+# ----------------------------------------------------------------------------------------------
+# drawing (Pillow)
+
+
+def _font(size: int):
+    from PIL import ImageFont
+
+    return ImageFont.load_default(size=size)
+
+
+def _base_image(card: Card, width: int):
+    """The sample's image resized to ``width`` (a grey canvas saying why when it cannot be read)."""
+    from PIL import Image, ImageDraw
+
+    w0, h0 = card.width or 640, card.height or 360
+    size = (width, max(1, round(h0 * width / w0)))
+    try:
+        if not card.image_path:
+            raise OSError("no image row")
+        with Image.open(card.image_path) as im:
+            return im.convert("RGB").resize(size, Image.Resampling.BILINEAR)
+    except (OSError, ValueError) as e:
+        im = Image.new("RGB", size, (90, 90, 90))
+        ImageDraw.Draw(im).text((8, 8), f"image unreadable: {type(e).__name__}", fill=(255, 255, 255),
+                                font=_font(max(10, width // 40)))  # fmt: skip
+        return im
+
+
+def _dashed_rect(draw, box, color, width: int, dash: int, phase: int) -> None:
+    """A rectangle outline of dashes, ``width`` pixels thick inside the box (as Pillow's solid one)."""
+    x1, y1, x2, y2 = (round(v) for v in box)
+    w = width
+    # the outline walked clockwise from the top-left corner: (length, run [a, b) -> its rectangle)
+    edges = (
+        (x2 - x1 + 1, lambda a, b: (x1 + a, y1, x1 + b - 1, y1 + w - 1)),
+        (y2 - y1 + 1, lambda a, b: (x2 - w + 1, y1 + a, x2, y1 + b - 1)),
+        (x2 - x1 + 1, lambda a, b: (x2 - b + 1, y2 - w + 1, x2 - a, y2)),
+        (y2 - y1 + 1, lambda a, b: (x1, y2 - b + 1, x1 + w - 1, y2 - a)),
+    )
+    t = phase
+    for length, run in edges:
+        pos = 0
+        while pos < length:
+            end = min(length, pos + dash - t % dash)
+            if (t // dash) % 2 == 0:
+                draw.rectangle(run(pos, end), fill=color)
+            t += end - pos
+            pos = end
+
+
+def draw_boxes(im, card: Card, scale: float, labels: bool = True):
+    """Draw the ground truth (solid green) and each parsed answer (dashed, its own colour, labelled
+    ``k: IoU``) on ``im``, whose pixels are the original image's times ``scale``. Returns ``im``."""
+    from PIL import ImageDraw
+
+    draw = ImageDraw.Draw(im)
+    lw = max(2, round(min(im.size) / 180))
+    font = _font(max(10, min(18, round(im.width / 45))))
+
+    def px(b):  # [x1, y1, x2, y2) in original pixels -> the drawn pixels, inclusive
+        return [
+            b[0] * scale,
+            b[1] * scale,
+            max(b[0] * scale, b[2] * scale - 1),
+            max(b[1] * scale, b[3] * scale - 1),
+        ]
+
+    for b in card.gt_boxes:
+        draw.rectangle(px(b), outline=GT_COLOR, width=lw + 2)  # wider than the dashes: visible under them
+    taken: list[tuple[float, float, float, float]] = []
+    for a in card.answers:
+        color = ANSWER_COLORS[a.k % len(ANSWER_COLORS)]
+        for b in a.boxes:
+            _dashed_rect(draw, px(b), color, lw, dash=3 * lw + 2, phase=a.k * lw)
+        if labels and a.boxes:
+            text = f"{a.k}: {a.iou:.2f}"
+            x1, y1 = px(a.boxes[0])[:2]
+            left, top, right, bottom = draw.textbbox((0, 0), text, font=font)
+            w, h = right - left + 4, bottom - top + 3
+            x, y = min(max(0, x1), im.width - w), y1 - h if y1 - h >= 0 else y1
+            for _ in range(len(card.answers) + 1):  # stack labels that would overlap
+                if not any(x < q[2] and q[0] < x + w and y < q[3] and q[1] < y + h for q in taken):
+                    break
+                y += h
+            taken.append((x, y, x + w, y + h))
+            draw.rectangle([x, y, x + w - 1, y + h - 1], fill=color)
+            dark = sum(color) > 450
+            draw.text(
+                (x + 2 - left, y + 1 - top), text, fill=(0, 0, 0) if dark else (255, 255, 255), font=font
+            )
+    return im
+
+
+def card_image(card: Card, width: int, labels: bool = True):
+    im = _base_image(card, width)
+    return draw_boxes(im, card, width / (card.width or 640), labels)
+
+
+def full_width(card: Card) -> int:
+    return max(card.width or 640, FULL_MIN_WIDTH)
+
+
+def _fmt(v, nd: int = 3) -> str:
+    return "-" if v is None else f"{v:.{nd}f}"
+
+
+def numbers(card: Card) -> list[tuple[str, str]]:
+    """The card's numbers as (label, value) lines: what `curate show` prints and the PNG lists."""
+    return [
+        ("sample", card.sample_id),
+        ("dataset", f"{card.dataset} / {card.split} ({card.task})"),
+        ("condition", card.condition),
+        ("prompt", card.prompt_text),
+        ("category", card.category or "-"),
+        ("score run", card.run_id or "not scored"),
+        ("S_diff", _fmt(card.s_diff)),
+        ("tier", card.tier or "-"),
+        ("filter", card.reason if card.run_id else "-"),
+        ("P_sem", _fmt(card.p_sem)),
+        ("IoU mean", _fmt(card.iou_mean)),
+        ("IoU variance", _fmt(card.iou_var, 4)),
+        ("answers (G)", str(len(card.answers))),
+    ]
+
+
+def answer_line(a: Answer) -> str:
+    if not a.parsed_ok:
+        return f"unparsed ({a.fail_reason or 'no box'})"
+    return f"IoU {a.iou:.3f}, {len(a.boxes)} box{'es' if len(a.boxes) != 1 else ''}"
+
+
+def card_png(card: Card) -> bytes:
+    """`curate show`'s picture: the full-size drawing with a panel of the numbers on its right."""
+    from PIL import Image, ImageDraw
+
+    im = card_image(card, full_width(card))
+    font, small = _font(15), _font(13)
+    lines = numbers(card)
+    panel_w, line_h = 420, 21
+    height = max(im.height, 20 + line_h * (len(lines) + len(card.answers) + 3))
+    out = Image.new("RGB", (im.width + panel_w, height), (255, 255, 255))
+    out.paste(im, (0, 0))
+    d = ImageDraw.Draw(out)
+    x, y = im.width + 14, 10
+
+    def clip(s: str, n: int = 44) -> str:
+        return s if len(s) <= n else s[: n - 1] + "…"
+
+    for label, value in lines:
+        d.text((x, y), label, fill=(90, 90, 90), font=small)
+        d.text((x + 110, y), clip(value, 36), fill=(0, 0, 0), font=font)
+        y += line_h
+    y += 6
+    d.rectangle([x, y + 3, x + 28, y + 15], outline=GT_COLOR, width=3)
+    d.text((x + 36, y), "ground truth", fill=(0, 0, 0), font=small)
+    y += line_h
+    for a in card.answers:
+        c = ANSWER_COLORS[a.k % len(ANSWER_COLORS)]
+        _dashed_rect(d, [x, y + 3, x + 28, y + 15], c, 3, 5, 0)
+        d.text((x + 36, y), clip(f"answer {a.k}: {answer_line(a)}"), fill=(0, 0, 0), font=small)
+        y += line_h
+    buf = io.BytesIO()
+    out.save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def _digest(card: Card) -> str:
+    try:
+        st = os.stat(card.image_path) if card.image_path else None
+        stamp = [st.st_size, st.st_mtime_ns] if st else None
+    except OSError:
+        stamp = None
+    key = [STYLE_VERSION, card.image_path, stamp, card.width, card.height, card.gt_boxes,
+           [(a.k, a.boxes, round(a.iou, 4)) for a in card.answers]]  # fmt: skip
+    return hashlib.sha1(json.dumps(key).encode()).hexdigest()[:20]
+
+
+def _jpeg(im) -> bytes:
+    buf = io.BytesIO()
+    im.save(buf, format="JPEG", quality=90)
+    return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------------------------
+# pages
+
+CSS = """
+body { font-family: system-ui, sans-serif; margin: 1.5em auto; max-width: 1560px; color: #222; padding: 0 1em; }
+nav a { margin-right: 1.2em; } nav a.here { font-weight: bold; color: #222; text-decoration: none; }
+.filters { display: flex; gap: 1em; flex-wrap: wrap; align-items: center; margin: 1em 0; padding: .6em .8em;
+  background: #f3f4f6; border-radius: 6px; position: sticky; top: 0; z-index: 1; }
+.filters label { font-size: 90%; } .legend { font-size: 90%; color: #444; }
+.legend .gt { border-top: 3px solid rgb(0,200,0); display: inline-block; width: 26px; vertical-align: middle; }
+.legend .ans { border-top: 3px dashed #e6194b; display: inline-block; width: 26px; vertical-align: middle; }
+#cards { display: grid; grid-template-columns: repeat(auto-fill, minmax(372px, 1fr)); gap: 14px; }
+.card { border: 1px solid #ddd; border-radius: 6px; padding: 6px; background: #fff; font-size: 13px; }
+.card[hidden] { display: none !important; }
+.card img { display: block; width: 100%; height: auto; }
+.card .prompt { font-weight: 600; margin: 6px 0 2px; }
+.card .chip { font-size: 11px; background: #eef; border-radius: 8px; padding: 1px 7px; margin-left: 4px; font-weight: normal; }
+.card .flag { background: #fde2e2; }
+.card table { border-collapse: collapse; width: 100%; margin: 4px 0; }
+.card td { padding: 1px 4px; } .card td:nth-child(odd) { color: #666; }
+.card ol { margin: 2px 0; padding-left: 0; list-style: none; columns: 2; font-size: 12px; }
+.card li { padding-left: 4px; margin: 1px 0; border-left: 12px solid; }
+.card li.bad { color: #999; }
+.card .id { font-family: monospace; font-size: 11px; color: #666; }
+.empty { color: #666; font-style: italic; }
+"""
+
+JS = """
+const cards = [...document.querySelectorAll('.card')];
+const filters = [...document.querySelectorAll('select[data-filter]')];
+const grid = document.getElementById('cards'), count = document.getElementById('count');
+const none = document.getElementById('none'), order = document.getElementById('order');
+function apply() {
+  let n = 0;
+  for (const c of cards) {
+    const ok = filters.every(f => f.value === '' || c.dataset[f.dataset.filter] === f.value);
+    c.hidden = !ok; n += ok;
+  }
+  count.textContent = n; none.hidden = n > 0;
+  const h = filters.filter(f => f.value !== '').map(f => f.dataset.filter + '=' + encodeURIComponent(f.value));
+  history.replaceState(null, '', h.length ? '#' + h.join('&') : location.pathname);
+}
+function sort() {
+  const sign = order.value === 'asc' ? 1 : -1;
+  cards.sort((a, b) => sign * (a.dataset.sdiff - b.dataset.sdiff) || a.dataset.id.localeCompare(b.dataset.id));
+  for (const c of cards) grid.appendChild(c);
+}
+for (const part of location.hash.slice(1).split('&')) {
+  const [k, v] = part.split('=');
+  const f = filters.find(f => f.dataset.filter === k);
+  if (f && v !== undefined) f.value = decodeURIComponent(v);
+}
+filters.forEach(f => f.addEventListener('change', apply));
+order.addEventListener('change', sort);
+document.getElementById('clear').addEventListener('click', () => { filters.forEach(f => f.value = ''); apply(); });
+apply();
+"""
+
+FILTERS = (("dataset", "dataset"), ("tier", "tier"), ("reason", "reason"), ("category", "category"))
+
+
+def _e(v) -> str:
+    return html.escape(str(v), quote=True)
+
+
+def _card_html(c: Card, thumb: str, full: str, thumb_size: tuple[int, int]) -> str:
+    reason = c.reason
+    flag = "" if reason == "kept" else " flag"
+    answers = "".join(
+        f'<li style="border-color: rgb{ANSWER_COLORS[a.k % len(ANSWER_COLORS)]}"'
+        f'{"" if a.parsed_ok else " class=bad"} title="{_e(a.text)}">{a.k}: '
+        f"{_e(f'IoU {a.iou:.2f}' if a.parsed_ok else 'unparsed')}</li>"
+        for a in c.answers
+    )
+    cells = [("S_diff", _fmt(c.s_diff)), ("tier", c.tier or "-"), ("P_sem", _fmt(c.p_sem)),
+             ("IoU mean", _fmt(c.iou_mean)), ("IoU var", _fmt(c.iou_var, 4)), ("reason", reason),
+             ("dataset", f"{c.dataset}/{c.split}"), ("condition", c.condition)]  # fmt: skip
+    rows = "".join(
+        "<tr>" + "".join(f"<td>{_e(k)}</td><td>{_e(v)}</td>" for k, v in cells[i : i + 2]) + "</tr>"
+        for i in range(0, len(cells), 2)
+    )
+    cat = c.category or "(none)"
+    w, h = thumb_size
+    return f"""<article class="card" data-dataset="{_e(c.dataset)}" data-tier="{_e(c.tier or "")}" \
+data-reason="{_e(reason)}" data-category="{_e(cat)}" data-sdiff="{_e(_fmt(c.s_diff, 6))}" data-id="{_e(c.sample_id)}">
+<a href="{_e(full)}" target="_blank"><img src="{_e(thumb)}" width="{w}" height="{h}" alt="sample {_e(c.sample_id)}"></a>
+<div class="prompt">{_e(c.prompt_text)}<span class="chip">{_e(cat)}</span><span class="chip{flag}">{_e(reason)}</span></div>
+<table>{rows}</table>
+<ol>{answers}</ol>
+<div class="id" title="curate show {_e(c.sample_id)}">{_e(c.sample_id)} · {_e(c.task)} · run {_e(c.run_id or "-")}</div>
+</article>"""
+
+
+def render_page(section: Section, cards: list[Card], total: int, images: dict[str, tuple[str, str, tuple[int, int]]],
+                run_ids: list[str], cap: int) -> str:  # fmt: skip
+    nav = " ".join(
+        f'<a href="{s.file}"{" class=here" if s is section else ""}>{_e(s.title)}</a>' for s in SECTIONS
+    )
+    selects = []
+    for key, label in FILTERS:
+        values = sorted({getattr(c, "reason" if key == "reason" else key) or "" for c in cards} - {""})
+        if key == "category":
+            values = sorted({c.category or "(none)" for c in cards})
+        if key == "tier":
+            values = [t for t in TIERS if t in values] + [v for v in values if v not in TIERS]
+        opts = "".join(f'<option value="{_e(v)}">{_e(v)}</option>' for v in values)
+        selects.append(
+            f'<label>{label} <select id="f-{key}" data-filter="{key}"><option value="">all</option>{opts}</select></label>'
+        )
+    body = "\n".join(_card_html(c, *images[c.sample_id + "|" + (c.run_id or "")]) for c in cards)
+    empty = f'<p class="empty">No sample in this section ({_e(section.title.lower())}): none in the run.</p>' if not cards else ""  # fmt: skip
+    return f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>{_e(section.title)}: sample gallery</title>
+<style>{CSS}</style></head><body>
+<nav><a href="index.html">report</a> {nav}</nav>
+<h1>{_e(section.title)}</h1>
+<p>{len(cards)} cards of the {total} samples this page draws from: {_e(section.picks)}; score run(s) <code>{_e(", ".join(run_ids))}</code>.
+Every gallery page shows at most {cap} cards, picked in SQL, so it stays fast on any workspace size;
+<code>curate sql</code> finds the others and <code>curate show SAMPLE_ID</code> draws any one.
+Click an image for the full size.</p>
+<p class="legend"><span class="gt"></span> ground truth (solid green) &nbsp; <span class="ans"></span> the G answers
+(dashed, one colour each, listed under the image with their IoU; labelled <i>k: IoU</i> at full size)</p>
+<div class="filters">{"".join(selects)}
+<label>order <select id="order"><option value="desc">S_diff, hardest first</option><option value="asc">S_diff, easiest first</option></select></label>
+<button id="clear" type="button">clear filters</button> <span>showing <b id="count">{len(cards)}</b> of {len(cards)}</span></div>
+{empty}<p id="none" class="empty" hidden>No card matches these filters.</p>
+<div id="cards">
+{body}
+</div>
+<script>{JS}</script>
+</body></html>
+"""
+
+
+# ----------------------------------------------------------------------------------------------
+# files
+
+
+@dataclass
+class GalleryOutcome:
+    pages: list[Path]
+    n_cards: int
+    changed: list[str]  # pages and card images written
+    removed: list[str]  # card images no page uses any more
+    totals: dict[str, int]
+
+
+def _write_if_changed(path: Path, data: bytes) -> bool:
+    if path.exists() and path.read_bytes() == data:
+        return False
+    write_file_atomic(path, data)
+    return True
+
+
+def write(ws: Workspace, run_ids: list[str], out: Path, cap: int = CAP) -> GalleryOutcome:
+    """Pick the cards in SQL, draw the ones not drawn yet, write the pages."""
+    with ws.connect(read_only=True) as con:
+        sections, totals = select(con, run_ids, cap)
+    changed: list[str] = []
+    images: dict[str, tuple[str, str, tuple[int, int]]] = {}
+    for cards in sections.values():
+        for c in cards:
+            key = c.sample_id + "|" + (c.run_id or "")
+            if key in images:
+                continue
+            d = _digest(c)
+            thumb, full = f"card-{d}.jpg", f"card-{d}-full.jpg"
+            tw = THUMB_WIDTH
+            size = (tw, max(1, round((c.height or 360) * tw / (c.width or 640))))
+            if not (out / thumb).exists():
+                write_file_atomic(out / thumb, _jpeg(card_image(c, tw, labels=False)))
+                changed.append(thumb)
+            if not (out / full).exists():
+                write_file_atomic(out / full, _jpeg(card_image(c, full_width(c))))
+                changed.append(full)
+            images[key] = (thumb, full, size)
+    used = {f for t, f, _ in images.values() for f in (t, f)}
+    removed = []
+    for p in sorted(out.glob("card-*.jpg")):
+        if p.name not in used:
+            p.unlink(missing_ok=True)
+            removed.append(p.name)
+    pages = []
+    for s in SECTIONS:
+        page = render_page(s, sections[s.key], totals[s.key], images, list(run_ids), cap)
+        if _write_if_changed(out / s.file, page.encode()):
+            changed.append(s.file)
+        pages.append(out / s.file)
+    return GalleryOutcome(pages, sum(len(v) for v in sections.values()), changed, removed, totals)
+
+
+def index_html(outcome: GalleryOutcome, cap: int = CAP) -> str:
+    """The report index's gallery paragraph."""
+    links = " · ".join(
+        f'<a href="{s.file}">{_e(s.title.lower())}</a> ({outcome.totals[s.key]})' for s in SECTIONS
+    )
+    return (
+        f'<h2 id="gallery">Sample gallery</h2><p>See what the scorer saw: {links}. Each card draws the '
+        f"ground truth (solid green) and the G answers (dashed, with their IoU) over the image. Every page "
+        f"shows at most {cap} cards, picked in SQL; the numbers in brackets count the samples each page "
+        f"draws from.</p>\n"
+    )
