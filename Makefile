@@ -5,7 +5,7 @@ STAMP := $(VENV)/.installed
 WS ?= $(or $(CURATE_WORKSPACE),workspace)
 SAMPLE ?= $(WS)/sample_data
 
-.PHONY: setup test lint format curate sample bench reproduce clean
+.PHONY: setup test lint format curate sample bench reproduce base-model competence clean
 
 setup: $(STAMP)
 
@@ -41,6 +41,14 @@ bench: $(STAMP)
 # the paper's claims on the synthetic benchmark (pipelines/reproduce.py); QUICK=1 for the CI-sized run
 reproduce: $(STAMP)
 	$(PY) -m pipelines.reproduce $(if $(QUICK),--quick,)
+
+# the embedded base model (curate/models/base/): rebuilt from its seed, resumes where it stopped
+base-model: $(STAMP)
+	$(PY) -u -m train.build_base
+
+# what the base model sees: competence per test split and latent tertile, G=8 coverage, an unseen world
+competence: $(STAMP)
+	$(PY) -m pipelines.competence
 
 clean:
 	rm -rf $(WS) .pytest_cache

@@ -409,8 +409,11 @@ def test_load_backend_resolution(tmp_path, monkeypatch):
     with pytest.raises(BackendError, match="unknown model family"):
         load_backend("fake:gpt")
     monkeypatch.setattr(backend_mod, "EMBEDDED_TINY", tmp_path / "tiny")
-    with pytest.raises(BackendError, match="python -m curate.models.tiny"):
+    with pytest.raises(BackendError, match="python -m train.build_tiny"):
         load_backend("tiny")
+    monkeypatch.setattr(backend_mod, "EMBEDDED_BASE", tmp_path / "base")
+    with pytest.raises(BackendError, match="make base-model"):
+        load_backend("base")
     with pytest.raises(BackendError, match="not found"):
         load_backend(str(tmp_path / "nope"))
     (tmp_path / "empty").mkdir()

@@ -12,6 +12,7 @@ package for the fake backend or the adapters stays cheap.
 
 from curate.models.adapters import ADAPTERS, PROMPT_VERSION, Adapter, family_of, get_adapter
 from curate.models.backend import (
+    EMBEDDED_BASE,
     EMBEDDED_TINY,
     Backend,
     BackendError,
@@ -25,6 +26,7 @@ from curate.models.backend import (
 
 __all__ = [
     "ADAPTERS",
+    "EMBEDDED_BASE",
     "EMBEDDED_TINY",
     "PROMPT_VERSION",
     "Adapter",

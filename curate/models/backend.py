@@ -7,7 +7,9 @@ scores given answers (mean token log-prob). ``load_backend(spec)`` resolves what
 | spec                  | backend                                                               |
 | --------------------- | --------------------------------------------------------------------- |
 | ``fake``, ``fake:internvl`` | ``FakeBackend``: deterministic noisy oracle for fast tests      |
-| ``tiny``              | the embedded tiny model folder ``curate/models/tiny/``                |
+| ``base``              | the embedded base model ``curate/models/base/`` (the default: sees    |
+|                       | unseen scenes; ``make base-model`` rebuilds it)                       |
+| ``tiny``              | the embedded tiny model folder ``curate/models/tiny/`` (fast tests)   |
 | a folder              | ``TransformersBackend`` over a saved checkpoint                       |
 | anything else         | a Hugging Face hub id (from the local cache: no network here)         |
 
@@ -32,6 +34,8 @@ from curate.models.adapters import PROMPT_VERSION, Adapter, as_boxes, family_of,
 from curate.rewards import parse_answer, score_answer
 
 EMBEDDED_TINY = Path(__file__).resolve().parent / "tiny"
+EMBEDDED_BASE = Path(__file__).resolve().parent / "base"
+EMBEDDED_HOW = {"tiny": "`python -m train.build_tiny`", "base": "`make base-model`"}
 
 # Files that define a checkpoint's behaviour; the fingerprint hashes the ones present.
 _FINGERPRINT_FILES = (
@@ -598,13 +602,13 @@ def load_backend(
         except ValueError as e:
             raise BackendError(str(e)) from None
     kw = dict(trust_remote_code=trust_remote_code, device=device, dtype=dtype, batch_size=batch_size)
-    if spec == "tiny":
-        if not (EMBEDDED_TINY / "config.json").is_file():
+    if spec in EMBEDDED_HOW:
+        folder = EMBEDDED_TINY if spec == "tiny" else EMBEDDED_BASE
+        if not (folder / "config.json").is_file():
             raise BackendError(
-                f"the embedded tiny model is missing ({EMBEDDED_TINY}): build it with "
-                "`python -m curate.models.tiny curate/models/tiny`"
+                f"the embedded {spec} model is missing ({folder}): build it with {EMBEDDED_HOW[spec]}"
             )
-        return TransformersBackend.from_pretrained(EMBEDDED_TINY, name="tiny", **kw)
+        return TransformersBackend.from_pretrained(folder, name=spec, **kw)
     path = Path(os.path.expanduser(spec))
     if path.is_dir():
         if not (path / "config.json").is_file():

@@ -116,8 +116,16 @@ def _corpus(rng: random.Random, n: int = 3000) -> list[str]:
     return out
 
 
-def build_tokenizer(family: str, seed: int = 0, vocab_size: int = 768):
-    """A byte-level BPE trained on prompt/answer-shaped text, wrapped as PreTrainedTokenizerFast."""
+# One token per integer of InternVL's 0-1000 grid (``coord_tokens=True``): a box becomes 4 tokens
+# instead of a dozen digits, and the answer text stays byte for byte InternVL's.
+COORD_TOKENS = [str(i) for i in range(1001)]
+
+
+def build_tokenizer(family: str, seed: int = 0, vocab_size: int = 768, coord_tokens: bool = False):
+    """A byte-level BPE trained on prompt/answer-shaped text, wrapped as PreTrainedTokenizerFast.
+
+    ``coord_tokens``: add every integer 0-1000 as one (non-special) token, matched longest first,
+    so ``[[12, 345, 678, 1000]]`` spends one token per coordinate."""
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
     from transformers import PreTrainedTokenizerFast
 
@@ -162,6 +170,8 @@ def build_tokenizer(family: str, seed: int = 0, vocab_size: int = 768):
     )
     if FAMILY_ADDED[family]:
         fast.add_tokens(FAMILY_ADDED[family])
+    if coord_tokens:
+        fast.add_tokens(COORD_TOKENS)
     return fast
 
 
@@ -171,7 +181,9 @@ def chat_template(family: str) -> str:
 
 # ----------------------------------------------------------------------------------------------
 # configs and processors
-def _internvl(tokenizer, dims: dict[str, Any], image_size: int, long_prompt: bool, init_std: float):
+def _internvl(
+    tokenizer, dims: dict[str, Any], image_size: int, long_prompt: bool, init_std: float, max_tiles: int = 1
+):
     from transformers import (
         GotOcr2ImageProcessor,
         InternVLConfig,
@@ -220,8 +232,10 @@ def _internvl(tokenizer, dims: dict[str, Any], image_size: int, long_prompt: boo
         crop_to_patches=True,
         # The default variant sees one 112 px tile (16 tokens); the long one tiles any frame into 4-6
         # tiles of 224 px plus a thumbnail, 64 tokens each (>= 320 image tokens).
+        # ``max_tiles`` > 1: InternVL's dynamic tiling keeps the aspect (a 16:9 frame -> 2x1 tiles
+        # plus a thumbnail of the whole frame).
         min_patches=4 if long_prompt else 1,
-        max_patches=6 if long_prompt else 1,
+        max_patches=6 if long_prompt else max_tiles,
         image_mean=[0.485, 0.456, 0.406],
         image_std=[0.229, 0.224, 0.225],
         do_normalize=True,
@@ -241,7 +255,9 @@ def _internvl(tokenizer, dims: dict[str, Any], image_size: int, long_prompt: boo
     return config, processor, InternVLForConditionalGeneration
 
 
-def _qwen(tokenizer, dims: dict[str, Any], image_size: int, long_prompt: bool, init_std: float):
+def _qwen(
+    tokenizer, dims: dict[str, Any], image_size: int, long_prompt: bool, init_std: float, max_tiles: int = 1
+):
     from transformers import (
         Qwen2_5_VLConfig,
         Qwen2_5_VLForConditionalGeneration,
@@ -322,12 +338,16 @@ def build_tiny(
     long_prompt: bool = False,
     vocab_size: int = 768,
     init_std: float = 0.1,
+    coord_tokens: bool = False,
+    max_tiles: int = 1,
     **dims: Any,
 ) -> Path:
     """Build, randomly initialise (seeded) and save a tiny model of ``family`` into ``out_dir``.
 
     ``image_size``: InternVL tile side (multiple of 28) / Qwen2.5-VL nominal side for its pixel
     budget. ``dims`` override DEFAULT_DIMS (text_hidden, text_layers, ..., vision_ffn).
+    ``coord_tokens``: one token per 0-1000 integer (see ``build_tokenizer``). ``max_tiles``: InternVL
+    tiles per image (1: the frame squashed into one square tile).
     ``init_std``: weight init scale. The 0.02 of large checkpoints leaves a tiny random model
     repeating one token whatever its input; 0.1 with untied embeddings makes its outputs depend on
     the image, the prompt and the positions, which is what the sampling tests need to be sharp.
@@ -345,8 +365,8 @@ def build_tiny(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
 
-    tokenizer = build_tokenizer(family, seed=seed, vocab_size=vocab_size)
-    config, processor, model_cls = BUILDERS[family](tokenizer, d, image_size, long_prompt, init_std)
+    tokenizer = build_tokenizer(family, seed=seed, vocab_size=vocab_size, coord_tokens=coord_tokens)
+    config, processor, model_cls = BUILDERS[family](tokenizer, d, image_size, long_prompt, init_std, max_tiles)
     torch.manual_seed(seed)
     model = model_cls(config).to(torch.float32).eval()
     model.generation_config = GenerationConfig(
@@ -366,6 +386,8 @@ def build_tiny(
                 "seed": seed,
                 "image_size": image_size,
                 "long_prompt": long_prompt,
+                "coord_tokens": coord_tokens,
+                "max_tiles": max_tiles,
                 "vocab_size": len(tokenizer),
                 "dims": d,
                 "parameters": sum(p.numel() for p in model.parameters()),

@@ -1,0 +1,267 @@
+"""How well a starting model sees: greedy competence on the reproduction benchmark's test splits,
+per latent-difficulty tertile, G-answer coverage on its train splits, and an unseen sample world.
+
+    python -m pipelines.competence [--model base] [--work build/competence] [--out DIR]
+                                   [--train-limit 600] [--world-seed 5] [--quick]
+
+Writes ``competence.json`` and ``competence.md`` (and, when the model has a ``build.json`` with a
+held-out curve, ``curve.png``) into ``--out`` (default: the model folder for ``base``). The numbers
+are the ones issue targets are stated in:
+
+- per test split (RefCOCO family val / testA / testB / test, CODA test, BDD100K test): Acc@0.5,
+  mean IoU, format rate, greedy decoding;
+- per latent tertile (``pipelines.benchmark.sample_truth``) of the test splits: Acc@0.5 and mIoU,
+  for the RefCOCO family and for driving (CODA + BDD100K) apart;
+- on the train splits, G = 8 answers at temperature 1: the share of samples with at least one
+  answer at IoU >= 0.5 and the share with all answers below IoU 0.1 (what the difficulty score
+  needs: a spread of answers);
+- the same greedy figures on a sample world (``curate sample --seed S``) the model never saw.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+from curate.models.backend import GenConfig, load_backend
+from curate.workspace import Workspace, write_file_atomic
+from pipelines import benchmark
+from pipelines.curate_sample import convert_entries
+from pipelines.synth import entries as sample_entries
+from pipelines.synth import write_all
+from train.common import requests_for
+from train.data import DataError, from_workspace
+from train.evaluate import evaluate, score_sample
+
+REFER = ("refcoco", "refcoco+", "refcocog")
+DRIVING = ("coda", "bdd100k")
+TEST_SPLITS = {
+    "refcoco": ("val", "testA", "testB"),
+    "refcoco+": ("val", "testA", "testB"),
+    "refcocog": ("val", "test"),
+    "coda": ("test",),
+    "bdd100k": ("test",),
+}
+
+
+def _examples(ws: Workspace, dataset: str, split: str) -> list:
+    try:
+        return from_workspace(ws, dataset, split)
+    except DataError:
+        return []
+
+
+def _summary(samples) -> dict[str, float | int | None]:
+    if not samples:
+        return {"n": 0, "acc50": None, "miou": None, "format_rate": None}
+    iou = np.array([s.iou for s in samples])
+    return {
+        "n": len(samples),
+        "acc50": float(np.mean(iou >= 0.5)),
+        "miou": float(np.mean(iou)),
+        "format_rate": float(np.mean([s.ok for s in samples])),
+    }
+
+
+def _greedy(backend, examples: list, progress, label: str, max_new_tokens: int) -> list:
+    task = progress.add_task(label, total=len(examples))
+    r = evaluate(
+        backend, examples, batch_size=32, max_new_tokens=max_new_tokens,
+        progress=lambda done, total: progress.update(task, completed=done),
+    )  # fmt: skip
+    return r.samples
+
+
+def coverage(backend, examples: list, g: int, max_new_tokens: int, seed: int, progress) -> dict[str, Any]:
+    """G answers per sample at temperature 1: shares with any IoU >= 0.5 and all IoU < 0.1."""
+    gen = GenConfig(max_new_tokens=max_new_tokens, temperature=1.0, top_p=1.0, seed=seed)
+    task = progress.add_task(f"G={g} on train", total=len(examples))
+    best, worst_all = [], []
+    for i in range(0, len(examples), 16):
+        batch = examples[i : i + 16]
+        for e, group in zip(batch, backend.sample(requests_for(batch), g, gen), strict=True):
+            ious = [score_sample(e, c).iou for c in group]
+            best.append(max(ious) >= 0.5)
+            worst_all.append(max(ious) < 0.1)
+        progress.update(task, completed=min(len(examples), i + 16))
+    return {
+        "n": len(examples),
+        "g": g,
+        "share_any_iou_ge_0_5": float(np.mean(best)) if best else None,
+        "share_all_iou_lt_0_1": float(np.mean(worst_all)) if worst_all else None,
+    }
+
+
+def run(model: str, work: Path, train_limit: int, world_seed: int, quick: bool, console: Console) -> dict:
+    backend = load_backend(model, batch_size=32)
+    max_new = 128
+    work.mkdir(parents=True, exist_ok=True)
+    sizes = benchmark.QUICK if quick else benchmark.FULL
+    ws = Workspace(work / ("bench-quick" if quick else "bench") / "ws")
+    data = ws.root.parent / "data"
+    entries = benchmark.write_benchmark(data, 1, sizes=dict(sizes))
+    if not ws.db_path.exists():
+        list(convert_entries(ws, entries))
+    truth = benchmark.sample_truth(ws, data / "latent.parquet").select("sample_id", "bucket")
+    bucket = dict(zip(truth["sample_id"], truth["bucket"], strict=True))
+    out: dict[str, Any] = {"model": model, "fingerprint": backend.fingerprint, "quick": quick}
+    cols = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}")]
+    with Progress(*cols, TimeRemainingColumn(), console=console) as progress:
+        results: dict[str, list] = {}
+        for d, splits in TEST_SPLITS.items():
+            for s in splits:
+                ex = _examples(ws, d, s)
+                if ex:
+                    results[f"{d}/{s}"] = _greedy(backend, ex, progress, f"{d}/{s}", max_new)
+        out["test"] = {k: _summary(v) for k, v in results.items()}
+        fam = {"refer": REFER, "driving": DRIVING}
+
+        def pick(datasets, tertile=None) -> list:
+            return [
+                r
+                for k, v in results.items()
+                if k.split("/")[0] in datasets
+                for r in v
+                if tertile is None or bucket.get(r.sample_id) == tertile
+            ]
+
+        out["family"] = {f: _summary(pick(ds)) for f, ds in fam.items()}
+        out["refer_val"] = _summary([r for d in REFER for r in results.get(f"{d}/val", [])])
+        out["tertile"] = {f: {b: _summary(pick(ds, b)) for b in benchmark.BUCKETS} for f, ds in fam.items()}
+        train = [e for d in (*REFER, *DRIVING) for e in _examples(ws, d, "train")]
+        random.Random(0).shuffle(train)
+        out["train_g8"] = coverage(backend, train[:train_limit], 8, max_new, 0, progress)
+        # a world the model never saw: the sample data of another seed, every split
+        wdir = work / f"world-{world_seed}"
+        wws = Workspace(wdir / "ws")
+        write_all(wdir / "data", world_seed)
+        if not wws.db_path.exists():
+            list(convert_entries(wws, sample_entries(wdir / "data")))
+        unseen: dict[str, list] = {}
+        for d in (*REFER, *DRIVING, "cctsdb"):
+            for s in ("train", "val", "test", "testA", "testB"):
+                ex = _examples(wws, d, s)
+                if ex:
+                    unseen[f"{d}/{s}"] = _greedy(backend, ex, progress, f"seed {world_seed} {d}/{s}", max_new)
+        out["unseen_world"] = {
+            "seed": world_seed,
+            "splits": {k: _summary(v) for k, v in unseen.items()},
+            "refer": _summary([r for k, v in unseen.items() if k.split("/")[0] in REFER for r in v]),
+            "driving": _summary([r for k, v in unseen.items() if k.split("/")[0] in DRIVING for r in v]),
+        }
+    return out
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f}"
+
+
+def markdown(res: dict) -> str:
+    lines = [
+        f"Competence of `{res['model']}` ({res['fingerprint'][:12]}), greedy decoding, benchmark seed 1"
+        + (" (quick sizes)" if res["quick"] else ""),
+        "",
+        "| split | n | Acc@0.5 | mIoU | format |",
+        "| --- | ---: | ---: | ---: | ---: |",
+    ]
+    rows = list(res["test"].items()) + [("RefCOCO family val", res["refer_val"])]
+    rows += [(f"all {k}", v) for k, v in res["family"].items()]
+    for k, m in rows:
+        lines.append(
+            f"| {k} | {m['n']} | {_pct(m['acc50'])} | {_pct(m['miou'])} | {_pct(m['format_rate'])} |"
+        )
+    lines += [
+        "",
+        "| latent tertile | refer Acc@0.5 | refer mIoU | driving Acc@0.5 | driving mIoU |",
+        "| --- | ---: | ---: | ---: | ---: |",
+    ]
+    for b in benchmark.BUCKETS:
+        r, d = res["tertile"]["refer"][b], res["tertile"]["driving"][b]
+        lines.append(
+            f"| {b} | {_pct(r['acc50'])} | {_pct(r['miou'])} | {_pct(d['acc50'])} | {_pct(d['miou'])} |"
+        )
+    g = res["train_g8"]
+    lines += [
+        "",
+        f"Train splits, G = {g['g']} at temperature 1, {g['n']} samples: "
+        f"{_pct(g['share_any_iou_ge_0_5'])}% with an answer at IoU >= 0.5, "
+        f"{_pct(g['share_all_iou_lt_0_1'])}% with all answers below IoU 0.1.",
+        "",
+    ]
+    u = res["unseen_world"]
+    lines.append(
+        f"Unseen sample world (seed {u['seed']}): refer Acc@0.5 {_pct(u['refer']['acc50'])}, mIoU "
+        f"{_pct(u['refer']['miou'])}; driving Acc@0.5 {_pct(u['driving']['acc50'])}, mIoU "
+        f"{_pct(u['driving']['miou'])}, format {_pct(u['driving']['format_rate'])}."
+    )
+    return "\n".join(lines) + "\n"
+
+
+def plot_curve(build_json: Path, png: Path) -> Path | None:
+    """The build's held-out curve (train vs held-out IoU per step) as a PNG; None without one."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curve = json.loads(build_json.read_text()).get("curve") or []
+    if not curve:
+        return None
+    df = pl.DataFrame(curve)
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 3.6))
+    for col, style in (
+        ("heldout_rec_miou", "C0-"), ("train_rec_miou", "C0--"),
+        ("heldout_ground_miou", "C1-"), ("train_ground_miou", "C1--"),
+    ):  # fmt: skip
+        if col in df.columns:
+            ax.plot(df["step"], df[col], style, label=col.replace("_miou", ""))
+    ax.set_xlabel("step")
+    ax.set_ylabel("mean IoU (greedy)")
+    ax.set_title("held-out (solid) vs train world (dashed)")
+    ax.legend(fontsize=7)
+    bx.plot(df["step"], df["loss_ema"], "k-")
+    bx.set_xlabel("step")
+    bx.set_ylabel("SFT loss (EMA)")
+    bx.set_yscale("log")
+    fig.tight_layout()
+    data = __import__("io").BytesIO()
+    fig.savefig(data, format="png", dpi=110)
+    plt.close(fig)
+    return write_file_atomic(png, data.getvalue())
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default="base")
+    ap.add_argument("--work", type=Path, default=Path("build") / "competence")
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--train-limit", type=int, default=600)
+    ap.add_argument("--world-seed", type=int, default=5)
+    ap.add_argument("--quick", action="store_true")
+    a = ap.parse_args(argv)
+    console = Console()
+    res = run(a.model, a.work, a.train_limit, a.world_seed, a.quick, console)
+    from curate.models.backend import EMBEDDED_BASE
+
+    out = a.out or (EMBEDDED_BASE if a.model == "base" else a.work)
+    out.mkdir(parents=True, exist_ok=True)
+    write_file_atomic(out / "competence.json", json.dumps(res, indent=1) + "\n")
+    write_file_atomic(out / "competence.md", markdown(res))
+    if (Path(a.model) / "build.json").is_file() or a.model == "base":
+        src = (EMBEDDED_BASE if a.model == "base" else Path(a.model)) / "build.json"
+        if src.is_file():
+            plot_curve(src, out / "curve.png")
+    console.print(markdown(res))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

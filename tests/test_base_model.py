@@ -1,0 +1,77 @@
+"""The base model's build (train.build_base): coordinate tokens, structured init, resume, the curve."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from curate.models.adapters import get_adapter
+from curate.models.tiny import COORD_TOKENS, build_tokenizer
+from train.build_base import BaseBuildConfig, build, lr_at, sincos
+
+SMALL = dict(
+    image_size=56, text_hidden=64, text_layers=1, text_heads=2, text_kv_heads=1, text_ffn=128,
+    vision_hidden=32, vision_layers=1, vision_heads=2, vision_ffn=64,
+)  # fmt: skip
+
+
+def test_coordinate_tokens_keep_internvl_text_and_cost_one_token_each():
+    tok = build_tokenizer("internvl", coord_tokens=True)
+    ad = get_adapter("internvl")
+    text = ad.answer_text([[10.0, 20.0, 300.0, 170.0], [0.0, 0.0, 320.0, 180.0]], "the car", (320, 180), (224, 224))
+    ids = tok(text, add_special_tokens=False)["input_ids"]
+    assert tok.decode(ids) == text  # byte for byte InternVL's answer
+    pieces = tok.convert_ids_to_tokens(ids)
+    numbers = [p for p in pieces if p in set(COORD_TOKENS)]
+    assert len(numbers) == 8  # one token per coordinate, "1000" included
+    assert "1000" in numbers
+    plain = build_tokenizer("internvl")(text, add_special_tokens=False)["input_ids"]
+    assert len(ids) < len(plain) - 10
+
+
+def test_sincos_neighbours_are_closer_than_far_values():
+    f = sincos(torch.arange(1001, dtype=torch.float64) / 4.0, 64)
+    f = f / f.norm(dim=1, keepdim=True)
+    near = (f[500] * f[501]).sum()
+    far = (f[500] * f[900]).sum()
+    assert near > 0.95 and far < near
+
+
+def test_lr_schedule_warms_up_holds_then_cools_down():
+    cfg = BaseBuildConfig(steps=1000, warmup=100, cooldown=0.2, lr=1e-3)
+    assert lr_at(0, cfg, 0) == pytest.approx(1e-5)
+    assert lr_at(99, cfg, 0) == pytest.approx(1e-3)
+    assert lr_at(500, cfg, 0) == lr_at(799, cfg, 0) == pytest.approx(1e-3)
+    assert lr_at(900, cfg, 0) == pytest.approx(5e-4)
+    assert lr_at(999, cfg, 0) < 1e-5
+    # resuming from weights alone re-warms the fresh optimizer over resume_warmup steps
+    assert lr_at(600, BaseBuildConfig(steps=1000, resume_warmup=50), 600) < 1e-4
+
+
+@pytest.mark.slow
+def test_build_runs_keeps_best_and_resumes(tmp_path):
+    cfg = BaseBuildConfig(
+        out=str(tmp_path / "out"), work=str(tmp_path / "work"), steps=4, batch_size=2, warmup=1,
+        world_steps=2, pool=1, eval_every=2, eval_n=2, ckpt_every=2, quick_worlds=True, **SMALL,
+    )  # fmt: skip
+    out = build(cfg, log=lambda m: None)
+    rec = json.loads((out / "build.json").read_text())
+    assert [p["step"] for p in rec["curve"]] == [2, 4]
+    assert {"heldout_rec_miou", "train_ground_miou", "loss_ema"} <= set(rec["curve"][0])
+    assert rec["heldout_seed"] not in range(rec["world_seeds"][0], rec["world_seeds"][1] + 1)
+    # old worlds leave the pool and the disk
+    worlds = sorted(p.name for p in (tmp_path / "work" / "worlds").iterdir())
+    assert str(10_000) not in worlds and str(10_001) in worlds
+    # a longer target resumes from the checkpoint, it does not start over
+    logs: list[str] = []
+    build(BaseBuildConfig(**{**cfg.__dict__, "steps": 6}), log=logs.append)
+    assert any("resuming" in m and "step 4" in m for m in logs)
+    ck = json.loads((tmp_path / "work" / "ckpt" / "build.json").read_text())
+    assert ck["step"] == 6 and [p["step"] for p in ck["curve"]] == [2, 4, 6]
+    from transformers import AutoModelForImageTextToText, AutoProcessor
+
+    AutoProcessor.from_pretrained(out)
+    model = AutoModelForImageTextToText.from_pretrained(out)
+    assert model.config.model_type == "internvl"
