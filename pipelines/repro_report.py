@@ -191,8 +191,9 @@ def split_metrics(samples: pl.DataFrame, truth: pl.DataFrame) -> dict[str, dict[
 
 
 def curve_stats(metrics: list[dict[str, Any]]) -> dict[str, float | None]:
-    """Training-time summaries: mean reward / IoU of the last quarter, mean pg_var and reward std
-    over the run, the share of zero-spread groups."""
+    """Training-time summaries: mean reward / IoU of the last quarter; over the run, the mean
+    policy-gradient variance (``grad_var``, over the steps that measured it; also relative to the
+    squared gradient norm), reward std and share of zero-spread groups."""
     if not metrics:
         return {}
     q = metrics[-max(1, len(metrics) // 4) :]
@@ -205,7 +206,8 @@ def curve_stats(metrics: list[dict[str, Any]]) -> dict[str, float | None]:
         "reward_last": m(q, "reward"),
         "iou_last": m(q, "iou"),
         "format_last": m(q, "format"),
-        "pg_var": m(metrics, "pg_var"),
+        "grad_var": m(metrics, "grad_var"),
+        "grad_var_rel": m(metrics, "grad_var_rel"),
         "reward_std": m(metrics, "reward_std"),
         "grad_norm": m(metrics, "grad_norm"),
         "zero_spread": m(metrics, "zero_spread"),
@@ -297,12 +299,13 @@ def verdicts(runs: dict[str, Any], val: dict[str, Any], settings: dict[str, Any]
                        for m in ("curriculum", "random")}  # fmt: skip
     pg = {
         m: mean_std(
-            [r["curve"].get("pg_var") for r in runs.values() if r.get("method") == m and r.get("curve")]
+            [r["curve"].get("grad_var") for r in runs.values() if r.get("method") == m and r.get("curve")]
         )
         for m in ("curriculum", "random", "full")
     }
-    # the paper: lower policy-gradient variance with the curriculum (a lower value is "better")
-    out["b_pg_var"] = {
+    # the paper: lower policy-gradient variance with the curriculum (a lower value is "better");
+    # grad_var is the variance of the micro-batch gradient estimates (train.losses.gradient_variance)
+    out["b_grad_var"] = {
         m: {"curriculum": pg["curriculum"], "baseline": pg[m],
             "verdict": _verdict((-pg["curriculum"][0], pg["curriculum"][1]), (-pg[m][0], pg[m][1]))
             if pg[m][0] is not None and pg["curriculum"][0] is not None else "not measured"}
@@ -346,7 +349,7 @@ def sweep_table(runs: dict[str, Any], settings: dict[str, Any]) -> dict[str, lis
                 "bdd_val_miou": vm.get("bdd100k/val", {}).get("miou"),
                 "driving_val_miou": vm.get("driving", {}).get("miou"),
                 "format": vm.get("driving", {}).get("format"),
-                **{k: r["curve"].get(k) for k in ("reward_last", "pg_var", "reward_std", "grad_norm")},
+                **{k: r["curve"].get(k) for k in ("reward_last", "grad_var", "reward_std", "grad_norm")},
             })  # fmt: skip
         out[knob] = rows
     return out
@@ -370,7 +373,11 @@ def plot_curves(results: dict[str, dict[str, Any]], path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    keys = (("reward", "reward"), ("iou", "IoU of the rollouts"), ("pg_var", "policy-gradient variance"))
+    keys = (
+        ("reward", "reward"),
+        ("iou", "IoU of the rollouts"),
+        ("grad_var", "policy-gradient variance (across micro-batches)"),
+    )
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     for meth in ("curriculum", "random", "easy-only", "hard-only", "full", "oracle"):
         runs = [r for n, r in results.items() if n.startswith(f"{meth}-s") and "metrics" in r]
@@ -380,8 +387,15 @@ def plot_curves(results: dict[str, dict[str, Any]], path: Path) -> Path:
         if n == 0:
             continue
         for ax, (k, title) in zip(axes, keys, strict=True):
-            y = np.mean([[float(m.get(k) or 0.0) for m in r["metrics"][:n]] for r in runs], axis=0)
-            ax.plot(np.arange(1, n + 1), _smooth(y, max(1, n // 20)), label=METHOD_NAMES[meth])
+            # grad_var is measured every grad_var_every steps (null between): plot the steps that have it
+            y = np.array(
+                [[np.nan if m.get(k) is None else float(m[k]) for m in r["metrics"][:n]] for r in runs]
+            )
+            have = ~np.isnan(y).any(0)
+            if not have.any():
+                continue
+            y = y[:, have].mean(0)
+            ax.plot(np.arange(1, n + 1)[have], _smooth(y, max(1, len(y) // 20)), label=METHOD_NAMES[meth])
             ax.set_title(title)
             ax.set_xlabel("step")
     axes[0].legend(fontsize=8)
@@ -557,8 +571,9 @@ def write(
         )
         + ".\n"
     )
-    pgt = verdict["b_pg_var"]
-    md.append("Policy-gradient variance over training (the paper: lower with the curriculum): " + "; ".join(
+    pgt = verdict["b_grad_var"]
+    md.append("Policy-gradient variance over training (the variance across a step's micro-batches of their "
+              "gradient estimates, `grad_var`; the paper: lower with the curriculum): " + "; ".join(
         f"curriculum {fmt_ms(*pgt[m]['curriculum'], pct=False)} vs {m} {fmt_ms(*pgt[m]['baseline'], pct=False)}, "
         f"**{pgt[m]['verdict']}**" for m in pgt) + ". Curves: `curves.png`.\n")  # fmt: skip
     md.append("![training curves](curves.png)\n")
@@ -566,7 +581,8 @@ def write(
         "method",
         "reward (last 25%)",
         "rollout IoU (last 25%)",
-        "pg_var (mean)",
+        "gradient variance (mean)",
+        "relative to grad norm^2",
         "reward std in group",
         "zero-spread groups",
     ]
@@ -574,7 +590,8 @@ def write(
     for m in methods[1:]:
         cs = [r["curve"] for r in runs.values() if r.get("method") == m and r.get("curve")]
         rows.append([METHOD_NAMES[m], *(fmt_ms(*mean_std([c.get(k) for c in cs]), pct=False)
-                                        for k in ("reward_last", "iou_last", "pg_var", "reward_std", "zero_spread"))])  # fmt: skip
+                                        for k in ("reward_last", "iou_last", "grad_var", "grad_var_rel", "reward_std",
+                                                  "zero_spread"))])  # fmt: skip
     md.append(_md_table(head, rows) + "\n")
     _csv(out / "tables" / "training.csv", head, rows)
     # ---- claim (c)
@@ -641,12 +658,12 @@ def write(
     md.append("Paper Tables 4-4 to 4-7; the paper finds the moderate value best in each.\n")
     for knob, rows_ in sweeps.items():
         head = ["value", "RefCOCO val Acc@0.5", "CODA val mIoU", "BDD100K val mIoU", "driving val mIoU",
-                "format", "reward (last 25%)", "pg_var", "grad norm"]  # fmt: skip
+                "format", "reward (last 25%)", "gradient variance", "grad norm"]  # fmt: skip
         rows = [
             [f"{r['value']:g}" + (" (default)" if r.get("default") else ""), *(
                 ("missing",) * 8 if r.get("missing") else (
                     _f(r["refcoco_val_acc50"], True), _f(r["coda_val_miou"], True), _f(r["bdd_val_miou"], True),
-                    _f(r["driving_val_miou"], True), _f(r["format"], True), _f(r["reward_last"]), _f(r["pg_var"]),
+                    _f(r["driving_val_miou"], True), _f(r["format"], True), _f(r["reward_last"]), _f(r["grad_var"]),
                     _f(r["grad_norm"])))]
             for r in rows_
         ]  # fmt: skip

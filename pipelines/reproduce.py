@@ -92,6 +92,7 @@ class Settings:
     beta: float = 0.04
     iou_weight: float = 1.0
     format_weight: float = 1.0
+    grad_var_every: int = 1  # claim (b)'s policy-gradient variance, every step (cheap at this size)
     stages: int = 3
     sft_lr: float = 2e-4
     sweeps: dict[str, tuple[float, ...]] = field(
@@ -434,7 +435,7 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
                 None, model=model_path(work, s), plan=str(_manifest_dir(work, job.plan) / "plan.json"), run_id=job.name,
                 runs_dir=str(ws.root / "runs"), max_steps=s.steps, batch_size=s.batch_size,
                 micro_batch_size=s.micro_batch_size, group_size=s.group_size, max_new_tokens=s.max_new_tokens,
-                temperature=s.temperature, format_weight=s.format_weight, seed=job.seed,
+                temperature=s.temperature, format_weight=s.format_weight, seed=job.seed, grad_var_every=s.grad_var_every,
                 checkpoint_every=max(1, s.steps // 4), log_every=max(1, s.steps // 10), **knobs,
             )  # fmt: skip
             resume = bool(checkpoints(run_dir)) if run_dir.is_dir() else False

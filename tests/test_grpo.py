@@ -211,12 +211,13 @@ def test_a_few_steps_on_each_architecture(family, tiny_models, refcoco_rows, tmp
 
     m = write_manifest(refcoco_rows[:8], tmp_path / "m.parquet")
     cfg = small(
-        tmp_path, m, model=str(tiny_models[family]), max_steps=2, max_new_tokens=12, checkpoint_every=1
-    )
+        tmp_path, m, model=str(tiny_models[family]), max_steps=2, max_new_tokens=12, checkpoint_every=1,
+        grad_var_every=1,
+    )  # fmt: skip
     result = train_grpo(cfg, progress=False, log=lambda *_: None)
     rows = read_metrics(result.run_dir)
     assert [r["step"] for r in rows] == [1, 2]
-    for key in ("reward", "iou", "format", "kl", "clip_frac", "grad_norm", "pg_var", "zero_spread", "lr"):
+    for key in ("reward", "iou", "format", "kl", "clip_frac", "grad_norm", "grad_var", "zero_spread", "lr"):
         assert all(np.isfinite(r[key]) for r in rows), key
     assert (result.run_dir / "model" / "model.safetensors").is_file()
     assert (result.run_dir / "plots" / "curves.png").stat().st_size > 1000
@@ -273,7 +274,9 @@ def _free_port() -> int:
 @pytest.mark.slow
 def test_two_processes_train_the_same_batches_as_one(refcoco_rows, tmp_path):
     m = write_manifest(refcoco_rows[:12], tmp_path / "m.parquet")
-    one = train_grpo(small(tmp_path, m, run_id="one", max_steps=2), progress=False, log=lambda *_: None)
+    one = train_grpo(
+        small(tmp_path, m, run_id="one", max_steps=2, grad_var_every=1), progress=False, log=lambda *_: None
+    )
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     cmd = [
         sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
@@ -281,7 +284,7 @@ def test_two_processes_train_the_same_batches_as_one(refcoco_rows, tmp_path):
         "--main_process_port", str(_free_port()), "-m", "train.cli", "run", "--manifest", str(m),
         "--model", "tiny", "-w", str(tmp_path), "--run-id", "two", "--max-steps", "2", "--batch-size", "16",
         "--micro-batch-size", "8", "--group-size", "4", "--max-new-tokens", "32", "--lr", "1e-4",
-        "--checkpoint-every", "2", "--no-progress",
+        "--checkpoint-every", "2", "--grad-var-every", "1", "--no-progress",
     ]  # fmt: skip
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -295,7 +298,7 @@ def test_two_processes_train_the_same_batches_as_one(refcoco_rows, tmp_path):
     for ra, rb in zip(a, b, strict=True):
         for key in ("reward", "iou", "format", "zero_spread", "completion_len"):
             assert ra[key] == pytest.approx(rb[key], abs=1e-9), key
-        for key in ("loss", "grad_norm", "kl", "pg_var"):
+        for key in ("loss", "grad_norm", "kl", "grad_var"):
             assert ra[key] == pytest.approx(rb[key], rel=1e-3, abs=1e-6), key
 
 
@@ -517,3 +520,42 @@ def test_the_ratio_and_kl_use_the_log_probs_of_the_distribution_that_sampled(ref
         plain = completion_logprobs(backend.model, batch.inputs, batch.tokens[:8], batch.mask[:8], 8, 2.0)
     assert raw[0].item() > share + 0.1  # temperature 1 puts about 0.9998 on it
     assert torch.allclose(plain, batch.old_logp[:8], atol=1e-5)  # the plain forward agrees at temperature 2
+
+
+def test_the_policy_gradient_variance_is_that_of_the_micro_batch_gradients(refcoco_rows):
+    # accumulate(measure=True) over 3 micro-batches against each micro-batch's gradient taken alone
+    from accelerate import Accelerator
+
+    from curate.models.backend import load_backend
+    from train import losses
+    from train.grpo import accumulate, grpo_loss, rollout
+
+    backend = load_backend("tiny", dtype="float32")
+    model = backend.model
+    cfg = GRPOConfig(
+        manifests=("m",), group_size=4, batch_size=12, micro_batch_size=4, max_new_tokens=24, beta=0.0
+    )
+    buffer = [
+        rollout(backend, None, refcoco_rows[i : i + 1], 0, i, cfg, autocast=_nullcontext) for i in range(3)
+    ]
+    for i, b in enumerate(buffer):  # made-up advantages: the point is the gradients' spread
+        b.advantages = torch.tensor([1.0, -1.0, 0.5, -0.5]) * (i + 1)
+    acc = Accelerator(cpu=True)
+    model.zero_grad(set_to_none=True)
+    outs, _, unit_sq = accumulate(acc, model, model, buffer, 0, cfg, _nullcontext, measure=True)
+    step_grad = torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None])
+    grad_var = losses.gradient_variance(unit_sq, 3, float(step_grad.square().sum()))
+    # by hand: each micro-batch's gradient alone (its loss divided by the whole step's count)
+    alone = []
+    for b in buffer:
+        model.zero_grad(set_to_none=True)
+        grpo_loss(model, b, cfg, normaliser=12, autocast=_nullcontext).loss.backward()
+        alone.append(torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None]))
+    g = torch.stack(alone).double()  # [3, P]
+    assert torch.allclose(g.sum(0), step_grad.double(), rtol=1e-4, atol=1e-9)
+    est = 3 * g  # each one's estimate of the step's gradient
+    expect = float((est - est.mean(0)).square().sum(-1).sum() / 2)
+    assert expect > 0 and grad_var == pytest.approx(expect, rel=1e-4)
+    assert len(outs) == 3
+    _, _, none = accumulate(acc, model, model, buffer, 0, cfg, _nullcontext)
+    assert none is None

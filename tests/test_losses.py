@@ -12,6 +12,7 @@ import torch
 from train.losses import (
     ADV_EPS,
     clipped_policy_terms,
+    gradient_variance,
     group_advantages,
     grpo_loss,
     k3_kl,
@@ -132,7 +133,6 @@ def test_on_policy_loss_and_gradient_by_hand():
     assert out.loss.item() == pytest.approx(-(1.5 - 0.5) / 2)
     out.loss.backward()
     assert torch.allclose(logp.grad, torch.tensor([[-1.5 / 4, -1.5 / 4, 0.0], [0.5 / 2, 0.0, 0.0]]))
-    assert out.pg_seq.tolist() == pytest.approx([-1.5, 0.5])
     assert out.clipped_sum == 0 and out.n_tokens == 3
     logp.grad = None
     out = grpo_loss(logp, logp.detach(), None, adv, mask, level="token")
@@ -187,6 +187,20 @@ def test_old_and_reference_log_probs_get_no_gradient_whatever_the_caller_passes(
         grads.append(logp.grad)
     assert torch.allclose(grads[0], grads[1], atol=1e-7)
     assert grads[0].abs().sum() > 0
+
+
+def test_gradient_variance_by_hand():
+    # two micro-batches adding g1 = [1, 0] and g2 = [0, 1]: G = [1, 1]; alone each estimates G as
+    # 2 g: [2, 0] and [0, 2], off by [1, -1] and [-1, 1]; (2 + 2) / (2 - 1) = 4
+    assert gradient_variance(1.0 + 1.0, 2, 2.0) == pytest.approx(4.0)
+    # equal contributions: no variance; one unit: none to measure
+    assert gradient_variance(2 * 0.25, 2, 1.0) == pytest.approx(0.0)
+    assert gradient_variance(1.0, 1, 1.0) is None
+    # under DDP (2 processes, 1 micro-batch each, G = (g1 + g2) / 2 with the same g as above
+    # doubled): the same units, the same variance
+    assert gradient_variance(4.0 + 4.0, 2, 2.0, weight=0.5) == pytest.approx(4.0)
+    # three units [1], [2], [6] (weight 1/3 each so that G = 3): estimates 1, 2, 6, variance 7
+    assert gradient_variance(1 + 4 + 36, 3, 9.0, weight=1 / 3) == pytest.approx(7.0)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -124,6 +124,10 @@ def run(
     checkpoint_every: Annotated[
         int | None, typer.Option(help="Steps between checkpoints (default 500).")
     ] = None,
+    grad_var_every: Annotated[
+        int | None,
+        typer.Option(help="Steps between policy-gradient variance estimates; 0: never (default 10)."),
+    ] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of sampling and data order (default 0).")] = None,
     stop_at: Annotated[
         int | None, typer.Option(help="End this invocation after step N (checkpointed); --resume continues.")
@@ -147,7 +151,7 @@ def run(
         max_new_tokens=max_new_tokens, temperature=temperature, beta=beta, epsilon=epsilon,
         epsilon_high=epsilon_high, num_iterations=num_iterations, loss_level=loss_level,
         iou_weight=iou_weight, format_weight=format_weight, checkpoint_every=checkpoint_every, seed=seed,
-        trust_remote_code=trust_remote_code, runs_dir=str(ws.root / "runs"),
+        grad_var_every=grad_var_every, trust_remote_code=trust_remote_code, runs_dir=str(ws.root / "runs"),
     )  # fmt: skip
     if manifest and not plan:
         flags["plan"] = ""  # --manifest given: a saved or configured plan no longer applies

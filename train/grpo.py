@@ -24,10 +24,12 @@ still in use), model/ (the final policy, a normal checkpoint folder), plots/*.pn
 Metrics (one line per step; sums over micro-batches and processes before dividing):
 reward / iou / format (means over the step's completions), reward_std (mean within-group std), kl
 (mean k3 per token, null when beta = 0), clip_frac (share of tokens whose gradient the clip
-removes), grad_norm (before clipping), pg_var (variance over the step's completions of each one's
-token-mean policy term -min(r A, clip(r) A): the spread of the per-sequence signal; on-policy it
-is the variance of the advantages), zero_spread (share of groups with no reward spread),
-completion_len, truncated (share cut at max_new_tokens), loss, lr, stage, samples_per_s
+removes), grad_norm (before clipping), grad_var (every ``grad_var_every`` steps, null between: the
+policy-gradient variance, i.e. the variance across the step's micro-batches, over every process, of
+each one's estimate of the step's gradient, summed over parameters; see
+``losses.gradient_variance``), grad_var_rel (grad_var / grad_norm^2: the same, relative to the
+step's squared gradient), zero_spread (share of groups with no reward spread), completion_len,
+truncated (share cut at max_new_tokens), loss, lr, stage, samples_per_s
 (completions / s), rollout_s, update_s, time_s.
 
 Precision: the policy keeps float32 master weights; on CUDA its forwards run under bfloat16
@@ -121,6 +123,7 @@ class GRPOConfig:
     checkpoint_every: int = 500
     keep_checkpoints: int = 2
     log_every: int = 10
+    grad_var_every: int = 10  # steps between policy-gradient variance estimates (0: never)
     precision: str = "auto"  # auto: bf16 autocast on CUDA, fp32 on CPU; or "fp32", "bf16"
 
     def __post_init__(self):
@@ -133,6 +136,8 @@ class GRPOConfig:
         for name in ("num_iterations", "checkpoint_every", "keep_checkpoints", "log_every"):
             if getattr(self, name) < 1:
                 p.append(f"{name} must be >= 1")
+        if self.grad_var_every < 0:
+            p.append("grad_var_every must be >= 0 (0: never)")
         if self.group_size < 2:
             p.append("group_size must be >= 2 (advantages compare answers within a group)")
         if self.batch_size % self.group_size or self.micro_batch_size % self.group_size:
@@ -470,14 +475,11 @@ def step_metrics(
         s[8] += o.kl_sum
         s[9] += o.clipped_sum
         s[10] += o.n_tokens
-        s[11] += o.pg_seq.sum()
-        s[12] += o.pg_seq.pow(2).sum()
         s[13] += b.finished.logical_not().sum()
     s[14] = loss
     s = acc.reduce(s, reduction="sum") if acc.num_processes > 1 else s
     s = s.tolist()
     n, groups, toks = s[4], s[6], max(s[10], 1.0)
-    pg_mean = s[11] / n
     return {
         "reward": s[0] / max(s[1], 1.0),
         "reward_std": s[7] / groups,
@@ -485,7 +487,6 @@ def step_metrics(
         "format": s[3] / n,
         "kl": s[8] / toks if cfg.beta > 0 else None,
         "clip_frac": s[9] / toks,
-        "pg_var": max(s[12] / n - pg_mean**2, 0.0),
         "zero_spread": s[5] / groups,
         "completion_len": s[10] / n,
         "truncated": s[13] / n,
@@ -527,11 +528,17 @@ def collect(acc, backend, ref_model, prompts: list[Example], step: int, cfg, aut
     return out
 
 
-def accumulate(acc, wrapped, bare, buffer: list[RolloutBatch], step: int, cfg, autocast):
+def accumulate(acc, wrapped, bare, buffer: list[RolloutBatch], step: int, cfg, autocast, measure=False):
     """Loss and backward over the micro-batches, the gradient synchronised on the last one.
 
     Each micro-batch divides its sum by the count of the whole step (all micro-batches, all
     processes), so the accumulated gradient is exactly that of the step's mean.
+
+    ``measure``: also return the sum over this process's micro-batches of ||g_m||^2, g_m being the
+    gradient micro-batch m added (for ``losses.gradient_variance``; None otherwise). It costs one
+    gradient-sized buffer. Every micro-batch then runs unsynchronised and the processes' gradients
+    are averaged at the end, as DDP would have: DDP's own averaging, during the last backward,
+    would mix that micro-batch's gradient with the other processes' before it could be measured.
     """
     world = acc.num_processes
     count = float(sum(losses.masked_sum_and_count(b.mask.float(), b.mask, cfg.loss_level)[1] for b in buffer))
@@ -539,9 +546,12 @@ def accumulate(acc, wrapped, bare, buffer: list[RolloutBatch], step: int, cfg, a
         count = float(acc.reduce(torch.tensor([count], device=acc.device), reduction="sum").item())
     normaliser = count / world  # DDP averages the processes' gradients: undo its division
     outs, total = [], 0.0
+    params = [p for p in bare.parameters() if p.requires_grad]
+    before = [torch.zeros_like(p) for p in params] if measure else []  # the gradient so far
+    unit_sq = torch.zeros((), dtype=torch.float64, device=acc.device)
     for m, batch in enumerate(buffer):
-        last = m == len(buffer) - 1
-        with contextlib.nullcontext() if last else acc.no_sync(wrapped):
+        sync = m == len(buffer) - 1 and not measure
+        with contextlib.nullcontext() if sync else acc.no_sync(wrapped):
             out = grpo_loss(bare, batch, cfg, normaliser, autocast, call=wrapped)
             bad = not bool(torch.isfinite(out.loss))
             if _agree(acc, bad):
@@ -551,9 +561,37 @@ def accumulate(acc, wrapped, bare, buffer: list[RolloutBatch], step: int, cfg, a
                     f"step {step + 1} {where}: non-finite loss ({out.loss.item()}) on samples {ids}"
                 )
             out.loss.backward()
+        if measure:
+            unit_sq += _gradient_change(params, before)
         outs.append(out)
         total += out.loss.item() / world
-    return outs, total
+    if measure and world > 1:
+        _average_gradients(params, world)
+    return outs, total, (float(unit_sq) if measure else None)
+
+
+@torch.no_grad()
+def _gradient_change(params: list[torch.Tensor], before: list[torch.Tensor]) -> torch.Tensor:
+    """||grad - before||^2 over every parameter (float64); ``before`` becomes the gradient."""
+    sq = torch.zeros((), dtype=torch.float64, device=before[0].device if before else None)
+    for p, b in zip(params, before, strict=True):
+        if p.grad is None:
+            continue  # no gradient yet: nothing added since ``before`` (zeros)
+        sq += torch.linalg.vector_norm(p.grad - b, dtype=torch.float64).square()
+        b.copy_(p.grad)
+    return sq
+
+
+@torch.no_grad()
+def _average_gradients(params: list[torch.Tensor], world: int) -> None:
+    """What DDP does to the gradients, by hand: their mean over the processes."""
+    import torch.distributed as dist
+
+    for p in params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+        dist.all_reduce(p.grad)
+        p.grad.div_(world)
 
 
 @dataclass
@@ -683,8 +721,15 @@ def train_grpo(
                 t_roll = time.perf_counter() - t0
 
                 # loss -> backward -> clipped AdamW step
-                outs, loss = accumulate(acc, wrapped, bare, buffer, step, cfg, autocast)
+                measure = cfg.grad_var_every > 0 and (step + 1) % cfg.grad_var_every == 0
+                outs, loss, unit_sq = accumulate(acc, wrapped, bare, buffer, step, cfg, autocast, measure)
                 grad_norm = float(acc.clip_grad_norm_(bare.parameters(), cfg.max_grad_norm))
+                grad_var = None
+                if unit_sq is not None:  # the policy-gradient variance over the step's micro-batches
+                    if world > 1:
+                        t = torch.tensor([unit_sq], dtype=torch.float64, device=device)
+                        unit_sq = float(acc.reduce(t, reduction="sum").item())
+                    grad_var = losses.gradient_variance(unit_sq, len(buffer) * world, grad_norm**2, 1 / world)
                 if not np.isfinite(grad_norm):
                     raise TrainingError(
                         f"step {step + 1}: non-finite gradient norm ({grad_norm}) after all batches"
@@ -699,7 +744,8 @@ def train_grpo(
                 dt = time.perf_counter() - t0
                 last = {
                     "step": step + 1, "stage": stage.index, "lr": lr,
-                    **step_metrics(acc, batches, outs, loss, cfg), "grad_norm": grad_norm,
+                    **step_metrics(acc, batches, outs, loss, cfg), "grad_norm": grad_norm, "grad_var": grad_var,
+                    "grad_var_rel": grad_var / grad_norm**2 if grad_var is not None and grad_norm > 0 else None,
                     "samples_per_s": cfg.batch_size / dt, "rollout_s": t_roll, "update_s": dt - t_roll,
                     "time_s": time.perf_counter() - t_run,
                 }  # fmt: skip

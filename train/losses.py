@@ -123,13 +123,11 @@ class LossOut:
     """One micro-batch's loss and its statistics (all detached except ``loss``).
 
     loss:       scalar, the micro-batch's share: sum / ``normaliser``
-    pg_seq:     [N] each completion's token-mean policy term (for the policy-gradient variance)
     kl_sum, clipped_sum: sums over real tokens; n_tokens: real tokens (for batch-wide means)
     ratio_max:  largest importance ratio over real tokens
     """
 
     loss: torch.Tensor
-    pg_seq: torch.Tensor
     kl_sum: float
     clipped_sum: float
     n_tokens: int
@@ -183,14 +181,32 @@ def grpo_loss(
     loss = total / max(denom, 1.0)
     with torch.no_grad():
         n_tok = int(mask.sum())
-        pg_seq = torch.where(mask, pg, torch.zeros_like(pg)).sum(-1) / mask.sum(-1).clamp(min=1)  # [N]
         kl_sum = float(torch.where(mask, kl, torch.zeros_like(kl)).sum()) if kl is not None else 0.0
         ratio_max = float(torch.where(mask, ratio, torch.zeros_like(ratio)).max()) if n_tok else 1.0
     return LossOut(
         loss=loss,
-        pg_seq=pg_seq.detach(),
         kl_sum=kl_sum,
         clipped_sum=float((active & mask).sum()),
         n_tokens=n_tok,
         ratio_max=ratio_max,
     )
+
+
+def gradient_variance(
+    unit_sq_sum: float, n_units: int, step_sq_norm: float, weight: float = 1.0
+) -> float | None:
+    """The policy-gradient variance of a step, from the gradients of its n units (micro-batches).
+
+    The step's gradient is G = weight * sum_u g_u (weight 1 / processes under DDP, whose average
+    divides by them). Unit u alone estimates it as n * weight * g_u; the variance of that estimate,
+    summed over parameters (the trace of its covariance), is
+
+        1 / (n - 1) * sum_u ||n w g_u - G||^2 = ((n w)^2 sum_u ||g_u||^2 - n ||G||^2) / (n - 1)
+
+    ``unit_sq_sum`` = sum_u ||g_u||^2, ``step_sq_norm`` = ||G||^2. None when n < 2 (one unit has no
+    spread); never below 0 (rounding).
+    """
+    if n_units < 2:
+        return None
+    nw = n_units * weight
+    return max((nw * nw * unit_sq_sum - n_units * step_sq_norm) / (n_units - 1), 0.0)

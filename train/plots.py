@@ -14,7 +14,7 @@ PANELS = (
     ("kl", "KL to reference (k3)"),
     ("clip_frac", "clipped token fraction"),
     ("grad_norm", "gradient norm (before clipping)"),
-    ("pg_var", "policy-gradient variance"),
+    ("grad_var", "policy-gradient variance (across micro-batches)"),
     ("zero_spread", "zero-spread group fraction"),
     ("lr", "learning rate"),
     ("completion_len", "completion length (tokens)"),
