@@ -39,7 +39,7 @@ from typing import Any
 import polars as pl
 
 from curate.workspace import Workspace
-from pipelines.synth import formats, materialise
+from pipelines.synth import bdd, coda, common, materialise, refer
 
 BENCH_VERSION = 1
 FULL = {
@@ -82,16 +82,16 @@ def bench_params(seed: int = 1, noise: float = 0.10, sizes: dict[str, int] | Non
 
 def _generate(root: Path, p: dict[str, Any]) -> None:
     seed, noise, sz = p["seed"], p["noise"], p["sizes"]
-    rows = formats.build_refer(root, seed, sz["refer"], noise)
-    codes = {"train": formats.BENCH_CODES["coda_train"], "val": formats.CODES["coda"]}
-    codes["test"] = formats.BENCH_CODES["coda_test"]
+    rows = refer.build_refer(root, seed, sz["refer"], noise)
+    codes = {"train": common.BENCH_CODES["coda_train"], "val": common.CODES["coda"]}
+    codes["test"] = common.BENCH_CODES["coda_test"]
     for split, code in codes.items():
         n = sz[f"coda_{split}"]
-        rows += formats.build_coda(
+        rows += coda.build_coda(
             root, seed, n, split=split, code=code, noise=noise if split == "train" else 0.0
         )
-    rows += formats.build_bdd(root, seed, sz["bdd_train"], sz["bdd_val"], noise, n_test=sz["bdd_test"])
-    formats.write_latent(root / "latent.parquet", rows)
+    rows += bdd.build_bdd(root, seed, sz["bdd_train"], sz["bdd_val"], noise, n_test=sz["bdd_test"])
+    common.write_latent(root / "latent.parquet", rows)
 
 
 def entries(out: Path) -> dict[str, dict[str, Any]]:

@@ -16,7 +16,7 @@ import pytest
 from PIL import Image
 
 from pipelines import synth
-from pipelines.synth import formats
+from pipelines.synth import common
 from pipelines.synth.refexp import LOCATION, describe
 from pipelines.synth.scene import Conditions, SceneObject, scene
 
@@ -180,7 +180,7 @@ def test_noise_share_is_exact_per_train_dataset(latent):
 
 
 def test_occlusion_comes_from_nearer_objects_in_drawing_order():
-    rng = formats.rng_for(7, 99)
+    rng = common.rng_for(7, 99)
     seen_occluded = 0
     for _ in range(30):
         sc = scene(rng, conditions=Conditions(clutter=0), n_objects=(4, 9))
@@ -193,7 +193,7 @@ def test_occlusion_comes_from_nearer_objects_in_drawing_order():
                 ]
                 assert nearer, o
     assert seen_occluded > 5
-    lone = scene(formats.rng_for(3, 1), conditions=Conditions(), n_objects=(1, 1), p_truncate=0.0)
+    lone = scene(common.rng_for(3, 1), conditions=Conditions(), n_objects=(1, 1), p_truncate=0.0)
     assert [o.occlusion for o in lone.objects] == [0.0] and not lone.objects[0].truncated
 
 
@@ -221,7 +221,7 @@ def _obj(kind, x1, x2, colour, depth=150.0, y1=100.0, y2=150.0, size=None):
 
 def test_expressions_single_out_their_target():
     objs = [_obj("car", 20, 80, "red"), _obj("car", 200, 260, "blue"), _obj("truck", 120, 180, "white")]
-    rng = formats.rng_for(0, 5)
+    rng = common.rng_for(0, 5)
     for style in ("refcoco", "refcoco+", "refcocog"):
         for e in describe(rng, objs, 0, 320, 180, style=style, k=4):
             # "car" alone is ambiguous; every sentence must carry a distinguishing word
@@ -403,8 +403,8 @@ def test_cctsdb_voc(sample, latent):
 
 
 def test_png_is_decodable_and_matches_the_rendered_pixels():
-    sc = scene(formats.rng_for(0, 42))
-    img = Image.open(io.BytesIO(formats._bytes_png(sc.image)))
+    sc = scene(common.rng_for(0, 42))
+    img = Image.open(io.BytesIO(common.png_bytes(sc.image)))
     assert img.size == sc.image.size and np.array_equal(np.asarray(img), np.asarray(sc.image))
 
 

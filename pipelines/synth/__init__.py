@@ -8,7 +8,7 @@ box, ``iscrowd: false`` and ``suitcace``; BDD100K legacy names, a lane label wit
 CCTSDB 1-based VOC with a ``mandatoty`` and a ``Warning `` name; refer pickles whose
 ``file_name`` is not a real file, and non-ASCII sentences. ``<out>/latent.parquet`` holds the
 truth for every written object (true box, occlusion, truncation, size, conditions, expression
-complexity, injected label noise, which trap it carries): see ``formats.LATENT``.
+complexity, injected label noise, which trap it carries): see ``common.LATENT``.
 
 Label noise: ``noise`` (default 0.05) of the boxes in *train* splits (refer train images, BDD100K
 det_20 train, CCTSDB) are shifted, rescaled or given another category; recorded per object.
@@ -43,8 +43,8 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from pipelines.synth import formats
-from pipelines.synth.formats import LATENT, corrupt, pick_noisy, rng_for
+from pipelines.synth import bdd, cctsdb, coda, common, refer
+from pipelines.synth.common import LATENT, corrupt, pick_noisy, rng_for
 from pipelines.synth.refexp import Expression, describe
 from pipelines.synth.scene import KINDS, SPECS, Conditions, Scene, SceneObject, sample_conditions, scene
 
@@ -148,17 +148,17 @@ def _read_marker(out: Path) -> dict[str, Any] | None:
 
 def _generate(root: Path, p: dict[str, Any]) -> None:
     seed, noise, sz = p["seed"], p["noise"], p["sizes"]
-    rows = formats.build_refer(root, seed, sz["refer"], noise) if sz["refer"] else []
-    rows += formats.build_coda(root, seed, sz["coda"]) if sz["coda"] else []
-    rows += formats.build_bdd(root, seed, sz["bdd_train"], sz["bdd_val"], noise)
-    rows += formats.build_cctsdb(root, seed, sz["cctsdb"], noise) if sz["cctsdb"] else []
-    formats.write_latent(root / "latent.parquet", rows)
+    rows = refer.build_refer(root, seed, sz["refer"], noise) if sz["refer"] else []
+    rows += coda.build_coda(root, seed, sz["coda"]) if sz["coda"] else []
+    rows += bdd.build_bdd(root, seed, sz["bdd_train"], sz["bdd_val"], noise)
+    rows += cctsdb.build_cctsdb(root, seed, sz["cctsdb"], noise) if sz["cctsdb"] else []
+    common.write_latent(root / "latent.parquet", rows)
 
 
 def file_hashes(root: Path) -> dict[str, str]:
     """sha256 of every file under root (the marker excepted), by POSIX relative path."""
     files = sorted(p for p in root.rglob("*") if p.is_file() and p.name != MARKER)
-    return {p.relative_to(root).as_posix(): formats.sha256(p) for p in files}
+    return {p.relative_to(root).as_posix(): common.sha256(p) for p in files}
 
 
 def write_all(out: Path, seed: int = 0, *, noise: float = 0.05, **sizes: int) -> dict[str, dict[str, Any]]:
