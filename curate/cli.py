@@ -170,7 +170,9 @@ def score(
     temperature: Annotated[float, typer.Option(help="Sampling temperature (0 = greedy).")] = 1.0,
     top_p: Annotated[float, typer.Option(help="Nucleus sampling mass.")] = 1.0,
     seed: Annotated[int, typer.Option(help="Sampling seed: answers depend only on it and the sample.")] = 0,
-    max_new_tokens: Annotated[int, typer.Option(help="Longest answer in tokens.")] = 48,
+    max_new_tokens: Annotated[
+        int | None, typer.Option(help="Longest answer in tokens (default: a budget from the targets).")
+    ] = None,
     run_id: Annotated[
         str | None, typer.Option(help="Run id (default: derived from model and settings).")
     ] = None,
@@ -242,8 +244,10 @@ def print_score_summary(out) -> None:
         f"run {out.run_id}: {s['samples']} samples scored ({s['rollouts']} answers), {s['skipped']} skipped "
         f"{s.get('skip_reasons') or ''}"
     )
+    cut = s.get("truncated_share")
     console.print(
         f"format rate {s['format_rate']:.3f}   IoU mean {s['iou_mean']:.3f}   mean IoU variance {s['iou_var_mean']:.4f}"
+        + ("" if cut is None else f"   cut at the token budget {cut:.3f}")
     )
     console.print("S_diff histogram (higher = harder):")
     top = max(n for _, n in s["s_diff_hist"]) or 1

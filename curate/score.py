@@ -32,10 +32,12 @@ from typing import Any
 import numpy as np
 import polars as pl
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 import data_schemas as ds
 from curate.difficulty import DEFAULT as DEFAULT_DIFFICULTY
 from curate.difficulty import DifficultyWeights, formulas, get_difficulty, summarize_frame
+from curate.models.budget import RULE as BUDGET_RULE
 from curate.rewards import match_iou, sanitize
 from curate.workspace import (
     Workspace,
@@ -60,7 +62,7 @@ class ScoreConfig:
     top_p: float = 1.0
     seed: int = 0
     batch_size: int = 8
-    max_new_tokens: int = 48
+    max_new_tokens: int | None = None  # None: each batch's answer budget (curate/models/budget.py)
     dataset: str | None = None
     split: str | None = None
     task: str | None = None
@@ -140,10 +142,8 @@ def score_chunk(
     """Rollout rows (``ROLLOUTS`` schema) for a list of samples; skipped samples get one row with
     ``k = -1`` and the reason in ``skip_reason``."""
     from curate.models.backend import GenConfig, Request
+    from curate.models.budget import batch_budget
 
-    gen = GenConfig(
-        max_new_tokens=cfg.max_new_tokens, temperature=cfg.temperature, top_p=cfg.top_p, seed=cfg.seed
-    )
     out: list[dict] = []
     for start in range(0, len(rows), cfg.batch_size):
         batch, requests = [], []
@@ -172,6 +172,10 @@ def score_chunk(
             )
         if not requests:
             continue
+        gen = GenConfig(
+            max_new_tokens=batch_budget(backend, requests, cfg.max_new_tokens), temperature=cfg.temperature,
+            top_p=cfg.top_p, seed=cfg.seed,
+        )  # fmt: skip
         groups = backend.sample(requests, cfg.n_samples, gen)
         for r, group in zip(batch, groups, strict=True):
             gt = np.asarray(r["boxes"], dtype=np.float64).reshape(-1, 4)
@@ -195,6 +199,7 @@ def score_chunk(
                         and all(label_agrees(lb, r["category"], r["prompt_text"]) for lb in c.labels),
                         n_tokens=len(c.token_ids),
                         fail_reason=None if ok else (reason or "unparsed"),
+                        truncated=not c.finished,
                         skip_reason=None,
                     )
                 )
@@ -204,7 +209,7 @@ def score_chunk(
 def _skip(run_id: str, sample_id: str, reason: str) -> dict:
     return dict(
         run_id=run_id, sample_id=sample_id, k=-1, text="", parsed_ok=False, boxes=[], iou=0.0,
-        mean_logprob=None, label_ok=False, n_tokens=0, fail_reason=None, skip_reason=reason,
+        mean_logprob=None, label_ok=False, n_tokens=0, fail_reason=None, truncated=None, skip_reason=reason,
     )  # fmt: skip
 
 
@@ -384,7 +389,7 @@ def _write_meta(run: Run, cfg: ScoreConfig, backend, started) -> dict:
         model_fingerprint=backend.fingerprint,
         prompt_version=backend.prompt_version,
         started_at=started.isoformat(),
-        formulas=formulas(cfg.difficulty, cfg.weights),
+        formulas={**formulas(cfg.difficulty, cfg.weights), "token_budget": cfg.max_new_tokens or BUDGET_RULE},
     )
     write_file_atomic(path, json.dumps(meta, indent=2, sort_keys=True, default=str))
     return meta
@@ -433,7 +438,7 @@ def fold(
     parts = []
     for p in sorted(run.dir.glob("part-*.parquet")):
         try:
-            parts.append(pl.from_arrow(read_parquet(p, ds.ROLLOUT_PARTS)))
+            parts.append(pl.from_arrow(_read_part(p)))
         except WorkspaceError as e:
             raise ScoreError(f"{e} (delete it and re-run to rescore that chunk)") from None
     allrows = pl.concat(parts) if parts else pl.from_arrow(ds.ROLLOUT_PARTS.empty_table())
@@ -461,6 +466,7 @@ def fold(
         n_scored=scores.height,
         formulas=json.dumps(meta["formulas"], sort_keys=True),
         difficulty=difficulty,
+        truncated_share=rollouts["truncated"].cast(pl.Float64).mean(),  # None: parts from before it was kept
     )
     tables = {
         "rollouts": ds.conform(rollouts.to_arrow(), ds.ROLLOUTS),
@@ -476,6 +482,18 @@ def fold(
     return Outcome(
         run.run_id, len(selected), scores.height, skips.height, False, _summary(rollouts, scores, skips)
     )
+
+
+def _read_part(path: Path) -> pa.Table:
+    """A part; one written before rollouts kept ``truncated`` reads with it null."""
+    try:
+        names = pq.read_schema(path).names
+    except (pa.ArrowException, OSError) as e:
+        raise WorkspaceError(f"{path}: unreadable rollout part: {e}") from None
+    if "truncated" in names:
+        return read_parquet(path, ds.ROLLOUT_PARTS)
+    t = pq.read_table(path)
+    return ds.conform(t.append_column("truncated", pa.nulls(t.num_rows, pa.bool_())), ds.ROLLOUT_PARTS)
 
 
 def _parse_ts(s):
@@ -495,6 +513,7 @@ def _summary(rollouts: pl.DataFrame, scores: pl.DataFrame, skips: pl.DataFrame) 
         "format_rate": float(rollouts["parsed_ok"].mean()),
         "iou_mean": float(scores["iou_mean"].mean()),
         "iou_var_mean": float(scores["iou_var"].mean()),
+        "truncated_share": rollouts["truncated"].cast(pl.Float64).mean(),
         "s_diff_hist": [(float(edges[i]), int(hist[i])) for i in range(len(hist))],
         "skip_reasons": dict(skips.group_by("skip_reason").len().iter_rows()) if skips.height else {},
     }

@@ -145,6 +145,7 @@ SCORE_RUNS = _schema(
         _f("n_scored", pa.int64(), False),
         _f("formulas", S),  # JSON: the exact P_sem / S_diff definitions and their parameters
         _f("difficulty", S),  # the S_diff function (curate.difficulty.DIFFICULTIES); null: older runs
+        _f("truncated_share", F64),  # share of the run's answers cut at the token budget
     ],
 )
 
@@ -160,6 +161,7 @@ _ROLLOUT_FIELDS = [
     _f("label_ok", B, False),  # the answer's label agrees with the sample (for P_sem)
     _f("n_tokens", I32, False),
     _f("fail_reason", S),  # parser / sanitiser reason when not parsed_ok
+    _f("truncated", B),  # cut at the token budget before EOS; null: scored before it was kept
 ]
 ROLLOUTS = _schema("rollouts", _ROLLOUT_FIELDS)
 # what a scoring worker writes to workspace/scores/<run_id>/part-*.parquet: rollouts plus one row

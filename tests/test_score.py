@@ -197,9 +197,10 @@ def test_each_run_records_its_difficulty_function_and_formula(fresh_workspace):
 
 def test_a_database_of_an_older_version_gets_the_new_columns(tmp_path):
     con = duckdb.connect(str(tmp_path / "curate.duckdb"))
-    old = [f for f in ds.SCORE_RUNS if f.name != "difficulty"]
-    con.execute(ds.duckdb_ddl("score_runs").replace(',\n  "difficulty" VARCHAR', ""))
-    assert [r[0] for r in con.execute("DESCRIBE score_runs").fetchall()] == [f.name for f in old]
+    ddl = ds.duckdb_ddl("score_runs")
+    con.execute(ddl[: ddl.index(',\n  "difficulty"')] + "\n)")  # score_runs as it was, up to formulas
+    old = [r[0] for r in con.execute("DESCRIBE score_runs").fetchall()]
+    assert old == ds.SCORE_RUNS.names[: ds.SCORE_RUNS.names.index("formulas") + 1]
     con.execute(
         "INSERT INTO score_runs VALUES ('old', 'm', 'fp', 'v1', 8, 1.0, 1.0, 0, now(), now(), 3, '{}')"
     )
@@ -207,6 +208,51 @@ def test_a_database_of_an_older_version_gets_the_new_columns(tmp_path):
     with Workspace(tmp_path).connect() as con:
         assert [r[0] for r in con.execute("DESCRIBE score_runs").fetchall()] == ds.SCORE_RUNS.names
         assert con.execute("SELECT run_id, difficulty FROM score_runs").fetchall() == [("old", None)]
+
+
+class CutFake(FakeBackend):
+    """The fake model, its answers cut (unfinished) where longer than the decoding limit."""
+
+    def sample(self, requests, k, gen):
+        from dataclasses import replace
+
+        self.limits = [*getattr(self, "limits", []), gen.max_new_tokens]
+        groups = super().sample(requests, k, gen)
+        return [[replace(c, finished=len(c.token_ids) < gen.max_new_tokens) for c in g] for g in groups]
+
+
+def test_each_run_records_its_share_of_answers_cut_at_the_token_budget(fresh_workspace):
+    """Issue 14, item 7: answers get a budget from their targets (none of the fake's is cut), and
+    the share cut is kept per answer and per run."""
+    ws = fresh_workspace
+    cfg = dict(model="fake", n_samples=4, dataset="bdd100k")
+    auto, fixed = CutFake(), CutFake()
+    a = run_score(ws, ScoreConfig(**cfg, run_id="auto"), backend=auto)
+    f = run_score(ws, ScoreConfig(**cfg, run_id="fixed", max_new_tokens=40), backend=fixed)
+    shares = dict(db_rows(ws, "SELECT run_id, truncated_share FROM score_runs"))
+    assert shares["auto"] == 0.0 and shares["fixed"] > 0.5
+    assert a.summary["truncated_share"] == 0.0 and f.summary["truncated_share"] == shares["fixed"]
+    assert set(fixed.limits) == {40} and min(auto.limits) > 40 and len(set(auto.limits)) > 1
+    (n_cut,) = db_rows(ws, "SELECT count(*) FILTER (truncated) FROM rollouts WHERE run_id = 'fixed'")[0]
+    assert n_cut == round(shares["fixed"] * 4 * f.n_scored)
+    (budget,) = db_rows(ws, "SELECT formulas FROM score_runs WHERE run_id = 'auto'")[0]
+    assert "ceil" in json.loads(budget)["token_budget"]
+
+
+def test_a_part_written_before_truncation_was_kept_still_folds(fresh_workspace):
+    import pyarrow.parquet as pq
+
+    ws = fresh_workspace
+    cfg = ScoreConfig(model="fake", n_samples=2, dataset="cctsdb", run_id="old")
+    run_score(ws, cfg, backend=FakeBackend())
+    for p in Run(ws, "old").dir.glob("part-*.parquet"):
+        pq.write_table(pq.read_table(p).drop_columns(["truncated"]), p)
+    con = duckdb.connect(str(ws.db_path))
+    con.execute("DELETE FROM score_runs WHERE run_id = 'old'")
+    con.close()
+    out = run_score(ws, cfg, backend=FakeBackend())
+    assert out.n_scored > 0 and out.summary["truncated_share"] is None
+    assert db_rows(ws, "SELECT truncated_share FROM score_runs WHERE run_id = 'old'") == [(None,)]
 
 
 @pytest.mark.parametrize(

@@ -100,7 +100,8 @@ def run(
         int | None, typer.Option("--group-size", "-G", help="Answers per prompt (default 8).")
     ] = None,
     max_new_tokens: Annotated[
-        int | None, typer.Option(help="Longest answer in tokens (default 128).")
+        int | None,
+        typer.Option(help="Longest answer in tokens (default: a budget from each prompt's targets)."),
     ] = None,
     temperature: Annotated[
         float | None,
@@ -193,7 +194,9 @@ def eval_(
         Path | None, typer.Option(help="Output folder (default <workspace>/runs/eval/<model>).")
     ] = None,
     batch_size: Annotated[int, typer.Option(help="Prompts per model call.")] = 8,
-    max_new_tokens: Annotated[int, typer.Option(help="Longest answer in tokens.")] = 48,
+    max_new_tokens: Annotated[
+        int | None, typer.Option(help="Longest answer in tokens (default: a budget from the targets).")
+    ] = None,
     seed: Annotated[int, typer.Option(help="Seed (decoding is greedy).")] = 0,
     trust_remote_code: Annotated[bool, typer.Option(help="Allow the model repo's own code to run.")] = False,
     workspace: WorkspaceOpt = Path("workspace"),

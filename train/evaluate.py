@@ -75,6 +75,7 @@ class SampleResult:
     score: float
     boxes: list[list[float]]
     text: str
+    truncated: bool = False  # cut at the token budget before EOS
 
 
 @dataclass(frozen=True)
@@ -91,6 +92,7 @@ class Metrics:
     ap: float | None
     ap50: float | None
     format_rate: float | None
+    truncated: float | None = None  # share of answers cut at the token budget
 
 
 @dataclass(frozen=True)
@@ -219,6 +221,7 @@ def score_sample(e: Example, completion, condition: str = UNKNOWN) -> SampleResu
         score=_score_of(float(completion.mean_logprob)),
         boxes=np.asarray(boxes, dtype=np.float64).tolist() if ok else [],
         text=str(completion.text),
+        truncated=not getattr(completion, "finished", True),
     )
 
 
@@ -324,6 +327,7 @@ def _metrics(idx: Sequence[int], results: Sequence[SampleResult], coco: CocoAP |
         ap=ap,
         ap50=ap50,
         format_rate=_mean([float(r.ok) for r in rs]),
+        truncated=_mean([float(r.truncated) for r in rs]),
     )
 
 
@@ -374,7 +378,7 @@ def evaluate(
     examples: Sequence[Example],
     *,
     batch_size: int = 8,
-    max_new_tokens: int = 48,
+    max_new_tokens: int | None = None,
     seed: int = 0,
     conditions: Mapping[str, str] | None = None,
     image_loader: Callable[[str], Any] | None = None,
@@ -384,22 +388,24 @@ def evaluate(
 
     ``conditions``: sample_id -> condition (missing ids are ``unknown``). ``image_loader``: path ->
     PIL image (default: the trainer's cached RGB loader; an unreadable image raises ``DataError``).
-    ``progress(done, total)`` is called after each batch.
+    ``progress(done, total)`` is called after each batch. ``max_new_tokens`` None: each batch's
+    answer budget from its targets (curate/models/budget.py); a number: that many for every answer.
     """
     from curate.models.backend import GenConfig
+    from curate.models.budget import RULE, batch_budget
 
     if not examples:
         raise ValueError("nothing to evaluate: no examples")
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    gen = GenConfig(max_new_tokens=max_new_tokens, temperature=0.0, top_p=1.0, seed=seed)
     load = image_loader or _load_image
     conditions = conditions or {}
     results: list[SampleResult] = []
     for start in range(0, len(examples), batch_size):
         batch = list(examples[start : start + batch_size])
         requests = requests_for(batch, load)
-        groups = backend.sample(requests, 1, gen)
+        budget = batch_budget(backend, requests, max_new_tokens)
+        groups = backend.sample(requests, 1, GenConfig(max_new_tokens=budget, temperature=0.0, seed=seed))
         if len(groups) != len(batch) or any(len(g) < 1 for g in groups):
             raise RuntimeError(f"backend returned {len(groups)} answer groups for {len(batch)} requests")
         for e, group in zip(batch, groups, strict=True):
@@ -411,7 +417,8 @@ def evaluate(
         "fingerprint": getattr(backend, "fingerprint", None),
         "prompt_version": getattr(backend, "prompt_version", None),
         "decoding": "greedy",
-        "max_new_tokens": max_new_tokens,
+        "max_new_tokens": max_new_tokens or RULE,
+        "truncated_share": _mean([float(r.truncated) for r in results]),
         "seed": seed,
         "batch_size": batch_size,
     }

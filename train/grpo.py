@@ -64,6 +64,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from curate.models.budget import batch_budget
 from curate.models.sampling import prefix_logprobs  # the policy forward (shared-prefix teacher forcing)
 from curate.rewards import score_answer
 from train import losses
@@ -104,7 +105,7 @@ class GRPOConfig:
     micro_batch_size: int = 8  # completions per forward; fewer than batch_size = gradient accumulation
     # rollouts
     group_size: int = 8
-    max_new_tokens: int = 128
+    max_new_tokens: int | None = None  # None: each micro-batch's answer budget (curate/models/budget.py)
     temperature: float = 1.0  # the policy, old policy and reference log-probs are taken at it too
     top_p: float = 1.0  # only 1: the log-probs of a truncated distribution are not modelled
     # reward = iou_weight * IoU + format_weight * format (the paper's alpha and beta)
@@ -131,7 +132,7 @@ class GRPOConfig:
         if bool(self.manifests) == bool(self.plan):
             p.append("give --manifest FILE (repeatable) or --plan plan.json (not both)")
         for name in ("max_steps", "batch_size", "micro_batch_size", "group_size", "max_new_tokens"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 p.append(f"{name} must be >= 1")
         for name in ("num_iterations", "checkpoint_every", "keep_checkpoints", "log_every"):
             if getattr(self, name) < 1:
@@ -280,7 +281,9 @@ def rollout(
     from curate.models.sampling import sample
 
     model, device, g = backend.model, backend.device, cfg.group_size
-    inputs, sizes = backend.prepare(requests_for(examples))
+    requests = requests_for(examples)
+    inputs, sizes = backend.prepare(requests)
+    budget = batch_budget(backend, requests, cfg.max_new_tokens)  # enough for every prompt's targets
     gens = [
         torch.Generator(device=device).manual_seed(generation_seed(cfg.seed, step, first_index + i))
         for i in range(len(examples))
@@ -288,7 +291,7 @@ def rollout(
     model.eval()
     with autocast():
         roll = sample(
-            model, inputs, g, max_new_tokens=cfg.max_new_tokens, temperature=cfg.temperature,
+            model, inputs, g, max_new_tokens=budget, temperature=cfg.temperature,
             top_p=cfg.top_p, generator=gens, eos_token_ids=backend.eos_ids,
             suppress_token_ids=backend.suppress_ids, pad_token_id=backend.pad_id,
         )  # fmt: skip
