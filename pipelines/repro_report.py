@@ -512,7 +512,8 @@ def write(
         f"{settings['iou_weight']:g} x IoU + {settings['format_weight']:g} x format; {seeds} seed(s). The GRPO "
         f"methods read the manifests `curate manifest --schedule S` wrote from the same score run "
         f"(same rows, same steps: {max(1, settings['steps'] // 10)} grounding steps on RefCOCO first); SFT "
-        f"reads the `full` manifests. Test numbers: greedy answers on the test splits; sweeps: val splits. "
+        f"draws the prompts of the curriculum run of its seed (its plan, seed and prompts per step, through "
+        f"GRPO's sampler). Test numbers: greedy answers on the test splits; sweeps: val splits. "
         f"± is the standard deviation over seeds.\n"
     )
     # ---- claim (a)

@@ -22,7 +22,8 @@ Steps (every one resumable: rerunning the command skips what is done; ``<work>``
             the stage-length sweep) under ``<work>/manifests/<name>``. For claim (c) only, the same
             samples are scored again by the starting model trained ``scorer_steps`` longer.
 2. train    at equal steps and equal data, one process per run, ``--jobs`` at a time: SFT and
-            GRPO under each schedule, for every seed; then the four sweeps of the paper's ablation
+            GRPO under each schedule, for every seed (SFT draws the curriculum run's prompts: its
+            plan, seed and prompts per step, through GRPO's sampler); then the four sweeps of the paper's ablation
             (learning rate, IoU reward weight, KL coefficient, stage length) around the default,
             seed 0, curriculum schedule. Every model is evaluated greedily on the test splits
             (methods) and the val splits (sweeps: hyper-parameters are chosen on val).
@@ -343,11 +344,13 @@ class Job:
 def jobs(s: Settings) -> list[Job]:
     out = []
     for seed in s.seeds:
+        # SFT follows the curriculum run's plan with its seed and prompts per step: the same prompts,
+        # with their labels, at every step
         out.append(
             Job(
                 f"sft-s{seed}",
                 "sft",
-                "full",
+                "curriculum",
                 seed,
                 evals=("test", "val") if seed == s.seeds[0] else ("test",),
             )
@@ -418,15 +421,15 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
 
         run_dir = ws.root / "runs" / job.name
         if job.kind == "sft":
-            from train.curriculum import all_examples, from_plan
+            from train.curriculum import load_curriculum
             from train.sft import SFTConfig, train_sft
 
-            examples = all_examples(from_plan(_manifest_dir(work, job.plan) / "plan.json", s.steps))
+            schedule = load_curriculum(_manifest_dir(work, job.plan) / "plan.json", (), s.steps)
             cfg = SFTConfig(
                 model=model_path(work, s), out=str(run_dir), steps=s.steps, batch_size=s.prompts_per_step, lr=s.sft_lr,
                 seed=job.seed,
             )  # fmt: skip
-            model_dir = train_sft(examples, cfg, log=log)
+            model_dir = train_sft(schedule, cfg, log=log)
         else:
             from train.grpo import checkpoints, load_config, train_grpo
 

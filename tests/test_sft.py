@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import json
 import math
 
+import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
 
 import data_schemas as ds
-from train.common import WeightedSampler, lr_at
+from train.common import lr_at
+from train.curriculum import CurriculumSampler, from_examples, load_curriculum
 from train.data import DataError, from_workspace, load_manifest
 
 
@@ -24,20 +27,91 @@ def test_warmup_then_cosine_by_hand():
     assert lr_at(50, total, peak, warmup_frac=0.0) == pytest.approx(0.5 * (1 + math.cos(math.pi * 0.5)))
 
 
-def test_weighted_sampler_follows_weights_and_resumes(sample_workspace):
+def test_rows_in_hand_are_drawn_by_weight_and_the_sampler_resumes(sample_workspace):
     rows = from_workspace(sample_workspace, "coda", None)[:4]
     rows = [
         r.__class__(**{**r.__dict__, "weight": w}) for r, w in zip(rows, [0.0, 1.0, 1.0, 2.0], strict=True)
     ]
-    s = WeightedSampler(rows, 4000, seed=1)
-    batch = next(iter(s))
+    s = CurriculumSampler(from_examples(rows, 10), seed=1)
+    batch = s.draw(0, 4000)
     counts = {r.sample_id: sum(b.sample_id == r.sample_id for b in batch) for r in rows}
     assert counts[rows[0].sample_id] == 0
     assert counts[rows[3].sample_id] == pytest.approx(2000, rel=0.1)
     state = s.state()
-    a = [b.sample_id for b in next(iter(s))[:20]]
+    a = [b.sample_id for b in s.draw(5, 20)]
     s.load_state(state)
-    assert [b.sample_id for b in next(iter(s))[:20]] == a
+    assert [b.sample_id for b in s.draw(5, 20)] == a
+
+
+def tiered_rows(ws) -> pl.DataFrame:
+    """RefCOCO (grounding) + CODA + BDD100K rows tiered by position, as `curate tier` writes them."""
+    rows = (
+        from_workspace(ws, "refcoco", "train")[:10]
+        + from_workspace(ws, "coda", None)[:30]
+        + from_workspace(ws, "bdd100k", "train")[:30]
+    )
+    df = pl.DataFrame([r.__dict__ for r in rows]).drop("tier", "stage", "weight")
+    rank = pl.int_range(pl.len()).over("dataset") + 1
+    tier = (
+        pl.when(rank <= 12)
+        .then(pl.lit("easy"))
+        .when(rank <= 21)
+        .then(pl.lit("medium"))
+        .otherwise(pl.lit("hard"))
+    )
+    return df.with_columns(
+        rank.alias("rank"), pl.col("dataset").alias("pool"), pl.lit(True).alias("kept"),
+        pl.lit(None, pl.String).alias("filter_reason"), tier.alias("tier"),
+    )  # fmt: skip
+
+
+@pytest.mark.slow
+def test_sft_draws_the_prompts_grpo_draws_from_the_same_plan(sample_workspace, tmp_path, monkeypatch):
+    # Same plan, steps, seed and prompts per step: the SFT baseline trains on the very prompts a
+    # GRPO run samples (the grounding stage 10% of the steps, the CODA share 60% -> 80%), not on
+    # every stage's rows pooled (which gave RefCOCO a quarter of the draws).
+    import train.sft as sft
+    from curate.manifest import ManifestConfig, build, write
+    from curate.models.backend import load_backend
+    from curate.workspace import Workspace
+
+    mcfg = ManifestConfig(total_steps=100, recompose_every=10, grounding_steps=10)
+    plan = write(Workspace(tmp_path / "ws"), build(tiered_rows(sample_workspace), mcfg)).out_dir / "plan.json"
+    steps, per_step, seed = 40, 4, 3
+    grpo = CurriculumSampler(load_curriculum(plan, (), steps), seed)
+    grpo_draws = [[e.sample_id for e in grpo.draw(step, per_step)] for step in range(steps)]
+    seen = []
+
+    def record(backend, batch):
+        seen.append([e.sample_id for e in batch])
+        p = next(backend.model.parameters())
+        return p.sum() * 0.0 + 1.0, 1
+
+    monkeypatch.setattr(sft, "sft_loss", record)
+    cfg = sft.SFTConfig(out=str(tmp_path / "sft"), steps=steps, batch_size=per_step, seed=seed, log_every=100)
+    sft.train_sft(load_curriculum(plan, (), steps), cfg, backend=load_backend("tiny"), log=lambda *_: None)
+    assert seen == grpo_draws
+    ref = [sum(i.startswith("refcoco") for i in ids) for ids in seen]
+    assert sum(ref[:4]) == 4 * per_step and sum(ref[4:]) == 0  # stage 0: the first 10% of the steps
+    rows = [json.loads(x) for x in (tmp_path / "sft" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["stage"] for r in rows[:5]] == [0, 0, 0, 0, 1]
+
+
+def test_sft_cli_wants_one_source_and_fails_in_one_line(sample_workspace, tmp_path):
+    from typer.testing import CliRunner
+
+    from train.cli import app
+
+    runner = CliRunner()
+    ws = ["-w", str(sample_workspace.root)]
+    for args, msg in (
+        ([], "one of them"),
+        (["--plan", str(tmp_path / "p.json"), "--dataset", "coda"], "one of them"),
+        (["--plan", str(tmp_path / "p.json")], "plan not found"),
+    ):
+        res = runner.invoke(app, ["sft", *args, *ws])
+        assert res.exit_code == 1 and msg in res.output and "Traceback" not in res.output, res.output
+        assert len(res.output.strip().splitlines()) == 1
 
 
 def manifest_table(rows):

@@ -34,33 +34,54 @@ def load_examples(manifest: list[Path] | None, dataset: str | None, split: str |
 
 @app.command()
 def sft(
-    manifest: Annotated[list[Path] | None, typer.Option(help="Manifest parquet (repeatable).")] = None,
+    manifest: Annotated[
+        list[Path] | None,
+        typer.Option(help="Stage manifest parquet (repeatable: stages in order, as train run)."),
+    ] = None,
+    plan: Annotated[
+        Path | None,
+        typer.Option(help="plan.json from `curate manifest`: GRPO's stages, mix and m(t), step by step."),
+    ] = None,
     dataset: Annotated[
         str | None, typer.Option(help="Or: every sample of this dataset in the workspace.")
     ] = None,
     split: Annotated[str | None, typer.Option(help="With --dataset: only this split.")] = None,
     model: Annotated[str, typer.Option(help="'tiny', a local folder or a hub id.")] = "tiny",
     out: Annotated[Path | None, typer.Option(help="Output folder (default <workspace>/runs/sft).")] = None,
-    steps: Annotated[int, typer.Option(help="Optimizer steps.")] = 500,
-    batch_size: Annotated[int, typer.Option(help="Examples per step.")] = 16,
+    steps: Annotated[
+        int, typer.Option(help="Optimizer steps (a plan is scaled to them, as by train run).")
+    ] = 500,
+    batch_size: Annotated[
+        int,
+        typer.Option(
+            help="Examples per step (GRPO's prompts per step, batch-size / group-size, to match it)."
+        ),
+    ] = 16,
     lr: Annotated[float, typer.Option(help="Peak learning rate (10% warm-up, then cosine).")] = 1e-5,
-    seed: Annotated[int, typer.Option(help="Seed for init of the sampler and torch.")] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of the sampler (GRPO's: the same rows) and torch.")] = 0,
     trust_remote_code: Annotated[bool, typer.Option(help="Allow the model repo's own code to run.")] = False,
     workspace: WorkspaceOpt = Path("workspace"),
 ):
-    """Supervised fine-tuning on the same manifests GRPO uses (the paper's SFT baseline)."""
+    """Supervised fine-tuning on GRPO's schedule (the paper's SFT baseline): with the same --plan or
+    --manifest, steps, seed and prompts per step it draws the prompts `train run` draws."""
     from curate.models.backend import BackendError
-    from train.data import DataError
+    from train.curriculum import from_examples, load_curriculum
+    from train.data import DataError, from_workspace
     from train.sft import SFTConfig, train_sft
 
     ws = Workspace(workspace)
+    if sum(x is not None and x != [] for x in (manifest, plan, dataset)) != 1:
+        fail("give --plan plan.json, --manifest FILE (repeatable) or --dataset D [--split S] (one of them)")
     try:
-        examples = load_examples(manifest, dataset, split, ws)
+        if dataset is not None:
+            data = from_examples(from_workspace(ws, dataset, split), steps, f"dataset {dataset}")
+        else:
+            data = load_curriculum(plan, manifest or (), steps)
         cfg = SFTConfig(
             model=model, out=str(out or ws.root / "runs" / "sft"), steps=steps, batch_size=batch_size, lr=lr,
             seed=seed, trust_remote_code=trust_remote_code,
         )  # fmt: skip
-        path = train_sft(examples, cfg, log=console.print)
+        path = train_sft(data, cfg, log=console.print)
     except (DataError, BackendError, WorkspaceError, ValueError, FloatingPointError) as e:
         fail(str(e))
     except OSError as e:

@@ -1,10 +1,11 @@
-"""Pieces the SFT and GRPO recipes share: the LR schedule, example batching, image cache, seeding."""
+"""Pieces the SFT and GRPO recipes share: the LR schedule, requests and padding, image cache, seeding.
+(Which rows a step draws is ``train.curriculum``'s, for both.)"""
 
 from __future__ import annotations
 
 import math
 import random
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from functools import lru_cache
 
 import numpy as np
@@ -35,31 +36,6 @@ def load_rgb(path: str):
 
     with Image.open(path) as im:
         return im.convert("RGB")
-
-
-class WeightedSampler:
-    """Endless batches drawn with replacement in proportion to the manifest ``weight``; its state
-    (a numpy Generator) is checkpointed so a resumed run draws the same batches."""
-
-    def __init__(self, examples: Sequence[Example], batch_size: int, seed: int):
-        self.examples = list(examples)
-        w = np.array([max(0.0, e.weight) for e in self.examples], dtype=np.float64)
-        if not len(w) or w.sum() <= 0:
-            raise ValueError("no example has a positive weight")
-        self.p = w / w.sum()
-        self.batch_size = batch_size
-        self.rng = np.random.default_rng(seed)
-
-    def __iter__(self) -> Iterator[list[Example]]:
-        while True:
-            idx = self.rng.choice(len(self.examples), size=self.batch_size, p=self.p)
-            yield [self.examples[i] for i in idx]
-
-    def state(self) -> dict:
-        return self.rng.bit_generator.state
-
-    def load_state(self, state: dict) -> None:
-        self.rng.bit_generator.state = state
 
 
 def gt_boxes(e: Example) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""Which manifest rows GRPO samples at step t: stages, mix recomposition blocks, the easy weight m(t).
+"""Which manifest rows GRPO (and the SFT baseline) sample at step t: stages, mix recomposition blocks,
+the easy weight m(t).
 
 A ``Curriculum`` is a list of stages in step order; each stage owns its rows (one manifest file)
 and a list of blocks, and each block fixes the rows' sampling probabilities for a step range.
@@ -8,6 +9,7 @@ and a list of blocks, and each block fixes the rows' sampling probabilities for 
 | ``--manifest F``         | one, every step                          | the file's ``weight`` column       |
 | ``--manifest A --manifest B`` | in the order given, equal step shares | each file's ``weight`` column      |
 | ``--plan plan.json``     | the plan's stages and step ranges        | recomposed per plan block (below)  |
+| rows in hand (``train sft --dataset``) | one, every step            | the rows' ``weight``               |
 
 A plan (written by ``curate manifest``) holds the stage files, their step ranges, and a block every
 K steps with that block's dataset shares (CODA 60% -> 80%, BDD100K the rest) and tier weights
@@ -105,6 +107,29 @@ def _normalised(w: np.ndarray, where: str) -> np.ndarray:
 
 def _bounds(n: int, total: int) -> list[int]:
     return [round(i * total / n) for i in range(n + 1)]
+
+
+# ----------------------------------------------------------------------------------------------
+# the one entry point of both recipes
+def load_curriculum(
+    plan: str | Path | None, manifests: Sequence[str | Path], total_steps: int, check_images: bool = True
+) -> Curriculum:
+    """The schedule of ``--plan`` or of the ``--manifest`` files, over ``total_steps``: what `train run`
+    and `train sft` both read, so that with the same seed and prompts per step they draw the same rows."""
+    if plan:
+        return from_plan(plan, total_steps, check_images=check_images)
+    return from_manifests(manifests, total_steps, check_images=check_images)
+
+
+def from_examples(examples: Sequence[Example], total_steps: int, name: str = "rows") -> Curriculum:
+    """One stage of rows already in hand, every step, weighted by their ``weight``."""
+    if not examples:
+        raise DataError(f"{name}: no rows to train on")
+    if total_steps < 1:
+        raise DataError(f"{name}: total steps must be >= 1")
+    w = _normalised(np.array([e.weight for e in examples], dtype=np.float64), name)
+    block = Block(0, total_steps, w, {"weights": "rows"})
+    return Curriculum([Stage(1, name, name, list(examples), 0, total_steps, [block])], total_steps)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -266,7 +291,3 @@ class CurriculumSampler:
 
     def load_state(self, state: dict) -> None:
         self.rng.bit_generator.state = state
-
-
-def all_examples(curriculum: Curriculum) -> list[Example]:
-    return [e for s in curriculum.stages for e in s.examples]

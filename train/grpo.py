@@ -69,7 +69,7 @@ from curate.models.sampling import prefix_logprobs  # the policy forward (shared
 from curate.rewards import score_answer
 from train import losses
 from train.common import lr_at, requests_for
-from train.curriculum import Curriculum, CurriculumSampler, from_manifests, from_plan
+from train.curriculum import Curriculum, CurriculumSampler, load_curriculum
 from train.data import Example
 
 
@@ -500,9 +500,7 @@ def step_metrics(
 # ----------------------------------------------------------------------------------------------
 # the recipe
 def build_curriculum(cfg: GRPOConfig) -> Curriculum:
-    if cfg.plan:
-        return from_plan(cfg.plan, cfg.max_steps)
-    return from_manifests(cfg.manifests, cfg.max_steps)
+    return load_curriculum(cfg.plan, cfg.manifests, cfg.max_steps)  # the SFT baseline reads it alike
 
 
 def _agree(acc, bad: bool) -> bool:

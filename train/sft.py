@@ -1,25 +1,32 @@
 """`train sft`: the supervised baseline (and how the embedded tiny model is taught its format).
 
-One loop: sample a weighted batch of manifest rows -> render each target box in the model family's
-own convention (the adapter: InternVL 0-1000, Qwen2.5-VL resized-input pixels) -> next-token
+One loop: draw a batch of manifest rows -> render each target box in the model family's own
+convention (the adapter: InternVL 0-1000, Qwen2.5-VL resized-input pixels) -> next-token
 cross-entropy on the answer tokens only -> AdamW step with warm-up + cosine. The answer log-probs
 come from ``completion_logprobs``, the same function the GRPO policy forward uses, so SFT and GRPO
 see identical prompts, image encoding and answer tokenisation.
 
+The rows come from GRPO's own schedule and sampler (``train.curriculum``: ``load_curriculum`` of a
+plan or manifests, ``CurriculumSampler``), so with the same plan, steps, seed and batch size (GRPO's
+prompts per step, rollouts used once) SFT draws exactly the prompts a GRPO run draws, with their
+labels: the same stages, dataset mix and easy weight m(t) at every step.
+
 Deliberately left out: packing, gradient checkpointing, mixed precision on CPU.
-Run: ``train sft --manifest workspace/manifests/stage1.parquet --out runs/sft``.
+Run: ``train sft --plan workspace/manifests/plan.json --out runs/sft`` (or ``--manifest F``).
 """
 
 from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 
-from train.common import WeightedSampler, lr_at, pad_right, requests_for, seed_everything
+from train.common import lr_at, pad_right, requests_for, seed_everything
+from train.curriculum import Curriculum, CurriculumSampler, from_examples
 from train.data import Example
 
 
@@ -60,10 +67,14 @@ def sft_loss(backend, batch: list[Example]) -> tuple[torch.Tensor, int]:
     return -(lp * mask).sum() / max(1, n), n
 
 
-def train_sft(examples: list[Example], cfg: SFTConfig, backend=None, log=print) -> Path:
-    """Fine-tune ``cfg.model`` on ``examples``; saves model + processor + metrics to ``cfg.out``."""
+def train_sft(data: Curriculum | Sequence[Example], cfg: SFTConfig, backend=None, log=print) -> Path:
+    """Fine-tune ``cfg.model`` on a schedule over ``cfg.steps`` (``train.curriculum.load_curriculum``)
+    or on rows in hand (one stage, by ``weight``); saves model + processor + metrics to ``cfg.out``."""
     from curate.models.backend import TransformersBackend, load_backend
 
+    curriculum = data if isinstance(data, Curriculum) else from_examples(list(data), cfg.steps)
+    if curriculum.total_steps != cfg.steps:
+        raise ValueError(f"the schedule covers {curriculum.total_steps} steps, SFT runs {cfg.steps}")
     seed_everything(cfg.seed)
     if backend is None:
         backend = load_backend(cfg.model, trust_remote_code=cfg.trust_remote_code)
@@ -77,14 +88,16 @@ def train_sft(examples: list[Example], cfg: SFTConfig, backend=None, log=print) 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "sft_config.json").write_text(json.dumps(asdict(cfg), indent=2))
-    sampler = iter(WeightedSampler(examples, cfg.batch_size, cfg.seed))
+    (out / "curriculum.json").write_text(json.dumps(curriculum.describe(), indent=2, default=str))
+    sampler = CurriculumSampler(curriculum, cfg.seed)  # GRPO's: the same seed draws the same rows
     metrics = open(out / "metrics.jsonl", "w")
     t0, ema = time.perf_counter(), None
     for step in range(cfg.steps):
         lr = lr_at(step, cfg.steps, cfg.lr, cfg.warmup)
         for g in opt.param_groups:
             g["lr"] = lr
-        loss, n_tok = sft_loss(backend, next(sampler))
+        stage, _ = curriculum.at(step)
+        loss, n_tok = sft_loss(backend, sampler.draw(step, cfg.batch_size))
         if not torch.isfinite(loss):
             raise FloatingPointError(f"non-finite SFT loss at step {step}")
         opt.zero_grad(set_to_none=True)
@@ -92,7 +105,10 @@ def train_sft(examples: list[Example], cfg: SFTConfig, backend=None, log=print) 
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
         opt.step()
         ema = loss.item() if ema is None else 0.9 * ema + 0.1 * loss.item()
-        row = dict(step=step + 1, loss=loss.item(), loss_ema=ema, lr=lr, grad_norm=float(gn), tokens=n_tok)
+        row = dict(
+            step=step + 1, stage=stage.index, loss=loss.item(), loss_ema=ema, lr=lr, grad_norm=float(gn),
+            tokens=n_tok,
+        )  # fmt: skip
         metrics.write(json.dumps(row) + "\n")
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
             rate = (step + 1) / (time.perf_counter() - t0)
