@@ -32,6 +32,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from curate.models.backend import GenConfig, load_backend
+from curate.models.budget import batch_budget
 from curate.workspace import Workspace, write_file_atomic
 from pipelines import benchmark
 from pipelines.curate_sample import convert_entries
@@ -52,11 +53,15 @@ TEST_SPLITS = {
 }
 
 
-def _examples(ws: Workspace, dataset: str, split: str) -> list:
+def _examples(ws: Workspace, dataset: str, split: str, limit: int = 0) -> list:
+    """The samples of one split; ``limit`` > 0 keeps a fixed random draw of that many."""
     try:
-        return from_workspace(ws, dataset, split)
+        ex = from_workspace(ws, dataset, split)
     except DataError:
         return []
+    if limit and len(ex) > limit:
+        ex = random.Random(0).sample(ex, limit)
+    return ex
 
 
 def _summary(samples) -> dict[str, float | int | None]:
@@ -71,7 +76,7 @@ def _summary(samples) -> dict[str, float | int | None]:
     }
 
 
-def _greedy(backend, examples: list, progress, label: str, max_new_tokens: int) -> list:
+def _greedy(backend, examples: list, progress, label: str, max_new_tokens: int | None) -> list:
     task = progress.add_task(label, total=len(examples))
     r = evaluate(
         backend, examples, batch_size=32, max_new_tokens=max_new_tokens,
@@ -80,14 +85,23 @@ def _greedy(backend, examples: list, progress, label: str, max_new_tokens: int) 
     return r.samples
 
 
-def coverage(backend, examples: list, g: int, max_new_tokens: int, seed: int, progress) -> dict[str, Any]:
-    """G answers per sample at temperature 1: shares with any IoU >= 0.5 and all IoU < 0.1."""
-    gen = GenConfig(max_new_tokens=max_new_tokens, temperature=1.0, top_p=1.0, seed=seed)
+def coverage(
+    backend, examples: list, g: int, max_new_tokens: int | None, seed: int, progress
+) -> dict[str, Any]:
+    """G answers per sample at temperature 1: shares with any IoU >= 0.5 and all IoU < 0.1.
+    ``max_new_tokens`` None: each batch's answer budget (curate/models/budget.py), as scoring does."""
     task = progress.add_task(f"G={g} on train", total=len(examples))
     best, worst_all = [], []
     for i in range(0, len(examples), 16):
         batch = examples[i : i + 16]
-        for e, group in zip(batch, backend.sample(requests_for(batch), g, gen), strict=True):
+        requests = requests_for(batch)
+        gen = GenConfig(
+            max_new_tokens=batch_budget(backend, requests, max_new_tokens),
+            temperature=1.0,
+            top_p=1.0,
+            seed=seed,
+        )
+        for e, group in zip(batch, backend.sample(requests, g, gen), strict=True):
             ious = [score_sample(e, c).iou for c in group]
             best.append(max(ious) >= 0.5)
             worst_all.append(max(ious) < 0.1)
@@ -100,9 +114,18 @@ def coverage(backend, examples: list, g: int, max_new_tokens: int, seed: int, pr
     }
 
 
-def run(model: str, work: Path, train_limit: int, world_seed: int, quick: bool, console: Console) -> dict:
+def run(
+    model: str,
+    work: Path,
+    train_limit: int,
+    world_seed: int,
+    quick: bool,
+    console: Console,
+    per_split: int = 0,
+) -> dict:
+    """The report's numbers; ``per_split`` > 0 evaluates a fixed draw of that many samples per split."""
     backend = load_backend(model, batch_size=32)
-    max_new = 128
+    max_new = None  # the answer budget of each batch, as curate score and train eval
     work.mkdir(parents=True, exist_ok=True)
     sizes = benchmark.QUICK if quick else benchmark.FULL
     ws = Workspace(work / ("bench-quick" if quick else "bench") / "ws")
@@ -112,13 +135,18 @@ def run(model: str, work: Path, train_limit: int, world_seed: int, quick: bool, 
         list(convert_entries(ws, entries))
     truth = benchmark.sample_truth(ws, data / "latent.parquet").select("sample_id", "bucket")
     bucket = dict(zip(truth["sample_id"], truth["bucket"], strict=True))
-    out: dict[str, Any] = {"model": model, "fingerprint": backend.fingerprint, "quick": quick}
+    out: dict[str, Any] = {
+        "model": model,
+        "fingerprint": backend.fingerprint,
+        "quick": quick,
+        "per_split": per_split,
+    }
     cols = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}")]
     with Progress(*cols, TimeRemainingColumn(), console=console) as progress:
         results: dict[str, list] = {}
         for d, splits in TEST_SPLITS.items():
             for s in splits:
-                ex = _examples(ws, d, s)
+                ex = _examples(ws, d, s, per_split)
                 if ex:
                     results[f"{d}/{s}"] = _greedy(backend, ex, progress, f"{d}/{s}", max_new)
         out["test"] = {k: _summary(v) for k, v in results.items()}
@@ -148,7 +176,7 @@ def run(model: str, work: Path, train_limit: int, world_seed: int, quick: bool, 
         unseen: dict[str, list] = {}
         for d in (*REFER, *DRIVING, "cctsdb"):
             for s in ("train", "val", "test", "testA", "testB"):
-                ex = _examples(wws, d, s)
+                ex = _examples(wws, d, s, per_split)
                 if ex:
                     unseen[f"{d}/{s}"] = _greedy(backend, ex, progress, f"seed {world_seed} {d}/{s}", max_new)
         out["unseen_world"] = {
@@ -167,7 +195,8 @@ def _pct(x: float | None) -> str:
 def markdown(res: dict) -> str:
     lines = [
         f"Competence of `{res['model']}` ({res['fingerprint'][:12]}), greedy decoding, benchmark seed 1"
-        + (" (quick sizes)" if res["quick"] else ""),
+        + (" (quick sizes)" if res["quick"] else "")
+        + (f", at most {res['per_split']} samples per split (a fixed draw)" if res.get("per_split") else ""),
         "",
         "| split | n | Acc@0.5 | mIoU | format |",
         "| --- | ---: | ---: | ---: | ---: |",
@@ -246,9 +275,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--train-limit", type=int, default=600)
     ap.add_argument("--world-seed", type=int, default=5)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument(
+        "--per-split", type=int, default=0, help="evaluate a fixed draw of N samples per split (0: all)"
+    )
     a = ap.parse_args(argv)
     console = Console()
-    res = run(a.model, a.work, a.train_limit, a.world_seed, a.quick, console)
+    res = run(a.model, a.work, a.train_limit, a.world_seed, a.quick, console, a.per_split)
     from curate.models.backend import EMBEDDED_BASE
 
     out = a.out or (EMBEDDED_BASE if a.model == "base" else a.work)

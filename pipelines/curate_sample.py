@@ -3,12 +3,12 @@
 generate the synthetic datasets -> convert every dataset (each format's own files) -> score
 (G = 8) -> tier (by model and by heuristic) -> manifest (the paper's curriculum) -> report.
 
-The model is the embedded tiny one when it is built (``curate/models/tiny/config.json``), else the
-deterministic fake backend; the output says which. The tiny model is a real transformers model
-on the CPU (about 40 samples/s for 8 answers on an idle 2-core machine, a few times slower under
-load): it scores ``TINY_SUBSET``, the first rows by sample id of each dataset the manifests
-use, one score run per dataset, to keep `make curate` within its 3-minute budget. Tiers,
-manifests and the report then read those runs together; `curate score --model tiny` scores the rest.
+The model is the embedded base one when it is built (``curate/models/base/config.json``), else the
+embedded tiny one, else the deterministic fake backend; the output says which. Both embedded
+models are real transformers models on the CPU: they score ``SCORE_SUBSET``, the first rows by
+sample id of each dataset the manifests use, one score run per dataset, to keep `make curate`
+within its 3-minute budget. Tiers, manifests and the report then read those runs together;
+`curate score` scores the rest.
 The fake backend scores every sample in one run, in seconds.
 
 Re-running is quick and changes nothing: generation is skipped when its marker matches,
@@ -37,8 +37,8 @@ EXAMPLE_SQL = (
     "WHERE condition = 'night' AND category = 'pedestrian' ORDER BY s_diff DESC LIMIT 5",
 )
 STAGES = ("convert", "score", "tier", "manifest", "report")
-# (dataset, split, samples) scored by the embedded tiny model (see the module docstring)
-TINY_SUBSET = (("coda", None, 320), ("bdd100k", "train", 200), ("refcoco", "train", 60), ("refcoco+", "train", 60),
+# (dataset, split, samples) scored by an embedded model (see the module docstring)
+SCORE_SUBSET = (("coda", None, 320), ("bdd100k", "train", 200), ("refcoco", "train", 60), ("refcoco+", "train", 60),
                ("refcocog", "train", 60))  # fmt: skip
 
 
@@ -75,9 +75,13 @@ def convert_all(ws: Workspace, data: Path, console: Console) -> Table:
 
 
 def default_model() -> str:
-    from curate.models.backend import EMBEDDED_TINY
+    """The embedded base model, else the embedded tiny one, else the fake backend."""
+    from curate.models.backend import EMBEDDED_BASE, EMBEDDED_TINY
 
-    return "tiny" if (EMBEDDED_TINY / "config.json").is_file() else "fake"
+    for name, folder in (("base", EMBEDDED_BASE), ("tiny", EMBEDDED_TINY)):
+        if (folder / "config.json").is_file():
+            return name
+    return "fake"
 
 
 def run(
@@ -124,19 +128,16 @@ def score_stage(ws: Workspace, console: Console, model: str) -> list[str]:
     from curate.models.backend import load_backend
     from curate.score import ScoreConfig, run_score
 
-    if model == "tiny":
-        n = sum(k for *_, k in TINY_SUBSET)
-        note = f"the embedded tiny model, on {n} samples ({', '.join(f'{d} {k}' for d, _, k in TINY_SUBSET)})"
+    if model in ("base", "tiny"):
+        n = sum(k for *_, k in SCORE_SUBSET)
+        note = f"the embedded {model} model, on {n} samples ({', '.join(f'{d} {k}' for d, _, k in SCORE_SUBSET)})"
         configs = [
-            ScoreConfig(model=model, n_samples=8, dataset=d, split=sp, limit=k) for d, sp, k in TINY_SUBSET
+            ScoreConfig(model=model, n_samples=8, dataset=d, split=sp, limit=k) for d, sp, k in SCORE_SUBSET
         ]
     else:
         note = model
         if model == "fake":
-            note = (
-                "the deterministic fake backend (the embedded tiny model is not built: "
-                "`python -m curate.models.tiny curate/models/tiny`)"
-            )
+            note = "the deterministic fake backend (no embedded model is built: `make base-model`)"
         configs = [ScoreConfig(model=model, n_samples=8)]
     console.print(f"scoring with {note}", highlight=False, soft_wrap=True)
     runs = []

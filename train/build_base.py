@@ -198,7 +198,7 @@ def lr_at(step: int, cfg: BaseBuildConfig, warm_from: int) -> float:
 def _curve_point(backend, step: int, held: list, train: list, max_new_tokens: int) -> dict:
     point = {"step": step}
     for name, ex in (("heldout", held), ("train", train)):
-        r = evaluate(backend, ex, batch_size=32, max_new_tokens=max_new_tokens)
+        r = evaluate(backend, ex, batch_size=32, max_new_tokens=max_new_tokens)  # fixed: one curve
         for fam, task in (("rec", "rec"), ("ground", "ground")):
             rows = [s for s in r.samples if s.task == task]
             point[f"{name}_{fam}_miou"] = float(np.mean([s.iou for s in rows])) if rows else None

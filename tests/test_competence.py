@@ -1,0 +1,70 @@
+"""pipelines.competence: the starting model's competence report (test splits, tertiles, G=8, unseen world)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from PIL import Image
+from rich.console import Console
+
+from curate.models.backend import load_backend
+from curate.workspace import Workspace
+from pipelines import benchmark, competence
+from pipelines.curate_sample import convert_entries
+from train.data import from_workspace
+
+
+@pytest.fixture(scope="module")
+def quick_ws(tmp_path_factory):
+    root = tmp_path_factory.mktemp("comp")
+    entries = benchmark.write_benchmark(root / "data", 1, sizes=dict(benchmark.QUICK))
+    ws = Workspace(root / "ws")
+    list(convert_entries(ws, entries))
+    return ws
+
+
+def test_coverage_shares_count_groups_of_g_answers(quick_ws):
+    ex = from_workspace(quick_ws, "coda", "train")[:12]
+    fake = load_backend("fake:internvl")
+    with competence.Progress(console=Console(quiet=True)) as progress:
+        cov = competence.coverage(fake, ex, 8, 64, 0, progress)
+    assert cov["n"] == len(ex) and cov["g"] == 8
+    # the fake model is a noisy oracle: most groups hold a good answer, few hold only misses
+    assert cov["share_any_iou_ge_0_5"] > 0.5
+    # "some answer >= 0.5" and "every answer < 0.1" exclude each other
+    assert cov["share_any_iou_ge_0_5"] + cov["share_all_iou_lt_0_1"] <= 1.0
+
+
+@pytest.mark.slow
+def test_report_covers_every_test_split_tertile_and_the_unseen_world(tmp_path):
+    res = competence.run(
+        "tiny", tmp_path, train_limit=8, world_seed=5, quick=True, console=Console(quiet=True)
+    )
+    ws = Workspace(tmp_path / "bench-quick" / "ws")
+    with ws.connect(read_only=True) as con:
+        n_coda = con.sql("SELECT count(*) FROM samples WHERE dataset = 'coda' AND split = 'test'").fetchone()[
+            0
+        ]
+    assert res["test"]["coda/test"]["n"] == min(40, n_coda)
+    assert set(res["tertile"]) == {"refer", "driving"}
+    assert set(res["tertile"]["driving"]) == set(benchmark.BUCKETS)
+    tert = sum(res["tertile"]["driving"][b]["n"] for b in benchmark.BUCKETS)
+    assert tert == res["family"]["driving"]["n"]  # every test sample falls in one tertile
+    assert res["train_g8"]["n"] == 8
+    assert res["unseen_world"]["seed"] == 5 and res["unseen_world"]["driving"]["n"] > 0
+    md = competence.markdown(res)
+    assert "latent tertile" in md and "coda/test" in md and "Unseen sample world (seed 5)" in md
+
+
+def test_curve_png_from_a_build_record(tmp_path):
+    curve = [
+        {"step": s, "heldout_rec_miou": 0.1 * i, "train_rec_miou": 0.12 * i, "heldout_ground_miou": 0.05 * i,
+         "train_ground_miou": 0.06 * i, "loss_ema": 2.0 / (i + 1)}
+        for i, s in enumerate((100, 200, 300))
+    ]  # fmt: skip
+    (tmp_path / "build.json").write_text(json.dumps({"curve": curve}))
+    png = competence.plot_curve(tmp_path / "build.json", tmp_path / "curve.png")
+    assert png is not None and Image.open(png).size[0] > 500
+    (tmp_path / "empty.json").write_text(json.dumps({"curve": []}))
+    assert competence.plot_curve(tmp_path / "empty.json", tmp_path / "none.png") is None
