@@ -56,7 +56,7 @@ class ScoreError(Exception):
 
 @dataclass(frozen=True)
 class ScoreConfig:
-    model: str = "tiny"
+    model: str = "base"
     n_samples: int = 8
     temperature: float = 1.0
     top_p: float = 1.0

@@ -46,7 +46,9 @@ def sft(
         str | None, typer.Option(help="Or: every sample of this dataset in the workspace.")
     ] = None,
     split: Annotated[str | None, typer.Option(help="With --dataset: only this split.")] = None,
-    model: Annotated[str, typer.Option(help="'tiny', a local folder or a hub id.")] = "tiny",
+    model: Annotated[
+        str, typer.Option(help="'base' (default), 'tiny', a local folder or a hub id.")
+    ] = "base",
     out: Annotated[Path | None, typer.Option(help="Output folder (default <workspace>/runs/sft).")] = None,
     steps: Annotated[
         int, typer.Option(help="Optimizer steps (a plan is scaled to them, as by train run).")
@@ -98,7 +100,7 @@ def run(
         Path | None, typer.Option(help="plan.json from `curate manifest`: stages, mix, m(t).")
     ] = None,
     model: Annotated[
-        str | None, typer.Option(help="'tiny', a local folder or a hub id (default tiny).")
+        str | None, typer.Option(help="'base', 'tiny', a local folder or a hub id (default base).")
     ] = None,
     config: Annotated[
         Path | None, typer.Option(help="TOML file of GRPO settings (keys as in the run's config.toml).")
@@ -204,8 +206,8 @@ def run(
 @app.command("eval")
 def eval_(
     model: Annotated[
-        str, typer.Option(help="'tiny', 'fake', a trained run's model folder or a hub id.")
-    ] = "tiny",
+        str, typer.Option(help="'base' (default), 'tiny', 'fake', a trained run's model folder or a hub id.")
+    ] = "base",
     manifest: Annotated[list[Path] | None, typer.Option(help="Manifest parquet (repeatable).")] = None,
     dataset: Annotated[
         str | None, typer.Option(help="Or: every sample of this dataset in the workspace.")

@@ -86,7 +86,7 @@ class GRPOConfig:
     beta 0.04 as in DeepSeekMath and TRL before 0.19, epsilon 0.2, grad-norm clip 1.0)."""
 
     # what to train on
-    model: str = "tiny"
+    model: str = "base"
     manifests: tuple[str, ...] = ()
     plan: str | None = None
     run_id: str | None = None

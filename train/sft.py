@@ -32,7 +32,7 @@ from train.data import Example
 
 @dataclass(frozen=True)
 class SFTConfig:
-    model: str = "tiny"
+    model: str = "base"
     out: str = "workspace/runs/sft"
     steps: int = 500
     batch_size: int = 16
