@@ -189,6 +189,12 @@ def score(
         ),
     ] = "paper",
     trust_remote_code: Annotated[bool, typer.Option(help="Allow the model repo's own code to run.")] = False,
+    engine: Annotated[
+        str, typer.Option(help="transformers, or vllm (its own environment: make vllm-env).")
+    ] = "transformers",
+    tensor_parallel_size: Annotated[
+        int, typer.Option(help="--engine vllm: GPUs that hold one copy of the model.")
+    ] = 1,
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Sample G answers per sample, score each (IoU, format), store difficulty (resumable)."""
@@ -203,7 +209,8 @@ def score(
             model=model, n_samples=samples, temperature=temperature, top_p=top_p, seed=seed,
             batch_size=batch_size, max_new_tokens=max_new_tokens, dataset=dataset, split=split, task=task,
             limit=limit, run_id=run_id, part_size=part_size, weights=DifficultyWeights(w_iou, w_var, w_sem),
-            difficulty=difficulty, trust_remote_code=trust_remote_code,
+            difficulty=difficulty, trust_remote_code=trust_remote_code, engine=engine,
+            tensor_parallel_size=tensor_parallel_size,
         )  # fmt: skip
     except ValueError as e:
         fail(str(e))

@@ -72,9 +72,17 @@ class ScoreConfig:
     weights: DifficultyWeights = field(default_factory=DifficultyWeights)
     difficulty: str = DEFAULT_DIFFICULTY  # the S_diff function (curate.difficulty.DIFFICULTIES)
     trust_remote_code: bool = False
+    engine: str = "transformers"  # or "vllm" (curate/models/vllm_engine.py)
+    tensor_parallel_size: int = 1  # vllm: GPUs per model copy
 
     def __post_init__(self):
         get_difficulty(self.difficulty)  # an unknown name fails before any model loads
+        from curate.models.vllm_engine import ENGINES
+
+        if self.engine not in ENGINES:
+            raise ValueError(f"--engine {self.engine!r}: choose {' or '.join(ENGINES)}")
+        if self.tensor_parallel_size < 1 or (self.engine != "vllm" and self.tensor_parallel_size != 1):
+            raise ValueError("--tensor-parallel-size takes a count >= 1, with --engine vllm")
 
     def run_key(self, fingerprint: str, prompt_version: str) -> dict[str, Any]:
         """What makes two runs the same run (the default run id hashes it)."""
@@ -90,10 +98,13 @@ class ScoreConfig:
             "limit",
             "difficulty",
         )
+        # Engines draw different answers from one seed; the default engine keeps its run ids.
+        engine = {} if self.engine == "transformers" else {"engine": self.engine}
         return {
             "fingerprint": fingerprint,
             "prompt_version": prompt_version,
             **{k: getattr(self, k) for k in keep},
+            **engine,
         }
 
 
@@ -340,12 +351,15 @@ def run_score(
     on_start: Callable[[str, int, int, int], None] | None = None,
 ) -> Outcome:
     """Score (or resume) a run; fold it into DuckDB when complete. ``backend`` defaults to
-    ``load_backend(cfg.model)``; ``progress(n_done, n_total)`` is called after each chunk and
+    ``load_engine(cfg.engine, cfg.model)``; ``progress(n_done, n_total)`` is called after each chunk and
     ``on_start(run_id, n_selected, n_this_rank, n_to_do)`` once the selection is known."""
-    from curate.models.backend import load_backend
+    from curate.models.vllm_engine import load_engine
 
     if backend is None:
-        backend = load_backend(cfg.model, trust_remote_code=cfg.trust_remote_code, batch_size=cfg.batch_size)
+        backend = load_engine(
+            cfg.engine, cfg.model, trust_remote_code=cfg.trust_remote_code, batch_size=cfg.batch_size,
+            tensor_parallel_size=cfg.tensor_parallel_size,
+        )  # fmt: skip
     rank, world = dist_env()
     wait = _barrier(world)
     run_id = cfg.run_id or default_run_id(cfg, backend.fingerprint, backend.prompt_version)
@@ -355,6 +369,11 @@ def run_score(
     started = now()
     with RankLock(run.dir / f".lock-rank{rank}"):
         meta = _write_meta(run, cfg, backend, started) if rank == 0 else None
+        if meta is not None and meta["config"].get("engine", "transformers") != cfg.engine:
+            raise ScoreError(
+                f"run {run_id} was started with --engine {meta['config'].get('engine', 'transformers')}: "
+                "resume it with that engine (answers differ between engines)"
+            )
         sel = _selection(run, ws, cfg, rank, wait)
         rows = sel.to_pylist()
         chunks = [rows[i : i + cfg.part_size] for i in range(0, len(rows), cfg.part_size)]

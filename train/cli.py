@@ -222,17 +222,27 @@ def eval_(
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed (decoding is greedy).")] = 0,
     trust_remote_code: Annotated[bool, typer.Option(help="Allow the model repo's own code to run.")] = False,
+    engine: Annotated[
+        str, typer.Option(help="transformers, or vllm (its own environment: make vllm-env).")
+    ] = "transformers",
+    tensor_parallel_size: Annotated[
+        int, typer.Option(help="--engine vllm: GPUs that hold one copy of the model.")
+    ] = 1,
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Acc@0.5 and mean IoU (rec), COCO AP and mean IoU (ground), per dataset/category/condition/size."""
-    from curate.models.backend import BackendError, load_backend
+    from curate.models.backend import BackendError
+    from curate.models.vllm_engine import load_engine
     from train.data import DataError
     from train.evaluate import conditions_from_workspace, evaluate
 
     ws = Workspace(workspace)
     try:
         examples = load_examples(manifest, dataset, split, ws)
-        backend = load_backend(model, trust_remote_code=trust_remote_code, batch_size=batch_size)
+        backend = load_engine(
+            engine, model, trust_remote_code=trust_remote_code, batch_size=batch_size,
+            tensor_parallel_size=tensor_parallel_size,
+        )  # fmt: skip
         try:
             conditions = conditions_from_workspace(ws, [e.sample_id for e in examples])
         except WorkspaceError:  # a manifest evaluated without its workspace: conditions unknown

@@ -414,6 +414,7 @@ def evaluate(
             progress(len(results), len(examples))
     meta = {
         "model": getattr(backend, "name", None),
+        "engine": getattr(backend, "engine", "transformers"),
         "fingerprint": getattr(backend, "fingerprint", None),
         "prompt_version": getattr(backend, "prompt_version", None),
         "decoding": "greedy",
