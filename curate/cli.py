@@ -160,8 +160,8 @@ def print_counts(result) -> None:
 def score(
     samples: Annotated[int, typer.Option("--samples", "-G", help="Answers sampled per sample (G).")] = 8,
     model: Annotated[
-        str, typer.Option(help="'tiny' (embedded), 'fake', a local folder or a hub id.")
-    ] = "tiny",
+        str, typer.Option(help="'base' (embedded, default), 'tiny' (fast), 'fake', a folder or a hub id.")
+    ] = "base",
     dataset: Annotated[str | None, typer.Option(help="Only this dataset.")] = None,
     split: Annotated[str | None, typer.Option(help="Only this split.")] = None,
     task: Annotated[str | None, typer.Option(help="Only this task (rec or ground).")] = None,
