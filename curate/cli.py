@@ -427,9 +427,11 @@ def manifest(
     primary_share: Annotated[
         str, typer.Option(help="START:END share of the primary dataset over the curriculum.")
     ] = "0.6:0.8",
-    m0: Annotated[float, typer.Option(help="Easy weight at the curriculum start, m(0).")] = 1.0,
+    m0: Annotated[
+        float, typer.Option(help="Easy rows' share of the draws at the curriculum start, m(0), in [0, 1].")
+    ] = 1.0,
     warmup: Annotated[
-        float, typer.Option(help="w: easy samples weigh m0 (1 - t/(wT)) until w*T, then 0.")
+        float, typer.Option(help="w: easy rows take m0 (1 - t/(wT)) of the draws until wT (T: total steps).")
     ] = 0.5,
     split: Annotated[
         str | None, typer.Option(help="Take this split of every dataset (default: train, else the only one).")

@@ -8,10 +8,11 @@
 
 Schedules (the paper's curriculum and its ablations; every one writes the same files):
 
-    curriculum  stage 1 = easy tier, each later stage adds the next slice: medium, then hard
-                (with more than 3 stages the medium tier is cut into slices by rank). Easy rows
-                keep the weight m(t) = m0 (1 - t / (wT)) for t <= wT, then 0 (harder rows
-                weigh 1), once a stage holds anything harder than easy.
+    curriculum  the easy rows' share of the draws is m(t) = m0 (1 - t / (wT)) for t <= wT, then
+                0, block by block from the first curriculum step; the other 1 - m(t) goes to the
+                harder rows the stages have unlocked: the medium tier, cut by rank into N - 1
+                slices that enter at stages 1 .. N - 1 (so medium is there from the start, at share
+                1 - m(t), which is 0 at the first step), then hard at stage N.
     full        every tier from step 0, no difficulty weighting
     random      every tier from step 0, uniform over rows: no difficulty and no dataset mix
     easy-only   only the easy tier in every stage
@@ -21,14 +22,17 @@ Steps. ``total_steps`` T_all (5,000) holds the grounding stage (``grounding_step
 is dropped and its steps given to the curriculum when no grounding rows exist) followed by the
 N curriculum stages, which split the remaining T = T_all - grounding_steps evenly. The mix is
 recomposed every ``recompose_every`` K steps (and at each stage start): each such block fixes
-the dataset shares and tier weights for its steps. t in m(t) is the curriculum clock
-(step - grounding_steps) and T its length; m is evaluated at each block's first step.
+the dataset shares and the easy share for its steps. t in m(t) is the curriculum clock
+(step - grounding_steps) and T the paper's total iterations, ``total_steps`` (T_all, grounding
+included); m is evaluated at each block's first step, so the easy share changes by at most
+m0 K / (wT) from one block to the next.
 
 Dataset mix. In curriculum blocks the primary dataset (CODA) gets a share moving linearly from
 ``primary_share[0]`` (60%) in the first block to ``primary_share[1]`` (80%) in the last; the other
 curriculum datasets (BDD100K) share the rest in proportion to their rows. A dataset missing from a
-stage gives its share to the others. Within a dataset, a row's probability is proportional to its
-tier weight. In the grounding stage rows are uniform.
+stage gives its share to the others. Within a dataset, the easy rows share m(t) of its draws and
+the stage's other rows 1 - m(t), each uniformly (``mix_weights``). In the grounding stage rows are
+uniform.
 
 Rows. Only kept rows (``--include-filtered`` adds the flagged ones), of one split per dataset:
 ``train`` where the dataset has it, else its only split (the sample data's CODA has only ``val``;
@@ -56,7 +60,7 @@ from curate.workspace import Workspace, now, write_file_atomic, write_parquet_st
 
 SCHEDULES = ("curriculum", "full", "random", "easy-only", "hard-only")
 GROUNDING = ("refcoco", "refcoco+", "refcocog")
-PLAN_VERSION = 1
+PLAN_VERSION = 2  # 2: blocks carry easy_share (the easy rows' share of draws), not tier_weight
 
 
 class ManifestError(Exception):
@@ -76,8 +80,8 @@ class ManifestConfig:
     datasets: tuple[str, ...] = ("coda", "bdd100k")
     primary: str = "coda"
     primary_share: tuple[float, float] = (0.6, 0.8)
-    m0: float = 1.0
-    warmup: float = 0.5  # w: easy rows weigh 0 after w * T curriculum steps
+    m0: float = 1.0  # the easy rows' share of the draws at the first curriculum step
+    warmup: float = 0.5  # w: easy rows get no draws after w * T curriculum steps (T = total_steps)
     split: str | None = None
     include_filtered: bool = False
 
@@ -97,8 +101,8 @@ class ManifestConfig:
             problems.append(f"--primary-share {self.primary_share}: shares lie in [0, 1]")
         if not 0 < self.warmup <= 1:
             problems.append(f"--warmup {self.warmup}: w lies in (0, 1]")
-        if self.m0 < 0:
-            problems.append(f"--m0 {self.m0}: must be >= 0")
+        if not 0 <= self.m0 <= 1:
+            problems.append(f"--m0 {self.m0}: the easy rows' share of the draws lies in [0, 1]")
         if set(self.datasets) & set(self.grounding_datasets):
             problems.append("a dataset cannot be both a grounding and a curriculum dataset")
         if problems:
@@ -113,7 +117,8 @@ class ManifestConfig:
 
 
 def easy_weight(t: float, m0: float, w: float, T: float) -> float:
-    """m(t) = m0 (1 - t / (wT)) for 0 <= t <= wT, else 0 (the paper's easy-sample weight)."""
+    """m(t) = m0 (1 - t / (wT)) for 0 <= t <= wT, else 0 (the paper's easy-sample weight: here the
+    easy rows' share of the draws)."""
     if t < 0:
         return m0
     return m0 * (1.0 - t / (w * T)) if t <= w * T else 0.0
@@ -139,7 +144,7 @@ def blocks(cfg: ManifestConfig, ranges: list[tuple[int, int, int]]) -> list[dict
     out, stage = [], ranges[0][0]
     n_cur = sum(1 for a, _ in spans if a >= g)
     i_cur = 0
-    T = cfg.total_steps - g
+    T = cfg.total_steps  # the paper's T: the total number of iterations
     for a, b in spans:
         stage = stage_of.get(a, stage)
         blk: dict[str, Any] = {"steps": [a, b], "stage": stage}
@@ -162,41 +167,32 @@ def stage_tiers(cfg: ManifestConfig, stage: int) -> list[str]:
         return ["easy"]
     if cfg.schedule == "hard-only":
         return ["hard"]
-    n = cfg.stages
-    if n == 1:
+    if stage == cfg.stages:  # hard enters last (with one stage, that is the first)
         return ["easy", "medium", "hard"]
-    if stage == 1:
-        return ["easy"]
-    if stage == n:
-        return ["easy", "medium", "hard"]
-    return ["easy", "medium"]
+    return ["easy", "medium"]  # medium from stage 1: it takes the 1 - m(t) before hard is unlocked
 
 
 def entry_stage(rows: pl.DataFrame, cfg: ManifestConfig) -> pl.Expr:
     """Curriculum: the first stage a row appears in. Easy rows enter at 1, hard rows at N, medium
-    rows at 2 (N = 3) or spread over 2..N-1 by their rank within their pool's medium tier."""
+    rows spread over 1..N-1 by their rank within their pool's medium tier (N - 1 slices, the
+    easiest first: stage 1 holds medium rows for the 1 - m(t) share of its draws)."""
     n = cfg.stages
     if cfg.schedule != "curriculum" or n == 1:
         return pl.lit(1)
-    if n == 2:
-        return pl.when(pl.col("tier") == "easy").then(1).otherwise(2)
     r = pl.col("rank").rank("ordinal").over("pool", "tier") - 1
     m = pl.len().over("pool", "tier")
-    sub = (r * (n - 2) // m).cast(pl.Int64)
-    return pl.when(pl.col("tier") == "easy").then(1).when(pl.col("tier") == "hard").then(n).otherwise(2 + sub)
+    sub = (r * (n - 1) // m).cast(pl.Int64)
+    return pl.when(pl.col("tier") == "easy").then(1).when(pl.col("tier") == "hard").then(n).otherwise(1 + sub)
 
 
 def block_mix(stage_rows: pl.DataFrame, blk: dict[str, Any], cfg: ManifestConfig) -> dict[str, Any]:
-    """Dataset shares and tier weights of one block for the rows of its stage (module docstring)."""
+    """Dataset shares and the easy share of one block for the rows of its stage (module docstring)."""
     present = sorted(set(stage_rows["dataset"].unique().to_list()))
     counts = dict(stage_rows.group_by("dataset").len().iter_rows())
-    tiers_present = set(stage_rows["tier"].unique().to_list())
-    tier_w = {"easy": 1.0, "medium": 1.0, "hard": 1.0}
     if blk["stage"] == 0 or cfg.schedule == "random":
         shares = {d: round(counts[d] / stage_rows.height, 12) for d in present}
-        return {"dataset_share": shares, "tier_weight": tier_w, "uniform": True}
-    if cfg.schedule == "curriculum" and tiers_present - {"easy"}:
-        tier_w["easy"] = blk["m"]
+        return {"dataset_share": shares, "easy_share": None, "uniform": True}
+    easy = blk["m"] if cfg.schedule == "curriculum" else None
     shares: dict[str, float] = {}
     p = blk["primary_share"]
     others = [d for d in present if d != cfg.primary]
@@ -206,36 +202,55 @@ def block_mix(stage_rows: pl.DataFrame, blk: dict[str, Any], cfg: ManifestConfig
         shares.update({d: (1 - p) * counts[d] / n_others for d in others})
     else:
         shares = {d: counts[d] / stage_rows.height for d in present}
-    # a dataset whose rows all weigh 0 (only easy rows once m hit 0) hands its share on
+    # a dataset that would get no draws (only easy rows once m hit 0) hands its share on
+    w = mix_weights(stage_rows, {"dataset_share": shares, "easy_share": easy, "uniform": False})
     mass = dict(
-        stage_rows.group_by("dataset")
-        .agg(pl.col("tier").replace_strict(tier_w, return_dtype=pl.Float64).sum())
+        stage_rows.select("dataset")
+        .with_columns(pl.Series("w", w))
+        .group_by("dataset")
+        .agg(pl.col("w").sum())
         .iter_rows()
     )
     live = {d: s for d, s in shares.items() if mass.get(d, 0) > 0}
     total = sum(live.values())
     shares = {d: (round(live.get(d, 0.0) / total, 12) if total > 0 else 0.0) for d in present}
-    return {"dataset_share": shares, "tier_weight": tier_w, "uniform": False}
+    return {"dataset_share": shares, "easy_share": easy, "uniform": False}
 
 
 def mix_weights(stage_rows: pl.DataFrame, mix: dict[str, Any]) -> np.ndarray:
-    """Per-row sampling probability under one block's mix: share[dataset] * tier_weight[tier] /
-    (sum of tier weights of that dataset's rows); sums to 1."""
+    """Per-row sampling probability under one block's mix; sums to 1.
+
+    Rows are of two kinds, easy and the rest (one kind when ``easy_share`` is None). Kind k takes
+    its share (easy_share, or 1 - easy_share) of the draws, split over the datasets holding rows of
+    it in proportion to dataset_share, and evenly within a (dataset, kind). So the easy share is
+    exact whenever the stage holds both kinds, and the dataset shares whenever every dataset does;
+    a kind the stage lacks gives its share to the other.
+    """
     if stage_rows.height == 0:
         return np.zeros(0)
     if mix["uniform"]:
         return np.full(stage_rows.height, 1.0 / stage_rows.height)
-    f = stage_rows["tier"].replace_strict(mix["tier_weight"], return_dtype=pl.Float64)
-    df = stage_rows.select("dataset").with_columns(f.alias("f"))
-    mass = df.group_by("dataset").agg(pl.col("f").sum().alias("mass"))
-    df = df.join(mass, on="dataset", how="left", maintain_order="left")
-    share = df["dataset"].replace_strict(mix["dataset_share"], default=0.0, return_dtype=pl.Float64)
-    mass_np = df["mass"].to_numpy()
-    w = np.divide(
-        share.to_numpy() * df["f"].to_numpy(), mass_np, out=np.zeros(len(mass_np)), where=mass_np > 0
-    )
-    s = w.sum()
-    return w / s if s > 0 else w
+    e = mix.get("easy_share")
+    share = pl.col("dataset").replace_strict(mix["dataset_share"], default=0.0, return_dtype=pl.Float64)
+    df = stage_rows.select(
+        "dataset",
+        ((pl.col("tier") == "easy") if e is not None else pl.lit(True)).alias("easy"),
+        share.alias("share"),
+    ).with_columns(pl.len().over("dataset", "easy").alias("n"))
+    # S_k: the summed dataset shares of the datasets holding rows of kind k
+    cells = df.unique(["dataset", "easy"])
+    s_kind = dict(cells.group_by("easy").agg(pl.col("share").sum()).iter_rows())
+    kinds = {True: 1.0} if e is None else {True: float(e), False: 1.0 - float(e)}
+    held = [k for k in kinds if s_kind.get(k, 0.0) > 0]
+    if len(held) == 1:
+        kinds = {held[0]: 1.0}  # the stage lacks the other kind (or none of its datasets draw)
+    k_share = df["easy"].replace_strict(kinds, default=0.0, return_dtype=pl.Float64).to_numpy()
+    s_k = df["easy"].replace_strict(s_kind, default=0.0, return_dtype=pl.Float64).to_numpy()
+    num = k_share * df["share"].to_numpy()
+    den = s_k * df["n"].to_numpy()
+    w = np.divide(num, den, out=np.zeros(len(num)), where=den > 0)
+    total = w.sum()
+    return w / total if total > 0 else w
 
 
 def weights_at(rows: pl.DataFrame, plan: dict[str, Any], step: int) -> np.ndarray:
@@ -320,7 +335,7 @@ def build(rows: pl.DataFrame, cfg: ManifestConfig, source: dict[str, Any] | None
         first = next(blk for blk in blks if blk["steps"][0] == a)
         for blk in blks:
             if blk["stage"] == stage:
-                empty = {"dataset_share": {}, "tier_weight": {}, "uniform": True}
+                empty = {"dataset_share": {}, "easy_share": None, "uniform": True}
                 blk.update(block_mix(part, blk, cfg) if part.height else empty)
         w = mix_weights(part, first) if part.height else np.zeros(0)
         stages[stage] = part.with_columns(
@@ -328,6 +343,12 @@ def build(rows: pl.DataFrame, cfg: ManifestConfig, source: dict[str, Any] | None
         ).select(ds.MANIFEST.names)
         if part.height == 0:
             notes.append(f"stage {stage} is empty")
+        elif cfg.schedule == "curriculum" and stage > 0:
+            held = set(part["tier"].unique().to_list())
+            if "easy" not in held:
+                notes.append(f"stage {stage} holds no easy rows: its other rows take the share m(t) too")
+            elif held == {"easy"}:
+                notes.append(f"stage {stage} holds only easy rows: they take the share 1 - m(t) too")
         info.append(
             {
                 "stage": stage,
@@ -349,11 +370,13 @@ def build(rows: pl.DataFrame, cfg: ManifestConfig, source: dict[str, Any] | None
         "curriculum_start": ranges[0][2] if ranges[0][0] == 0 else 0,
         "formulas": {
             "m": "m(t) = m0 * (1 - t / (w * T)) for 0 <= t <= w * T, else 0; t = step - curriculum_start, "
-            "T = total_steps - curriculum_start, evaluated at each block's first step",
+            "T = total_steps (the paper's total iterations), evaluated at each block's first step",
+            "easy_share": "curriculum blocks: m, the easy rows' share of each dataset's draws (the stage's "
+            "medium and hard rows share 1 - m); null: every row of a dataset alike",
             "primary_share": "primary_share[0] + (primary_share[1] - primary_share[0]) * i / (n - 1) "
             "for curriculum block i of n",
-            "row_weight": "dataset_share[dataset] * tier_weight[tier] / sum of tier_weight over the "
-            "stage's rows of that dataset (uniform when 'uniform')",
+            "row_weight": "dataset_share[dataset] * (easy_share / easy rows of that dataset in the stage, or "
+            "(1 - easy_share) / its other rows), renormalised over the rows present (uniform when 'uniform')",
         },
         "splits": chosen,
         "filtered_out": dropped,

@@ -193,12 +193,17 @@ def test_an_empty_plan_stage_hands_its_steps_on(converted, tmp_path):
     from curate.manifest import ManifestConfig, build, write
     from curate.workspace import Workspace
 
-    rows = tier_rows(converted).filter(pl.col("tier") != "easy")  # stage 1 (easy) is empty
+    rows = tier_rows(converted).filter(pl.col("tier") == "hard")  # stages 1 and 2 (easy, medium) are empty
     built = build(rows, ManifestConfig(stages=3, total_steps=300, recompose_every=100, grounding_steps=0))
     out = write(Workspace(tmp_path / "ws"), built)
     cur = from_plan(out.out_dir / "plan.json")
-    assert [(s.index, s.start, s.end) for s in cur.stages] == [(2, 0, 200), (3, 200, 300)]
-    assert any("stage 1 is empty" in n for n in cur.notes)
+    assert [(s.index, s.start, s.end) for s in cur.stages] == [(3, 0, 300)]
+    assert any("stage 1 is empty" in n for n in cur.notes) and any("stage 2 is empty" in n for n in cur.notes)
+    # a plan from before the easy share followed m(t) is refused, not read with other weights
+    plan = json.loads((out.out_dir / "plan.json").read_text())
+    (out.out_dir / "plan.json").write_text(json.dumps({**plan, "plan_version": 1}))
+    with pytest.raises(DataError, match="plan_version 1.*rerun `curate manifest`"):
+        from_plan(out.out_dir / "plan.json")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -94,6 +94,7 @@ def test_bad_parameters_are_refused_in_one_line():
         ({"warmup": 0.0}, "--warmup"),
         ({"grounding_steps": 5000}, "--grounding-steps"),
         ({"primary_share": (0.6, 1.5)}, "--primary-share"),
+        ({"m0": 1.2}, "--m0"),
     ):
         with pytest.raises(ManifestError, match=msg):
             ManifestConfig(**kw)
@@ -103,14 +104,24 @@ def test_bad_parameters_are_refused_in_one_line():
 # the curriculum
 
 
-def test_curriculum_stages_add_medium_then_hard_and_stage1_is_the_easiest_40_percent():
+def test_curriculum_stages_add_medium_then_hard_and_stage1_draws_the_easiest_40_percent():
     p = build(tier_rows(ROWS), ManifestConfig())
     assert sorted(p.stages) == [0, 1, 2, 3]
     tiers = {k: sorted(set(v["tier"])) for k, v in p.stages.items()}
-    assert tiers == {0: list(sorted(TIERS)), 1: ["easy"], 2: ["easy", "medium"], 3: sorted(TIERS)}
-    # stage 1: the easiest 40% of the curriculum data (coda val + bdd100k train: 300 rows)
-    assert p.stages[1].height == 120 and p.stages[3].height == 300
+    assert tiers == {0: list(sorted(TIERS)), 1: ["easy", "medium"], 2: ["easy", "medium"], 3: sorted(TIERS)}
+    # of the curriculum data (coda val + bdd100k train: 300 rows) stage 1 holds the easiest 40% and
+    # the easier half of medium (for the 1 - m(t) share of its draws), stage 2 all of medium
+    n_tier = {k: dict(v.group_by("tier").len().iter_rows()) for k, v in p.stages.items() if k}
+    assert n_tier == {1: {"easy": 120, "medium": 45}, 2: {"easy": 120, "medium": 90},
+                      3: {"easy": 120, "medium": 90, "hard": 90}}  # fmt: skip
+    medium = p.stages[2].filter(pl.col("tier") == "medium")
+    first = set(p.stages[1].filter(pl.col("tier") == "medium")["sample_id"])
+    assert medium.filter(pl.col("sample_id").is_in(first))["s_diff"].max() < (
+        medium.filter(~pl.col("sample_id").is_in(first))["s_diff"].min()
+    )  # the easier half by rank
     assert set(p.stages[1]["sample_id"]) <= set(p.stages[2]["sample_id"])  # cumulative
+    # ... and at the first curriculum step every draw is easy (m(0) = m0 = 1): the file's weights
+    assert tier_share(p.stages[1], p.stages[1]["weight"].to_numpy()) == {"easy": 1.0, "medium": 0.0}
     assert set(p.stages[0]["dataset"]) == {"refcoco"} and p.stages[0].height == 40
     for k, t in p.stages.items():
         assert t["stage"].unique().to_list() == [k]
@@ -146,31 +157,83 @@ def test_coda_share_moves_from_60_to_80_percent_every_k_steps():
     assert np.array_equal(weights_at(s3, p.plan, 4000), weights_at(s3, p.plan, 4499))
 
 
-def test_easy_rows_fade_with_m_of_t_once_harder_rows_are_present():
-    cfg = ManifestConfig(m0=1.0, warmup=0.5)  # curriculum T = 4500: m reaches 0 at 2250 curriculum steps
+def test_the_easy_share_of_the_draws_is_m_of_t_in_every_block():
+    cfg = ManifestConfig(m0=1.0, warmup=0.5)  # T = 5000 (the paper's total iterations): wT = 2500
     p = build(tier_rows(ROWS), cfg)
     s1, s2 = p.stages[1], p.stages[2]
-    # stage 1 holds only easy rows: m(t) has nothing to weigh them against, they stay uniform per dataset
+    # stage 1, block at step 1500 = curriculum step 1000: m = 1 - 1000 / 2500 = 0.6, in every dataset
     w1 = weights_at(s1, p.plan, 1500)
-    assert np.allclose(w1[s1["dataset"] == "coda"], 0.65 / 40)
-    # stage 2 starts at step 2000 = curriculum step 1500: m = 1 - 1500 / 2250 = 1/3
-    blk = next(b for b in p.plan["blocks"] if b["steps"][0] == 2000)
-    assert blk["m"] == pytest.approx(1 / 3) and blk["tier_weight"]["easy"] == pytest.approx(1 / 3)
-    coda = s2.filter(pl.col("dataset") == "coda")  # 40 easy, 30 medium
-    w = weights_at(coda, p.plan, 2000)
-    assert tier_share(coda, w) == pytest.approx(
-        {"easy": (40 / 3) / (40 / 3 + 30), "medium": 30 / (40 / 3 + 30)}
+    assert tier_share(s1, w1) == pytest.approx({"easy": 0.6, "medium": 0.4})
+    coda1 = (s1["dataset"] == "coda").to_numpy()
+    assert tier_share(s1.filter(coda1), w1[coda1] / w1[coda1].sum()) == pytest.approx(
+        {"easy": 0.6, "medium": 0.4}
     )
-    # after w*T the easy rows weigh nothing
+    assert np.allclose(w1[coda1 & (s1["tier"] == "easy").to_numpy()], 0.65 * 0.6 / 40)  # even within a kind
+    # stage 2 starts at step 2000 = curriculum step 1500: m = 1 - 1500 / 2500 = 0.4
+    blk = next(b for b in p.plan["blocks"] if b["steps"][0] == 2000)
+    assert blk["m"] == pytest.approx(0.4) and blk["easy_share"] == pytest.approx(0.4)
+    assert tier_share(s2, weights_at(s2, p.plan, 2000)) == pytest.approx({"easy": 0.4, "medium": 0.6})
+    # the dataset mix is untouched by it
+    assert shares(s2, weights_at(s2, p.plan, 2000)) == pytest.approx({"coda": 0.675, "bdd100k": 0.325})
+    # from w*T on the easy rows get no draws; medium and hard share the rest by rows
     s3 = p.stages[3]
     w = weights_at(s3, p.plan, 4000)
-    assert w[(s3["tier"] == "easy").to_numpy()].sum() == 0.0 and w.sum() == pytest.approx(1.0)
+    assert tier_share(s3, w) == pytest.approx({"easy": 0.0, "medium": 0.5, "hard": 0.5})
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {},
+        {"stages": 5},
+        {"stages": 2, "recompose_every": 300},
+        {"m0": 0.7, "warmup": 0.3},
+        {"grounding_steps": 0},
+    ],
+)
+def test_the_easy_share_falls_block_by_block_without_a_cliff_and_is_0_after_wT(kw):
+    cfg = ManifestConfig(**kw)
+    p = build(tier_rows(ROWS), cfg)
+    g = p.plan["curriculum_start"]
+    wT = cfg.warmup * cfg.total_steps
+    slope_per_block = cfg.m0 * cfg.recompose_every / wT
+    easy = []
+    for blk in (b for b in p.plan["blocks"] if b["stage"] > 0):
+        a = blk["steps"][0]
+        rows = p.stages[blk["stage"]]
+        share = tier_share(rows, weights_at(rows, p.plan, a)).get("easy", 0.0)
+        assert share == pytest.approx(easy_weight(a - g, cfg.m0, cfg.warmup, cfg.total_steps), abs=1e-9)
+        easy.append((a, share))
+    assert easy[0] == (g, pytest.approx(cfg.m0))  # m0 at the first curriculum step
+    for (_, before), (_, after) in zip(easy, easy[1:], strict=False):
+        assert 0 <= before - after <= slope_per_block + 1e-9  # stage starts included
+    assert all(share == 0.0 for a, share in easy if a - g >= wT)
+
+
+def test_a_kind_a_stage_lacks_gives_its_share_of_the_draws_to_the_other():
+    # no easy rows at all: at m = 1 the medium rows still take every draw (no stage without draws)
+    p = build(tier_rows(ROWS).filter(pl.col("tier") != "easy"), ManifestConfig())
+    s1 = p.stages[1]
+    assert tier_share(s1, weights_at(s1, p.plan, 500)) == {"medium": 1.0}
+    assert "stage 1 holds no easy rows: its other rows take the share m(t) too" in p.plan["notes"]
+    # CODA holds only easy rows: the easy share stays m, BDD100K takes every harder draw
+    rows = tier_rows(ROWS).filter((pl.col("dataset") != "coda") | (pl.col("tier") == "easy"))
+    p = build(rows, ManifestConfig())
+    s2 = p.stages[2]
+    w = weights_at(s2, p.plan, 2000)  # m = 0.4, CODA's share 0.675
+    assert tier_share(s2, w) == pytest.approx({"easy": 0.4, "medium": 0.6})
+    assert shares(s2, w) == pytest.approx({"coda": 0.4 * 0.675, "bdd100k": 0.4 * 0.325 + 0.6})
+    # after w T CODA has nothing to draw: its share goes to BDD100K (and the plan says so)
+    blk = next(b for b in p.plan["blocks"] if b["steps"][0] == 4000)
+    assert blk["dataset_share"] == {"bdd100k": 1.0, "coda": 0.0}
+    s3 = p.stages[3]
+    assert shares(s3, weights_at(s3, p.plan, 4000)) == {"bdd100k": 1.0, "coda": 0.0}
 
 
 def test_more_stages_cut_the_medium_tier_into_slices():
     p = build(tier_rows(ROWS), ManifestConfig(stages=5))
     n = {k: v.height for k, v in p.stages.items() if k}
-    assert n[1] == 120 and n[5] == 300 and n[1] < n[2] < n[3] < n[4] < n[5]
+    assert n[1] > 120 and n[5] == 300 and n[1] < n[2] < n[3] < n[4] < n[5]
     assert set(p.stages[4]["tier"]) == {"easy", "medium"} and set(p.stages[5]["tier"]) == set(TIERS)
     assert p.stages[4].filter(pl.col("tier") == "medium").height == 90  # all of medium before hard
 

@@ -12,12 +12,13 @@ and a list of blocks, and each block fixes the rows' sampling probabilities for 
 | rows in hand (``train sft --dataset``) | one, every step            | the rows' ``weight``               |
 
 A plan (written by ``curate manifest``) holds the stage files, their step ranges, and a block every
-K steps with that block's dataset shares (CODA 60% -> 80%, BDD100K the rest) and tier weights
-(easy rows at m(t) = m0 (1 - t / (wT)), see ``curate.manifest.easy_weight``). The weights of a block
-are computed by ``curate.manifest.mix_weights``, the function that wrote the plan, so the trainer
-and the manifest cannot disagree. When the run's ``max_steps`` differs from the plan's
-``total_steps`` every range is scaled to the run (plan step p -> round(p * max_steps / total_steps)):
-a 60-step smoke run walks the same curriculum as the 5,000-step one, faster.
+K steps with that block's dataset shares (CODA 60% -> 80%, BDD100K the rest) and easy share (the
+easy rows take m(t) = m0 (1 - t / (wT)) of the draws, see ``curate.manifest.easy_weight``). The
+weights of a block are computed by ``curate.manifest.mix_weights``, the function that wrote the
+plan, so the trainer and the manifest cannot disagree; a plan of another ``plan_version`` is
+refused. When the run's ``max_steps`` differs from the plan's ``total_steps`` every range is scaled
+to the run (plan step p -> round(p * max_steps / total_steps)): a 60-step smoke run walks the same
+curriculum as the 5,000-step one, faster.
 
 An empty stage (the plan notes it) hands its steps to the stage before it (or, for the first, to
 the one after). Each stage file is checked against the plan's sha256, so a manifest rewritten after
@@ -169,6 +170,13 @@ def read_plan(path: str | Path) -> dict[str, Any]:
     missing = [k for k in ("total_steps", "stages", "blocks") if not isinstance(plan, dict) or k not in plan]
     if missing:
         raise DataError(f"{path}: plan lacks {', '.join(missing)} (write it with `curate manifest`)")
+    from curate.manifest import PLAN_VERSION
+
+    if plan.get("plan_version", 1) != PLAN_VERSION:
+        raise DataError(
+            f"{path}: plan_version {plan.get('plan_version', 1)}, this trainer reads {PLAN_VERSION} (the easy "
+            "rows' share of draws follows m(t) block by block since 2): rerun `curate manifest`"
+        )
     return plan
 
 
@@ -225,7 +233,7 @@ def from_plan(path: str | Path, total_steps: int | None = None, check_images: bo
             if bb <= ba:
                 continue
             w = block_weights(rows, blk, where) if rows else np.zeros(0)
-            keep = {k: blk[k] for k in ("primary_share", "m", "dataset_share", "tier_weight") if k in blk}
+            keep = {k: blk[k] for k in ("primary_share", "m", "dataset_share", "easy_share") if k in blk}
             blocks.append(Block(ba, bb, w, {"plan_steps": blk["steps"], **keep}))
         if not blocks or blocks[0].start != a or blocks[-1].end != b:
             raise DataError(
