@@ -43,9 +43,8 @@ def test_report_covers_every_test_split_tertile_and_the_unseen_world(tmp_path):
     )
     ws = Workspace(tmp_path / "bench-quick" / "ws")
     with ws.connect(read_only=True) as con:
-        n_coda = con.sql("SELECT count(*) FROM samples WHERE dataset = 'coda' AND split = 'test'").fetchone()[
-            0
-        ]
+        sql = "SELECT count(*) FROM samples WHERE dataset = 'coda' AND split = 'test'"
+        n_coda = con.sql(sql).fetchall()[0][0]
     assert res["test"]["coda/test"]["n"] == min(40, n_coda)
     assert set(res["tertile"]) == {"refer", "driving"}
     assert set(res["tertile"]["driving"]) == set(benchmark.BUCKETS)
