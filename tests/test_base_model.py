@@ -20,7 +20,9 @@ SMALL = dict(
 def test_coordinate_tokens_keep_internvl_text_and_cost_one_token_each():
     tok = build_tokenizer("internvl", coord_tokens=True)
     ad = get_adapter("internvl")
-    text = ad.answer_text([[10.0, 20.0, 300.0, 170.0], [0.0, 0.0, 320.0, 180.0]], "the car", (320, 180), (224, 224))
+    text = ad.answer_text(
+        [[10.0, 20.0, 300.0, 170.0], [0.0, 0.0, 320.0, 180.0]], "the car", (320, 180), (224, 224)
+    )
     ids = tok(text, add_special_tokens=False)["input_ids"]
     assert tok.decode(ids) == text  # byte for byte InternVL's answer
     pieces = tok.convert_ids_to_tokens(ids)
@@ -75,3 +77,33 @@ def test_build_runs_keeps_best_and_resumes(tmp_path):
     AutoProcessor.from_pretrained(out)
     model = AutoModelForImageTextToText.from_pretrained(out)
     assert model.config.model_type == "internvl"
+
+
+@pytest.mark.slow
+def test_embedded_base_model_loads_through_auto_classes_and_sees(tmp_path):
+    """The committed model: loaded as any checkpoint, its greedy answers on fixed scenes of a world
+    it never trained on parse and land near their targets (a floor far under its curve, so that a
+    broken build, tokenizer or coordinate map fails, not a checkpoint that is merely weaker)."""
+    from transformers import AutoModelForImageTextToText, AutoProcessor
+
+    from curate.models.backend import EMBEDDED_BASE, TransformersBackend
+    from curate.workspace import Workspace
+    from pipelines import benchmark
+    from pipelines.curate_sample import convert_entries
+    from train.build_base import HELDOUT_SEED, eval_draw
+    from train.data import from_workspace
+    from train.evaluate import evaluate
+
+    processor = AutoProcessor.from_pretrained(EMBEDDED_BASE)
+    model = AutoModelForImageTextToText.from_pretrained(EMBEDDED_BASE, dtype=torch.float32)
+    assert model.config.model_type == "internvl"
+    backend = TransformersBackend(model, processor, name="base")
+    entries = benchmark.write_benchmark(
+        tmp_path / "data", HELDOUT_SEED, noise=0.0, sizes=dict(benchmark.QUICK)
+    )
+    ws = Workspace(tmp_path / "ws")
+    list(convert_entries(ws, entries))
+    examples = [e for d in ("refcoco", "coda", "bdd100k") for e in from_workspace(ws, d, "val")]
+    res = evaluate(backend, eval_draw(examples, 12, 0), batch_size=12)
+    assert res.overall.format_rate >= 0.9
+    assert res.overall.miou >= 0.03
