@@ -31,7 +31,8 @@ reason; the first rule that matches wins):
 All-wrong samples are kept by default: they are the hardest the model meets, what a curriculum's
 last stage is for, and they rank at the hard end by their S_diff (the miss is largest at mean IoU
 0), so they are tiered ``hard`` like any kept sample there (quantiles stay quantiles: where they
-are more than the ``hard`` share, the least hard of them fall in ``medium``).
+are more than the ``hard`` share, the least hard of them fall in ``medium``, or in ``easy`` where
+nearly every sample of the pool is all-wrong).
 
 "No signal" is what the trainer sees: the answers' GRPO rewards alpha * IoU + beta * format
 (``iou_weight``, ``format_weight``: give ``train run``'s) do not spread by the trainer's own rule,
