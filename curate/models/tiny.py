@@ -366,7 +366,9 @@ def build_tiny(
     out.mkdir(parents=True, exist_ok=True)
 
     tokenizer = build_tokenizer(family, seed=seed, vocab_size=vocab_size, coord_tokens=coord_tokens)
-    config, processor, model_cls = BUILDERS[family](tokenizer, d, image_size, long_prompt, init_std, max_tiles)
+    config, processor, model_cls = BUILDERS[family](
+        tokenizer, d, image_size, long_prompt, init_std, max_tiles
+    )
     torch.manual_seed(seed)
     model = model_cls(config).to(torch.float32).eval()
     model.generation_config = GenerationConfig(
