@@ -231,7 +231,9 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
     else:
         backend = TransformersBackend.from_pretrained(src, name="base", device="cpu", dtype="float32")
         state = json.loads((src / "build.json").read_text())
-        start, curve, best = state["step"], state["curve"], state.get("best")
+        start, best = state["step"], state.get("best")
+        # the committed folder's curve runs past its (best) weights: keep the points those weights saw
+        curve = [pt for pt in state["curve"] if pt["step"] <= start]
         warm_from = 0 if src == ckpt else start
         log(f"resuming from {src} at step {start}")
     model = backend.model
