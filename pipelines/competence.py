@@ -21,6 +21,7 @@ are the ones issue targets are stated in:
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import random
 from pathlib import Path
@@ -31,7 +32,7 @@ import polars as pl
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-from curate.models.backend import GenConfig, load_backend
+from curate.models.backend import EMBEDDED_BASE, GenConfig, load_backend
 from curate.models.budget import batch_budget
 from curate.workspace import Workspace, write_file_atomic
 from pipelines import benchmark
@@ -261,7 +262,7 @@ def plot_curve(build_json: Path, png: Path) -> Path | None:
     bx.set_ylabel("SFT loss (EMA)")
     bx.set_yscale("log")
     fig.tight_layout()
-    data = __import__("io").BytesIO()
+    data = io.BytesIO()
     fig.savefig(data, format="png", dpi=110)
     plt.close(fig)
     return write_file_atomic(png, data.getvalue())
@@ -281,16 +282,13 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     console = Console()
     res = run(a.model, a.work, a.train_limit, a.world_seed, a.quick, console, a.per_split)
-    from curate.models.backend import EMBEDDED_BASE
-
+    folder = EMBEDDED_BASE if a.model == "base" else Path(a.model)  # where a build.json may lie
     out = a.out or (EMBEDDED_BASE if a.model == "base" else a.work)
     out.mkdir(parents=True, exist_ok=True)
     write_file_atomic(out / "competence.json", json.dumps(res, indent=1) + "\n")
     write_file_atomic(out / "competence.md", markdown(res))
-    if (Path(a.model) / "build.json").is_file() or a.model == "base":
-        src = (EMBEDDED_BASE if a.model == "base" else Path(a.model)) / "build.json"
-        if src.is_file():
-            plot_curve(src, out / "curve.png")
+    if (folder / "build.json").is_file():
+        plot_curve(folder / "build.json", out / "curve.png")
     console.print(markdown(res))
     return 0
 

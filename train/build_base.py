@@ -212,7 +212,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
     work.mkdir(parents=True, exist_ok=True)
     ckpt = work / "ckpt"
     torch.manual_seed(cfg.seed)
-    start, curve, warm_from, best = 0, [], 0, None
+    start, curve, warm_from, best, seconds = 0, [], 0, None, 0.0
     if (ckpt / "build.json").is_file():
         src = ckpt
     elif (out / "build.json").is_file() and json.loads((out / "build.json").read_text()).get("step"):
@@ -231,7 +231,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
     else:
         backend = TransformersBackend.from_pretrained(src, name="base", device="cpu", dtype="float32")
         state = json.loads((src / "build.json").read_text())
-        start, best = state["step"], state.get("best")
+        start, best, seconds = state["step"], state.get("best"), state.get("seconds", 0.0)
         # the committed folder's curve runs past its (best) weights: keep the points those weights saw
         curve = [pt for pt in state["curve"] if pt["step"] <= start]
         warm_from = 0 if src == ckpt else start
@@ -245,7 +245,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
     held_all = world(work, HELDOUT_SEED, cfg.quick_worlds)
     held = eval_draw([e for e in held_all if e.split != "train"], cfg.eval_n, cfg.seed)
     pools: dict[int, list] = {}
-    seconds = 0.0 if src is None else json.loads((src / "build.json").read_text()).get("seconds", 0.0)
+    pool: list = []
 
     def state(step: int) -> dict:
         return {
@@ -267,10 +267,12 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
         for old in [k for k in pools if k <= w - cfg.pool]:
             del pools[old]
             shutil.rmtree(work / "worlds" / str(WORLD_SEED0 + old), ignore_errors=True)
-        for k in range(max(0, w - cfg.pool + 1), w + 1):
-            if k not in pools:
-                pools[k] = world(work, WORLD_SEED0 + k, cfg.quick_worlds)
-        pool = [e for k in sorted(pools) for e in pools[k]]
+        wanted = range(max(0, w - cfg.pool + 1), w + 1)
+        if any(k not in pools for k in wanted):  # the pool changes once per world_steps, not per step
+            for k in wanted:
+                if k not in pools:
+                    pools[k] = world(work, WORLD_SEED0 + k, cfg.quick_worlds)
+            pool = [e for k in sorted(pools) for e in pools[k]]
         rng = np.random.default_rng([cfg.seed, step])
         batch = [pool[i] for i in rng.integers(0, len(pool), cfg.batch_size)]
         lr = lr_at(step, cfg, warm_from)
