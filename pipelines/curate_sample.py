@@ -76,10 +76,10 @@ def convert_all(ws: Workspace, data: Path, console: Console) -> Table:
 
 def default_model() -> str:
     """The embedded base model, else the embedded tiny one, else the fake backend."""
-    from curate.models.backend import EMBEDDED_BASE, EMBEDDED_TINY
+    from curate.models.backend import embedded_folder
 
-    for name, folder in (("base", EMBEDDED_BASE), ("tiny", EMBEDDED_TINY)):
-        if (folder / "config.json").is_file():
+    for name in ("base", "tiny"):
+        if (embedded_folder(name) / "config.json").is_file():
             return name
     return "fake"
 

@@ -37,6 +37,12 @@ EMBEDDED_TINY = Path(__file__).resolve().parent / "tiny"
 EMBEDDED_BASE = Path(__file__).resolve().parent / "base"
 EMBEDDED_HOW = {"tiny": "`python -m train.build_tiny`", "base": "`make base-model`"}
 
+
+def embedded_folder(spec: str) -> Path:
+    """The folder of an embedded model (``base`` or ``tiny``); read at call time, so tests can move it."""
+    return EMBEDDED_TINY if spec == "tiny" else EMBEDDED_BASE
+
+
 # Files that define a checkpoint's behaviour; the fingerprint hashes the ones present.
 _FINGERPRINT_FILES = (
     "config.json",
@@ -603,7 +609,7 @@ def load_backend(
             raise BackendError(str(e)) from None
     kw = dict(trust_remote_code=trust_remote_code, device=device, dtype=dtype, batch_size=batch_size)
     if spec in EMBEDDED_HOW:
-        folder = EMBEDDED_TINY if spec == "tiny" else EMBEDDED_BASE
+        folder = embedded_folder(spec)
         if not (folder / "config.json").is_file():
             raise BackendError(
                 f"the embedded {spec} model is missing ({folder}): build it with {EMBEDDED_HOW[spec]}"
