@@ -10,7 +10,7 @@ are the ones issue targets are stated in:
 
 - per test split (RefCOCO family val / testA / testB / test, CODA test, BDD100K test): Acc@0.5,
   mean IoU, format rate, greedy decoding;
-- per latent tertile (``pipelines.benchmark.sample_truth``) of the test splits: Acc@0.5 and mIoU,
+- per latent tertile (``pipelines.repro_data.sample_truth``) of the test splits: Acc@0.5 and mIoU,
   for the RefCOCO family and for driving (CODA + BDD100K) apart;
 - on the train splits, G = 8 answers at temperature 1: the share of samples with at least one
   answer at IoU >= 0.5 and the share with all answers below IoU 0.1 (what the difficulty score
@@ -35,7 +35,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from curate.models.backend import EMBEDDED_BASE, GenConfig, load_backend
 from curate.models.budget import batch_budget
 from curate.workspace import Workspace, write_file_atomic
-from pipelines import benchmark
+from pipelines import repro_data
 from pipelines.curate_sample import convert_entries
 from pipelines.synth import entries as sample_entries
 from pipelines.synth import write_all
@@ -128,13 +128,13 @@ def run(
     backend = load_backend(model, batch_size=32)
     max_new = None  # the answer budget of each batch, as curate score and train eval
     work.mkdir(parents=True, exist_ok=True)
-    sizes = benchmark.QUICK if quick else benchmark.FULL
+    sizes = repro_data.QUICK if quick else repro_data.FULL
     ws = Workspace(work / ("bench-quick" if quick else "bench") / "ws")
     data = ws.root.parent / "data"
-    entries = benchmark.write_benchmark(data, 1, sizes=dict(sizes))
+    entries = repro_data.write_benchmark(data, 1, sizes=dict(sizes))
     if not ws.db_path.exists():
         list(convert_entries(ws, entries))
-    truth = benchmark.sample_truth(ws, data / "latent.parquet").select("sample_id", "bucket")
+    truth = repro_data.sample_truth(ws, data / "latent.parquet").select("sample_id", "bucket")
     bucket = dict(zip(truth["sample_id"], truth["bucket"], strict=True))
     out: dict[str, Any] = {
         "model": model,
@@ -164,7 +164,7 @@ def run(
 
         out["family"] = {f: _summary(pick(ds)) for f, ds in fam.items()}
         out["refer_val"] = _summary([r for d in REFER for r in results.get(f"{d}/val", [])])
-        out["tertile"] = {f: {b: _summary(pick(ds, b)) for b in benchmark.BUCKETS} for f, ds in fam.items()}
+        out["tertile"] = {f: {b: _summary(pick(ds, b)) for b in repro_data.BUCKETS} for f, ds in fam.items()}
         train = [e for d in (*REFER, *DRIVING) for e in _examples(ws, d, "train")]
         random.Random(0).shuffle(train)
         out["train_g8"] = coverage(backend, train[:train_limit], 8, max_new, 0, progress)
@@ -213,7 +213,7 @@ def markdown(res: dict) -> str:
         "| latent tertile | refer Acc@0.5 | refer mIoU | driving Acc@0.5 | driving mIoU |",
         "| --- | ---: | ---: | ---: | ---: |",
     ]
-    for b in benchmark.BUCKETS:
+    for b in repro_data.BUCKETS:
         r, d = res["tertile"]["refer"][b], res["tertile"]["driving"][b]
         lines.append(
             f"| {b} | {_pct(r['acc50'])} | {_pct(r['miou'])} | {_pct(d['acc50'])} | {_pct(d['miou'])} |"

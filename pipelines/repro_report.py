@@ -503,7 +503,7 @@ def write(
     md.append(
         f"Produced by `{command}`: {elapsed_s / 60:.1f} min of work on this machine, pre-training included, "
         f"over {n_calls} invocation(s) (see Cost). Benchmark: "
-        f"`pipelines.benchmark` seed {settings['bench_seed']}, {100 * settings['noise']:.0f}% corrupted train "
+        f"`pipelines.repro_data` seed {settings['bench_seed']}, {100 * settings['noise']:.0f}% corrupted train "
         f"boxes; {truth.height} samples ({truth.filter(pl.col('split') == 'train').height} train). Starting "
         f"model: {start}. Every run: {settings['steps']} optimizer steps of "
         f"{settings['batch_size'] // settings['group_size']} prompts (GRPO: G = {settings['group_size']} "
@@ -599,7 +599,7 @@ def write(
     md.append("## Claim (c): the multi-sample IoU difficulty tracks real difficulty and finds noisy labels\n")
     md.append(
         f"{val['n']} scored train samples, {val['n_corrupted']} with an injected corruption. Latent difficulty: "
-        "the mean percentile rank of the generator's factors (see `pipelines/benchmark.py`). Spearman rho of "
+        "the mean percentile rank of the generator's factors (see `pipelines/repro_data.py`). Spearman rho of "
         "each scorer with it, and the AUROC of each score for telling corrupted samples from clean ones.\n"
     )
     datasets = sorted({k.removeprefix("spearman_") for r in val["rows"] for k in r

@@ -1,4 +1,4 @@
-"""`make reproduce`: the paper's three claims, tested end to end on the synthetic benchmark.
+"""`make reproduce`: the paper's three claims, tested end to end on the synthetic repro_data.
 
     python -m pipelines.reproduce [--quick] [--out pipelines/results] [--work DIR] [--jobs N]
                                   [--seeds N] [--steps N] [--base-model PATH]
@@ -6,7 +6,7 @@
 Claims (shared docs/paper.txt): (a) GRPO beats SFT on grounding; (b) curriculum ordering beats
 random mixing, easy-only, hard-only and the full set from the start; (c) the multi-sample IoU
 difficulty tracks real difficulty and filters noisy samples. The benchmark
-(``pipelines.benchmark``) knows every sample's latent difficulty and which train labels were
+(``pipelines.repro_data``) knows every sample's latent difficulty and which train labels were
 corrupted, so each claim can be checked against the truth.
 
 Steps (every one resumable: rerunning the command skips what is done; ``<work>`` defaults to
@@ -54,7 +54,7 @@ import polars as pl
 from rich.console import Console
 
 from curate.workspace import Workspace, now, write_file_atomic
-from pipelines import benchmark
+from pipelines import repro_data
 
 PRETRAIN = {"refer": 300, "coda_train": 300, "coda_val": 1, "coda_test": 1, "bdd_train": 300, "bdd_val": 1,
             "bdd_test": 1}  # fmt: skip
@@ -81,7 +81,7 @@ class Settings:
     quick: bool = False
     bench_seed: int = 1
     noise: float = 0.10
-    sizes: dict[str, int] = field(default_factory=lambda: dict(benchmark.FULL))
+    sizes: dict[str, int] = field(default_factory=lambda: dict(repro_data.FULL))
     seeds: tuple[int, ...] = (0, 1, 2)
     steps: int = 120
     batch_size: int = 32  # completions per step (4 prompts x G = 8)
@@ -123,8 +123,8 @@ class Settings:
 
 FULL = Settings()
 QUICK = Settings(
-    quick=True, sizes=dict(benchmark.QUICK), seeds=(0,), steps=8, micro_batch_size=16,
-    pretrain_sizes=dict(benchmark.QUICK), pretrain_steps=4, scorer_steps=(4,),
+    quick=True, sizes=dict(repro_data.QUICK), seeds=(0,), steps=8, micro_batch_size=16,
+    pretrain_sizes=dict(repro_data.QUICK), pretrain_steps=4, scorer_steps=(4,),
 )  # fmt: skip
 
 
@@ -147,7 +147,7 @@ def _pretrain_examples(work: Path, s: Settings) -> list:
 
     ws = Workspace(work / "pretrain" / "ws")
     data = work / "pretrain" / "data"
-    entries = benchmark.write_benchmark(
+    entries = repro_data.write_benchmark(
         data, s.bench_seed + PRETRAIN_SEED_OFFSET, noise=0.0, sizes=s.pretrain_sizes
     )
     if not ws.db_path.exists():
@@ -248,16 +248,16 @@ def score_train(work: Path, s: Settings, n_procs: int, console: Console, model: 
 
 def curate(work: Path, s: Settings, n_procs: int, console: Console) -> tuple[dict[str, Any], pl.DataFrame]:
     """Benchmark -> workspace -> score run -> tiers -> one manifest folder per schedule. Returns
-    the curation record and the benchmark's per-sample truth (``benchmark.sample_truth``)."""
+    the curation record and the benchmark's per-sample truth (``repro_data.sample_truth``)."""
     from curate.manifest import ManifestConfig, run_manifest
     from curate.tier import TierConfig, run_tier
 
     ws = Workspace(work / "ws")
     t0 = time.perf_counter()
     with console.status("writing the benchmark and converting every split ..."):
-        entries = benchmark.write_benchmark(work / "data", s.bench_seed, noise=s.noise, sizes=s.sizes)
+        entries = repro_data.write_benchmark(work / "data", s.bench_seed, noise=s.noise, sizes=s.sizes)
         counts = _convert(ws, entries)
-    truth = benchmark.sample_truth(ws, work / "data" / "latent.parquet")
+    truth = repro_data.sample_truth(ws, work / "data" / "latent.parquet")
     console.print(f"benchmark converted in {time.perf_counter() - t0:.1f} s", highlight=False)
     run_id = score_train(work, s, n_procs, console, model_path(work, s), f"bench-train-g{s.score_samples}")
     tiers = {by: run_tier(ws, TierConfig(by=by), run_id).summary for by in ("model", "heuristic")}

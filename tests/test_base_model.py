@@ -88,7 +88,7 @@ def test_embedded_base_model_loads_through_auto_classes_and_sees(tmp_path):
 
     from curate.models.backend import EMBEDDED_BASE, TransformersBackend
     from curate.workspace import Workspace
-    from pipelines import benchmark
+    from pipelines import repro_data
     from pipelines.curate_sample import convert_entries
     from train.build_base import HELDOUT_SEED, eval_draw
     from train.data import from_workspace
@@ -98,8 +98,8 @@ def test_embedded_base_model_loads_through_auto_classes_and_sees(tmp_path):
     model = AutoModelForImageTextToText.from_pretrained(EMBEDDED_BASE, dtype=torch.float32)
     assert model.config.model_type == "internvl"
     backend = TransformersBackend(model, processor, name="base")
-    entries = benchmark.write_benchmark(
-        tmp_path / "data", HELDOUT_SEED, noise=0.0, sizes=dict(benchmark.QUICK)
+    entries = repro_data.write_benchmark(
+        tmp_path / "data", HELDOUT_SEED, noise=0.0, sizes=dict(repro_data.QUICK)
     )
     ws = Workspace(tmp_path / "ws")
     list(convert_entries(ws, entries))

@@ -10,7 +10,7 @@ from rich.console import Console
 
 from curate.models.backend import load_backend
 from curate.workspace import Workspace
-from pipelines import benchmark, competence
+from pipelines import competence, repro_data
 from pipelines.curate_sample import convert_entries
 from train.data import from_workspace
 
@@ -18,7 +18,7 @@ from train.data import from_workspace
 @pytest.fixture(scope="module")
 def quick_ws(tmp_path_factory):
     root = tmp_path_factory.mktemp("comp")
-    entries = benchmark.write_benchmark(root / "data", 1, sizes=dict(benchmark.QUICK))
+    entries = repro_data.write_benchmark(root / "data", 1, sizes=dict(repro_data.QUICK))
     ws = Workspace(root / "ws")
     list(convert_entries(ws, entries))
     return ws
@@ -47,8 +47,8 @@ def test_report_covers_every_test_split_tertile_and_the_unseen_world(tmp_path):
         n_coda = con.sql(sql).fetchall()[0][0]
     assert res["test"]["coda/test"]["n"] == min(40, n_coda)
     assert set(res["tertile"]) == {"refer", "driving"}
-    assert set(res["tertile"]["driving"]) == set(benchmark.BUCKETS)
-    tert = sum(res["tertile"]["driving"][b]["n"] for b in benchmark.BUCKETS)
+    assert set(res["tertile"]["driving"]) == set(repro_data.BUCKETS)
+    tert = sum(res["tertile"]["driving"][b]["n"] for b in repro_data.BUCKETS)
     assert tert == res["family"]["driving"]["n"]  # every test sample falls in one tertile
     assert res["train_g8"]["n"] == 8
     assert res["unseen_world"]["seed"] == 5 and res["unseen_world"]["driving"]["n"] > 0

@@ -1,4 +1,4 @@
-"""The reproduction benchmark (pipelines/benchmark.py), its statistics and the quick end-to-end run."""
+"""The reproduction benchmark (pipelines/repro_data.py), its statistics and the quick end-to-end run."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import polars as pl
 import pytest
 
 from curate.workspace import Workspace
-from pipelines import benchmark
+from pipelines import repro_data
 from pipelines.repro_report import auroc, mean_std, split_metrics
 from pipelines.reproduce import QUICK, Job, _convert, jobs
 
@@ -31,7 +31,7 @@ SMALL = {
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
     root = tmp_path_factory.mktemp("bench")
-    entries = benchmark.write_benchmark(root / "data", seed=1, noise=0.2, sizes=SMALL)
+    entries = repro_data.write_benchmark(root / "data", seed=1, noise=0.2, sizes=SMALL)
     ws = Workspace(root / "ws")
     counts = _convert(ws, entries)
     return root, ws, entries, counts
@@ -64,7 +64,7 @@ def test_noise_only_in_train_and_at_the_requested_rate(bench):
 
 def test_every_sample_finds_its_truth(bench):
     root, ws, *_ = bench
-    truth = benchmark.sample_truth(ws, root / "data" / "latent.parquet")
+    truth = repro_data.sample_truth(ws, root / "data" / "latent.parquet")
     with ws.connect(read_only=True) as con:
         n = con.execute("SELECT count(*) FROM samples").fetchone()[0]
     assert truth.height == n and truth["sample_id"].n_unique() == n
@@ -95,7 +95,7 @@ def test_every_sample_finds_its_truth(bench):
 
 def test_benchmark_is_deterministic_and_refuses_foreign_folders(tmp_path, bench):
     root, *_ = bench
-    a = benchmark.write_benchmark(tmp_path / "a", seed=1, noise=0.2, sizes=SMALL)
+    a = repro_data.write_benchmark(tmp_path / "a", seed=1, noise=0.2, sizes=SMALL)
     assert a.keys() == bench[2].keys()
     h1 = json.loads((tmp_path / "a" / ".synth-complete.json").read_text())["files"]
     h2 = json.loads((root / "data" / ".synth-complete.json").read_text())["files"]
@@ -103,9 +103,9 @@ def test_benchmark_is_deterministic_and_refuses_foreign_folders(tmp_path, bench)
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("x")
     with pytest.raises(Exception, match="refusing to replace"):
-        benchmark.write_benchmark(tmp_path / "mine", sizes=SMALL)
-    with pytest.raises(benchmark.BenchmarkError, match="unknown size"):
-        benchmark.bench_params(sizes={"cctsdb": 3})
+        repro_data.write_benchmark(tmp_path / "mine", sizes=SMALL)
+    with pytest.raises(repro_data.BenchmarkError, match="unknown size"):
+        repro_data.bench_params(sizes={"cctsdb": 3})
 
 
 def test_auroc_equals_the_pairwise_definition():

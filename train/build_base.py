@@ -48,7 +48,7 @@ import torch
 from curate.models.backend import TransformersBackend
 from curate.models.tiny import COORD_TOKENS, build_tiny
 from curate.workspace import Workspace, write_file_atomic
-from pipelines import benchmark
+from pipelines import repro_data
 from pipelines.curate_sample import convert_entries
 from train.data import DataError, from_workspace
 from train.evaluate import evaluate
@@ -76,7 +76,7 @@ class BaseBuildConfig:
     max_grad_norm: float = 1.0
     world_steps: int = 375  # a world of ~6,000 samples per 375 x 16 draws: each sample about once
     pool: int = 3
-    quick_worlds: bool = False  # benchmark.QUICK-sized worlds (tests)
+    quick_worlds: bool = False  # repro_data.QUICK-sized worlds (tests)
     eval_every: int = 400
     eval_n: int = 48  # per family (rec / ground) and per world
     ckpt_every: int = 200
@@ -137,8 +137,8 @@ def world(work: Path, seed: int, quick: bool = False) -> list:
     root = work / "worlds" / str(seed)
     ws = Workspace(root / "ws")
     if not ws.db_path.exists():
-        entries = benchmark.write_benchmark(
-            root / "data", seed, noise=0.0, sizes=dict(benchmark.QUICK) if quick else None
+        entries = repro_data.write_benchmark(
+            root / "data", seed, noise=0.0, sizes=dict(repro_data.QUICK) if quick else None
         )
         for _ in convert_entries(ws, entries):
             pass
