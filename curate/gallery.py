@@ -30,6 +30,7 @@ from pathlib import Path
 
 import pyarrow as pa
 
+from curate.errors import CurateError
 from curate.workspace import Workspace, write_file_atomic
 
 CAP = 48  # cards per page (the random page: CAP // 3 per tier)
@@ -51,7 +52,7 @@ ANSWER_COLORS = (
 TIERS = ("easy", "medium", "hard")
 
 
-class GalleryError(Exception):
+class GalleryError(CurateError):
     pass
 
 

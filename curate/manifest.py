@@ -55,6 +55,7 @@ import numpy as np
 import polars as pl
 
 import data_schemas as ds
+from curate.errors import CurateError
 from curate.tier import TierError, resolve_run
 from curate.workspace import Workspace, now, write_file_atomic, write_parquet_staged
 
@@ -63,7 +64,7 @@ GROUNDING = ("refcoco", "refcoco+", "refcocog")
 PLAN_VERSION = 2  # 2: blocks carry easy_share (the easy rows' share of draws), not tier_weight
 
 
-class ManifestError(Exception):
+class ManifestError(CurateError):
     """A manifest that cannot be built (no tiers, bad parameters): one line."""
 
 

@@ -19,6 +19,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import data_schemas as ds
+from curate.errors import CurateError
 
 ENV = "CURATE_WORKSPACE"
 _UMASK = os.umask(0)
@@ -26,7 +27,7 @@ os.umask(_UMASK)
 DEFAULT = "workspace"
 
 
-class WorkspaceError(Exception):
+class WorkspaceError(CurateError):
     """A workspace problem the user can fix (locked, read-only, corrupt): reported as one line."""
 
 

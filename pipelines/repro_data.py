@@ -38,6 +38,7 @@ from typing import Any
 
 import polars as pl
 
+from curate.errors import CurateError
 from curate.workspace import Workspace
 from pipelines.synth import bdd, coda, common, materialise, refer
 
@@ -64,7 +65,7 @@ FACTORS = ("size", "occlusion", "truncation", "weather", "clutter", "expression"
 BUCKETS = ("easy", "medium", "hard")
 
 
-class BenchmarkError(Exception):
+class BenchmarkError(CurateError):
     """A benchmark that cannot be written or joined back to its samples (one line)."""
 
 

@@ -55,9 +55,10 @@ import pyarrow as pa
 
 import data_schemas as ds
 from curate import features
+from curate.errors import CurateError
 
 
-class ConvertError(Exception):
+class ConvertError(CurateError):
     """A whole input is unusable (unreadable, wrong shape): reported as one line, no traceback."""
 
 

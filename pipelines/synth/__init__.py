@@ -43,6 +43,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from curate.errors import CurateError
 from pipelines.synth import bdd, cctsdb, coda, common, refer
 from pipelines.synth.common import LATENT, corrupt, pick_noisy, rng_for
 from pipelines.synth.refexp import Expression, describe
@@ -54,7 +55,7 @@ MARKER = ".synth-complete.json"
 HASHES = Path(__file__).resolve().parent.parent / "synth_hashes.json"
 
 
-class SynthError(Exception):
+class SynthError(CurateError):
     """The output folder cannot be used (one line)."""
 
 
