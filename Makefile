@@ -45,7 +45,7 @@ reproduce: $(STAMP)
 
 # the embedded base model (curate/models/base/): rebuilt from its seed, resumes where it stopped
 base-model: $(STAMP)
-	$(PY) -u -m train.build_base
+	$(PY) -u -m pipelines.build_base
 
 # what the base model sees: competence per test split and latent tertile, G=8 coverage, an unseen world
 competence: $(STAMP)

@@ -1,42 +1,35 @@
-"""`curate`: the command line around the pure curation stages. Each command parses, calls, writes."""
+"""`curate`: the command line around the pure curation stages. Each command parses, calls, writes.
+
+The stages that load torch, scipy or matplotlib (score, tier, manifest, report) are imported in
+their command, so that `curate sql` and `curate convert` start without them.
+"""
 
 from __future__ import annotations
 
+import csv
 import json
 import sys
+import time
 from pathlib import Path
 from typing import Annotated
 
+import duckdb
 import typer
-from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from curate.convert.core import ConvertError
-from curate.workspace import ENV, Workspace, WorkspaceError
+from curate import convert as conversion
+from curate import gallery, views
+from curate.cli_options import EngineOpt, TensorParallelOpt, WorkspaceOpt, console, fail, os_error
+from curate.difficulty import DifficultyWeights
+from curate.errors import CurateError
+from curate.workspace import Workspace, now, write_file_atomic
 
 app = typer.Typer(
     help="Curate driving-perception grounding data: convert, score, tier, manifest, query.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
 )
-console = Console()
-err = Console(stderr=True)
-
-WorkspaceOpt = Annotated[
-    Path,
-    typer.Option("--workspace", "-w", envvar=ENV, help="Workspace folder (tables, database, runs)."),
-]
-
-
-def fail(msg: str, code: int = 1):
-    err.print(f"[red]error:[/red] {msg}", highlight=False, soft_wrap=True)
-    raise typer.Exit(code)
-
-
-def os_error(e: OSError) -> str:
-    """One line for a failed file operation (permission denied, disk full, ...): file and reason."""
-    where = f"{e.filename}: " if e.filename else ""
-    return f"{where}{e.strerror or str(e).splitlines()[0] or type(e).__name__}"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -88,11 +81,7 @@ def convert(
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Convert one dataset's annotation files to validated Parquet + DuckDB tables."""
-    from curate.convert import ConvertOptions, write
-    from curate.convert import convert as run
-    from curate.workspace import now
-
-    opts = ConvertOptions(
+    opts = conversion.ConvertOptions(
         min_overlap=min_overlap, min_side=min_side, check_images=check_images, templated=templated
     )
     extra: dict = {"workspace_images": Workspace(workspace).root / "images" / dataset}
@@ -109,7 +98,7 @@ def convert(
     started = now()
     try:
         with console.status(f"converting {dataset} ..."):
-            result = run(
+            result = conversion.convert(
                 dataset,
                 root,
                 images=images,
@@ -121,8 +110,8 @@ def convert(
             )
             for line in result.messages:
                 console.print(line, highlight=False, soft_wrap=True)
-            write(Workspace(workspace), result, opts, started)
-    except (ConvertError, WorkspaceError) as e:
+            conversion.write(Workspace(workspace), result, opts, started)
+    except CurateError as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
@@ -189,20 +178,13 @@ def score(
         ),
     ] = "paper",
     trust_remote_code: Annotated[bool, typer.Option(help="Allow the model repo's own code to run.")] = False,
-    engine: Annotated[
-        str, typer.Option(help="transformers, or vllm (its own environment: make vllm-env).")
-    ] = "transformers",
-    tensor_parallel_size: Annotated[
-        int, typer.Option(help="--engine vllm: GPUs that hold one copy of the model.")
-    ] = 1,
+    engine: EngineOpt = "transformers",
+    tensor_parallel_size: TensorParallelOpt = 1,
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Sample G answers per sample, score each (IoU, format), store difficulty (resumable)."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    from curate.difficulty import DifficultyWeights
     from curate.models.backend import BackendError
-    from curate.score import ScoreConfig, ScoreError, dist_env, run_score
+    from curate.score import ScoreConfig, ScoreError, dist_env, run_score  # torch
 
     try:
         cfg = ScoreConfig(
@@ -225,16 +207,16 @@ def score(
         share = f" (rank {rank} of {world}: {n_mine} of them)" if world > 1 else ""
         console.print(f"run {rid}: {n_total} samples{share}, {n_mine - n_todo} already scored")
         state["task"] = progress.add_task("score", total=n_todo, rate="")
-        state["t0"] = __import__("time").perf_counter()
+        state["t0"] = time.perf_counter()
 
     def on_progress(done, total):
-        rate = done / max(1e-9, __import__("time").perf_counter() - state["t0"])
+        rate = done / max(1e-9, time.perf_counter() - state["t0"])
         progress.update(state["task"], completed=done, rate=f"{rate:.1f} samples/s")
 
     try:
         with progress:
             out = run_score(Workspace(workspace), cfg, progress=on_progress, on_start=on_start)
-    except (ScoreError, BackendError, WorkspaceError, ValueError) as e:
+    except (CurateError, ScoreError, BackendError, ValueError) as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
@@ -265,17 +247,24 @@ def print_score_summary(out) -> None:
 # ----------------------------------------------------------------------------------------------
 @app.command()
 def sql(
-    query: Annotated[str, typer.Argument(help="SQL to run on the workspace database.")],
+    query: Annotated[str | None, typer.Argument(help="SQL to run on the workspace database.")] = None,
     format: Annotated[str, typer.Option("--format", "-f", help="table, csv or json.")] = "table",
+    cookbook: Annotated[
+        bool,
+        typer.Option(help="Print the SQL cookbook (markdown): each question, its SQL, its output here."),
+    ] = False,
     workspace: WorkspaceOpt = Path("workspace"),
 ):
-    """Run a read-only SQL query on workspace/curate.duckdb."""
-    import duckdb
-
+    """Run a read-only SQL query on workspace/curate.duckdb (or the cookbook's queries)."""
+    if (query is None) == (not cookbook):
+        fail("give a query or --cookbook (one of them)")
     if format not in ("table", "csv", "json"):
         fail(f"--format {format!r}: choose table, csv or json")
     try:
         with Workspace(workspace).connect(read_only=True) as con:
+            if cookbook:
+                sys.stdout.write(views.cookbook_markdown(con) + "\n")
+                return
             try:
                 rel = con.sql(query)
                 if rel is None:
@@ -283,13 +272,11 @@ def sql(
                 cols, rows = rel.columns, rel.fetchall()
             except duckdb.Error as e:
                 fail(f"SQL: {str(e).splitlines()[0]}")
-    except WorkspaceError as e:
+    except CurateError as e:
         fail(str(e))
     if format == "json":
         sys.stdout.write(json.dumps([dict(zip(cols, r, strict=True)) for r in rows], default=str) + "\n")
     elif format == "csv":
-        import csv
-
         w = csv.writer(sys.stdout, lineterminator="\n")
         w.writerow(cols)
         w.writerows(rows)
@@ -354,7 +341,7 @@ def tier(
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Tier a score run easy/medium/hard and flag samples without signal or with suspect labels."""
-    from curate.tier import HeuristicWeights, TierConfig, TierError, run_tier
+    from curate.tier import HeuristicWeights, TierConfig, TierError, run_tier  # scipy
 
     try:
         cfg = TierConfig(
@@ -365,7 +352,7 @@ def tier(
             heuristic=HeuristicWeights(w_size, w_occlusion, w_expression),
         )  # fmt: skip
         outs = [run_tier(Workspace(workspace), cfg, r) for r in (run_id or [None])]
-    except (TierError, WorkspaceError) as e:
+    except (CurateError, TierError) as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
@@ -442,7 +429,7 @@ def manifest(
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Write stage manifests (stage0..N.parquet) and plan.json for the trainer."""
-    from curate.manifest import ManifestConfig, ManifestError, run_manifest
+    from curate.manifest import ManifestConfig, run_manifest  # scipy (through the tiers)
 
     try:
         a, b = (float(v) for v in primary_share.split(":"))
@@ -456,7 +443,7 @@ def manifest(
             primary_share=(a, b), m0=m0, warmup=warmup, split=split, include_filtered=include_filtered,
         )  # fmt: skip
         out = run_manifest(Workspace(workspace), cfg)
-    except (ManifestError, WorkspaceError) as e:
+    except CurateError as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
@@ -502,13 +489,13 @@ def report(
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Difficulty pictures (PNG), the sample gallery and a one-page HTML under workspace/reports/."""
-    from curate.report import ReportError, run_report
+    from curate.report import ReportError, run_report  # matplotlib
 
     if cards < 0:
         fail(f"--cards {cards}: expected 0 or more")
     try:
         out = run_report(Workspace(workspace), tuple(run_id or ()), cards=cards)
-    except (ReportError, WorkspaceError) as e:
+    except (CurateError, ReportError) as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
@@ -539,74 +526,22 @@ def show(
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Draw one sample's card (image, ground truth, the G answers) as a PNG and print its numbers."""
-    from curate.gallery import GalleryError, answer_line, card_png, load_card, numbers
-    from curate.workspace import write_file_atomic
-
     ws = Workspace(workspace)
     try:
-        card = load_card(ws, sample_id, run_id)
+        card = gallery.load_card(ws, sample_id, run_id)
         path = out or ws.root / "reports" / f"sample-{sample_id.replace('/', '_').replace(':', '_')}.png"
-        write_file_atomic(path, card_png(card))
-    except (GalleryError, WorkspaceError) as e:
+        write_file_atomic(path, gallery.card_png(card))
+    except CurateError as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
     t = Table(show_header=False, box=None)
-    for label, value in numbers(card):
+    for label, value in gallery.numbers(card):
         t.add_row(label, value)
     for a in card.answers:
-        t.add_row(f"answer {a.k}", answer_line(a))
+        t.add_row(f"answer {a.k}", gallery.answer_line(a))
     console.print(t)
     console.print(f"written {path}", highlight=False)
-
-
-# ----------------------------------------------------------------------------------------------
-@app.command()
-def sample(
-    out: Annotated[Path, typer.Option(help="Folder to write the embedded sample datasets to.")] = Path(
-        "workspace/sample_data"
-    ),
-    seed: Annotated[int, typer.Option(help="Generator seed (the default reproduces the shipped bytes).")] = 0,
-):
-    """Generate the embedded synthetic driving datasets in every source format."""
-    from pipelines import synth
-
-    try:
-        entries = synth.write_all(out, seed=seed)
-    except synth.SynthError as e:
-        fail(str(e))
-    console.print(f"sample data in {out}; convert each dataset with:")
-    for entry in entries.values():
-        console.print("  " + synth.command(entry), highlight=False, soft_wrap=True)
-
-
-@app.command()
-def pipeline(
-    workspace: WorkspaceOpt = Path("workspace"),
-    data: Annotated[
-        Path | None, typer.Option(help="Sample data folder (default: <workspace>/sample_data).")
-    ] = None,
-):
-    """The whole curation pipeline on the embedded sample data (what `make curate` runs)."""
-    from curate.manifest import ManifestError
-    from curate.models.backend import BackendError
-    from curate.report import ReportError
-    from curate.score import ScoreError
-    from curate.tier import TierError
-    from pipelines import curate_sample
-
-    try:
-        curate_sample.run(Workspace(workspace), data, console)
-    except (
-        ConvertError,
-        WorkspaceError,
-        ScoreError,
-        BackendError,
-        TierError,
-        ManifestError,
-        ReportError,
-    ) as e:
-        fail(str(e))
 
 
 if __name__ == "__main__":

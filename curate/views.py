@@ -14,8 +14,8 @@ when they differ. ``difficulty_live`` is the same query, always current and slow
 editing the tables by hand with another client (or run any ``curate`` writer to refresh).
 
 The cookbook (``COOKBOOK``) is defined once here: the README shows each query with its output on
-the sample data (``python -m curate.views -w WORKSPACE`` prints that section), the tests run each
-one on the sample data, and ``bench/bench_sql.py`` times each one on a 1M-sample workspace.
+the sample data (``curate sql --cookbook`` prints that section), the tests run each one on the
+sample data, and ``bench/bench_sql.py`` times each one on a 1M-sample workspace.
 """
 
 from __future__ import annotations
@@ -23,8 +23,6 @@ from __future__ import annotations
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-
-import data_schemas as ds
 
 CACHE_VERSION = 1  # bump when LIVE_SQL changes: the fingerprint includes it, so caches rebuild
 
@@ -63,25 +61,9 @@ SELECT concat_ws('|', 'v{CACHE_VERSION}',
     (SELECT count(*) || '@' || coalesce(max(created_at)::VARCHAR, '') FROM tier_runs))
 """
 
-# Tables that only derived stages write: an old, empty copy with other columns is recreated.
-DERIVED = ("tiers", "tier_runs")
-
 
 def ensure(con) -> None:
-    """Bring derived tables to their schema, (re)create the views, refresh the cache if stale."""
-    from curate.workspace import WorkspaceError
-
-    for name in DERIVED:
-        cols = [r[0] for r in con.execute(f'DESCRIBE "{name}"').fetchall()]
-        if cols != ds.TABLES[name].names:
-            (n,) = con.execute(f'SELECT count(*) FROM "{name}"').fetchone()
-            if n:
-                raise WorkspaceError(
-                    f"table {name} has columns {cols}, this version writes {ds.TABLES[name].names}: "
-                    f"DROP TABLE {name} and re-run `curate tier`"
-                )
-            con.execute(f'DROP TABLE "{name}"')
-            con.execute(ds.duckdb_ddl(name))
+    """(Re)create the views and refresh the cache if stale (the tables exist, at their schema)."""
     con.execute(
         "CREATE TABLE IF NOT EXISTS difficulty_state (fingerprint VARCHAR NOT NULL, built_at TIMESTAMPTZ)"
     )
@@ -280,20 +262,3 @@ def cookbook_markdown(con) -> str:
     for i, (r, cols, rows) in enumerate(run_cookbook(con), 1):
         parts.append(f"**{i}. {r.question}**\n\n```sql\n{r.sql}\n```\n\n{markdown_table(cols, rows)}\n")
     return "\n".join(parts)
-
-
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    from curate.workspace import Workspace
-
-    p = argparse.ArgumentParser(description="Print the SQL cookbook with its output on a workspace.")
-    p.add_argument("-w", "--workspace", default=None)
-    a = p.parse_args(argv)
-    with Workspace(a.workspace).connect(read_only=True) as con:
-        print(cookbook_markdown(con))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -19,12 +19,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import data_schemas as ds
+from curate import views
 from curate.errors import CurateError
 
 ENV = "CURATE_WORKSPACE"
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 DEFAULT = "workspace"
+# Tables that only derived stages write: an old, empty copy with other columns is recreated.
+DERIVED = ("tiers", "tier_runs")
 
 
 class WorkspaceError(CurateError):
@@ -67,9 +70,8 @@ class Workspace:
                 cols = [r[0] for r in con.execute(f'DESCRIBE "{name}"').fetchall()]
                 for alter in ds.duckdb_add_columns(name, cols):  # a database of an older version
                     con.execute(alter)
-            from curate import views  # the difficulty view, kept current around every write
-
-            with views.maintained(con):
+            _recreate_derived(con)
+            with views.maintained(con):  # the difficulty view, kept current around every write
                 yield con
         except duckdb.IOException as e:  # the write itself failed (disk full): transactions rolled back
             raise WorkspaceError(f"{self.db_path}: cannot write database: {_first_line(e)}") from None
@@ -117,6 +119,21 @@ class Workspace:
         finally:
             for tmp, _ in staged:
                 tmp.unlink(missing_ok=True)
+
+
+def _recreate_derived(con: duckdb.DuckDBPyConnection) -> None:
+    """An empty derived table of an older schema is recreated; one holding rows is the user's to drop."""
+    for name in DERIVED:
+        cols = [r[0] for r in con.execute(f'DESCRIBE "{name}"').fetchall()]
+        if cols != ds.TABLES[name].names:
+            (n,) = con.execute(f'SELECT count(*) FROM "{name}"').fetchone()
+            if n:
+                raise WorkspaceError(
+                    f"table {name} has columns {cols}, this version writes {ds.TABLES[name].names}: "
+                    f"DROP TABLE {name} and re-run `curate tier`"
+                )
+            con.execute(f'DROP TABLE "{name}"')
+            con.execute(ds.duckdb_ddl(name))
 
 
 def replace_rows(con: duckdb.DuckDBPyConnection, where: dict[str, str], tables: dict[str, pa.Table]) -> None:

@@ -1,4 +1,4 @@
-"""The base model's build (train.build_base): coordinate tokens, structured init, resume, the curve."""
+"""The base model's build (pipelines.build_base): coordinate tokens, structured init, resume, the curve."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import torch
 
 from curate.models.adapters import get_adapter
 from curate.models.tiny import COORD_TOKENS, build_tokenizer
-from train.build_base import BaseBuildConfig, build, lr_at, sincos
+from pipelines.build_base import BaseBuildConfig, build, lr_at, sincos
 
 SMALL = dict(
     image_size=56, text_hidden=64, text_layers=1, text_heads=2, text_kv_heads=1, text_ffn=128,
@@ -90,7 +90,7 @@ def test_embedded_base_model_loads_through_auto_classes_and_sees(tmp_path):
     from curate.workspace import Workspace
     from pipelines import repro_data
     from pipelines.curate_sample import convert_entries
-    from train.build_base import HELDOUT_SEED, eval_draw
+    from pipelines.build_base import HELDOUT_SEED, eval_draw
     from train.data import from_workspace
     from train.evaluate import evaluate
 

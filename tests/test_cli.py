@@ -1,17 +1,21 @@
-"""The command line: names cannot drift, errors are one line, sql output formats."""
+"""The command line: names cannot drift, errors are one line, sql output formats, layers point down."""
 
 from __future__ import annotations
 
+import ast
 import json
+from pathlib import Path
 
 import pytest
 from conftest import coda_ann, coda_image
 from typer.main import get_command
 from typer.testing import CliRunner
 
-from curate.cli import app
+from pipelines.cli import app  # the installed `curate`: the library's commands, sample and pipeline
 
 runner = CliRunner()
+ROOT = Path(__file__).resolve().parents[1]
+LAYERS = ("data_schemas", "curate", "train", "pipelines", "bench")  # each imports only those before it
 
 
 def command_names(typer_app):
@@ -88,3 +92,28 @@ def test_sql_is_read_only(coda_root, tmp_path):
     runner.invoke(app, ["convert", "coda", "--root", str(coda_root([coda_image(0)], [])), "-w", str(ws)])
     res = runner.invoke(app, ["sql", "DELETE FROM images", "-w", str(ws)])
     assert res.exit_code != 0 and "read-only" in res.output
+
+
+def test_the_library_layers_only_import_down():
+    """No module of a layer imports a later layer, at the top or inside a function."""
+    bad = []
+    for i, layer in enumerate(LAYERS):
+        for path in sorted((ROOT / layer).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.Import):
+                    names = [a.name for a in node.names]
+                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    names = [node.module]
+                else:
+                    continue
+                bad += [f"{path.relative_to(ROOT)}: {n}" for n in names if n.split(".")[0] in LAYERS[i + 1 :]]
+    assert not bad, bad
+
+
+def test_the_library_commands_need_no_pipelines():
+    import curate.cli
+    import train.cli
+
+    assert {"sample", "pipeline"} & set(get_command(curate.cli.app).commands) == set()
+    assert {"convert", "score", "sql", "sample", "pipeline"} <= set(command_names(app))
+    assert get_command(train.cli.app).commands

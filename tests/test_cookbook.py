@@ -103,3 +103,12 @@ def test_curate_sql_on_the_view_formats_and_errors(tiered):
 def test_cookbook_sql_is_read_only(tiered):
     for r in COOKBOOK:
         assert not re.search(r"\b(insert|update|delete|drop|create|alter|copy)\b", r.sql, re.I), r.name
+
+
+def test_curate_sql_cookbook_prints_every_question_with_its_output(tiered):
+    res = runner.invoke(app, ["sql", "--cookbook", "-w", str(tiered.root)])
+    assert res.exit_code == 0, res.output
+    for i, r in enumerate(COOKBOOK, 1):
+        assert f"**{i}. {r.question}**" in res.stdout and f"```sql\n{r.sql}\n```" in res.stdout
+    res = runner.invoke(app, ["sql", "SELECT 1", "--cookbook", "-w", str(tiered.root)])
+    assert res.exit_code == 1 and "one of them" in res.output

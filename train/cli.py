@@ -1,4 +1,7 @@
-"""`train`: the command line around the training recipes."""
+"""`train`: the command line around the training recipes.
+
+The recipes (torch, transformers) are imported in their command, so that `train --help` is quick.
+"""
 
 from __future__ import annotations
 
@@ -7,13 +10,11 @@ from typing import Annotated
 
 import typer
 
-from curate.cli import (  # one CLI style: the same options and one-line errors
-    WorkspaceOpt,
-    console,
-    fail,
-    os_error,
-)
+from curate.cli_options import EngineOpt, TensorParallelOpt, WorkspaceOpt, console, fail, os_error
+from curate.errors import CurateError
 from curate.workspace import Workspace, WorkspaceError
+from train.curriculum import from_examples, load_curriculum
+from train.data import DataError, from_workspace, load_manifest
 
 app = typer.Typer(
     help="Train grounding models on curated manifests: GRPO (run), the SFT baseline (sft), evaluation (eval).",
@@ -23,8 +24,6 @@ app = typer.Typer(
 
 
 def load_examples(manifest: list[Path] | None, dataset: str | None, split: str | None, ws: Workspace):
-    from train.data import from_workspace, load_manifest
-
     if manifest:
         return [e for m in manifest for e in load_manifest(m)]
     if dataset is None:
@@ -67,8 +66,6 @@ def sft(
     """Supervised fine-tuning on GRPO's schedule (the paper's SFT baseline): with the same --plan or
     --manifest, steps, seed and prompts per step it draws the prompts `train run` draws."""
     from curate.models.backend import BackendError
-    from train.curriculum import from_examples, load_curriculum
-    from train.data import DataError, from_workspace
     from train.sft import SFTConfig, train_sft
 
     ws = Workspace(workspace)
@@ -84,7 +81,7 @@ def sft(
             seed=seed, trust_remote_code=trust_remote_code,
         )  # fmt: skip
         path = train_sft(data, cfg, log=console.print)
-    except (DataError, BackendError, WorkspaceError, ValueError, FloatingPointError) as e:
+    except (CurateError, DataError, BackendError, ValueError, FloatingPointError) as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
@@ -164,7 +161,6 @@ def run(
 ):
     """GRPO on curated manifests (rollout -> IoU + format reward -> group advantage -> clipped loss)."""
     from curate.models.backend import BackendError
-    from train.data import DataError
     from train.grpo import TrainingError, find_resumable, load_config, train_grpo
 
     ws = Workspace(workspace)
@@ -191,7 +187,7 @@ def run(
         result = train_grpo(
             cfg, resume=resume, stop_at=stop_at, log=console.print, progress=progress, console=console
         )
-    except (DataError, BackendError, WorkspaceError, TrainingError, ValueError) as e:
+    except (CurateError, DataError, BackendError, TrainingError, ValueError) as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
@@ -222,18 +218,13 @@ def eval_(
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed (decoding is greedy).")] = 0,
     trust_remote_code: Annotated[bool, typer.Option(help="Allow the model repo's own code to run.")] = False,
-    engine: Annotated[
-        str, typer.Option(help="transformers, or vllm (its own environment: make vllm-env).")
-    ] = "transformers",
-    tensor_parallel_size: Annotated[
-        int, typer.Option(help="--engine vllm: GPUs that hold one copy of the model.")
-    ] = 1,
+    engine: EngineOpt = "transformers",
+    tensor_parallel_size: TensorParallelOpt = 1,
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Acc@0.5 and mean IoU (rec), COCO AP and mean IoU (ground), per dataset/category/condition/size."""
     from curate.models.backend import BackendError
     from curate.models.vllm_engine import load_engine
-    from train.data import DataError
     from train.evaluate import conditions_from_workspace, evaluate
 
     ws = Workspace(workspace)
@@ -252,7 +243,7 @@ def eval_(
                 backend, examples, batch_size=batch_size, max_new_tokens=max_new_tokens, seed=seed,
                 conditions=conditions,
             )  # fmt: skip
-    except (DataError, BackendError, WorkspaceError, ValueError) as e:
+    except (CurateError, DataError, BackendError, ValueError) as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))

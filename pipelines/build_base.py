@@ -1,7 +1,7 @@
 """Build the embedded base model (``curate/models/base/``): an InternVL that sees unseen scenes.
 
-    make base-model                      # = python -m train.build_base (resumes where it stopped)
-    python -m train.build_base --steps 6000 --seed 0
+    make base-model                      # = python -m pipelines.build_base (resumes where it stopped)
+    python -m pipelines.build_base --steps 6000 --seed 0
 
 The embedded ``tiny`` model (1.5M parameters, one 112 px tile, 16 image tokens) memorises its
 corpus; this one is trained to generalise, on a stream of freshly generated worlds that the
@@ -249,7 +249,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
 
     def state(step: int) -> dict:
         return {
-            "command": f"python -m train.build_base --steps {cfg.steps} --seed {cfg.seed}",
+            "command": f"python -m pipelines.build_base --steps {cfg.steps} --seed {cfg.seed}",
             "config": asdict(cfg) | {"out": "curate/models/base", "work": "build/base"},
             "world_seeds": [WORLD_SEED0, WORLD_SEED0 + step // cfg.world_steps],
             "heldout_seed": HELDOUT_SEED,

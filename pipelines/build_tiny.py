@@ -1,6 +1,6 @@
 """Regenerate the embedded tiny model (``curate/models/tiny/``) from a seed, on CPU, offline.
 
-    .venv/bin/python -m train.build_tiny [--seed 0] [--steps 2500] [--out curate/models/tiny]
+    .venv/bin/python -m pipelines.build_tiny [--seed 0] [--steps 2500] [--out curate/models/tiny]
 
 1. generates and converts the embedded sample data into a scratch workspace;
 2. builds a random-init tiny InternVL (byte-level BPE tokenizer, 112 px tiles, 16 image tokens);
@@ -20,6 +20,14 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from rich.console import Console
+
+from curate.models.tiny import build_tiny
+from curate.workspace import Workspace
+from pipelines import curate_sample
+from train.data import from_workspace
+from train.sft import SFTConfig, train_sft
+
 TRAIN_SPLITS = [
     ("refcoco", "train"),
     ("refcoco+", "train"),
@@ -30,14 +38,6 @@ TRAIN_SPLITS = [
 
 
 def build(out: Path, seed: int = 0, steps: int = 2500, batch_size: int = 16, lr: float = 2e-3) -> Path:
-    from rich.console import Console
-
-    from curate.models.tiny import build_tiny
-    from curate.workspace import Workspace
-    from pipelines import curate_sample
-    from train.data import from_workspace
-    from train.sft import SFTConfig, train_sft
-
     console = Console()
     with tempfile.TemporaryDirectory(prefix="tiny-build-") as tmp:
         ws = Workspace(Path(tmp) / "ws")
@@ -55,7 +55,7 @@ def build(out: Path, seed: int = 0, steps: int = 2500, batch_size: int = 16, lr:
         (stage / "build.json").write_text(
             json.dumps(
                 {
-                    "command": f"python -m train.build_tiny --seed {seed} --steps {steps}",
+                    "command": f"python -m pipelines.build_tiny --seed {seed} --steps {steps}",
                     "family": "internvl",
                     "seed": seed,
                     "steps": steps,

@@ -1,0 +1,32 @@
+"""What every command line shares: the console, one-line errors, and the options several commands take."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+
+from curate.workspace import ENV
+
+console = Console()
+err = Console(stderr=True)
+
+WorkspaceOpt = Annotated[
+    Path,
+    typer.Option("--workspace", "-w", envvar=ENV, help="Workspace folder (tables, database, runs)."),
+]
+EngineOpt = Annotated[str, typer.Option(help="transformers, or vllm (its own environment: make vllm-env).")]
+TensorParallelOpt = Annotated[int, typer.Option(help="--engine vllm: GPUs that hold one copy of the model.")]
+
+
+def fail(msg: str, code: int = 1):
+    err.print(f"[red]error:[/red] {msg}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+def os_error(e: OSError) -> str:
+    """One line for a failed file operation (permission denied, disk full, ...): file and reason."""
+    where = f"{e.filename}: " if e.filename else ""
+    return f"{where}{e.strerror or str(e).splitlines()[0] or type(e).__name__}"
