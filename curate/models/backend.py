@@ -35,7 +35,7 @@ from curate.rewards import parse_answer, score_answer
 
 EMBEDDED_TINY = Path(__file__).resolve().parent / "tiny"
 EMBEDDED_BASE = Path(__file__).resolve().parent / "base"
-EMBEDDED_HOW = {"tiny": "`python -m train.build_tiny`", "base": "`make base-model`"}
+EMBEDDED_HOW = {"tiny": "`python -m pipelines.build_tiny`", "base": "`make base-model`"}
 
 
 def embedded_folder(spec: str) -> Path:
