@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import polars as pl
 
+from data_schemas import SAMPLES
+
 SPATIAL_WORDS = sorted(
     "left right middle center centre far top bottom front behind back near nearest closest next beside "
     "above below under between leftmost rightmost side corner upper lower first second third farthest "
@@ -194,8 +196,6 @@ def build_samples(dataset: str, objects: pl.DataFrame, exprs: pl.DataFrame, dete
         )
 
     if not parts:
-        from data_schemas import SAMPLES
-
         return pl.from_arrow(SAMPLES.empty_table())
     drop = ("area_mean", "area_min", "occ", "trunc", "_key", "width", "height")
     return pl.concat([p.drop(*drop) for p in parts], how="vertical")

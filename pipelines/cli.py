@@ -14,7 +14,7 @@ from curate import cli as curate_cli
 from curate.cli_options import WorkspaceOpt, console, fail
 from curate.errors import CurateError
 from curate.workspace import Workspace
-from pipelines import curate_sample, synth
+from pipelines import synth
 
 app = typer.Typer(help=curate_cli.app.info.help, no_args_is_help=True, pretty_exceptions_enable=False)
 app.registered_commands.extend(curate_cli.app.registered_commands)
@@ -45,14 +45,13 @@ def pipeline(
     ] = None,
 ):
     """The whole curation pipeline on the embedded sample data (what `make curate` runs)."""
-    from curate.models.backend import BackendError
     from curate.report import ReportError
-    from curate.score import ScoreError
     from curate.tier import TierError
+    from pipelines import curate_sample  # every stage: torch, scipy, matplotlib
 
     try:
         curate_sample.run(Workspace(workspace), data, console)
-    except (CurateError, ScoreError, BackendError, TierError, ReportError) as e:
+    except (CurateError, TierError, ReportError) as e:
         fail(str(e))
 
 

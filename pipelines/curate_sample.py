@@ -24,6 +24,11 @@ from rich.console import Console
 from rich.table import Table
 
 from curate.convert import ConvertOptions, convert, write
+from curate.manifest import ManifestConfig, run_manifest
+from curate.models.backend import embedded_folder, load_backend
+from curate.report import run_report
+from curate.score import ScoreConfig, run_score
+from curate.tier import TierConfig, run_tier
 from curate.workspace import Workspace, now
 from pipelines import synth
 
@@ -76,8 +81,6 @@ def convert_all(ws: Workspace, data: Path, console: Console) -> Table:
 
 def default_model() -> str:
     """The embedded base model, else the embedded tiny one, else the fake backend."""
-    from curate.models.backend import embedded_folder
-
     for name in ("base", "tiny"):
         if (embedded_folder(name) / "config.json").is_file():
             return name
@@ -125,9 +128,6 @@ def run(
 
 def score_stage(ws: Workspace, console: Console, model: str) -> list[str]:
     """Score runs for the pipeline; returns their ids."""
-    from curate.models.backend import load_backend
-    from curate.score import ScoreConfig, run_score
-
     if model in ("base", "tiny"):
         n = sum(k for *_, k in SCORE_SUBSET)
         note = f"the embedded {model} model, on {n} samples ({', '.join(f'{d} {k}' for d, _, k in SCORE_SUBSET)})"
@@ -160,8 +160,6 @@ def score_stage(ws: Workspace, console: Console, model: str) -> list[str]:
 
 
 def tier_stage(ws: Workspace, console: Console, runs: list[str]) -> None:
-    from curate.tier import TierConfig, run_tier
-
     for run_id in runs or [None]:
         heur = run_tier(ws, TierConfig(by="heuristic"), run_id)
         out = run_tier(ws, TierConfig(by="model"), run_id)
@@ -177,8 +175,6 @@ def tier_stage(ws: Workspace, console: Console, runs: list[str]) -> None:
 
 
 def manifest_stage(ws: Workspace, console: Console, runs: list[str]) -> None:
-    from curate.manifest import ManifestConfig, run_manifest
-
     out = run_manifest(ws, ManifestConfig(run_ids=tuple(runs)))
     t = Table(title=f"manifests ({out.plan['schedule']})", title_justify="left")
     for c in ("file", "steps", "rows", "easy", "medium", "hard"):
@@ -193,8 +189,6 @@ def manifest_stage(ws: Workspace, console: Console, runs: list[str]) -> None:
 
 
 def report_stage(ws: Workspace, console: Console, runs: list[str]) -> None:
-    from curate.report import run_report
-
     with console.status("drawing the report ..."):
         out = run_report(ws, tuple(runs))
     console.print(f"report: {len(out.files)} files, {len(out.changed)} changed", highlight=False)

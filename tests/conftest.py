@@ -2,10 +2,15 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 import pytest
 from PIL import Image
+from rich.console import Console
+
+from curate.workspace import Workspace
+from pipelines import curate_sample
 
 
 def write_images(folder: Path, names: list[str], size=(320, 180)) -> None:
@@ -62,11 +67,6 @@ def coda_root(tmp_path: Path):
 @pytest.fixture(scope="session")
 def sample_workspace(tmp_path_factory):
     """A workspace holding every embedded sample dataset, converted (once per test worker)."""
-    from rich.console import Console
-
-    from curate.workspace import Workspace
-    from pipelines import curate_sample
-
     ws = Workspace(tmp_path_factory.mktemp("sample_ws"))
     curate_sample.run(ws, None, Console(file=open(os.devnull, "w")), through="convert")
     return ws
@@ -75,10 +75,6 @@ def sample_workspace(tmp_path_factory):
 @pytest.fixture
 def fresh_workspace(sample_workspace, tmp_path):
     """A private copy of the sample workspace (database and parquet; images are shared)."""
-    import shutil
-
-    from curate.workspace import Workspace
-
     dst = tmp_path / "ws"
     dst.mkdir()
     shutil.copy2(sample_workspace.db_path, dst / "curate.duckdb")

@@ -22,6 +22,7 @@ from typing import Any
 
 import torch
 
+from curate.features import ATTRIBUTE_WORDS, SPATIAL_WORDS
 from curate.models.adapters import ADAPTERS, as_boxes, vision_token_ids
 
 # Registered first so their ids are small and identical across families.
@@ -89,8 +90,6 @@ DEFAULT_DIMS: dict[str, dict[str, Any]] = {
 # tokenizer
 def _corpus(rng: random.Random, n: int = 3000) -> list[str]:
     """Strings shaped like this project's prompts and answers, in every family's convention."""
-    from curate.features import ATTRIBUTE_WORDS, SPATIAL_WORDS
-
     words = list(CATEGORIES) + list(ATTRIBUTE_WORDS) + list(SPATIAL_WORDS)
     out = [" ".join(words), "0 1 2 3 4 5 6 7 8 9 , . : ; [ ] { } ( ) \" ' - _ / \\n"]
     out += [str(i) for i in range(0, 1001)]
