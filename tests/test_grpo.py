@@ -157,7 +157,8 @@ def tier_rows(converted) -> pl.DataFrame:
 
 
 def test_plan_stages_blocks_and_easy_weight_follow_curate_manifest(converted, tmp_path):
-    from curate.manifest import ManifestConfig, build, weights_at, write
+    from curate.manifest import ManifestConfig, build, write
+    from curate.plan import weights_at
     from curate.workspace import Workspace
 
     mcfg = ManifestConfig(

@@ -15,15 +15,8 @@ from typer.testing import CliRunner
 
 import data_schemas as ds
 from curate.cli import app
-from curate.manifest import (
-    ManifestConfig,
-    ManifestError,
-    build,
-    easy_weight,
-    run_manifest,
-    stage_ranges,
-    weights_at,
-)
+from curate.manifest import build, run_manifest
+from curate.plan import ManifestConfig, ManifestError, easy_weight, stage_ranges, weights_at
 
 runner = CliRunner()
 TIERS = ("easy", "medium", "hard")

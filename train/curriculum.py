@@ -12,11 +12,9 @@ and a list of blocks, and each block fixes the rows' sampling probabilities for 
 | rows in hand (``train sft --dataset``) | one, every step            | the rows' ``weight``               |
 
 A plan (written by ``curate manifest``) holds the stage files, their step ranges, and a block every
-K steps with that block's dataset shares (CODA 60% -> 80%, BDD100K the rest) and easy share (the
-easy rows take m(t) = m0 (1 - t / (wT)) of the draws, see ``curate.manifest.easy_weight``). The
-weights of a block are computed by ``curate.manifest.mix_weights``, the function that wrote the
-plan, so the trainer and the manifest cannot disagree; a plan of another ``plan_version`` is
-refused. When the run's ``max_steps`` differs from the plan's ``total_steps`` every range is scaled
+K steps with that block's dataset shares and easy share m(t). Reading and checking it and the
+weights of a block are ``curate.plan``'s, the contract the manifest is written by, so the trainer
+and the manifest cannot disagree; a plan of another ``plan_version`` is refused. When the run's ``max_steps`` differs from the plan's ``total_steps`` every range is scaled
 to the run (plan step p -> round(p * max_steps / total_steps)): a 60-step smoke run walks the same
 curriculum as the 5,000-step one, faster.
 
@@ -28,14 +26,15 @@ its plan is caught at start.
 from __future__ import annotations
 
 import dataclasses
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import polars as pl
 
+from curate.plan import ManifestError, file_sha256, mix_weights, read_plan
 from train.data import DataError, Example, load_manifest
 
 
@@ -159,33 +158,8 @@ def from_manifests(
 
 # ----------------------------------------------------------------------------------------------
 # --plan
-def read_plan(path: str | Path) -> dict[str, Any]:
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: plan not found")
-    try:
-        plan = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise DataError(f"{path}: not a readable plan.json: {e}") from None
-    missing = [k for k in ("total_steps", "stages", "blocks") if not isinstance(plan, dict) or k not in plan]
-    if missing:
-        raise DataError(f"{path}: plan lacks {', '.join(missing)} (write it with `curate manifest`)")
-    from curate.manifest import PLAN_VERSION
-
-    if plan.get("plan_version", 1) != PLAN_VERSION:
-        raise DataError(
-            f"{path}: plan_version {plan.get('plan_version', 1)}, this trainer reads {PLAN_VERSION} (the easy "
-            "rows' share of draws follows m(t) block by block since 2): rerun `curate manifest`"
-        )
-    return plan
-
-
 def block_weights(examples: Sequence[Example], blk: dict[str, Any], where: str) -> np.ndarray:
-    """A plan block's row probabilities, computed by the manifest's own ``mix_weights``."""
-    import polars as pl
-
-    from curate.manifest import mix_weights
-
+    """A plan block's row probabilities, computed by the plan's own ``mix_weights``."""
     rows = pl.DataFrame(
         {"dataset": [e.dataset for e in examples], "tier": [e.tier for e in examples]},
         schema={"dataset": pl.String, "tier": pl.String},
@@ -200,7 +174,10 @@ def block_weights(examples: Sequence[Example], blk: dict[str, Any], where: str) 
 def from_plan(path: str | Path, total_steps: int | None = None, check_images: bool = True) -> Curriculum:
     """The plan's stages and blocks, scaled to ``total_steps`` (None: the plan's own length)."""
     path = Path(path)
-    plan = read_plan(path)
+    try:
+        plan = read_plan(path)
+    except ManifestError as e:  # the trainer's own error: its CLI and callers catch DataError
+        raise DataError(str(e)) from None
     plan_total = int(plan["total_steps"])
     total = plan_total if total_steps is None else int(total_steps)
     if total < 1 or plan_total < 1:
@@ -208,8 +185,6 @@ def from_plan(path: str | Path, total_steps: int | None = None, check_images: bo
 
     def scale(p: int) -> int:
         return round(int(p) * total / plan_total)
-
-    from curate.manifest import file_sha256  # the writer's own digest (imported lazily, like mix_weights)
 
     notes: list[str] = []
     built: list[Stage] = []
