@@ -188,18 +188,36 @@ def score(
 
     try:
         cfg = ScoreConfig(
-            model=model, n_samples=samples, temperature=temperature, top_p=top_p, seed=seed,
-            batch_size=batch_size, max_new_tokens=max_new_tokens, dataset=dataset, split=split, task=task,
-            limit=limit, run_id=run_id, part_size=part_size, weights=DifficultyWeights(w_iou, w_var, w_sem),
-            difficulty=difficulty, trust_remote_code=trust_remote_code, engine=engine,
+            model=model,
+            n_samples=samples,
+            temperature=temperature,
+            top_p=top_p,
+            seed=seed,
+            batch_size=batch_size,
+            max_new_tokens=max_new_tokens,
+            dataset=dataset,
+            split=split,
+            task=task,
+            limit=limit,
+            run_id=run_id,
+            part_size=part_size,
+            weights=DifficultyWeights(w_iou, w_var, w_sem),
+            difficulty=difficulty,
+            trust_remote_code=trust_remote_code,
+            engine=engine,
             tensor_parallel_size=tensor_parallel_size,
-        )  # fmt: skip
+        )
     except ValueError as e:
         fail(str(e))
     progress = Progress(
-        TextColumn("[bold]scoring"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
-        TimeRemainingColumn(), console=console, transient=True,
-    )  # fmt: skip
+        TextColumn("[bold]scoring"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[rate]}"),
+        TimeRemainingColumn(),
+        console=console,
+        transient=True,
+    )
     state: dict = {}
 
     def on_start(rid, n_total, n_mine, n_todo):
@@ -345,12 +363,21 @@ def tier(
 
     try:
         cfg = TierConfig(
-            easy=easy, hard=hard, per_dataset=per_dataset, by=by, iou_weight=iou_weight,
-            format_weight=format_weight, right_iou=right_iou, wrong_iou=wrong_iou,
-            drop_all_wrong=drop_all_wrong, noise_agree=noise_agree, noise_conf=noise_conf,
-            noise_miss=noise_miss, noise_min_parsed=noise_min_parsed,
+            easy=easy,
+            hard=hard,
+            per_dataset=per_dataset,
+            by=by,
+            iou_weight=iou_weight,
+            format_weight=format_weight,
+            right_iou=right_iou,
+            wrong_iou=wrong_iou,
+            drop_all_wrong=drop_all_wrong,
+            noise_agree=noise_agree,
+            noise_conf=noise_conf,
+            noise_miss=noise_miss,
+            noise_min_parsed=noise_min_parsed,
             heuristic=HeuristicWeights(w_size, w_occlusion, w_expression),
-        )  # fmt: skip
+        )
         outs = [run_tier(Workspace(workspace), cfg, r) for r in (run_id or [None])]
     except (CurateError, TierError) as e:
         fail(str(e))
@@ -437,11 +464,22 @@ def manifest(
         fail(f"--primary-share {primary_share!r}: expected START:END, e.g. 0.6:0.8")
     try:
         cfg = ManifestConfig(
-            schedule=schedule, stages=stages, run_ids=tuple(run_id or ()), by=by, total_steps=total_steps,
-            recompose_every=recompose_every, grounding_steps=grounding_steps,
-            grounding_datasets=_names(grounding), datasets=_names(datasets), primary=primary,
-            primary_share=(a, b), m0=m0, warmup=warmup, split=split, include_filtered=include_filtered,
-        )  # fmt: skip
+            schedule=schedule,
+            stages=stages,
+            run_ids=tuple(run_id or ()),
+            by=by,
+            total_steps=total_steps,
+            recompose_every=recompose_every,
+            grounding_steps=grounding_steps,
+            grounding_datasets=_names(grounding),
+            datasets=_names(datasets),
+            primary=primary,
+            primary_share=(a, b),
+            m0=m0,
+            warmup=warmup,
+            split=split,
+            include_filtered=include_filtered,
+        )
         out = run_manifest(Workspace(workspace), cfg)
     except CurateError as e:
         fail(str(e))
@@ -462,10 +500,12 @@ def print_plan(out) -> None:
     for s in p["stages"]:
         tiers = s["rows_by_tier"]
         t.add_row(
-            s["file"], f"{s['steps'][0]}-{s['steps'][1]}", str(s["rows"]),
+            s["file"],
+            f"{s['steps'][0]}-{s['steps'][1]}",
+            str(s["rows"]),
             *(str(tiers.get(k, 0)) for k in ("easy", "medium", "hard")),
             ", ".join(f"{k} {v}" for k, v in s["rows_by_dataset"].items()),
-        )  # fmt: skip
+        )
     console.print(t)
     runs = ", ".join(f"{r['run_id']} ({r['model']})" for r in p["source"].get("score_runs", []))
     console.print(f"source: score run {runs}, tiers by {p['params']['by']}", highlight=False)

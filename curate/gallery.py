@@ -65,17 +65,33 @@ class Section:
 
 
 SECTIONS = (
-    Section("hardest", "gallery-hardest.html", "Hardest kept samples",
-            f"the {CAP} kept samples with the highest S_diff"),
-    Section("label_noise", "gallery-label-noise.html", "Flagged label_noise",
-            f"up to {CAP} samples flagged label_noise (the answers agree with each other, confidently, "
-            "and all miss the annotation), drawn at random with a fixed seed"),
-    Section("no_signal", "gallery-no-signal.html", "No learning signal",
-            f"up to {CAP} samples flagged no_signal_right or no_signal_wrong (all G answers score alike), "
-            "drawn at random with a fixed seed, the two reasons interleaved"),
-    Section("random", "gallery-random.html", "Random sample per tier",
-            f"up to {CAP // 3} kept samples of each tier, drawn at random with a fixed seed"),
-)  # fmt: skip
+    Section(
+        "hardest",
+        "gallery-hardest.html",
+        "Hardest kept samples",
+        f"the {CAP} kept samples with the highest S_diff",
+    ),
+    Section(
+        "label_noise",
+        "gallery-label-noise.html",
+        "Flagged label_noise",
+        f"up to {CAP} samples flagged label_noise (the answers agree with each other, confidently, "
+        "and all miss the annotation), drawn at random with a fixed seed",
+    ),
+    Section(
+        "no_signal",
+        "gallery-no-signal.html",
+        "No learning signal",
+        f"up to {CAP} samples flagged no_signal_right or no_signal_wrong (all G answers score alike), "
+        "drawn at random with a fixed seed, the two reasons interleaved",
+    ),
+    Section(
+        "random",
+        "gallery-random.html",
+        "Random sample per tier",
+        f"up to {CAP // 3} kept samples of each tier, drawn at random with a fixed seed",
+    ),
+)
 
 
 @dataclass(frozen=True)
@@ -142,13 +158,17 @@ def picks_sql(n_runs: int) -> str:
     rnd = "md5($seed || sample_id)"
 
     def top(where: str, order: str, limit: str = "$cap", group: str = "") -> str:
-        return (f"(SELECT run_id, sample_id, {order} AS o, '{group}' AS g FROM t WHERE {where} "
-                f"ORDER BY o, sample_id LIMIT {limit})")  # fmt: skip
+        return (
+            f"(SELECT run_id, sample_id, {order} AS o, '{group}' AS g FROM t WHERE {where} "
+            f"ORDER BY o, sample_id LIMIT {limit})"
+        )
 
     def interleaved(parts: list[str]) -> str:  # the first of each part, then the second, ...: at most $cap
         rows = " UNION ALL ".join(parts)
-        return (f"(SELECT run_id, sample_id FROM (SELECT *, row_number() OVER (PARTITION BY g ORDER BY o, sample_id) "
-                f"AS n FROM ({rows})) ORDER BY n, g LIMIT $cap)")  # fmt: skip
+        return (
+            f"(SELECT run_id, sample_id FROM (SELECT *, row_number() OVER (PARTITION BY g ORDER BY o, sample_id) "
+            f"AS n FROM ({rows})) ORDER BY n, g LIMIT $cap)"
+        )
 
     flat = interleaved(
         [top(f"filter_reason = '{r}'", rnd, group=r) for r in ("no_signal_right", "no_signal_wrong")]
@@ -204,9 +224,13 @@ def _load_cards(con, picked: list[tuple[str | None, str]]) -> dict[tuple[str | N
     pairs = sorted(set(picked), key=lambda p: (p[0] or "", p[1]))
     con.register(
         "_picked",
-        pa.table({"run_id": pa.array([r for r, _ in pairs], pa.string()),
-                  "sample_id": pa.array([s for _, s in pairs], pa.string())}),
-    )  # fmt: skip
+        pa.table(
+            {
+                "run_id": pa.array([r for r, _ in pairs], pa.string()),
+                "sample_id": pa.array([s for _, s in pairs], pa.string()),
+            }
+        ),
+    )
     try:
         rel = con.execute(CARDS_SQL)
         cols = [d[0] for d in rel.description]
@@ -215,13 +239,26 @@ def _load_cards(con, picked: list[tuple[str | None, str]]) -> dict[tuple[str | N
             r = dict(zip(cols, row, strict=True))
             scored = r["iou_mean"] is not None
             cards[(r["run_id"], r["sample_id"])] = Card(
-                sample_id=r["sample_id"], dataset=r["dataset"], split=r["split"], task=r["task"],
-                prompt_text=r["prompt_text"], category=r["category"], condition=r["condition"],
-                image_path=r["image_path"], width=int(r["width"] or 0), height=int(r["height"] or 0),
-                gt_boxes=[list(b) for b in r["boxes"]], run_id=r["run_id"] if scored else None,
-                iou_mean=r["iou_mean"], iou_var=r["iou_var"], p_sem=r["p_sem"], s_diff=r["s_diff"],
-                tier=r["tier"], kept=r["kept"], filter_reason=r["filter_reason"],
-            )  # fmt: skip
+                sample_id=r["sample_id"],
+                dataset=r["dataset"],
+                split=r["split"],
+                task=r["task"],
+                prompt_text=r["prompt_text"],
+                category=r["category"],
+                condition=r["condition"],
+                image_path=r["image_path"],
+                width=int(r["width"] or 0),
+                height=int(r["height"] or 0),
+                gt_boxes=[list(b) for b in r["boxes"]],
+                run_id=r["run_id"] if scored else None,
+                iou_mean=r["iou_mean"],
+                iou_var=r["iou_var"],
+                p_sem=r["p_sem"],
+                s_diff=r["s_diff"],
+                tier=r["tier"],
+                kept=r["kept"],
+                filter_reason=r["filter_reason"],
+            )
         for run_id, sid, k, text, ok, boxes, iou, reason in con.execute(ANSWERS_SQL).fetchall():
             card = cards.get((run_id, sid))
             if card is not None:
@@ -291,8 +328,12 @@ def _base_image(card: Card, width: int):
             return im.convert("RGB").resize(size, Image.Resampling.BILINEAR)
     except (OSError, ValueError) as e:
         im = Image.new("RGB", size, (90, 90, 90))
-        ImageDraw.Draw(im).text((8, 8), f"image unreadable: {type(e).__name__}", fill=(255, 255, 255),
-                                font=_font(max(10, width // 40)))  # fmt: skip
+        ImageDraw.Draw(im).text(
+            (8, 8),
+            f"image unreadable: {type(e).__name__}",
+            fill=(255, 255, 255),
+            font=_font(max(10, width // 40)),
+        )
         return im
 
 
@@ -440,8 +481,15 @@ def _digest(card: Card) -> str:
         stamp = [st.st_size, st.st_mtime_ns] if st else None
     except OSError:
         stamp = None
-    key = [STYLE_VERSION, card.image_path, stamp, card.width, card.height, card.gt_boxes,
-           [(a.k, a.boxes, round(a.iou, 4)) for a in card.answers]]  # fmt: skip
+    key = [
+        STYLE_VERSION,
+        card.image_path,
+        stamp,
+        card.width,
+        card.height,
+        card.gt_boxes,
+        [(a.k, a.boxes, round(a.iou, 4)) for a in card.answers],
+    ]
     return hashlib.sha1(json.dumps(key).encode()).hexdigest()[:20]
 
 
@@ -525,9 +573,16 @@ def _card_html(c: Card, thumb: str, full: str, thumb_size: tuple[int, int]) -> s
         f"{_e(f'IoU {a.iou:.2f}' if a.parsed_ok else 'unparsed')}</li>"
         for a in c.answers
     )
-    cells = [("S_diff", _fmt(c.s_diff)), ("tier", c.tier or "-"), ("P_sem", _fmt(c.p_sem)),
-             ("IoU mean", _fmt(c.iou_mean)), ("IoU var", _fmt(c.iou_var, 4)), ("reason", reason),
-             ("dataset", f"{c.dataset}/{c.split}"), ("condition", c.condition)]  # fmt: skip
+    cells = [
+        ("S_diff", _fmt(c.s_diff)),
+        ("tier", c.tier or "-"),
+        ("P_sem", _fmt(c.p_sem)),
+        ("IoU mean", _fmt(c.iou_mean)),
+        ("IoU var", _fmt(c.iou_var, 4)),
+        ("reason", reason),
+        ("dataset", f"{c.dataset}/{c.split}"),
+        ("condition", c.condition),
+    ]
     rows = "".join(
         "<tr>" + "".join(f"<td>{_e(k)}</td><td>{_e(v)}</td>" for k, v in cells[i : i + 2]) + "</tr>"
         for i in range(0, len(cells), 2)
@@ -544,8 +599,14 @@ data-reason="{_e(reason)}" data-category="{_e(cat)}" data-sdiff="{_e(_fmt(c.s_di
 </article>"""
 
 
-def render_page(section: Section, cards: list[Card], total: int, images: dict[str, tuple[str, str, tuple[int, int]]],
-                run_ids: list[str], cap: int) -> str:  # fmt: skip
+def render_page(
+    section: Section,
+    cards: list[Card],
+    total: int,
+    images: dict[str, tuple[str, str, tuple[int, int]]],
+    run_ids: list[str],
+    cap: int,
+) -> str:
     nav = " ".join(
         f'<a href="{s.file}"{" class=here" if s is section else ""}>{_e(s.title)}</a>' for s in SECTIONS
     )
@@ -561,7 +622,11 @@ def render_page(section: Section, cards: list[Card], total: int, images: dict[st
             f'<label>{label} <select id="f-{key}" data-filter="{key}"><option value="">all</option>{opts}</select></label>'
         )
     body = "\n".join(_card_html(c, *images[c.sample_id + "|" + (c.run_id or "")]) for c in cards)
-    empty = f'<p class="empty">No sample in this section ({_e(section.title.lower())}): none in the run.</p>' if not cards else ""  # fmt: skip
+    empty = (
+        f'<p class="empty">No sample in this section ({_e(section.title.lower())}): none in the run.</p>'
+        if not cards
+        else ""
+    )
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>{_e(section.title)}: sample gallery</title>
 <style>{CSS}</style></head><body>

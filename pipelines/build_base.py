@@ -222,9 +222,15 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
     if src is None:
         init = work / "init"
         build_tiny(
-            "internvl", init, seed=cfg.seed, image_size=cfg.image_size, init_std=0.02,
-            coord_tokens=True, max_tiles=cfg.max_tiles, **cfg.dims(),
-        )  # fmt: skip
+            "internvl",
+            init,
+            seed=cfg.seed,
+            image_size=cfg.image_size,
+            init_std=0.02,
+            coord_tokens=True,
+            max_tiles=cfg.max_tiles,
+            **cfg.dims(),
+        )
         backend = TransformersBackend.from_pretrained(init, name="base", device="cpu", dtype="float32")
         structured_init(backend.model, backend.tokenizer)
         backend.model.generation_config.max_new_tokens = 96

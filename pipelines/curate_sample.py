@@ -43,8 +43,13 @@ EXAMPLE_SQL = (
 )
 STAGES = ("convert", "score", "tier", "manifest", "report")
 # (dataset, split, samples) scored by an embedded model (see the module docstring)
-SCORE_SUBSET = (("coda", None, 320), ("bdd100k", "train", 200), ("refcoco", "train", 60), ("refcoco+", "train", 60),
-               ("refcocog", "train", 60))  # fmt: skip
+SCORE_SUBSET = (
+    ("coda", None, 320),
+    ("bdd100k", "train", 200),
+    ("refcoco", "train", 60),
+    ("refcoco+", "train", 60),
+    ("refcocog", "train", 60),
+)
 
 
 def convert_entries(ws: Workspace, entries: dict[str, dict]):
@@ -181,8 +186,12 @@ def manifest_stage(ws: Workspace, console: Console, runs: list[str]) -> None:
         t.add_column(c, justify="left" if c in ("file", "steps") else "right")
     for st in out.plan["stages"]:
         n = st["rows_by_tier"]
-        t.add_row(st["file"], f"{st['steps'][0]}-{st['steps'][1]}", str(st["rows"]),
-                  *(str(n.get(k, 0)) for k in ("easy", "medium", "hard")))  # fmt: skip
+        t.add_row(
+            st["file"],
+            f"{st['steps'][0]}-{st['steps'][1]}",
+            str(st["rows"]),
+            *(str(n.get(k, 0)) for k in ("easy", "medium", "hard")),
+        )
     console.print(t)
     for note in out.plan["notes"]:
         console.print(f"note: {note}", highlight=False, soft_wrap=True)

@@ -12,9 +12,17 @@ from curate.models.tiny import COORD_TOKENS, build_tokenizer
 from pipelines.build_base import BaseBuildConfig, build, lr_at, sincos
 
 SMALL = dict(
-    image_size=56, text_hidden=64, text_layers=1, text_heads=2, text_kv_heads=1, text_ffn=128,
-    vision_hidden=32, vision_layers=1, vision_heads=2, vision_ffn=64,
-)  # fmt: skip
+    image_size=56,
+    text_hidden=64,
+    text_layers=1,
+    text_heads=2,
+    text_kv_heads=1,
+    text_ffn=128,
+    vision_hidden=32,
+    vision_layers=1,
+    vision_heads=2,
+    vision_ffn=64,
+)
 
 
 def test_coordinate_tokens_keep_internvl_text_and_cost_one_token_each():
@@ -55,9 +63,19 @@ def test_lr_schedule_warms_up_holds_then_cools_down():
 @pytest.mark.slow
 def test_build_runs_keeps_best_and_resumes(tmp_path):
     cfg = BaseBuildConfig(
-        out=str(tmp_path / "out"), work=str(tmp_path / "work"), steps=4, batch_size=2, warmup=1,
-        world_steps=2, pool=1, eval_every=2, eval_n=2, ckpt_every=2, quick_worlds=True, **SMALL,
-    )  # fmt: skip
+        out=str(tmp_path / "out"),
+        work=str(tmp_path / "work"),
+        steps=4,
+        batch_size=2,
+        warmup=1,
+        world_steps=2,
+        pool=1,
+        eval_every=2,
+        eval_n=2,
+        ckpt_every=2,
+        quick_worlds=True,
+        **SMALL,
+    )
     out = build(cfg, log=lambda m: None)
     rec = json.loads((out / "build.json").read_text())
     assert [p["step"] for p in rec["curve"]] == [2, 4]
@@ -89,8 +107,8 @@ def test_embedded_base_model_loads_through_auto_classes_and_sees(tmp_path):
     from curate.models.backend import EMBEDDED_BASE, TransformersBackend
     from curate.workspace import Workspace
     from pipelines import repro_data
-    from pipelines.curate_sample import convert_entries
     from pipelines.build_base import HELDOUT_SEED, eval_draw
+    from pipelines.curate_sample import convert_entries
     from train.data import from_workspace
     from train.evaluate import evaluate
 

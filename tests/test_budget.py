@@ -15,8 +15,16 @@ from train.data import from_workspace
 
 def request(n: int, task: str = "ground", size=(1280, 720), text: str = "car") -> Request:
     boxes = [[10.0 + 100 * i, 20.0, 90.0 + 100 * i, 700.0] for i in range(n)]
-    return Request(image=None, width=size[0], height=size[1], task=task, prompt_text=text, category="car",
-                   boxes=boxes, key=f"s{n}")  # fmt: skip
+    return Request(
+        image=None,
+        width=size[0],
+        height=size[1],
+        task=task,
+        prompt_text=text,
+        category="car",
+        boxes=boxes,
+        key=f"s{n}",
+    )
 
 
 @pytest.fixture(scope="module")

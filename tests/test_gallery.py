@@ -76,8 +76,12 @@ def test_every_section_has_its_page_linked_from_the_index(reported):
 def test_each_section_holds_the_right_cards_sorted_by_s_diff(reported):
     ws, out = reported
     pages = {s.key: page_cards(out.out_dir / s.file) for s in SECTIONS}
-    top = sql(ws, "SELECT sample_id FROM tiers WHERE run_id = 't' AND scorer = 'model' AND kept "
-                  "ORDER BY s_diff DESC, sample_id LIMIT ?", [CAP])  # fmt: skip
+    top = sql(
+        ws,
+        "SELECT sample_id FROM tiers WHERE run_id = 't' AND scorer = 'model' AND kept "
+        "ORDER BY s_diff DESC, sample_id LIMIT ?",
+        [CAP],
+    )
     assert [c["id"] for c in pages["hardest"]] == [r[0] for r in top]
     noise = sql(ws, "SELECT sample_id FROM tiers WHERE scorer = 'model' AND filter_reason = 'label_noise'")
     assert (
@@ -101,9 +105,12 @@ def test_a_card_shows_the_samples_numbers(reported):
     text = (out.out_dir / "gallery-hardest.html").read_text()
     sid = page_cards(out.out_dir / "gallery-hardest.html")[0]["id"]
     prompt, s_diff, p_sem, iou_mean, iou_var, tier, dataset, condition = sql(
-        ws, "SELECT s.prompt_text, c.s_diff, c.p_sem, c.iou_mean, c.iou_var, t.tier, s.dataset, s.condition "
-            "FROM samples s JOIN scores c USING (sample_id) JOIN tiers t USING (run_id, sample_id) "
-            "WHERE s.sample_id = ? AND t.scorer = 'model'", [sid])[0]  # fmt: skip
+        ws,
+        "SELECT s.prompt_text, c.s_diff, c.p_sem, c.iou_mean, c.iou_var, t.tier, s.dataset, s.condition "
+        "FROM samples s JOIN scores c USING (sample_id) JOIN tiers t USING (run_id, sample_id) "
+        "WHERE s.sample_id = ? AND t.scorer = 'model'",
+        [sid],
+    )[0]
     card = text[text.index(f'data-id="{sid}"') :].split("</article>")[0]
     for v in (f"{s_diff:.3f}", f"{p_sem:.3f}", f"{iou_mean:.3f}", f"{iou_var:.4f}", tier, dataset, condition):
         assert f"<td>{v}" in card
@@ -182,13 +189,29 @@ def synthetic_card(tmp_path, image=True) -> Card:
     path = tmp_path / "grey.png"
     Image.new("RGB", (320, 180), (60, 60, 60)).save(path)
     return Card(
-        sample_id="s1", dataset="coda", split="val", task="rec", prompt_text="the red car", category="car",
-        condition="night", image_path=str(path) if image else None, width=320, height=180,
-        gt_boxes=[[40.0, 30.0, 120.0, 90.0]], run_id="r", iou_mean=0.1, iou_var=0.02, p_sem=0.5, s_diff=0.8,
-        tier="hard", kept=True,
-        answers=[Answer(0, "...", True, [[200.0, 100.0, 280.0, 160.0]], 0.0),
-                 Answer(1, "oops", False, [], 0.0, "no_box")],
-    )  # fmt: skip
+        sample_id="s1",
+        dataset="coda",
+        split="val",
+        task="rec",
+        prompt_text="the red car",
+        category="car",
+        condition="night",
+        image_path=str(path) if image else None,
+        width=320,
+        height=180,
+        gt_boxes=[[40.0, 30.0, 120.0, 90.0]],
+        run_id="r",
+        iou_mean=0.1,
+        iou_var=0.02,
+        p_sem=0.5,
+        s_diff=0.8,
+        tier="hard",
+        kept=True,
+        answers=[
+            Answer(0, "...", True, [[200.0, 100.0, 280.0, 160.0]], 0.0),
+            Answer(1, "oops", False, [], 0.0, "no_box"),
+        ],
+    )
 
 
 def colour_bbox(im, rgb):
@@ -236,9 +259,11 @@ def test_an_unreadable_image_still_gives_a_card(tmp_path):
 def test_show_writes_the_card_and_prints_its_numbers(reported, tmp_path):
     ws, _ = reported
     sid, x1, y1, x2, y2, width, s_diff = sql(
-        ws, "SELECT s.sample_id, s.boxes[1][1], s.boxes[1][2], s.boxes[1][3], s.boxes[1][4], i.width, c.s_diff "
-            "FROM samples s JOIN images i USING (image_id) JOIN scores c USING (sample_id) "
-            "WHERE s.task = 'rec' AND s.dataset = 'coda' ORDER BY c.s_diff DESC, s.sample_id LIMIT 1")[0]  # fmt: skip
+        ws,
+        "SELECT s.sample_id, s.boxes[1][1], s.boxes[1][2], s.boxes[1][3], s.boxes[1][4], i.width, c.s_diff "
+        "FROM samples s JOIN images i USING (image_id) JOIN scores c USING (sample_id) "
+        "WHERE s.task = 'rec' AND s.dataset = 'coda' ORDER BY c.s_diff DESC, s.sample_id LIMIT 1",
+    )[0]
     out = tmp_path / "card.png"
     res = runner.invoke(app, ["show", sid, "-w", str(ws.root), "-o", str(out)])
     assert res.exit_code == 0, res.output

@@ -30,17 +30,47 @@ def tier_rows(counts: dict[tuple[str, str], int], split="train", flagged: dict[s
         for i in range(n):
             tier = "easy" if i < n_easy else "hard" if i >= n - n_hard else "medium"
             out.append(
-                dict(sample_id=f"{dataset}/{sp}/{i:04d}", dataset=dataset, split=sp, task="rec",
-                     image_path=f"/data/{dataset}/{i}.jpg", width=1280, height=720, prompt_text="the car",
-                     category="car", boxes=[[1.0, 2.0, 3.0, 4.0]], tier=tier, s_diff=i / n, kept=True,
-                     filter_reason=None, pool=dataset, rank=i + 1)
-            )  # fmt: skip
+                dict(
+                    sample_id=f"{dataset}/{sp}/{i:04d}",
+                    dataset=dataset,
+                    split=sp,
+                    task="rec",
+                    image_path=f"/data/{dataset}/{i}.jpg",
+                    width=1280,
+                    height=720,
+                    prompt_text="the car",
+                    category="car",
+                    boxes=[[1.0, 2.0, 3.0, 4.0]],
+                    tier=tier,
+                    s_diff=i / n,
+                    kept=True,
+                    filter_reason=None,
+                    pool=dataset,
+                    rank=i + 1,
+                )
+            )
     for dataset, n in (flagged or {}).items():
         for i in range(n):
-            out.append({**out[0], "sample_id": f"{dataset}/flag{i}", "dataset": dataset, "split": split,
-                        "kept": False, "filter_reason": "no_signal_right", "tier": "easy"})  # fmt: skip
-    return pl.DataFrame(out, schema_overrides={"width": pl.Int32, "height": pl.Int32, "filter_reason": pl.String,
-                                               "boxes": pl.List(pl.Array(pl.Float64, 4))})  # fmt: skip
+            out.append(
+                {
+                    **out[0],
+                    "sample_id": f"{dataset}/flag{i}",
+                    "dataset": dataset,
+                    "split": split,
+                    "kept": False,
+                    "filter_reason": "no_signal_right",
+                    "tier": "easy",
+                }
+            )
+    return pl.DataFrame(
+        out,
+        schema_overrides={
+            "width": pl.Int32,
+            "height": pl.Int32,
+            "filter_reason": pl.String,
+            "boxes": pl.List(pl.Array(pl.Float64, 4)),
+        },
+    )
 
 
 ROWS = {("coda", "val"): 100, ("bdd100k", "train"): 200, ("bdd100k", "val"): 50, ("refcoco", "train"): 40}
@@ -105,8 +135,11 @@ def test_curriculum_stages_add_medium_then_hard_and_stage1_draws_the_easiest_40_
     # of the curriculum data (coda val + bdd100k train: 300 rows) stage 1 holds the easiest 40% and
     # the easier half of medium (for the 1 - m(t) share of its draws), stage 2 all of medium
     n_tier = {k: dict(v.group_by("tier").len().iter_rows()) for k, v in p.stages.items() if k}
-    assert n_tier == {1: {"easy": 120, "medium": 45}, 2: {"easy": 120, "medium": 90},
-                      3: {"easy": 120, "medium": 90, "hard": 90}}  # fmt: skip
+    assert n_tier == {
+        1: {"easy": 120, "medium": 45},
+        2: {"easy": 120, "medium": 90},
+        3: {"easy": 120, "medium": 90, "hard": 90},
+    }
     medium = p.stages[2].filter(pl.col("tier") == "medium")
     first = set(p.stages[1].filter(pl.col("tier") == "medium")["sample_id"])
     assert medium.filter(pl.col("sample_id").is_in(first))["s_diff"].max() < (

@@ -77,9 +77,14 @@ def sft(
         else:
             data = load_curriculum(plan, manifest or (), steps)
         cfg = SFTConfig(
-            model=model, out=str(out or ws.root / "runs" / "sft"), steps=steps, batch_size=batch_size, lr=lr,
-            seed=seed, trust_remote_code=trust_remote_code,
-        )  # fmt: skip
+            model=model,
+            out=str(out or ws.root / "runs" / "sft"),
+            steps=steps,
+            batch_size=batch_size,
+            lr=lr,
+            seed=seed,
+            trust_remote_code=trust_remote_code,
+        )
         path = train_sft(data, cfg, log=console.print)
     except (CurateError, DataError, BackendError, ValueError, FloatingPointError) as e:
         fail(str(e))
@@ -166,13 +171,29 @@ def run(
     ws = Workspace(workspace)
     flags = dict(
         manifests=tuple(str(m) for m in manifest) if manifest else None,
-        plan=str(plan) if plan else None, model=model, run_id=run_id, max_steps=max_steps, lr=lr,
-        batch_size=batch_size, micro_batch_size=micro_batch_size, group_size=group_size,
-        max_new_tokens=max_new_tokens, temperature=temperature, beta=beta, epsilon=epsilon,
-        epsilon_high=epsilon_high, num_iterations=num_iterations, loss_level=loss_level,
-        iou_weight=iou_weight, format_weight=format_weight, checkpoint_every=checkpoint_every, seed=seed,
-        grad_var_every=grad_var_every, trust_remote_code=trust_remote_code, runs_dir=str(ws.root / "runs"),
-    )  # fmt: skip
+        plan=str(plan) if plan else None,
+        model=model,
+        run_id=run_id,
+        max_steps=max_steps,
+        lr=lr,
+        batch_size=batch_size,
+        micro_batch_size=micro_batch_size,
+        group_size=group_size,
+        max_new_tokens=max_new_tokens,
+        temperature=temperature,
+        beta=beta,
+        epsilon=epsilon,
+        epsilon_high=epsilon_high,
+        num_iterations=num_iterations,
+        loss_level=loss_level,
+        iou_weight=iou_weight,
+        format_weight=format_weight,
+        checkpoint_every=checkpoint_every,
+        seed=seed,
+        grad_var_every=grad_var_every,
+        trust_remote_code=trust_remote_code,
+        runs_dir=str(ws.root / "runs"),
+    )
     if manifest and not plan:
         flags["plan"] = ""  # --manifest given: a saved or configured plan no longer applies
     if plan and not manifest:
@@ -231,18 +252,25 @@ def eval_(
     try:
         examples = load_examples(manifest, dataset, split, ws)
         backend = load_engine(
-            engine, model, trust_remote_code=trust_remote_code, batch_size=batch_size,
+            engine,
+            model,
+            trust_remote_code=trust_remote_code,
+            batch_size=batch_size,
             tensor_parallel_size=tensor_parallel_size,
-        )  # fmt: skip
+        )
         try:
             conditions = conditions_from_workspace(ws, [e.sample_id for e in examples])
         except WorkspaceError:  # a manifest evaluated without its workspace: conditions unknown
             conditions = None
         with console.status(f"evaluating {len(examples)} samples ..."):
             res = evaluate(
-                backend, examples, batch_size=batch_size, max_new_tokens=max_new_tokens, seed=seed,
+                backend,
+                examples,
+                batch_size=batch_size,
+                max_new_tokens=max_new_tokens,
+                seed=seed,
                 conditions=conditions,
-            )  # fmt: skip
+            )
     except (CurateError, DataError, BackendError, ValueError) as e:
         fail(str(e))
     except OSError as e:
