@@ -1,43 +1,12 @@
 """The format-independent half of every conversion: validate, clip, deduplicate, build samples.
 
-A format reader (one module per source format) only translates the publisher's file into raw rows
-collected by ``Collector``: images, objects (boxes already xyxy pixels of the original image, but
-not yet checked), and human expressions. Everything that decides *keep or reject* lives here, once,
-vectorised with polars so a 1.2M-box BDD100K file validates in a second or two.
-
-Rules (first failing rule wins; every rejected row lands in ``rejects`` with its reason and raw row):
-
-images
-  ``duplicate_id``      the source id was already seen in this conversion (first one kept)
-  ``path_escape``       file name is absolute, contains ``..``, or resolves (symlinks too) outside
-                        the image root
-  ``missing_image``     file checked and absent (only with ``check_images``)
-  ``unreadable_image``  the size had to be read from the file and it could not be decoded
-  ``missing_size``      no size in the labels and none readable from the file
-  ``bad_size``          width or height not a positive number
-objects
-  ``dangling_image``    refers to an image id the file does not define
-  ``image_rejected``    refers to an image that was itself rejected
-  ``duplicate_id``      the source id was already seen
-  ``unknown_category``  the category id is not in the file's categories / name unknown (the
-                        source's own name or id stays in the reject's detail as ``source_category``)
-  ``bad_box``           a coordinate is missing, NaN or infinite
-  ``degenerate_box``    x2 <= x1 or y2 <= y1 (zero-width, reversed or negative size)
-  ``out_of_image``      less than ``min_overlap`` (default 50%) of the box lies inside the image;
-                        otherwise a box crossing the border is clipped to it and flagged ``clipped``
-  ``tiny_box``          after clipping, width or height below ``min_side`` pixels (default 1)
-  ``duplicate_box``     same image, same category, same coordinates (to 0.01 px) as an earlier box
-expressions
-  ``dangling_object`` / ``object_rejected``   the referred box is unknown or was rejected
-  ``duplicate_id``      the sentence id was already seen
-  ``empty_expression``  empty or whitespace-only text
-
-samples
-  templated ``rec`` expressions are chosen among every box a reader sees: ``ignored`` and crowd
-  boxes are never targets, but they are in the picture, so "the occluded pedestrian" is never
-  emitted beside an ignored ``other person`` box (it may become "... on the far left").
-
-Accounting: for every kind, records in = records out + records rejected, checked before writing.
+A reader (one module per source format) only translates the publisher's file into raw rows in a
+``Collector``: images, objects (boxes already xyxy pixels of the original image, not yet checked)
+and human expressions. Every keep-or-reject decision is made here, once, vectorised with polars
+(a 1.2M-box BDD100K file validates in a second or two). The rules, in the order they are tried
+(the first failing one names the reject), are the README's table "Validation rules"; each
+rejected row keeps its raw record. Before anything is written, every kind must balance:
+records in = records out + records rejected.
 """
 
 from __future__ import annotations
