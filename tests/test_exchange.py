@@ -13,7 +13,9 @@ from conftest import write_images
 from PIL import Image
 
 from curate.convert import ConvertError, ConvertOptions, convert
-from curate.convert.exchange import extract_expression, parse_box, safe_image_name, split_from_name
+from curate.convert.coco import split_from_name
+from curate.convert.lmms import safe_image_name
+from curate.convert.vlmr1 import extract_expression, parse_box
 
 VLMR1_PROMPT = (
     "<image>Please provide the bounding box coordinate of the region this sentence describes: {}. "

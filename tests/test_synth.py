@@ -15,8 +15,10 @@ import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
+from curate.convert import coco, convert, core
 from pipelines import synth
 from pipelines.synth import common
+from pipelines.synth.__main__ import main
 from pipelines.synth.refexp import LOCATION, describe
 from pipelines.synth.scene import Conditions, SceneObject, scene
 
@@ -117,8 +119,6 @@ def test_returned_entries_name_every_dataset_and_existing_paths(sample):
 
 
 def test_cli_entry_writes_and_prints_commands(tmp_path, capsys, monkeypatch):
-    from pipelines.synth.__main__ import main
-
     monkeypatch.setattr(synth, "DEFAULT_SIZES", {**SMALL})
     assert main([str(tmp_path / "o")]) == 0
     lines = capsys.readouterr().out.splitlines()
@@ -323,8 +323,6 @@ def test_coda_layout_and_traps(sample):
 
 
 def test_coda_converts_with_the_project_reader(sample, latent):
-    from curate.convert import coco, core
-
     col = coco.read_coda(sample / "coda" / "val", None, None)
     res = core.build(col, core.ConvertOptions(), detection=True)
     kept = {r["source_id"]: r for r in res.objects.to_pylist()}
@@ -456,17 +454,11 @@ def inst_name(inst, image_id) -> str:
 
 
 # ----------------------------------------------------------------------------------------------
-# the project's other readers, once they exist: every clean latent box comes out of `convert`
-
-READERS = ("refer", "bdd", "cctsdb", "exchange", "coco")
+# the project's readers: every clean latent box comes out of `convert`
 
 
 @pytest.mark.parametrize("name", list(synth.entries(Path("."))))
 def test_convert_recovers_every_clean_box(sample, latent, name, tmp_path):
-    for mod in READERS:
-        pytest.importorskip(f"curate.convert.{mod}")
-    from curate.convert import convert
-
     entry = synth.entries(sample)[name]
     res = convert(**entry, extra={"workspace_images": tmp_path / "img"})
     split = entry.get("split")

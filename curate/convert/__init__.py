@@ -47,8 +47,8 @@ FORMATS: dict[str, Format] = {
     "coda": Format("coco", "read_coda", detection=True),
     "bdd100k": Format("bdd", "read_bdd", detection=True),
     "cctsdb": Format("cctsdb", "read_cctsdb", detection=True),
-    "vlmr1-jsonl": Format("exchange", "read_vlmr1", detection=False),
-    "lmms-parquet": Format("exchange", "read_lmms", detection=False),
+    "vlmr1-jsonl": Format("vlmr1", "read_vlmr1", detection=False),
+    "lmms-parquet": Format("lmms", "read_lmms", detection=False),
 }
 DATASETS = tuple(FORMATS)
 

@@ -254,7 +254,7 @@ def test_difficulty_is_finite_and_in_range_for_any_rollouts(rows):
     max_leaves=12,
 ))  # fmt: skip
 def test_exchange_answer_and_prompt_parsers_never_raise(value):
-    from curate.convert.exchange import extract_expression, parse_box
+    from curate.convert.vlmr1 import extract_expression, parse_box
 
     box, reason = parse_box(value)
     assert (box is None) != (reason is None)
