@@ -75,7 +75,7 @@ def model_dir(tmp: Path) -> tuple[str, str]:
 
     if (EMBEDDED_TINY / "config.json").is_file():
         return str(EMBEDDED_TINY), "embedded tiny InternVL (curate/models/tiny)"
-    from curate.models.tiny import build_tiny
+    from curate.models.tinymodel import build_tiny
 
     return str(build_tiny("internvl", tmp / "tiny", seed=0)), "random tiny InternVL (build_tiny seed 0)"
 

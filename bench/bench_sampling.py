@@ -80,7 +80,7 @@ def run_case(family: str, long_prompt: bool, args, workdir: Path) -> list[dict]:
 
     from curate.models.adapters import vision_token_ids
     from curate.models.sampling import sample
-    from curate.models.tiny import build_tiny
+    from curate.models.tinymodel import build_tiny
 
     path = build_tiny(
         family, workdir / f"{family}_{'long' if long_prompt else 'default'}", long_prompt=long_prompt

@@ -137,7 +137,7 @@ def main(argv=None) -> None:
         args.samples, args.repeats = 8, 1
     torch.set_num_threads(max(1, torch.get_num_threads()))
     from curate.models.backend import EMBEDDED_TINY
-    from curate.models.tiny import build_tiny
+    from curate.models.tinymodel import build_tiny
 
     rows = _rows(args.samples)
     long_path = build_tiny("internvl", Path(tempfile.mkdtemp(prefix="bench-long-")), long_prompt=True)

@@ -111,7 +111,7 @@ def main(argv=None) -> None:
     if args.quick:
         args.samples, args.repeats = 8, 1
     from curate.models.backend import EMBEDDED_TINY, BackendError
-    from curate.models.tiny import build_tiny
+    from curate.models.tinymodel import build_tiny
     from curate.models.vllm_engine import worker_python
 
     try:

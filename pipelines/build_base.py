@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 from curate.models.backend import TransformersBackend
-from curate.models.tiny import COORD_TOKENS, build_tiny
+from curate.models.tinymodel import COORD_TOKENS, build_tiny
 from curate.workspace import Workspace, write_file_atomic
 from pipelines import repro_data
 from pipelines.curate_sample import convert_entries

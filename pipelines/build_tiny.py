@@ -22,7 +22,7 @@ from pathlib import Path
 
 from rich.console import Console
 
-from curate.models.tiny import build_tiny
+from curate.models.tinymodel import build_tiny
 from curate.workspace import Workspace
 from pipelines import curate_sample
 from train.data import from_workspace

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from curate.models.adapters import get_adapter
-from curate.models.tiny import COORD_TOKENS, build_tokenizer
+from curate.models.tinymodel import COORD_TOKENS, build_tokenizer
 from pipelines.build_base import BaseBuildConfig, build, lr_at, sincos
 
 SMALL = dict(

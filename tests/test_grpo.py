@@ -56,7 +56,7 @@ def refcoco_rows(converted):
 @pytest.fixture(scope="module")
 def tiny_models(tmp_path_factory):
     """Random-init tiny InternVL and Qwen2.5-VL (their answers never parse: reward 0)."""
-    from curate.models.tiny import build_tiny
+    from curate.models.tinymodel import build_tiny
 
     root = tmp_path_factory.mktemp("tiny-models")
     return {f: build_tiny(f, root / f, seed=0) for f in ("internvl", "qwen2_5_vl")}

@@ -1,6 +1,6 @@
 """Tiny real architectures built offline, shared-prefix sampling and the backends.
 
-Every model here is built by curate.models.tiny (no hub): InternVL and Qwen2.5-VL at ~1.5M
+Every model here is built by curate.models.tinymodel (no hub): InternVL and Qwen2.5-VL at ~1.5M
 parameters, float32 on the CPU, so log-prob identities hold to 1e-4.
 """
 
@@ -27,7 +27,7 @@ from curate.models.backend import (
     load_backend,
 )
 from curate.models.sampling import _top_p_filter, completion_logprobs, sample
-from curate.models.tiny import build_tiny
+from curate.models.tinymodel import build_tiny
 from curate.rewards import score_answer
 
 FAMILIES = ["internvl", "qwen2_5_vl"]

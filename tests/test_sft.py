@@ -139,7 +139,7 @@ def test_manifest_errors_are_one_line(sample_workspace, tmp_path):
 
 @pytest.fixture(scope="module")
 def tiny_internvl(tmp_path_factory):
-    from curate.models.tiny import build_tiny
+    from curate.models.tinymodel import build_tiny
 
     return build_tiny("internvl", tmp_path_factory.mktemp("tiny"), seed=0, init_std=0.02)
 

@@ -4,7 +4,7 @@ sampling and tiny real models built offline.
 - ``adapters``: prompts, answer conventions and the coordinate maps of each model family.
 - ``backend``: ``Backend`` protocol, ``TransformersBackend``, ``FakeBackend``, ``load_backend``.
 - ``sampling``: G samples per prompt from one prefill; teacher-forced log-probs.
-- ``tiny``: ``build_tiny`` (``python -m curate.models.tiny OUT --family internvl``).
+- ``tiny``: ``build_tiny`` (``python -m curate.models.tinymodel OUT --family internvl``).
 
 Heavy imports (torch, transformers) happen inside the functions that need them, so importing the
 package for the fake backend or the adapters stays cheap.
