@@ -118,7 +118,7 @@ def formulas(name: str, weights: DifficultyWeights) -> dict:
     return {**weights.as_dict(), "difficulty": name, "s_diff": get_difficulty(name).formula}
 
 
-def summarize_frame(
+def s_diff_frame(
     rollouts: pl.DataFrame, weights: DifficultyWeights = DifficultyWeights(), difficulty: str = DEFAULT
 ) -> pl.DataFrame:
     """One row per sample_id (``SCORES`` columns but run_id) from rollout rows with iou,

@@ -36,7 +36,7 @@ import pyarrow.parquet as pq
 
 import data_schemas as ds
 from curate.difficulty import DEFAULT as DEFAULT_DIFFICULTY
-from curate.difficulty import DifficultyWeights, formulas, get_difficulty, summarize_frame
+from curate.difficulty import DifficultyWeights, formulas, get_difficulty, s_diff_frame
 from curate.models.budget import RULE as BUDGET_RULE
 from curate.rewards import match_iou, sanitize
 from curate.workspace import (
@@ -469,7 +469,7 @@ def fold(
         raise ScoreError(
             f"run {run.run_id}: parts cover {len(seen)} samples, selection has {len(selected)} (or duplicates)"
         )
-    scores = summarize_frame(rollouts, weights, difficulty).with_columns(pl.lit(run.run_id).alias("run_id"))
+    scores = s_diff_frame(rollouts, weights, difficulty).with_columns(pl.lit(run.run_id).alias("run_id"))
     finished = now()
     run_row = dict(
         run_id=run.run_id,

@@ -19,7 +19,7 @@ from typer.testing import CliRunner
 
 import data_schemas as ds
 from curate.cli import app
-from curate.difficulty import DIFFICULTIES, DifficultyWeights, summarize_frame
+from curate.difficulty import DIFFICULTIES, DifficultyWeights, s_diff_frame
 from curate.models.backend import FakeBackend
 from curate.score import Run, ScoreConfig, label_agrees, run_score
 from curate.workspace import Workspace
@@ -47,7 +47,7 @@ def test_difficulty_formulas_by_hand():
         + rows("b", [0.8] * 4, [True] * 4, [True] * 4, [None] * 4)
         + rows("c", [0.5] * 4, [True, True, True, False], [True, True, False, False], [0.0] * 4)
     )
-    out = {r["sample_id"]: r for r in summarize_frame(df).to_dicts()}
+    out = {r["sample_id"]: r for r in s_diff_frame(df).to_dicts()}
     a = out["a"]
     assert a["iou_mean"] == 0.5 and a["iou_var"] == 0.25 and a["iou_max"] == 1.0
     assert a["format_rate"] == 0.75
@@ -63,7 +63,7 @@ def test_difficulty_formulas_by_hand():
     assert math.isclose(out["c"]["s_diff"], 0.75 * 0.5 + 0.25 * 0.5) and out["c"]["s_diff"] < a["s_diff"]
     # other weights: IoU only, and the variance's coefficient
     w = DifficultyWeights(w_iou=1.0, w_var=0.0, w_sem=0.0)
-    s = {r["sample_id"]: r["s_diff"] for r in summarize_frame(df, w).to_dicts()}
+    s = {r["sample_id"]: r["s_diff"] for r in s_diff_frame(df, w).to_dicts()}
     assert s == {"a": 0.5, "b": pytest.approx(0.2), "c": 0.5}
 
 
@@ -72,7 +72,7 @@ def s_diff_of(ious, p=0.5):
     df = pl.DataFrame(
         rows("s", list(ious), [True] * len(ious), [True] * len(ious), [math.log(p)] * len(ious))
     )
-    return summarize_frame(df)["s_diff"].item()
+    return s_diff_frame(df)["s_diff"].item()
 
 
 def test_more_right_answers_always_make_a_sample_easier():
@@ -124,7 +124,7 @@ def test_p_sem_carries_the_models_confidence():
     """Eight valid answers at p = 0.9 and at p = 0.007 are not equally plausible (issue 14, item 2)."""
     sure = rows("sure", [0.8] * 8, [True] * 8, [True] * 8, [math.log(0.9)] * 8)
     unsure = rows("unsure", [0.8] * 8, [True] * 8, [True] * 8, [math.log(0.007)] * 8)
-    out = {r["sample_id"]: r for r in summarize_frame(pl.DataFrame(sure + unsure)).to_dicts()}
+    out = {r["sample_id"]: r for r in s_diff_frame(pl.DataFrame(sure + unsure)).to_dicts()}
     assert math.isclose(out["sure"]["p_sem"], 0.9) and math.isclose(out["unsure"]["p_sem"], 0.007)
     assert out["unsure"]["s_diff"] > out["sure"]["s_diff"]
 
@@ -141,7 +141,7 @@ def test_scaling_every_answer_probability_down_lowers_p_sem(answers, scale):
 
     def p_sem(lp):
         df = pl.DataFrame(rows("s", [0.5] * len(ok), ok, agree, lp))
-        return summarize_frame(df)["p_sem"].item()
+        return s_diff_frame(df)["p_sem"].item()
 
     before, after = p_sem(lps), p_sem([lp + math.log(scale) for lp in lps])
     if any(agree):
@@ -153,12 +153,12 @@ def test_scaling_every_answer_probability_down_lowers_p_sem(answers, scale):
 
 def test_difficulty_functions_by_hand():
     df = pl.DataFrame(rows("a", [1.0, 0.6, 0.4, 0.0], [True] * 4, [True] * 4, [0.0] * 4))
-    got = {name: summarize_frame(df, difficulty=name)["s_diff"].item() for name in DIFFICULTIES}
+    got = {name: s_diff_frame(df, difficulty=name)["s_diff"].item() for name in DIFFICULTIES}
     assert got["pass-rate"] == 0.5  # two of four answers at IoU >= 0.5
     assert got["mean-iou"] == 0.5
     assert got["paper"] == pytest.approx(0.75 * (1 - 0.5 + 0.5 * 0.13))  # P_sem 1
     with pytest.raises(ValueError, match="pass-rate"):
-        summarize_frame(df, difficulty="vibes")
+        s_diff_frame(df, difficulty="vibes")
     with pytest.raises(ValueError, match="--difficulty"):
         ScoreConfig(difficulty="vibes")
 

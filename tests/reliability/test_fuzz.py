@@ -229,14 +229,14 @@ def test_grpo_rewards_are_finite_and_in_range_for_any_answer(texts, family, w, h
     )
 )
 def test_difficulty_is_finite_and_in_range_for_any_rollouts(rows):
-    from curate.difficulty import summarize_frame
+    from curate.difficulty import s_diff_frame
 
     df = pl.DataFrame(
         [dict(sample_id=s, iou=i, parsed_ok=ok, label_ok=lab, mean_logprob=lp) for s, i, ok, lab, lp in rows],
         schema={"sample_id": pl.String, "iou": pl.Float64, "parsed_ok": pl.Boolean, "label_ok": pl.Boolean,
                 "mean_logprob": pl.Float64},
     )  # fmt: skip
-    out = summarize_frame(df)
+    out = s_diff_frame(df)
     assert out.height == len({r[0] for r in rows})
     for col in ("iou_mean", "iou_var", "iou_max", "format_rate", "p_sem", "s_diff"):
         v = out[col].to_numpy()
