@@ -225,7 +225,7 @@ def trl_loss(logp, old, ref, adv, mask, *, loss_type, beta, eps_low, eps_high, k
     model forward is replaced by a function returning ``logp``, so everything after the forward
     (ratio, clip, KL, aggregation, metrics) is TRL's code.
     """
-    from trl import GRPOTrainer
+    from trl import GRPOTrainer  # here, not at the top: it adds seconds to every collection
 
     t = logp.shape[1]
     stub = types.SimpleNamespace(
@@ -290,7 +290,6 @@ def _random_batch(seed: int, n: int = 16, t: int = 12):
     ],
 )
 def test_loss_value_gradient_and_metrics_match_trl(level, loss_type, beta, eps_high, kl_ratio):
-    pytest.importorskip("trl")
     logp, old, ref, adv, mask = _random_batch(seed=7)
     mine_lp = logp.clone().requires_grad_(True)
     ours = grpo_loss(
@@ -321,8 +320,7 @@ def test_loss_value_gradient_and_metrics_match_trl(level, loss_type, beta, eps_h
 
 
 def test_advantages_match_trl_formula_with_nan_rewards():
-    pytest.importorskip("trl")
-    from trl.trainer.utils import nanstd
+    from trl.trainer.utils import nanstd  # a pinned dev dependency: a broken install fails here
 
     rewards = torch.tensor(
         [[0.1, 0.9, float("nan"), 0.4], [0.3, 0.3, 0.3, 0.3], [1.0, float("nan"), 0.0, 0.5]]
