@@ -6,10 +6,17 @@ import json
 
 import pytest
 import torch
+from transformers import AutoModelForImageTextToText, AutoProcessor
 
 from curate.models.adapters import get_adapter
+from curate.models.backend import EMBEDDED_BASE, TransformersBackend
 from curate.models.tinymodel import COORD_TOKENS, build_tokenizer
-from pipelines.build_base import BaseBuildConfig, build, lr_at, sincos
+from curate.workspace import Workspace
+from pipelines import repro_data
+from pipelines.build_base import HELDOUT_SEED, BaseBuildConfig, build, eval_draw, lr_at, sincos
+from pipelines.curate_sample import convert_entries
+from train.data import from_workspace
+from train.evaluate import evaluate
 
 SMALL = dict(
     image_size=56,
@@ -102,16 +109,6 @@ def test_embedded_base_model_loads_through_auto_classes_and_sees(tmp_path):
     """The committed model: loaded as any checkpoint, its greedy answers on fixed scenes of a world
     it never trained on parse and land near their targets (a floor far under its curve, so that a
     broken build, tokenizer or coordinate map fails, not a checkpoint that is merely weaker)."""
-    from transformers import AutoModelForImageTextToText, AutoProcessor
-
-    from curate.models.backend import EMBEDDED_BASE, TransformersBackend
-    from curate.workspace import Workspace
-    from pipelines import repro_data
-    from pipelines.build_base import HELDOUT_SEED, eval_draw
-    from pipelines.curate_sample import convert_entries
-    from train.data import from_workspace
-    from train.evaluate import evaluate
-
     processor = AutoProcessor.from_pretrained(EMBEDDED_BASE)
     model = AutoModelForImageTextToText.from_pretrained(EMBEDDED_BASE, dtype=torch.float32)
     assert model.config.model_type == "internvl"

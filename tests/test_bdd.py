@@ -7,7 +7,9 @@ from pathlib import Path
 
 import pytest
 from conftest import write_images
+from typer.testing import CliRunner
 
+from curate.cli import app
 from curate.convert import ConvertError, ConvertOptions, convert
 
 NO_CHECK = ConvertOptions(check_images=False)
@@ -518,10 +520,6 @@ def test_folder_of_per_video_files_shares_one_image_set(tmp_path):
 
 
 def test_format_flag_is_for_bdd100k_only(tmp_path):
-    from typer.testing import CliRunner
-
-    from curate.cli import app
-
     res = CliRunner().invoke(
         app, ["convert", "coda", "--ann", "x.json", "--format", "2018", "-w", str(tmp_path)]
     )

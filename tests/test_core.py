@@ -10,6 +10,7 @@ import pyarrow as pa
 import pytest
 from conftest import coda_ann, coda_image
 
+import data_schemas as ds
 from curate.convert import ConvertError, ConvertOptions, convert
 
 
@@ -195,8 +196,6 @@ def test_unknown_dataset_and_missing_root(tmp_path):
 
 
 def test_outputs_match_their_schemas(coda_root):
-    import data_schemas as ds
-
     res = convert("coda", coda_root([coda_image(0)], [coda_ann(1, 0, [10, 10, 30, 60])]))
     for table, schema in ((res.images, ds.IMAGES), (res.objects, ds.OBJECTS), (res.samples, ds.SAMPLES)):
         assert table.schema.equals(schema, check_metadata=True)
@@ -204,8 +203,6 @@ def test_outputs_match_their_schemas(coda_root):
 
 
 def test_conform_refuses_nulls_in_required_columns():
-    import data_schemas as ds
-
     t = pa.table(
         {
             "dataset": ["x", None],
