@@ -5,7 +5,7 @@ STAMP := $(VENV)/.installed
 WS ?= $(or $(CURATE_WORKSPACE),workspace)
 SAMPLE ?= $(WS)/sample_data
 
-.PHONY: setup test lint format curate sample bench reproduce base-model competence clean
+.PHONY: setup test test-fast lint format curate sample bench reproduce base-model competence clean
 
 setup: $(STAMP)
 
@@ -15,8 +15,13 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e ".[dev]"
 	touch $(STAMP)
 
+# every test (what CI runs)
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2
+
+# the inner loop: every module's unit tests, without the end-to-end, training and kill runs marked slow
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -n 2 -m "not slow"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

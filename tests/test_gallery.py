@@ -121,6 +121,7 @@ def test_a_card_shows_the_samples_numbers(reported):
     assert prompt.split()[0] in card
 
 
+@pytest.mark.slow
 def test_a_rerun_draws_nothing_and_a_smaller_cap_removes_unused_images(reported, tmp_path):
     ws, _ = reported
     again = run_report(ws, ["t"])

@@ -11,6 +11,8 @@ from rich.console import Console
 from curate.workspace import Workspace
 from pipelines import curate_sample
 
+pytestmark = pytest.mark.slow  # the whole pipeline, twice: make test runs it, make test-fast does not
+
 DATASETS = {"refcoco", "refcoco+", "refcocog", "coda", "bdd100k", "cctsdb", "vlmr1-jsonl", "lmms-parquet"}
 
 
