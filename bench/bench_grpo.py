@@ -83,14 +83,26 @@ def model_dir(tmp: Path) -> tuple[str, str]:
 # ----------------------------------------------------------------------------------------------
 # ours
 def our_config(model: str, manifest: Path, runs: Path, run_id: str, steps: int):
-    from train.grpo import GRPOConfig
+    from train.config import GRPOConfig
 
     return GRPOConfig(
-        model=model, manifests=(str(manifest),), runs_dir=str(runs), run_id=run_id, max_steps=steps,
-        batch_size=PROMPTS * G, micro_batch_size=PROMPTS * G, group_size=G, max_new_tokens=NEW_TOKENS,
-        lr=LR, warmup=0.0, beta=BETA, epsilon=0.2, loss_level="sequence", checkpoint_every=10**6,
+        model=model,
+        manifests=(str(manifest),),
+        runs_dir=str(runs),
+        run_id=run_id,
+        max_steps=steps,
+        batch_size=PROMPTS * G,
+        micro_batch_size=PROMPTS * G,
+        group_size=G,
+        max_new_tokens=NEW_TOKENS,
+        lr=LR,
+        warmup=0.0,
+        beta=BETA,
+        epsilon=0.2,
+        loss_level="sequence",
+        checkpoint_every=10**6,
         keep_checkpoints=1,
-    )  # fmt: skip
+    )
 
 
 def run_ours(model: str, manifest: Path, runs: Path, run_id: str, steps: int) -> dict:
@@ -131,7 +143,7 @@ def trl_trainer(model: str, rows, out: Path, steps: int):
             "boxes": r.boxes,
             "width": r.width,
             "height": r.height,
-        }  # fmt: skip
+        }
         for r in rows
     ]
     data = Dataset.from_list(records * steps)
@@ -154,18 +166,36 @@ def trl_trainer(model: str, rows, out: Path, steps: int):
             self.step_s.append(time.perf_counter() - self.starts[-1])
 
     args = TRLConfig(
-        output_dir=str(out), per_device_train_batch_size=PROMPTS * G, num_generations=G,
-        max_completion_length=NEW_TOKENS, max_steps=steps, learning_rate=LR, lr_scheduler_type="constant",
-        beta=BETA, epsilon=0.2, loss_type="grpo", temperature=1.0, use_cpu=not torch.cuda.is_available(),
-        bf16=torch.cuda.is_available(), logging_steps=1, report_to="none",
-        save_strategy="no", generation_kwargs={"suppress_tokens": suppress}, seed=0, disable_tqdm=True,
+        output_dir=str(out),
+        per_device_train_batch_size=PROMPTS * G,
+        num_generations=G,
+        max_completion_length=NEW_TOKENS,
+        max_steps=steps,
+        learning_rate=LR,
+        lr_scheduler_type="constant",
+        beta=BETA,
+        epsilon=0.2,
+        loss_type="grpo",
+        temperature=1.0,
+        use_cpu=not torch.cuda.is_available(),
+        bf16=torch.cuda.is_available(),
+        logging_steps=1,
+        report_to="none",
+        save_strategy="no",
+        generation_kwargs={"suppress_tokens": suppress},
+        seed=0,
+        disable_tqdm=True,
         use_bias_correction_kl=False,  # TRL 1.16 weighs the KL by the ratio by default; ours (and the paper) not
-    )  # fmt: skip
+    )
     clock = Clock()
     trainer = GRPOTrainer(
-        model=policy, reward_funcs=reward, args=args, train_dataset=data, processing_class=processor,
+        model=policy,
+        reward_funcs=reward,
+        args=args,
+        train_dataset=data,
+        processing_class=processor,
         callbacks=[clock],
-    )  # fmt: skip
+    )
     return trainer, clock
 
 
@@ -186,7 +216,7 @@ def run_trl(model: str, rows, out: Path, steps: int) -> dict:
 def loss_check(model: str, rows, tmp: Path) -> dict:
     """Our loss and TRL's ``_compute_loss`` on one rollout batch of ours, same initial weights."""
     from curate.models.backend import load_backend
-    from train.grpo import grpo_loss, rollout
+    from train.grpo import batch_loss, rollout
 
     cfg = our_config(model, tmp / "unused.parquet", tmp / "runs", "check", 1)
     backend = load_backend(model, dtype="float32")
@@ -201,7 +231,7 @@ def loss_check(model: str, rows, tmp: Path) -> dict:
     batch.ref_logp = batch.ref_logp + 0.3 * torch.randn(batch.tokens.shape, generator=g) * m
     batch.advantages = torch.randn(batch.tokens.shape[0], generator=g)
     backend.model.train()
-    ours = grpo_loss(
+    ours = batch_loss(
         backend.model, batch, cfg, normaliser=batch.mask.shape[0], autocast=contextlib.nullcontext
     )
     ours.loss.backward()
@@ -295,7 +325,7 @@ def main(argv=None) -> int:
             "loss": "sequence-level (TRL loss_type='grpo')",
             "steps_per_round": steps,
             "rounds": rounds,
-        },  # fmt: skip
+        },
         "ours": {"step_s_median": round(ours_s, 4), "steps_per_s": round(1 / ours_s, 3), "runs": ours_runs},
         "trl": {"step_s_median": round(trl_s, 4), "steps_per_s": round(1 / trl_s, 3), "runs": trl_runs},
         "speedup": round(speedup, 3),

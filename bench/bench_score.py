@@ -25,7 +25,8 @@ from pathlib import Path
 
 import torch
 
-from curate.models.backend import TransformersBackend, make_completion, request_seed
+from curate.models.hf import TransformersBackend
+from curate.models.protocol import Completion, request_seed
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -42,10 +43,16 @@ class _GenerateBackend(TransformersBackend):
             inputs, sizes = self.prepare(chunk)
             torch.manual_seed(request_seed(gen.seed, chunk[0]))
             kw = dict(
-                do_sample=True, temperature=gen.temperature, top_p=gen.top_p, max_new_tokens=gen.max_new_tokens,
-                min_new_tokens=gen.max_new_tokens, suppress_tokens=self.suppress_ids, pad_token_id=self.pad_id,
-                return_dict_in_generate=True, output_logits=True,
-            )  # fmt: skip
+                do_sample=True,
+                temperature=gen.temperature,
+                top_p=gen.top_p,
+                max_new_tokens=gen.max_new_tokens,
+                min_new_tokens=gen.max_new_tokens,
+                suppress_tokens=self.suppress_ids,
+                pad_token_id=self.pad_id,
+                return_dict_in_generate=True,
+                output_logits=True,
+            )
             rows = []  # per (prompt b, answer g): (ids, logprobs)
             with torch.no_grad():
                 calls = [dict(num_return_sequences=k)] if self.nrs else [{} for _ in range(k)]
@@ -61,11 +68,11 @@ class _GenerateBackend(TransformersBackend):
                     group_rows.append([(ids[b * k + g], lps[b * k + g]) for g in range(k)])
                 else:
                     group_rows.append([(rows[g][0][b], rows[g][1][b]) for g in range(k)])
-            for b, r in enumerate(chunk):
+            for b in range(len(chunk)):
                 group = []
                 for ids, lps in group_rows[b]:
                     text = self.tokenizer.decode(ids, skip_special_tokens=False)
-                    group.append(make_completion(self.adapter, r, text, ids, lps, sizes[b]))
+                    group.append(Completion.of(text, ids, lps, sizes[b]))
                 out.append(group)
         return out
 
@@ -81,7 +88,7 @@ class NRSBackend(_GenerateBackend):
 def _rows(n: int):
     from rich.console import Console
 
-    from curate.score import SELECT_SQL
+    from curate.samples import SAMPLES_SQL
     from curate.workspace import Workspace
     from pipelines import curate_sample
 
@@ -89,7 +96,7 @@ def _rows(n: int):
     ws = Workspace(tmp / "ws")
     curate_sample.convert_all(ws, ws.root / "sample_data", Console(quiet=True))
     with ws.connect(read_only=True) as con:
-        rows = con.sql(SELECT_SQL, params={"dataset": "coda", "split": None, "task": None}).to_arrow_table()
+        rows = con.sql(SAMPLES_SQL, params={"dataset": "coda", "split": None, "task": None}).to_arrow_table()
     return rows.slice(0, n).to_pylist()
 
 

@@ -40,7 +40,7 @@ REPO = Path(__file__).resolve().parent.parent
 def _rows(n: int):
     from rich.console import Console
 
-    from curate.score import SELECT_SQL
+    from curate.samples import SAMPLES_SQL
     from curate.workspace import Workspace
     from pipelines import curate_sample
 
@@ -48,13 +48,13 @@ def _rows(n: int):
     ws = Workspace(tmp / "ws")
     curate_sample.convert_all(ws, ws.root / "sample_data", Console(quiet=True))
     with ws.connect(read_only=True) as con:
-        rows = con.sql(SELECT_SQL, params={"dataset": "coda", "split": None, "task": None}).to_arrow_table()
+        rows = con.sql(SAMPLES_SQL, params={"dataset": "coda", "split": None, "task": None}).to_arrow_table()
     return rows.slice(0, n).to_pylist()
 
 
 def run_case(name: str, path: Path, rows, args) -> list[dict]:
     """Both engines loaded side by side, timed in alternation (a shared machine's load hits both)."""
-    from curate.models.backend import TransformersBackend
+    from curate.models.hf import TransformersBackend
     from curate.models.vllm_engine import VLLMBackend
     from curate.score import ScoreConfig, score_chunk
 
@@ -110,7 +110,8 @@ def main(argv=None) -> None:
     args.g = 8
     if args.quick:
         args.samples, args.repeats = 8, 1
-    from curate.models.backend import EMBEDDED_TINY, BackendError
+    from curate.models.backend import EMBEDDED_TINY
+    from curate.models.protocol import BackendError
     from curate.models.tinymodel import build_tiny
     from curate.models.vllm_engine import worker_python
 

@@ -1,10 +1,11 @@
 """Answer parsing, IoU and rewards: defined once, shared by scoring, GRPO training and evaluation.
 
-Pipeline of one rollout (``score_answer``): ``parse_answer`` (text -> boxes in the model's own
+Pipeline of one rollout (``score_answer``, the one function `curate score`, `train eval` and
+`train run` call on a backend's raw completion): ``parse_answer`` (text -> boxes in the model's own
 coordinate space) -> ``to_pixels`` (the model adapter's conversion to original-image pixels) ->
 ``sanitize`` -> ``match_iou`` against the ground truth -> ``alpha * IoU + beta * format``
-(VLM-R1's defaults, alpha = beta = 1). Nothing here raises on bad model output; a bad answer is
-``ok=False`` with a short ``reason`` and reward ``0``.
+(VLM-R1's defaults, alpha = beta = 1), and ``label_agrees`` for the answer's labels. Nothing here
+raises on bad model output; a bad answer is ``ok=False`` with a short ``reason`` and reward ``0``.
 
 Accepted answer grammar (``parse_answer``)
 -------------------------------------------
@@ -91,7 +92,9 @@ class Parsed:
 @dataclass(frozen=True)
 class Scored:
     """One scored answer. ``boxes`` [M, 4] original-image pixels after sanitising (empty when not
-    ok); ``reward = alpha * iou + beta * format``, always finite for finite alpha, beta."""
+    ok); ``reward = alpha * iou + beta * format``, always finite for finite alpha, beta;
+    ``label_ok``: the answer is ok and every label it wrote agrees with the sample
+    (``label_agrees``)."""
 
     ok: bool
     boxes: np.ndarray
@@ -100,6 +103,7 @@ class Scored:
     reward: float
     reason: str | None
     labels: tuple[str | None, ...] = field(default=())
+    label_ok: bool = False
 
 
 # ---------------------------------------------------------------------------- parsing
@@ -410,6 +414,20 @@ def total_reward(iou: float, fmt: float, alpha: float = 1.0, beta: float = 1.0) 
     return alpha * iou + beta * fmt
 
 
+def label_agrees(label: str | None, category: str | None, prompt_text: str) -> bool:
+    """An answer's label is plausible if absent, or if it names the sample's category or appears in
+    its expression (case, spaces and underscores ignored)."""
+    if label is None or not label.strip():
+        return True
+
+    def norm(s: str) -> str:
+        return " ".join(s.lower().replace("_", " ").split())
+
+    lab = norm(label)
+    cat = norm(category) if category else ""
+    return bool(cat and (lab == cat or cat in lab or lab in cat)) or lab in norm(prompt_text)
+
+
 def score_answer(
     text: str,
     gt_boxes: np.ndarray,
@@ -418,12 +436,16 @@ def score_answer(
     to_pixels: Callable[[np.ndarray], np.ndarray] | None = None,
     alpha: float = 1.0,
     beta: float = 1.0,
+    category: str | None = None,
+    prompt_text: str = "",
 ) -> Scored:
     """Parse -> to_pixels -> sanitize -> match_iou -> reward, for one answer. Never raises.
 
     ``to_pixels`` is the model adapter's map from its coordinate space to original-image pixels
-    (identity if None); if it raises or returns the wrong shape the answer fails (``convert_error``).
-    Unreadable ``gt_boxes`` score IoU 0 with reason ``bad_gt`` (a caller bug, kept visible).
+    (identity if None; ``Adapter.pixel_mapper(size, completion.input_size)``); if it raises or
+    returns the wrong shape the answer fails (``convert_error``). Unreadable ``gt_boxes`` score
+    IoU 0 with reason ``bad_gt`` (a caller bug, kept visible). ``category`` and ``prompt_text``
+    are the sample's, for ``label_ok``.
     """
     parsed = parse_answer(text)
     if not parsed.ok:
@@ -453,6 +475,7 @@ def score_answer(
         total_reward(iou, fmt, alpha, beta),
         None if len(gt) else "bad_gt",
         tuple(parsed.labels),
+        all(label_agrees(lb, category, prompt_text) for lb in parsed.labels),
     )
 
 

@@ -26,6 +26,7 @@ import os
 import re
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -37,8 +38,13 @@ import pyarrow.parquet as pq
 import data_schemas as ds
 from curate.difficulty import DEFAULT as DEFAULT_DIFFICULTY
 from curate.difficulty import DifficultyWeights, formulas, get_difficulty, s_diff_frame
+from curate.errors import CurateError
 from curate.models.budget import RULE as BUDGET_RULE
-from curate.rewards import match_iou, sanitize
+from curate.models.budget import batch_budget
+from curate.models.protocol import GenConfig
+from curate.models.vllm_engine import ENGINES, load_engine
+from curate.rewards import score_answer
+from curate.samples import load_image, request_for, select_samples
 from curate.workspace import (
     Workspace,
     WorkspaceError,
@@ -50,7 +56,7 @@ from curate.workspace import (
 )
 
 
-class ScoreError(Exception):
+class ScoreError(CurateError):
     """A scoring run that cannot start or finish (one line)."""
 
 
@@ -77,8 +83,6 @@ class ScoreConfig:
 
     def __post_init__(self):
         get_difficulty(self.difficulty)  # an unknown name fails before any model loads
-        from curate.models.vllm_engine import ENGINES
-
         if self.engine not in ENGINES:
             raise ValueError(f"--engine {self.engine!r}: choose {' or '.join(ENGINES)}")
         if self.tensor_parallel_size < 1 or (self.engine != "vllm" and self.tensor_parallel_size != 1):
@@ -120,41 +124,11 @@ def default_run_id(cfg: ScoreConfig, fingerprint: str, prompt_version: str) -> s
 # the pure core
 
 
-def label_agrees(label: str | None, category: str | None, prompt_text: str) -> bool:
-    """An answer's label is plausible if absent, or if it names the sample's category or appears in
-    its expression (case, spaces and underscores ignored)."""
-    if label is None or not label.strip():
-        return True
-
-    def norm(s: str) -> str:
-        return " ".join(s.lower().replace("_", " ").split())
-
-    lab = norm(label)
-    cat = norm(category) if category else ""
-    return bool(cat and (lab == cat or cat in lab or lab in cat)) or lab in norm(prompt_text)
-
-
-def load_image(path: str):
-    """(PIL image, None) or (None, reason)."""
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as im:
-            return im.convert("RGB"), None
-    except FileNotFoundError:
-        return None, "missing_image"
-    except (OSError, UnidentifiedImageError, ValueError) as e:
-        return None, f"corrupt_image: {type(e).__name__}"
-
-
 def score_chunk(
     rows: Sequence[dict], backend, cfg: ScoreConfig, run_id: str, image_loader=load_image
 ) -> pa.Table:
     """Rollout rows (``ROLLOUTS`` schema) for a list of samples; skipped samples get one row with
     ``k = -1`` and the reason in ``skip_reason``."""
-    from curate.models.backend import GenConfig, Request
-    from curate.models.budget import batch_budget
-
     out: list[dict] = []
     for start in range(0, len(rows), cfg.batch_size):
         batch, requests = [], []
@@ -169,47 +143,41 @@ def score_chunk(
                 out.append(_skip(run_id, r["sample_id"], reason))
                 continue
             batch.append(r)
-            requests.append(
-                Request(
-                    image=image,
-                    width=int(r["width"]),
-                    height=int(r["height"]),
-                    task=r["task"],
-                    prompt_text=r["prompt_text"],
-                    category=r["category"],
-                    boxes=np.asarray(r["boxes"], dtype=np.float64),
-                    key=r["sample_id"],
-                )
-            )
+            requests.append(request_for(r, image))
         if not requests:
             continue
         gen = GenConfig(
-            max_new_tokens=batch_budget(backend, requests, cfg.max_new_tokens), temperature=cfg.temperature,
-            top_p=cfg.top_p, seed=cfg.seed,
-        )  # fmt: skip
+            max_new_tokens=batch_budget(backend, requests, cfg.max_new_tokens),
+            temperature=cfg.temperature,
+            top_p=cfg.top_p,
+            seed=cfg.seed,
+        )
         groups = backend.sample(requests, cfg.n_samples, gen)
-        for r, group in zip(batch, groups, strict=True):
-            gt = np.asarray(r["boxes"], dtype=np.float64).reshape(-1, 4)
+        for r, req, group in zip(batch, requests, groups, strict=True):
             for k, c in enumerate(group):
-                boxes, reason = (
-                    sanitize(c.boxes, r["width"], r["height"]) if c.ok else (np.zeros((0, 4)), c.reason)
+                s = score_answer(
+                    c.text,
+                    req.boxes,
+                    req.width,
+                    req.height,
+                    to_pixels=backend.adapter.pixel_mapper(req.size, c.input_size),
+                    category=r["category"],
+                    prompt_text=r["prompt_text"],
                 )
-                ok = bool(c.ok and reason is None)
-                iou = match_iou(boxes, gt) if ok else 0.0
+                mean_logprob = c.mean_logprob
                 out.append(
                     dict(
                         run_id=run_id,
                         sample_id=r["sample_id"],
                         k=k,
                         text=c.text,
-                        parsed_ok=ok,
-                        boxes=boxes.tolist() if ok else [],
-                        iou=float(iou),
-                        mean_logprob=float(c.mean_logprob) if np.isfinite(c.mean_logprob) else None,
-                        label_ok=ok
-                        and all(label_agrees(lb, r["category"], r["prompt_text"]) for lb in c.labels),
+                        parsed_ok=s.ok,
+                        boxes=s.boxes.tolist() if s.ok else [],
+                        iou=float(s.iou),
+                        mean_logprob=float(mean_logprob) if np.isfinite(mean_logprob) else None,
+                        label_ok=s.label_ok,
                         n_tokens=len(c.token_ids),
-                        fail_reason=None if ok else (reason or "unparsed"),
+                        fail_reason=None if s.ok else (s.reason or "unparsed"),
                         truncated=not c.finished,
                         skip_reason=None,
                     )
@@ -219,22 +187,24 @@ def score_chunk(
 
 def _skip(run_id: str, sample_id: str, reason: str) -> dict:
     return dict(
-        run_id=run_id, sample_id=sample_id, k=-1, text="", parsed_ok=False, boxes=[], iou=0.0,
-        mean_logprob=None, label_ok=False, n_tokens=0, fail_reason=None, truncated=None, skip_reason=reason,
-    )  # fmt: skip
+        run_id=run_id,
+        sample_id=sample_id,
+        k=-1,
+        text="",
+        parsed_ok=False,
+        boxes=[],
+        iou=0.0,
+        mean_logprob=None,
+        label_ok=False,
+        n_tokens=0,
+        fail_reason=None,
+        truncated=None,
+        skip_reason=reason,
+    )
 
 
 # ----------------------------------------------------------------------------------------------
 # selection, parts, resume
-
-SELECT_SQL = """
-SELECT s.sample_id, s.dataset, s.split, s.task, s.prompt_text, s.category, s.boxes,
-       i.image_root || '/' || i.file_name AS image_path, i.width, i.height
-FROM samples s JOIN images i USING (image_id)
-WHERE ($dataset IS NULL OR s.dataset = $dataset) AND ($split IS NULL OR s.split = $split)
-  AND ($task IS NULL OR s.task = $task)
-ORDER BY s.sample_id
-"""
 
 
 @dataclass
@@ -255,8 +225,7 @@ class Run:
 
 def select(ws: Workspace, cfg: ScoreConfig) -> pa.Table:
     with ws.connect(read_only=True) as con:
-        params = {"dataset": cfg.dataset, "split": cfg.split, "task": cfg.task}
-        t = con.sql(SELECT_SQL, params=params).to_arrow_table()
+        t = select_samples(con, cfg.dataset, cfg.split, cfg.task)
     if cfg.limit is not None:
         t = t.slice(0, cfg.limit)
     if t.num_rows == 0:
@@ -353,13 +322,14 @@ def run_score(
     """Score (or resume) a run; fold it into DuckDB when complete. ``backend`` defaults to
     ``load_engine(cfg.engine, cfg.model)``; ``progress(n_done, n_total)`` is called after each chunk and
     ``on_start(run_id, n_selected, n_this_rank, n_to_do)`` once the selection is known."""
-    from curate.models.vllm_engine import load_engine
-
     if backend is None:
         backend = load_engine(
-            cfg.engine, cfg.model, trust_remote_code=cfg.trust_remote_code, batch_size=cfg.batch_size,
+            cfg.engine,
+            cfg.model,
+            trust_remote_code=cfg.trust_remote_code,
+            batch_size=cfg.batch_size,
             tensor_parallel_size=cfg.tensor_parallel_size,
-        )  # fmt: skip
+        )
     rank, world = dist_env()
     wait = _barrier(world)
     run_id = cfg.run_id or default_run_id(cfg, backend.fingerprint, backend.prompt_version)
@@ -516,8 +486,6 @@ def _read_part(path: Path) -> pa.Table:
 
 
 def _parse_ts(s):
-    from datetime import datetime
-
     return datetime.fromisoformat(s) if s else None
 
 

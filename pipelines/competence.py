@@ -32,14 +32,15 @@ import polars as pl
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-from curate.models.backend import EMBEDDED_BASE, GenConfig, load_backend
+from curate.models.backend import EMBEDDED_BASE, load_backend
 from curate.models.budget import batch_budget
+from curate.models.protocol import GenConfig
+from curate.samples import requests_for
 from curate.workspace import Workspace, write_file_atomic
 from pipelines import repro_data
 from pipelines.curate_sample import convert_entries
 from pipelines.synth import entries as sample_entries
 from pipelines.synth import write_all
-from train.common import requests_for
 from train.data import DataError, from_workspace
 from train.evaluate import evaluate, score_sample
 
@@ -103,7 +104,7 @@ def coverage(
             seed=seed,
         )
         for e, group in zip(batch, backend.sample(requests, g, gen), strict=True):
-            ious = [score_sample(e, c).iou for c in group]
+            ious = [score_sample(e, c, backend.adapter).iou for c in group]
             best.append(max(ious) >= 0.5)
             worst_all.append(max(ious) < 0.1)
         progress.update(task, completed=min(len(examples), i + 16))

@@ -8,8 +8,10 @@ import json
 import numpy as np
 import pytest
 
-from curate.models.backend import FakeBackend, Request, load_backend, make_completion
+from curate.models.backend import load_backend
 from curate.models.budget import SLACK, answer_budget, batch_budget, count_tokens
+from curate.models.fake import FakeBackend
+from curate.models.protocol import Completion, Request
 from train.data import from_workspace
 
 
@@ -68,7 +70,7 @@ def test_the_fake_models_answers_fit_their_budget_in_every_family(family):
 
 
 def _gen():
-    from curate.models.backend import GenConfig
+    from curate.models.protocol import GenConfig
 
     return GenConfig()
 
@@ -86,18 +88,19 @@ def test_a_batch_decodes_to_its_largest_budget_or_the_override(tiny):
 def test_grpo_rollouts_decode_to_the_budget_unless_a_limit_is_given(tiny, sample_workspace, monkeypatch):
     import contextlib
 
-    import curate.models.sampling as sampling
-    from train.common import requests_for
-    from train.grpo import GRPOConfig, rollout
+    import train.grpo as grpo
+    from curate.samples import requests_for
+    from train.config import GRPOConfig
+    from train.grpo import rollout
 
     seen = []
-    real = sampling.sample
+    real = grpo.sample
 
     def spy(*args, **kw):
         seen.append(kw["max_new_tokens"])
         return real(*args, **{**kw, "max_new_tokens": 2})  # the length is the point, not the answer
 
-    monkeypatch.setattr(sampling, "sample", spy)
+    monkeypatch.setattr(grpo, "sample", spy)
     rows = [r for r in from_workspace(sample_workspace, "bdd100k", "train") if len(r.boxes) >= 3][:2]
     cfg = GRPOConfig(manifests=("m",), group_size=2, batch_size=4, micro_batch_size=4, beta=0.0)
     assert cfg.max_new_tokens is None
@@ -123,8 +126,7 @@ class Cut:
         self.budgets.append(gen.max_new_tokens)
         text = json.dumps([{"bbox_2d": [1, 1, 5, 5], "label": "car"}])
         return [
-            [make_completion(self.adapter, r, text, [1, 2], [-0.1, -0.1], r.size, r.key not in self.cut)] * k
-            for r in requests
+            [Completion.of(text, [1, 2], [-0.1, -0.1], r.size, r.key not in self.cut)] * k for r in requests
         ]
 
 
@@ -153,6 +155,6 @@ def test_eval_budgets_its_answers_and_reports_the_truncated_share(sample_workspa
 
 
 def _req(e):
-    from train.common import requests_for
+    from curate.samples import requests_for
 
     return requests_for([e], lambda p: None)[0]

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from curate.models.adapters import get_adapter
-from curate.models.backend import FakeBackend, make_completion
+from curate.models.fake import FakeBackend
+from curate.models.protocol import Completion
 from train.data import DataError, Example, from_workspace
 from train.evaluate import EvalResult, conditions_from_workspace, evaluate, size_bucket
 
@@ -21,11 +22,21 @@ W, H = 640, 480
 
 def ex(sid, boxes, task="rec", dataset="coda", category="car", prompt=None) -> Example:
     return Example(
-        sample_id=sid, dataset=dataset, split="val", task=task, image_path=f"/nowhere/{sid}.jpg",
-        width=W, height=H, prompt_text=prompt or (category if task == "ground" else f"the {category}"),
-        category=category, boxes=[list(map(float, b)) for b in boxes], tier="none", s_diff=0.0,
-        stage=0, weight=1.0,
-    )  # fmt: skip
+        sample_id=sid,
+        dataset=dataset,
+        split="val",
+        task=task,
+        image_path=f"/nowhere/{sid}.jpg",
+        width=W,
+        height=H,
+        prompt_text=prompt or (category if task == "ground" else f"the {category}"),
+        category=category,
+        boxes=[list(map(float, b)) for b in boxes],
+        tier="none",
+        s_diff=0.0,
+        stage=0,
+        weight=1.0,
+    )
 
 
 def answer(*boxes) -> str:
@@ -50,7 +61,7 @@ class Scripted:
         out = []
         for r in requests:
             text, lp = self.answers[r.key]
-            out.append([make_completion(self.adapter, r, text, [1, 2, 3], [lp] * 3, r.size)] * k)
+            out.append([Completion.of(text, [1, 2, 3], [lp] * 3, r.size)] * k)
         return out
 
 
@@ -161,14 +172,25 @@ def _coco_ap(examples, res) -> float:
         gt["images"].append({"id": n, "width": W, "height": H})
         for x1, y1, x2, y2 in e.boxes:
             gt["annotations"].append(
-                {"id": len(gt["annotations"]) + 1, "image_id": n, "category_id": cid[e.category],
-                 "bbox": [x1, y1, x2 - x1, y2 - y1], "area": (x2 - x1) * (y2 - y1), "iscrowd": 0}
-            )  # fmt: skip
+                {
+                    "id": len(gt["annotations"]) + 1,
+                    "image_id": n,
+                    "category_id": cid[e.category],
+                    "bbox": [x1, y1, x2 - x1, y2 - y1],
+                    "area": (x2 - x1) * (y2 - y1),
+                    "iscrowd": 0,
+                }
+            )
         s = scores[e.sample_id]
         for x1, y1, x2, y2 in s.boxes:
             dts.append(
-                {"image_id": n, "category_id": cid[e.category], "bbox": [x1, y1, x2 - x1, y2 - y1], "score": s.score}
-            )  # fmt: skip
+                {
+                    "image_id": n,
+                    "category_id": cid[e.category],
+                    "bbox": [x1, y1, x2 - x1, y2 - y1],
+                    "score": s.score,
+                }
+            )
     with contextlib.redirect_stdout(io.StringIO()):
         g = COCO()
         g.dataset = gt
@@ -297,10 +319,7 @@ class Garbage:
             "\x00" * 100,
             "[[9, 9, 1, 1]]",
         ]
-        return [
-            [make_completion(self.adapter, r, texts[i % len(texts)], [], [], r.size)]
-            for i, r in enumerate(requests)
-        ]
+        return [[Completion.of(texts[i % len(texts)], [], [], r.size)] for i, r in enumerate(requests)]
 
 
 def test_garbage_backend_scores_zero_without_raising():

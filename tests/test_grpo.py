@@ -20,9 +20,11 @@ from typer.testing import CliRunner
 
 import data_schemas as ds
 from train.cli import app
+from train.config import GRPOConfig, config_toml, load_config
 from train.curriculum import CurriculumSampler, from_manifests, from_plan
 from train.data import DataError, from_workspace
-from train.grpo import TIME_KEYS, GRPOConfig, config_toml, load_config, train_grpo
+from train.grpo import train_grpo
+from train.metrics import TIME_KEYS
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
@@ -65,9 +67,18 @@ def tiny_models(tmp_path_factory):
 def small(tmp_path: Path, manifest: Path, **kw) -> GRPOConfig:
     """A config that runs in seconds on CPU: 4 prompts x 4 answers, 2 micro-batches a step."""
     base = dict(
-        model="tiny", manifests=(str(manifest),), runs_dir=str(tmp_path / "runs"), run_id="r", max_steps=4,
-        batch_size=16, micro_batch_size=8, group_size=4, max_new_tokens=32, lr=1e-4, checkpoint_every=2,
-    )  # fmt: skip
+        model="tiny",
+        manifests=(str(manifest),),
+        runs_dir=str(tmp_path / "runs"),
+        run_id="r",
+        max_steps=4,
+        batch_size=16,
+        micro_batch_size=8,
+        group_size=4,
+        max_new_tokens=32,
+        lr=1e-4,
+        checkpoint_every=2,
+    )
     return GRPOConfig(**{**base, **kw})
 
 
@@ -213,13 +224,18 @@ def test_an_empty_plan_stage_hands_its_steps_on(converted, tmp_path):
 @pytest.mark.parametrize("family", ["internvl", "qwen2_5_vl"])
 def test_a_few_steps_on_each_architecture(family, tiny_models, refcoco_rows, tmp_path):
     from curate.models.backend import load_backend
-    from train.grpo import grpo_loss, rollout
+    from train.grpo import batch_loss, rollout
 
     m = write_manifest(refcoco_rows[:8], tmp_path / "m.parquet")
     cfg = small(
-        tmp_path, m, model=str(tiny_models[family]), max_steps=2, max_new_tokens=12, checkpoint_every=1,
+        tmp_path,
+        m,
+        model=str(tiny_models[family]),
+        max_steps=2,
+        max_new_tokens=12,
+        checkpoint_every=1,
         grad_var_every=1,
-    )  # fmt: skip
+    )
     result = train_grpo(cfg, progress=False, log=lambda *_: None)
     rows = read_metrics(result.run_dir)
     assert [r["step"] for r in rows] == [1, 2]
@@ -234,7 +250,7 @@ def test_a_few_steps_on_each_architecture(family, tiny_models, refcoco_rows, tmp
     backend = load_backend(str(tiny_models[family]), dtype="float32")
     batch = rollout(backend, None, refcoco_rows[:2], 0, 0, cfg, autocast=_nullcontext)
     batch.advantages = torch.tensor([1.0, -1.0, 0.5, -0.5] * 2)
-    out = grpo_loss(backend.model, batch, replace(cfg, beta=0.0), normaliser=8, autocast=_nullcontext)
+    out = batch_loss(backend.model, batch, replace(cfg, beta=0.0), normaliser=8, autocast=_nullcontext)
     out.loss.backward()
     grads = {n: p.grad for n, p in backend.model.named_parameters() if p.grad is not None}
     assert all(torch.isfinite(g).all() for g in grads.values())
@@ -285,13 +301,49 @@ def test_two_processes_train_the_same_batches_as_one(refcoco_rows, tmp_path):
     )
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     cmd = [
-        sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
-        "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no",
-        "--main_process_port", str(_free_port()), "-m", "train.cli", "run", "--manifest", str(m),
-        "--model", "tiny", "-w", str(tmp_path), "--run-id", "two", "--max-steps", "2", "--batch-size", "16",
-        "--micro-batch-size", "8", "--group-size", "4", "--max-new-tokens", "32", "--lr", "1e-4",
-        "--checkpoint-every", "2", "--grad-var-every", "1", "--no-progress",
-    ]  # fmt: skip
+        sys.executable,
+        "-m",
+        "accelerate.commands.launch",
+        "--multi_gpu",
+        "--num_processes",
+        "2",
+        "--num_machines",
+        "1",
+        "--mixed_precision",
+        "no",
+        "--dynamo_backend",
+        "no",
+        "--main_process_port",
+        str(_free_port()),
+        "-m",
+        "train.cli",
+        "run",
+        "--manifest",
+        str(m),
+        "--model",
+        "tiny",
+        "-w",
+        str(tmp_path),
+        "--run-id",
+        "two",
+        "--max-steps",
+        "2",
+        "--batch-size",
+        "16",
+        "--micro-batch-size",
+        "8",
+        "--group-size",
+        "4",
+        "--max-new-tokens",
+        "32",
+        "--lr",
+        "1e-4",
+        "--checkpoint-every",
+        "2",
+        "--grad-var-every",
+        "1",
+        "--no-progress",
+    ]
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     state = json.loads(
@@ -362,10 +414,29 @@ def test_nan_loss_stops_naming_step_and_batch_and_keeps_the_checkpoint(
     monkeypatch.setattr(grpo.losses, "grpo_loss", poisoned)
     m = write_manifest(refcoco_rows[:4], tmp_path / "m.parquet")
     args = [
-        "run", "--manifest", str(m), "--model", str(tiny_models["internvl"]), "-w", str(tmp_path), "--run-id", "nan",
-        "--max-steps", "3", "--batch-size", "8", "--micro-batch-size", "4", "--group-size", "4",
-        "--max-new-tokens", "8", "--checkpoint-every", "1", "--no-progress",
-    ]  # fmt: skip
+        "run",
+        "--manifest",
+        str(m),
+        "--model",
+        str(tiny_models["internvl"]),
+        "-w",
+        str(tmp_path),
+        "--run-id",
+        "nan",
+        "--max-steps",
+        "3",
+        "--batch-size",
+        "8",
+        "--micro-batch-size",
+        "4",
+        "--group-size",
+        "4",
+        "--max-new-tokens",
+        "8",
+        "--checkpoint-every",
+        "1",
+        "--no-progress",
+    ]
     res = runner.invoke(app, args)
     one_line_error(res, "step 2 batch 2: non-finite loss", "step-000001 is kept")
     run = tmp_path / "runs" / "nan"
@@ -392,9 +463,16 @@ def test_the_embedded_tiny_model_learns_on_driving_data(converted, tmp_path, one
     rows = from_workspace(converted, "bdd100k", "train")[:12] + from_workspace(converted, "coda", None)[:4]
     m = write_manifest(rows, tmp_path / "m.parquet")
     cfg = small(
-        tmp_path, m, max_steps=40, batch_size=32, micro_batch_size=32, group_size=8, max_new_tokens=40,
-        lr=3e-4, checkpoint_every=1000,
-    )  # fmt: skip
+        tmp_path,
+        m,
+        max_steps=40,
+        batch_size=32,
+        micro_batch_size=32,
+        group_size=8,
+        max_new_tokens=40,
+        lr=3e-4,
+        checkpoint_every=1000,
+    )
     run = train_grpo(cfg, progress=False, log=lambda *_: None).run_dir
     rows = read_metrics(run)
     first, last = rows[:10], rows[-10:]
@@ -450,25 +528,30 @@ def test_a_reused_rollout_batch_is_scored_against_the_policy_that_sampled_it(ref
     # num_iterations = 2: the first update records the sampling policy's log-probs; after a step
     # the second update sees ratios away from 1, and the clip acts on them.
     from curate.models.backend import load_backend
-    from train.grpo import grpo_loss, rollout
+    from train.grpo import batch_loss, rollout
 
     backend = load_backend("tiny", dtype="float32")
     cfg = GRPOConfig(
-        manifests=("m",), group_size=4, batch_size=8, micro_batch_size=8, max_new_tokens=40, num_iterations=2,
+        manifests=("m",),
+        group_size=4,
+        batch_size=8,
+        micro_batch_size=8,
+        max_new_tokens=40,
+        num_iterations=2,
         beta=0.0,
-    )  # fmt: skip
+    )
     batch = rollout(backend, None, refcoco_rows[:2], 0, 0, cfg, autocast=_nullcontext)
     # whatever the rewards were; all negative, so the step lowers every sampled answer's
     # probability even when a confident model samples the same answer G times (symmetric
     # advantages would cancel then, and a ratio above 1 has no room when p is already ~1)
     batch.advantages = torch.tensor([-1.0, -0.5, -0.25, -0.125] * 2)
     opt = torch.optim.AdamW(backend.model.parameters(), lr=3e-3)
-    first = grpo_loss(backend.model, batch, cfg, normaliser=8, autocast=_nullcontext)
+    first = batch_loss(backend.model, batch, cfg, normaliser=8, autocast=_nullcontext)
     assert batch.old_logp is not None and first.ratio_max == pytest.approx(1.0) and first.clipped_sum == 0
     sampled = batch.old_logp.clone()
     first.loss.backward()
     opt.step()
-    second = grpo_loss(backend.model, batch, cfg, normaliser=8, autocast=_nullcontext)
+    second = batch_loss(backend.model, batch, cfg, normaliser=8, autocast=_nullcontext)
     assert torch.equal(batch.old_logp, sampled)  # still the sampling policy's
     assert second.clipped_sum > 0  # tokens whose ratio fell below 1 - epsilon are clipped
 
@@ -478,14 +561,14 @@ def test_a_reused_rollout_batch_is_scored_against_the_policy_that_sampled_it(ref
 def test_kl_to_the_reference_is_zero_at_step_0(precision, refcoco_rows, tmp_path, monkeypatch):
     # On CUDA, dtype "auto" loads bfloat16 weights. Act as if it did here too: a reference loaded
     # any other way than the policy then shows as a KL above 0 before the first update.
-    import curate.models.backend as be
+    import train.grpo as grpo
 
-    real = be.load_backend
+    real = grpo.load_backend
 
     def as_on_cuda(spec, *, dtype="auto", **kw):
         return real(spec, dtype="bfloat16" if dtype == "auto" else dtype, **kw)
 
-    monkeypatch.setattr(be, "load_backend", as_on_cuda)
+    monkeypatch.setattr(grpo, "load_backend", as_on_cuda)
     m = write_manifest(refcoco_rows[:4], tmp_path / "m.parquet")
     cfg = small(
         tmp_path, m, max_steps=1, batch_size=8, micro_batch_size=8, max_new_tokens=16, precision=precision
@@ -501,16 +584,23 @@ def test_the_ratio_and_kl_use_the_log_probs_of_the_distribution_that_sampled(ref
     # 2,000 answers to one prompt at temperature 2: the share of the most frequent first token is
     # what the log-probs of the policy (old policy) and the reference say, not what temperature 1 says
     from curate.models.backend import load_backend
-    from train.grpo import grpo_loss, rollout
+    from train.grpo import batch_loss, rollout, set_advantages
 
     backend = load_backend("tiny", dtype="float32")
     n = 2000
     cfg = GRPOConfig(
-        manifests=("m",), group_size=n, batch_size=n, micro_batch_size=n, max_new_tokens=1, temperature=2.0,
-        num_iterations=2, beta=0.04,
-    )  # fmt: skip
+        manifests=("m",),
+        group_size=n,
+        batch_size=n,
+        micro_batch_size=n,
+        max_new_tokens=1,
+        temperature=2.0,
+        num_iterations=2,
+        beta=0.04,
+    )
     batch = rollout(backend, backend.model, refcoco_rows[:1], 0, 0, cfg, autocast=_nullcontext)
-    grpo_loss(backend.model, batch, cfg, normaliser=n, autocast=_nullcontext)  # records the old log-probs
+    set_advantages(batch, cfg)
+    batch_loss(backend.model, batch, cfg, normaliser=n, autocast=_nullcontext)  # records the old log-probs
     first = batch.tokens[:, 0]
     top = first.mode().values
     share = (first == top).float().mean().item()
@@ -534,7 +624,7 @@ def test_the_policy_gradient_variance_is_that_of_the_micro_batch_gradients(refco
 
     from curate.models.backend import load_backend
     from train import losses
-    from train.grpo import accumulate, grpo_loss, rollout
+    from train.grpo import accumulate, batch_loss, rollout
 
     backend = load_backend("tiny", dtype="float32")
     model = backend.model
@@ -555,7 +645,7 @@ def test_the_policy_gradient_variance_is_that_of_the_micro_batch_gradients(refco
     alone = []
     for b in buffer:
         model.zero_grad(set_to_none=True)
-        grpo_loss(model, b, cfg, normaliser=12, autocast=_nullcontext).loss.backward()
+        batch_loss(model, b, cfg, normaliser=12, autocast=_nullcontext).loss.backward()
         alone.append(torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None]))
     g = torch.stack(alone).double()  # [3, P]
     assert torch.allclose(g.sum(0), step_grad.double(), rtol=1e-4, atol=1e-9)

@@ -370,7 +370,7 @@ def test_several_score_runs_build_one_plan_and_the_latest_run_wins(tiered, tmp_p
 
     import duckdb
 
-    from curate.models.backend import FakeBackend
+    from curate.models.fake import FakeBackend
     from curate.score import ScoreConfig, run_score
     from curate.tier import TierConfig, run_tier
     from curate.workspace import Workspace

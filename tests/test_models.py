@@ -15,17 +15,14 @@ from PIL import Image
 from transformers import AutoModelForImageTextToText, AutoProcessor
 
 from curate.models import backend as backend_mod
+from curate.models import fingerprint as fingerprint_mod
+from curate.models import hf as hf_mod
 from curate.models.adapters import get_adapter, vision_token_ids
-from curate.models.backend import (
-    Backend,
-    BackendError,
-    FakeBackend,
-    GenConfig,
-    Request,
-    TransformersBackend,
-    fingerprint_dir,
-    load_backend,
-)
+from curate.models.backend import load_backend
+from curate.models.fake import FakeBackend
+from curate.models.fingerprint import fingerprint_dir
+from curate.models.hf import TransformersBackend
+from curate.models.protocol import Backend, BackendError, GenConfig, Request
 from curate.models.sampling import _top_p_filter, completion_logprobs, sample
 from curate.models.tinymodel import build_tiny
 from curate.rewards import score_answer
@@ -350,7 +347,7 @@ def test_backend_sample(family, backends, loaded):
         for c in group:
             assert 1 <= len(c.token_ids) <= 10 and len(c.token_logprobs) == len(c.token_ids)
             assert c.mean_logprob == pytest.approx(np.mean(c.token_logprobs))
-            assert c.boxes.shape[1] == 4 and (c.ok == (c.boxes.shape[0] > 0))
+            assert c.text == be.decode(list(c.token_ids), c.finished)  # raw: the decoded ids
             if family == "qwen2_5_vl":
                 assert c.input_size != r.size and c.input_size[0] % 28 == 0 and c.input_size[1] % 28 == 0
             else:
@@ -398,8 +395,8 @@ def test_fingerprint_is_stable_and_sensitive(tiny_dirs, tmp_path, monkeypatch):
     )  # reproducible
     other = build_tiny("internvl", tmp_path / "other", seed=1)
     assert fingerprint_dir(other) != fingerprint_dir(p)
-    monkeypatch.setattr(backend_mod, "FULL_HASH_LIMIT", 0)  # sampled mode for huge checkpoints
-    monkeypatch.setattr(backend_mod, "_SAMPLE_BYTES", 1024)
+    monkeypatch.setattr(fingerprint_mod, "FULL_HASH_LIMIT", 0)  # sampled mode for huge checkpoints
+    monkeypatch.setattr(fingerprint_mod, "_SAMPLE_BYTES", 1024)
     assert fingerprint_dir(p) == fingerprint_dir(p) != fingerprint_dir(other)
 
 
@@ -436,7 +433,7 @@ def test_remote_code_only_when_the_user_says_so(flag, monkeypatch):
 
     monkeypatch.setattr("transformers.AutoProcessor.from_pretrained", fake_load)
     monkeypatch.setattr("transformers.AutoModelForImageTextToText.from_pretrained", fake_load)
-    monkeypatch.setattr(backend_mod, "_hub_reachable", lambda: True)
+    monkeypatch.setattr(hf_mod, "_hub_reachable", lambda: True)
     with pytest.raises(BackendError) as e:
         load_backend("someone/some-model", trust_remote_code=flag)
     assert "\n" not in str(e.value) and "someone/some-model" in str(e.value)
@@ -444,7 +441,7 @@ def test_remote_code_only_when_the_user_says_so(flag, monkeypatch):
 
 
 def test_unreachable_hub_fails_fast_with_one_line(monkeypatch):
-    monkeypatch.setattr(backend_mod, "_hub_reachable", lambda: False)
+    monkeypatch.setattr(hf_mod, "_hub_reachable", lambda: False)
     with pytest.raises(BackendError, match="not in the Hugging Face cache, and the hub is unreachable") as e:
         load_backend("someone/not-cached-model")
     assert "\n" not in str(e.value)
@@ -483,8 +480,6 @@ def test_fake_mix_controls_the_answers(family):
 
     good, out = ious(FakeBackend(family=family, mix=(1, 0, 0), spread=0))
     assert all(s.ok and s.iou > 0.8 for g in good for s in g)
-    # Completion.boxes are the same pixels the scorer recovers
-    np.testing.assert_allclose(out[0][0].boxes, good[0][0].boxes, atol=1e-9)
     bad, _ = ious(FakeBackend(family=family, mix=(0, 0, 1), spread=0))
     assert not any(s.ok for g in bad for s in g)
     mixed, out = ious(FakeBackend(family=family))

@@ -69,7 +69,7 @@ def test_report_cli_and_its_errors(reported, fresh_workspace):
     assert res.exit_code == 1 and "no finished score run" in res.output
     assert len(res.output.strip().splitlines()) == 1
     # a finished run without tiers: the error says which command to run
-    from curate.models.backend import FakeBackend
+    from curate.models.fake import FakeBackend
     from curate.score import ScoreConfig, run_score
 
     run_score(fresh_workspace, ScoreConfig(model="fake", n_samples=2, dataset="cctsdb", run_id="u"),

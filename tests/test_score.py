@@ -20,8 +20,9 @@ from typer.testing import CliRunner
 import data_schemas as ds
 from curate.cli import app
 from curate.difficulty import DIFFICULTIES, DifficultyWeights, s_diff_frame
-from curate.models.backend import FakeBackend
-from curate.score import Run, ScoreConfig, label_agrees, run_score
+from curate.models.fake import FakeBackend
+from curate.rewards import label_agrees
+from curate.score import Run, ScoreConfig, run_score
 from curate.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]
@@ -339,9 +340,27 @@ def test_garbage_answers_are_format_failures_not_crashes(fresh_workspace):
 def test_two_process_sharded_scoring(fresh_workspace):
     ws = fresh_workspace
     torchrun = str(REPO / ".venv" / "bin" / "torchrun")
-    cmd = [torchrun, "--nproc_per_node", "2", "--master_port", str(29500 + os.getpid() % 1000), CURATE,
-           "score", "--model", "fake", "--samples", "4", "--part-size", "8", "--dataset", "coda",
-           "--run-id", "dist", "-w", str(ws.root)]  # fmt: skip
+    cmd = [
+        torchrun,
+        "--nproc_per_node",
+        "2",
+        "--master_port",
+        str(29500 + os.getpid() % 1000),
+        CURATE,
+        "score",
+        "--model",
+        "fake",
+        "--samples",
+        "4",
+        "--part-size",
+        "8",
+        "--dataset",
+        "coda",
+        "--run-id",
+        "dist",
+        "-w",
+        str(ws.root),
+    ]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     (n,) = db_rows(ws, "SELECT count(*) FROM samples WHERE dataset = 'coda'")[0]

@@ -12,9 +12,9 @@ import pytest
 import torch
 
 import data_schemas as ds
-from train.common import lr_at
 from train.curriculum import CurriculumSampler, from_examples, load_curriculum
 from train.data import DataError, from_workspace, load_manifest
+from train.losses import lr_at
 
 
 def test_warmup_then_cosine_by_hand():
@@ -60,9 +60,12 @@ def tiered_rows(ws) -> pl.DataFrame:
         .otherwise(pl.lit("hard"))
     )
     return df.with_columns(
-        rank.alias("rank"), pl.col("dataset").alias("pool"), pl.lit(True).alias("kept"),
-        pl.lit(None, pl.String).alias("filter_reason"), tier.alias("tier"),
-    )  # fmt: skip
+        rank.alias("rank"),
+        pl.col("dataset").alias("pool"),
+        pl.lit(True).alias("kept"),
+        pl.lit(None, pl.String).alias("filter_reason"),
+        tier.alias("tier"),
+    )
 
 
 @pytest.mark.slow
@@ -165,7 +168,7 @@ def test_sft_learns_the_answer_format_on_a_fixed_batch(sample_workspace, tiny_in
 
 
 def test_sft_refuses_the_fake_backend(sample_workspace, tmp_path):
-    from curate.models.backend import FakeBackend
+    from curate.models.fake import FakeBackend
     from train.sft import SFTConfig, train_sft
 
     rows = from_workspace(sample_workspace, "coda", None)[:2]

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 import data_schemas as ds
 from curate.cli import app
-from curate.models.backend import FakeBackend
+from curate.models.fake import FakeBackend
 from curate.rewards import match_iou
 from curate.score import ScoreConfig, run_score
 from curate.tier import (

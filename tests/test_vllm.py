@@ -20,9 +20,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from curate.models.backend import BackendError, Completion, GenConfig, Request, load_backend
+from curate.models.backend import load_backend
+from curate.models.protocol import BackendError, Completion, GenConfig, Request
 from curate.models.vllm_engine import PYTHON_ENV, VLLMBackend, _worker_devices, load_engine, worker_python
-from curate.score import SELECT_SQL, Run, ScoreConfig, ScoreError, default_run_id, load_image, run_score
+from curate.rewards import parse_answer
+from curate.samples import SAMPLES_SQL, load_image
+from curate.score import Run, ScoreConfig, ScoreError, default_run_id, run_score
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = REPO / ".venv" / "bin"
@@ -52,7 +55,7 @@ def engines():
 def requests(sample_workspace):
     """Eight real samples of the embedded data (rec and ground, several datasets)."""
     with sample_workspace.connect(read_only=True) as con:
-        rows = con.sql(SELECT_SQL, params={"dataset": None, "split": None, "task": None}).to_arrow_table()
+        rows = con.sql(SAMPLES_SQL, params={"dataset": None, "split": None, "task": None}).to_arrow_table()
     rows = rows.to_pylist()
     picked = [r for r in rows if r["task"] == "rec"][:4] + [r for r in rows if r["task"] == "ground"][:4]
     out = []
@@ -82,8 +85,10 @@ def test_greedy_answers_and_logprobs_equal_the_transformers_engine(engines, requ
         assert len(set(a.token_ids)) > 3  # a sharp test: real answers, not one repeated token
         np.testing.assert_allclose(a.token_logprobs, b.token_logprobs, atol=TOL, rtol=0)
         assert abs(a.mean_logprob - b.mean_logprob) <= TOL
-        assert a.ok == b.ok and np.array_equal(a.boxes, b.boxes) and a.input_size == b.input_size
-    assert sum(g[0].ok for g in got) >= len(requests) // 2  # the trained tiny model answers in format
+        assert a.input_size == b.input_size  # the same text and input size: the same scored answer
+    assert (
+        sum(parse_answer(g[0].text).ok for g in got) >= len(requests) // 2
+    )  # the trained tiny model answers in format
     # teacher-forced log-probs of given answers (the protocol's logprobs) agree as well
     answers = [[g[0].text, "[[1, 2, 3, 4]]"] for g in ref]
     np.testing.assert_allclose(v.logprobs(requests, answers), t.logprobs(requests, answers), atol=TOL, rtol=0)
@@ -301,7 +306,7 @@ def test_run_ids_keep_the_transformers_engine_and_separate_vllm():
 
 
 def test_a_run_resumes_only_with_the_engine_it_started_with(fresh_workspace):
-    from curate.models.backend import FakeBackend
+    from curate.models.fake import FakeBackend
     from curate.score import _write_meta
     from curate.workspace import now
 

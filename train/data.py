@@ -15,9 +15,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import data_schemas as ds
+from curate.errors import CurateError
+from curate.samples import select_samples
 
 
-class DataError(Exception):
+class DataError(CurateError):
     """Unusable training data (missing columns, missing images): reported as one line."""
 
 
@@ -74,25 +76,23 @@ def check_image_paths(rows: list[Example], where: str) -> None:
         )
 
 
-FROM_SAMPLES_SQL = """
-SELECT s.sample_id, s.dataset, s.split, s.task,
-       i.image_root || '/' || i.file_name AS image_path, i.width, i.height,
-       s.prompt_text, s.category, s.boxes,
-       'none' AS tier, 0.0 AS s_diff, 0 AS stage, 1.0 AS weight
-FROM samples s JOIN images i USING (image_id)
-WHERE ($dataset IS NULL OR s.dataset = $dataset) AND ($split IS NULL OR s.split = $split)
-  AND ($task IS NULL OR s.task = $task)
-ORDER BY s.sample_id
-"""
+# A sample that was never scored, as a manifest row: tier "none", stage 0, weight 1.
+UNCURATED = {
+    "tier": ("none", pa.string()),
+    "s_diff": (0.0, pa.float64()),
+    "stage": (0, pa.int32()),
+    "weight": (1.0, pa.float64()),
+}
 
 
 def from_workspace(ws, dataset: str | None, split: str | None, task: str | None = None, check_images=True):
     """Manifest rows for every sample of ``dataset``/``split`` in the workspace database."""
     with ws.connect(read_only=True) as con:
-        table = con.sql(
-            FROM_SAMPLES_SQL, params={"dataset": dataset, "split": split, "task": task}
-        ).to_arrow_table()
-    if table.num_rows == 0:
+        table = select_samples(con, dataset, split, task)
+    n = table.num_rows
+    for name, (value, kind) in UNCURATED.items():
+        table = table.append_column(name, pa.array([value] * n, kind))
+    if n == 0:
         raise DataError(f"{ws.db_path}: no samples for dataset={dataset} split={split} task={task}")
     rows = _examples(ds.conform(table, ds.MANIFEST))
     if check_images:

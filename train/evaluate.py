@@ -1,8 +1,7 @@
 """`train eval`: greedy answers on a manifest or a dataset split, scored with the reward code.
 
-One pass: batch the examples -> one greedy answer each (temperature 0, k = 1) -> ``sanitize`` +
-``match_iou`` (curate.rewards, the same code that scores curation rollouts and GRPO rewards) ->
-metrics over the whole set and per task, dataset, category, condition and object size.
+One pass: batch the examples -> one greedy answer each (temperature 0, k = 1) -> ``score_answer``
+(curate.rewards, the same function that scores curation rollouts and GRPO rewards) -> metrics over the whole set and per task, dataset, category, condition and object size.
 
 Metrics (every one in [0, 1]; the Markdown table prints them in %):
 - ``format_rate``: share of samples whose answer parsed and survived ``sanitize``.
@@ -37,10 +36,16 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import duckdb
 import numpy as np
+import pyarrow as pa
 
-from curate.rewards import match_iou, sanitize
-from train.common import gt_boxes, load_rgb, requests_for
+from curate.models.adapters import Adapter
+from curate.models.budget import RULE, batch_budget
+from curate.models.protocol import Completion, GenConfig
+from curate.rewards import score_answer
+from curate.samples import IMAGE_ERRORS, gt_boxes, load_rgb, requests_for
+from curate.workspace import WorkspaceError, write_file_atomic
 from train.data import DataError, Example
 
 SIZE_SMALL = 32**2  # COCO's area thresholds (pixels^2)
@@ -131,8 +136,6 @@ class EvalResult:
 
     def to_json(self, path: str | os.PathLike) -> Path:
         """Write the result as JSON via a temp file + rename (a reader never sees half a file)."""
-        from curate.workspace import write_file_atomic
-
         return write_file_atomic(Path(path), json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n")
 
     @classmethod
@@ -196,14 +199,16 @@ def _score_of(mean_logprob: float) -> float:
     return float(math.exp(min(0.0, mean_logprob))) if math.isfinite(mean_logprob) else 0.0
 
 
-def score_sample(e: Example, completion, condition: str = UNKNOWN) -> SampleResult:
-    """One example and its greedy answer -> its result (the same sanitise + IoU as scoring)."""
-    gt = gt_boxes(e)
-    if completion.ok:
-        boxes, reason = sanitize(completion.boxes, e.width, e.height)
-    else:
-        boxes, reason = np.zeros((0, 4)), completion.reason or "unparsed"
-    ok = reason is None
+def score_sample(
+    e: Example, completion: Completion, adapter: Adapter, condition: str = UNKNOWN
+) -> SampleResult:
+    """One example and its greedy answer (raw, from a backend with ``adapter``) -> its result,
+    scored by ``score_answer`` as in `curate score`."""
+    gt = gt_boxes(e.boxes)
+    size = (int(e.width), int(e.height))
+    s = score_answer(
+        completion.text, gt, e.width, e.height, to_pixels=adapter.pixel_mapper(size, completion.input_size)
+    )
     area = _mean_area(gt)
     return SampleResult(
         sample_id=e.sample_id,
@@ -215,13 +220,13 @@ def score_sample(e: Example, completion, condition: str = UNKNOWN) -> SampleResu
         size=size_bucket(area),
         area=area,
         n_gt=len(gt),
-        ok=ok,
-        reason=reason,
-        iou=float(match_iou(boxes, gt)) if ok else 0.0,
+        ok=s.ok,
+        reason=None if s.ok else s.reason,
+        iou=float(s.iou),
         score=_score_of(float(completion.mean_logprob)),
-        boxes=np.asarray(boxes, dtype=np.float64).tolist() if ok else [],
+        boxes=s.boxes.tolist() if s.ok else [],
         text=str(completion.text),
-        truncated=not getattr(completion, "finished", True),
+        truncated=not completion.finished,
     )
 
 
@@ -365,11 +370,9 @@ def summarize(results: Sequence[SampleResult], gt: Sequence[np.ndarray], meta=No
 # ----------------------------------------------------------------------------------------------
 # the pass
 def _load_image(path: str):
-    from PIL import UnidentifiedImageError
-
     try:
         return load_rgb(path)
-    except (OSError, UnidentifiedImageError, ValueError) as e:
+    except IMAGE_ERRORS as e:
         raise DataError(f"{path}: cannot read image: {type(e).__name__}: {e}") from None
 
 
@@ -391,9 +394,6 @@ def evaluate(
     ``progress(done, total)`` is called after each batch. ``max_new_tokens`` None: each batch's
     answer budget from its targets (curate/models/budget.py); a number: that many for every answer.
     """
-    from curate.models.backend import GenConfig
-    from curate.models.budget import RULE, batch_budget
-
     if not examples:
         raise ValueError("nothing to evaluate: no examples")
     if batch_size < 1:
@@ -409,7 +409,7 @@ def evaluate(
         if len(groups) != len(batch) or any(len(g) < 1 for g in groups):
             raise RuntimeError(f"backend returned {len(groups)} answer groups for {len(batch)} requests")
         for e, group in zip(batch, groups, strict=True):
-            results.append(score_sample(e, group[0], conditions.get(e.sample_id, UNKNOWN)))
+            results.append(score_sample(e, group[0], backend.adapter, conditions.get(e.sample_id, UNKNOWN)))
         if progress is not None:
             progress(len(results), len(examples))
     meta = {
@@ -423,16 +423,11 @@ def evaluate(
         "seed": seed,
         "batch_size": batch_size,
     }
-    return summarize(results, [gt_boxes(e) for e in examples], meta)
+    return summarize(results, [gt_boxes(e.boxes) for e in examples], meta)
 
 
 def conditions_from_workspace(ws, sample_ids: Iterable[str]) -> dict[str, str]:
     """sample_id -> ``samples.condition`` from the workspace database (opened read-only)."""
-    import duckdb
-    import pyarrow as pa
-
-    from curate.workspace import WorkspaceError
-
     ids = pa.table({"sample_id": pa.array(list(dict.fromkeys(sample_ids)), pa.string())})
     with ws.connect(read_only=True) as con:
         try:

@@ -1,4 +1,5 @@
-"""GRPO math as small pure functions: group advantages, the clipped objective, the k3 KL, averaging.
+"""GRPO math as small pure functions: group advantages, the clipped objective, the k3 KL, averaging;
+and the learning-rate schedule GRPO and SFT share (``lr_at``).
 
 Notation (shapes in comments): B prompts, G completions each, N = B * G rows ordered prompt-major
 (row b * G + g), T completion positions (right-padded; ``mask`` marks real tokens, EOS included).
@@ -33,6 +34,7 @@ Edge cases, decided once here:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -210,3 +212,13 @@ def gradient_variance(
         return None
     nw = n_units * weight
     return max((nw * nw * unit_sq_sum - n_units * step_sq_norm) / (n_units - 1), 0.0)
+
+
+def lr_at(step: int, total: int, peak: float, warmup_frac: float = 0.1, min_ratio: float = 0.0) -> float:
+    """Linear warm-up over ``warmup_frac * total`` steps, then cosine decay to ``min_ratio * peak``
+    (the paper's 10% warm-up then cosine). ``step`` counts from 0."""
+    warm = max(1, round(warmup_frac * total)) if warmup_frac > 0 else 0
+    if step < warm:
+        return peak * (step + 1) / warm
+    progress = (step - warm) / max(1, total - warm)
+    return peak * (min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))

@@ -20,14 +20,20 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from train.common import lr_at, pad_right, requests_for, seed_everything
+from curate.config import config_json
+from curate.models.backend import load_backend
+from curate.models.hf import TransformersBackend
+from curate.models.sampling import completion_logprobs
+from curate.samples import requests_for
+from train.checkpoint import seed_everything
 from train.curriculum import Curriculum, CurriculumSampler, from_examples
 from train.data import Example
+from train.losses import lr_at
 
 
 @dataclass(frozen=True)
@@ -55,10 +61,19 @@ def answer_tokens(backend, batch: list[Example], sizes) -> list[list[int]]:
     return backend.encode_answers(texts)
 
 
+def pad_right(seqs: Sequence[Sequence[int]], pad_id: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """[N, T] ids and bool mask from ragged token lists (right padding)."""
+    t = max((len(s) for s in seqs), default=0)
+    ids = torch.full((len(seqs), t), pad_id, dtype=torch.long)
+    mask = torch.zeros((len(seqs), t), dtype=torch.bool)
+    for i, s in enumerate(seqs):
+        ids[i, : len(s)] = torch.tensor(list(s), dtype=torch.long)
+        mask[i, : len(s)] = True
+    return ids, mask
+
+
 def sft_loss(backend, batch: list[Example]) -> tuple[torch.Tensor, int]:
     """Mean negative log-likelihood of the target answer tokens; (loss, n_tokens)."""
-    from curate.models.sampling import completion_logprobs
-
     inputs, sizes = backend.prepare(requests_for(batch))
     ids, mask = pad_right(answer_tokens(backend, batch, sizes), backend.pad_id)
     ids, mask = ids.to(backend.device), mask.to(backend.device)
@@ -70,8 +85,6 @@ def sft_loss(backend, batch: list[Example]) -> tuple[torch.Tensor, int]:
 def train_sft(data: Curriculum | Sequence[Example], cfg: SFTConfig, backend=None, log=print) -> Path:
     """Fine-tune ``cfg.model`` on a schedule over ``cfg.steps`` (``train.curriculum.load_curriculum``)
     or on rows in hand (one stage, by ``weight``); saves model + processor + metrics to ``cfg.out``."""
-    from curate.models.backend import TransformersBackend, load_backend
-
     curriculum = data if isinstance(data, Curriculum) else from_examples(list(data), cfg.steps)
     if curriculum.total_steps != cfg.steps:
         raise ValueError(f"the schedule covers {curriculum.total_steps} steps, SFT runs {cfg.steps}")
@@ -87,7 +100,7 @@ def train_sft(data: Curriculum | Sequence[Example], cfg: SFTConfig, backend=None
     )
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "sft_config.json").write_text(json.dumps(asdict(cfg), indent=2))
+    (out / "sft_config.json").write_text(config_json(cfg))
     (out / "curriculum.json").write_text(json.dumps(curriculum.describe(), indent=2, default=str))
     sampler = CurriculumSampler(curriculum, cfg.seed)  # GRPO's: the same seed draws the same rows
     metrics = open(out / "metrics.jsonl", "w")
@@ -106,9 +119,14 @@ def train_sft(data: Curriculum | Sequence[Example], cfg: SFTConfig, backend=None
         opt.step()
         ema = loss.item() if ema is None else 0.9 * ema + 0.1 * loss.item()
         row = dict(
-            step=step + 1, stage=stage.index, loss=loss.item(), loss_ema=ema, lr=lr, grad_norm=float(gn),
+            step=step + 1,
+            stage=stage.index,
+            loss=loss.item(),
+            loss_ema=ema,
+            lr=lr,
+            grad_norm=float(gn),
             tokens=n_tok,
-        )  # fmt: skip
+        )
         metrics.write(json.dumps(row) + "\n")
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
             rate = (step + 1) / (time.perf_counter() - t0)

@@ -2,7 +2,9 @@
 sampling and tiny real models built offline.
 
 - ``adapters``: prompts, answer conventions and the coordinate maps of each model family.
-- ``backend``: ``Backend`` protocol, ``TransformersBackend``, ``FakeBackend``, ``load_backend``.
+- ``protocol``: ``Request``, ``GenConfig``, the raw ``Completion``, the ``Backend`` protocol.
+- ``hf`` (``TransformersBackend``), ``fake`` (``FakeBackend``), ``fingerprint``; ``backend``:
+  ``load_backend`` (what ``--model`` names).
 - ``sampling``: G samples per prompt from one prefill; teacher-forced log-probs.
 - ``tiny``: ``build_tiny`` (``python -m curate.models.tinymodel OUT --family internvl``).
 
@@ -11,18 +13,10 @@ package for the fake backend or the adapters stays cheap.
 """
 
 from curate.models.adapters import ADAPTERS, PROMPT_VERSION, Adapter, family_of, get_adapter
-from curate.models.backend import (
-    EMBEDDED_BASE,
-    EMBEDDED_TINY,
-    Backend,
-    BackendError,
-    Completion,
-    FakeBackend,
-    GenConfig,
-    Request,
-    TransformersBackend,
-    load_backend,
-)
+from curate.models.backend import EMBEDDED_BASE, EMBEDDED_TINY, load_backend
+from curate.models.fake import FakeBackend
+from curate.models.hf import TransformersBackend
+from curate.models.protocol import Backend, BackendError, Completion, GenConfig, Request
 
 __all__ = [
     "ADAPTERS",

@@ -364,9 +364,15 @@ def prefix_logprobs(
     mm = encode_images(model, inputs)
     extra = {} if mm is not None else _pixel_kwargs(model, inputs, 1)
     out = _forward(
-        model, mm, input_ids=ids, attention_mask=pmask, position_ids=pos, use_cache=True, logits_to_keep=1,
+        model,
+        mm,
+        input_ids=ids,
+        attention_mask=pmask,
+        position_ids=pos,
+        use_cache=True,
+        logits_to_keep=1,
         **extra,
-    )  # fmt: skip
+    )
     first = out.logits[:, -1].float().repeat_interleave(k, 0)  # [B*k, V]: predicts completion token 0
     cache = out.cache
     cache.batch_repeat_interleave(k)  # [B, ...] -> [B*k, ...], differentiable

@@ -7,12 +7,14 @@ both sides of a pipe.
 - ``VLLMBackend`` (the project's process, ``.venv``) implements the ``Backend`` protocol exactly as
   ``TransformersBackend`` does: the checkpoint's own processor builds each prompt with the family
   adapter's messages and the chat template, and tokenizes it; answers come back as token ids and
-  raw-policy log-probs, are decoded with the same tokenizer and parsed by the same
-  ``make_completion``, so score/eval code, tables, parts, resume and rank sharding are unchanged.
+  raw-policy log-probs, are decoded with the same tokenizer and returned as the same raw
+  ``Completion`` (scored by ``curate.rewards.score_answer``), so score/eval code, tables, parts,
+  resume and rank sharding are unchanged.
 - The worker (``.venv-vllm/bin/python curate/models/vllm_engine.py serve``) holds one in-process
   ``vllm.LLM`` and only generates: token ids in, token ids and log-probs out. Its half of this file
   imports nothing but the standard library, PIL and vllm (it never imports ``curate``), so the two
-  transformers versions never meet in one interpreter.
+  transformers versions never meet in one interpreter. That is why the project's own modules are
+  imported inside the project-side functions, not at the top of this file.
 
 Protocol: one JSON object per line each way, over the worker's stdin/stdout. A request line may
 announce ``payload`` bytes that follow it raw (the images, RGB, row-major, in request order).
@@ -52,10 +54,22 @@ SUPPRESS_BIAS = -100.0  # vLLM clamps logit_bias to [-100, 100]
 MAX_TEMPERATURE = 2.0  # vLLM refuses a higher one
 # A torchrun/accelerate rank's variables: vLLM would read them as its own distributed setup.
 _LAUNCHER_VARS = (
-    "RANK", "WORLD_SIZE", "LOCAL_RANK", "LOCAL_WORLD_SIZE", "GROUP_RANK", "GROUP_WORLD_SIZE", "ROLE_RANK",
-    "ROLE_WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT", "TORCHELASTIC_RUN_ID", "TORCHELASTIC_RESTART_COUNT",
-    "TORCHELASTIC_MAX_RESTARTS", "ACCELERATE_MIXED_PRECISION", "ACCELERATE_USE_CPU",
-)  # fmt: skip
+    "RANK",
+    "WORLD_SIZE",
+    "LOCAL_RANK",
+    "LOCAL_WORLD_SIZE",
+    "GROUP_RANK",
+    "GROUP_WORLD_SIZE",
+    "ROLE_RANK",
+    "ROLE_WORLD_SIZE",
+    "MASTER_ADDR",
+    "MASTER_PORT",
+    "TORCHELASTIC_RUN_ID",
+    "TORCHELASTIC_RESTART_COUNT",
+    "TORCHELASTIC_MAX_RESTARTS",
+    "ACCELERATE_MIXED_PRECISION",
+    "ACCELERATE_USE_CPU",
+)
 
 
 # ==============================================================================================
@@ -69,7 +83,8 @@ def load_engine(
     tensor_parallel_size: int = 1,
 ):
     """The backend for ``--engine`` (``transformers``: ``load_backend``; ``vllm``: ``VLLMBackend``)."""
-    from curate.models.backend import BackendError, load_backend
+    from curate.models.backend import load_backend
+    from curate.models.protocol import BackendError
 
     if engine == "transformers":
         if tensor_parallel_size != 1:
@@ -88,38 +103,19 @@ def load_engine(
 
 
 def resolve_model(spec: str) -> tuple[Path, str]:
-    """(checkpoint folder, name) for a ``--model`` value; vLLM loads folders (hub ids from the cache)."""
-    from curate.models.backend import (
-        EMBEDDED_BASE,
-        EMBEDDED_HOW,
-        EMBEDDED_TINY,
-        BackendError,
-        _cached_snapshot,
-    )
+    """(checkpoint folder, name) for a ``--model`` value, resolved as ``load_backend`` resolves it;
+    vLLM loads folders (hub ids from the cache)."""
+    from curate.models.backend import is_fake, model_source
+    from curate.models.hf import cached_snapshot
+    from curate.models.protocol import BackendError
 
     spec = str(spec).strip()
-    if spec == "fake" or spec.startswith("fake:"):
+    if is_fake(spec):
         raise BackendError("the fake model has no vLLM engine: use --engine transformers with --model fake")
-    if spec in EMBEDDED_HOW:  # the embedded models, as load_backend names them
-        folder = EMBEDDED_TINY if spec == "tiny" else EMBEDDED_BASE
-        if not (folder / "config.json").is_file():
-            raise BackendError(
-                f"the embedded {spec} model is missing ({folder}): build it with {EMBEDDED_HOW[spec]}"
-            )
-        return folder, spec
-    path = Path(os.path.expanduser(spec))
-    if path.is_dir():
-        if not (path / "config.json").is_file():
-            raise BackendError(f"model folder {spec} has no config.json")
-        return path.resolve(), spec
-    if (
-        path.exists()
-        or spec.startswith((".", "/", "~"))
-        or spec.count("/") > 1
-        or os.sep in spec.replace("/", "")
-    ):
-        raise BackendError(f"model folder not found: {spec}")
-    snap = _cached_snapshot(spec)
+    src = model_source(spec)
+    if isinstance(src, Path):
+        return src.resolve(), spec
+    snap = cached_snapshot(src)
     if snap is None:
         raise BackendError(f"model {spec!r} is not a local folder nor in the Hugging Face cache")
     return snap, spec
@@ -127,7 +123,7 @@ def resolve_model(spec: str) -> tuple[Path, str]:
 
 def worker_python() -> Path:
     """The interpreter of the vLLM environment, or a one-line BackendError saying how to build it."""
-    from curate.models.backend import BackendError
+    from curate.models.protocol import BackendError
 
     given = os.environ.get(PYTHON_ENV)
     py = Path(given) if given else VENV / "bin" / "python"
@@ -139,7 +135,7 @@ def worker_python() -> Path:
 
 def _worker_devices(tensor_parallel_size: int) -> str | None:
     """CUDA_VISIBLE_DEVICES for this rank's worker under torchrun: GPUs [r*tp, (r+1)*tp)."""
-    from curate.models.backend import BackendError
+    from curate.models.protocol import BackendError
 
     local, per_node = int(os.environ.get("LOCAL_RANK", "0")), int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
     if per_node <= 1:
@@ -188,7 +184,7 @@ class _Worker:
         return lines[-1][:300] if lines else ""
 
     def _read(self) -> dict:
-        from curate.models.backend import BackendError
+        from curate.models.protocol import BackendError
 
         line = self.proc.stdout.readline()
         if not line:
@@ -204,7 +200,7 @@ class _Worker:
         return msg
 
     def call(self, msg: dict, payload: bytes = b"") -> dict:
-        from curate.models.backend import BackendError
+        from curate.models.protocol import BackendError
 
         try:
             self.proc.stdin.write(json.dumps({**msg, "payload": len(payload)}).encode() + b"\n")
@@ -263,7 +259,9 @@ class VLLMBackend:
         import weakref
 
         from curate.models.adapters import PROMPT_VERSION, Adapter, family_of, get_adapter, vision_token_ids
-        from curate.models.backend import BackendError, _first_line, fingerprint_dir
+        from curate.models.fingerprint import fingerprint_dir
+        from curate.models.hf import first_line
+        from curate.models.protocol import BackendError
 
         if tensor_parallel_size < 1:
             raise BackendError(f"--tensor-parallel-size must be >= 1, got {tensor_parallel_size}")
@@ -283,7 +281,7 @@ class VLLMBackend:
             except OSError:  # no generation_config.json: what the model's own config says
                 gen_config = GenerationConfig.from_model_config(config)
         except Exception as e:  # transformers raises many types; the user needs one line
-            raise BackendError(f"cannot load model {str(folder)!r}: {_first_line(e)}") from e
+            raise BackendError(f"cannot load model {str(folder)!r}: {first_line(e)}") from e
         self.tokenizer = getattr(self.processor, "tokenizer", self.processor)
         self.family = family_of(getattr(config, "model_type", None))
         self.adapter = get_adapter(self.family)
@@ -307,10 +305,14 @@ class VLLMBackend:
         env.setdefault("HF_HUB_OFFLINE", "1")
         env.pop("PYTHONPATH", None)  # the worker must not see .venv's packages
         options = dict(
-            protocol=PROTOCOL, model=str(folder), trust_remote_code=trust_remote_code, dtype=dtype,
-            tensor_parallel_size=tensor_parallel_size, max_model_len=max_model_len,
+            protocol=PROTOCOL,
+            model=str(folder),
+            trust_remote_code=trust_remote_code,
+            dtype=dtype,
+            tensor_parallel_size=tensor_parallel_size,
+            max_model_len=max_model_len,
             gpu_memory_utilization=gpu_memory_utilization,
-        )  # fmt: skip
+        )
         self._worker = _Worker(py, options, env)
         self._finalizer = weakref.finalize(self, _stop, self._worker.proc, self._worker.log.name)
         self.info = self._worker.info  # vllm version, device, dtype, seconds to load
@@ -322,7 +324,7 @@ class VLLMBackend:
     # ---- inputs ---------------------------------------------------------------------------------
     def prepare(self, requests):
         """(prompt token ids, RGB images at the request's size, input size) per request."""
-        from curate.models.backend import BackendError
+        from curate.models.protocol import BackendError
 
         ids, images = [], []
         for r in requests:
@@ -357,7 +359,7 @@ class VLLMBackend:
 
     # ---- protocol -------------------------------------------------------------------------------
     def sample(self, requests, k: int, gen):
-        from curate.models.backend import BackendError, make_completion, request_seed
+        from curate.models.protocol import BackendError, Completion, request_seed
 
         if k < 1:
             raise ValueError(f"k must be >= 1, got {k}")
@@ -374,17 +376,23 @@ class VLLMBackend:
                 row["seed"] = request_seed(gen.seed, r) >> 2  # vLLM adds j < n to it per answer
             reply = self._worker.call(
                 dict(
-                    op="generate", requests=rows, n=k, temperature=gen.temperature, top_p=gen.top_p,
-                    max_tokens=gen.max_new_tokens, suppress=list(self.suppress_ids), stop=list(self.eos_ids),
+                    op="generate",
+                    requests=rows,
+                    n=k,
+                    temperature=gen.temperature,
+                    top_p=gen.top_p,
+                    max_tokens=gen.max_new_tokens,
+                    suppress=list(self.suppress_ids),
+                    stop=list(self.eos_ids),
                 ),
                 payload,
-            )  # fmt: skip
-            for r, answers, size in zip(chunk, reply["outputs"], sizes, strict=True):
+            )
+            for answers, size in zip(reply["outputs"], sizes, strict=True):
                 group = []
                 for a in answers:
                     ids, fin = a["ids"], bool(a["finished"])
                     text = self.tokenizer.decode(ids[:-1] if fin and ids else ids, skip_special_tokens=False)
-                    group.append(make_completion(self.adapter, r, text, ids, a["logprobs"], size, fin))
+                    group.append(Completion.of(text, ids, a["logprobs"], size, fin))
                 out.append(group)
         return out
 

@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import data_schemas as ds
-from curate.models.backend import FakeBackend
+from curate.models.fake import FakeBackend
 from curate.score import RankLock, Run, ScoreConfig, ScoreError, run_score
 from curate.workspace import Workspace
 
@@ -49,9 +49,14 @@ def copy_ws(src: Workspace, dst: Path) -> Workspace:
 
 def start(cmd: list[str]) -> subprocess.Popen:
     return subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-        env=python_env(), cwd=REPO,
-    )  # fmt: skip
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        env=python_env(),
+        cwd=REPO,
+    )
 
 
 def kill9(proc: subprocess.Popen) -> None:
@@ -65,8 +70,21 @@ def kill9(proc: subprocess.Popen) -> None:
 # ----------------------------------------------------------------------------------------------
 # the scorer
 
-SCORE = ["score", "--model", "fake", "--samples", "8", "--part-size", "8", "--batch-size", "1",
-         "--dataset", "bdd100k", "--run-id", "k"]  # fmt: skip
+SCORE = [
+    "score",
+    "--model",
+    "fake",
+    "--samples",
+    "8",
+    "--part-size",
+    "8",
+    "--batch-size",
+    "1",
+    "--dataset",
+    "bdd100k",
+    "--run-id",
+    "k",
+]
 SCORE_CFG = ScoreConfig(model="fake", n_samples=8, part_size=8, batch_size=1, dataset="bdd100k", run_id="k")
 
 
@@ -193,10 +211,36 @@ def without_time(rows: list[dict]) -> list[dict]:
 
 
 def train_cmd(ws: Path, manifest: Path, run_id: str, *extra: str) -> list[str]:
-    return [str(BIN / "train"), "run", "--manifest", str(manifest), "--model", "tiny", "-w", str(ws),
-            "--run-id", run_id, "--max-steps", "5", "--batch-size", "8", "--micro-batch-size", "4",
-            "--group-size", "4", "--max-new-tokens", "16", "--lr", "1e-4", "--checkpoint-every", "1",
-            "--num-iterations", "2", "--no-progress", *extra]  # fmt: skip
+    return [
+        str(BIN / "train"),
+        "run",
+        "--manifest",
+        str(manifest),
+        "--model",
+        "tiny",
+        "-w",
+        str(ws),
+        "--run-id",
+        run_id,
+        "--max-steps",
+        "5",
+        "--batch-size",
+        "8",
+        "--micro-batch-size",
+        "4",
+        "--group-size",
+        "4",
+        "--max-new-tokens",
+        "16",
+        "--lr",
+        "1e-4",
+        "--checkpoint-every",
+        "1",
+        "--num-iterations",
+        "2",
+        "--no-progress",
+        *extra,
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -212,8 +256,14 @@ def refcoco_manifest(sample_workspace, tmp_path_factory) -> Path:
 @pytest.mark.slow
 def test_kill_9_the_trainer_then_resume_continues_the_metrics_exactly(refcoco_manifest, tmp_path):
     ws = tmp_path / "ws"
-    whole = subprocess.run(train_cmd(ws, refcoco_manifest, "whole"), capture_output=True, text=True,
-                           env=python_env(), cwd=REPO, timeout=300)  # fmt: skip
+    whole = subprocess.run(
+        train_cmd(ws, refcoco_manifest, "whole"),
+        capture_output=True,
+        text=True,
+        env=python_env(),
+        cwd=REPO,
+        timeout=300,
+    )
     assert whole.returncode == 0, whole.stderr[-2000:]
     proc = start(train_cmd(ws, refcoco_manifest, "cut"))
     ckpt = ws / "runs" / "cut" / "checkpoints"
@@ -225,8 +275,14 @@ def test_kill_9_the_trainer_then_resume_continues_the_metrics_exactly(refcoco_ma
     kill9(proc)
     steps = [r["step"] for r in read_json_lines(ws / "runs" / "cut" / "metrics.jsonl")]
     assert 2 <= len(steps) < 5, steps
-    res = subprocess.run(train_cmd(ws, refcoco_manifest, "cut", "--resume"), capture_output=True, text=True,
-                         env=python_env(), cwd=REPO, timeout=300)  # fmt: skip
+    res = subprocess.run(
+        train_cmd(ws, refcoco_manifest, "cut", "--resume"),
+        capture_output=True,
+        text=True,
+        env=python_env(),
+        cwd=REPO,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     assert "resumed cut from step-00000" in res.stdout
     a = read_json_lines(ws / "runs" / "whole" / "metrics.jsonl")
@@ -236,7 +292,7 @@ def test_kill_9_the_trainer_then_resume_continues_the_metrics_exactly(refcoco_ma
 
 
 def test_a_checkpoint_folder_left_mid_rename_is_ignored(tmp_path):
-    from train.grpo import STATE, checkpoints
+    from train.checkpoint import STATE, checkpoints
 
     root = tmp_path / "run" / "checkpoints"
     for name in ("step-000002", "step-000003.tmp", "step-000004"):

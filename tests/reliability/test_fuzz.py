@@ -168,13 +168,15 @@ def test_match_iou_is_finite_and_in_range_on_any_numbers(a, b):
 # the GRPO reward: the trainer's scoring of decoded answers, for every model family
 
 
-class _Tokenizer:
-    """``decode`` of a token row is the text we put there (one fake token per answer)."""
+class _Decoder:
+    """``decode`` of a token row is the text we put there (one fake token per answer, then EOS)."""
 
-    def __init__(self, texts):
+    def __init__(self, texts, adapter):
         self.texts = texts
+        self.adapter = adapter
 
-    def decode(self, ids, skip_special_tokens=False):
+    def decode(self, ids, finished):
+        ids = ids[:-1] if finished and ids else ids
         return self.texts[ids[0]] if ids else ""
 
 
@@ -203,7 +205,7 @@ def test_grpo_rewards_are_finite_and_in_range_for_any_answer(texts, family, w, h
     from curate.models.adapters import get_adapter
     from train.grpo import score_group
 
-    backend = SimpleNamespace(adapter=get_adapter(family), tokenizer=_Tokenizer(texts))
+    backend = _Decoder(texts, get_adapter(family))
     example = SimpleNamespace(width=w, height=h, boxes=gt)
     cfg = SimpleNamespace(iou_weight=alpha, format_weight=beta)
     rows = [[i, 99] for i in range(len(texts))]
@@ -233,9 +235,14 @@ def test_difficulty_is_finite_and_in_range_for_any_rollouts(rows):
 
     df = pl.DataFrame(
         [dict(sample_id=s, iou=i, parsed_ok=ok, label_ok=lab, mean_logprob=lp) for s, i, ok, lab, lp in rows],
-        schema={"sample_id": pl.String, "iou": pl.Float64, "parsed_ok": pl.Boolean, "label_ok": pl.Boolean,
-                "mean_logprob": pl.Float64},
-    )  # fmt: skip
+        schema={
+            "sample_id": pl.String,
+            "iou": pl.Float64,
+            "parsed_ok": pl.Boolean,
+            "label_ok": pl.Boolean,
+            "mean_logprob": pl.Float64,
+        },
+    )
     out = s_diff_frame(df)
     assert out.height == len({r[0] for r in rows})
     for col in ("iou_mean", "iou_var", "iou_max", "format_rate", "p_sem", "s_diff"):
@@ -248,11 +255,18 @@ def test_difficulty_is_finite_and_in_range_for_any_rollouts(rows):
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.text(max_size=400) | nasty_text | st.recursive(
-    st.none() | st.booleans() | st.floats() | st.integers() | st.text(max_size=20),
-    lambda c: st.lists(c, max_size=5) | st.dictionaries(st.sampled_from(["bbox_2d", "bbox", "box", "x"]), c, max_size=3),
-    max_leaves=12,
-))  # fmt: skip
+@given(
+    st.text(max_size=400)
+    | nasty_text
+    | st.recursive(
+        st.none() | st.booleans() | st.floats() | st.integers() | st.text(max_size=20),
+        lambda c: (
+            st.lists(c, max_size=5)
+            | st.dictionaries(st.sampled_from(["bbox_2d", "bbox", "box", "x"]), c, max_size=3)
+        ),
+        max_leaves=12,
+    )
+)
 def test_exchange_answer_and_prompt_parsers_never_raise(value):
     from curate.convert.vlmr1 import extract_expression, parse_box
 
@@ -265,12 +279,38 @@ def test_exchange_answer_and_prompt_parsers_never_raise(value):
 
 
 xml_text = st.lists(
-    st.sampled_from(["<annotation>", "</annotation>", "<object>", "</object>", "<bndbox>", "</bndbox>",
-                     "<xmin>", "</xmin>", "<name>", "</name>", "<filename>", "</filename>", "<size>",
-                     "<width>", "</width>", "12", "-3", "nan", "1e309", "warning", "&amp;", "&x;", "<!DOCTYPE a>",
-                     "<?xml version='1.0'?>", "\x00", "é"]),
+    st.sampled_from(
+        [
+            "<annotation>",
+            "</annotation>",
+            "<object>",
+            "</object>",
+            "<bndbox>",
+            "</bndbox>",
+            "<xmin>",
+            "</xmin>",
+            "<name>",
+            "</name>",
+            "<filename>",
+            "</filename>",
+            "<size>",
+            "<width>",
+            "</width>",
+            "12",
+            "-3",
+            "nan",
+            "1e309",
+            "warning",
+            "&amp;",
+            "&x;",
+            "<!DOCTYPE a>",
+            "<?xml version='1.0'?>",
+            "\x00",
+            "é",
+        ]
+    ),
     max_size=40,
-).map("".join)  # fmt: skip
+).map("".join)
 
 
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -291,12 +331,17 @@ def test_voc_reader_turns_any_bytes_into_one_image_or_one_reject(tmp_path, raw):
 @settings(max_examples=300, deadline=None)
 @given(
     st.binary(max_size=120)
-    | st.builds(lambda obj, p, cut: pickle.dumps(obj, protocol=p)[:cut],
-                st.recursive(st.none() | st.integers() | st.text(max_size=8) | st.floats(),
-                             lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=4), c, max_size=3),
-                             max_leaves=10),
-                st.integers(0, 5), st.integers(0, 200))
-)  # fmt: skip
+    | st.builds(
+        lambda obj, p, cut: pickle.dumps(obj, protocol=p)[:cut],
+        st.recursive(
+            st.none() | st.integers() | st.text(max_size=8) | st.floats(),
+            lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=4), c, max_size=3),
+            max_leaves=10,
+        ),
+        st.integers(0, 5),
+        st.integers(0, 200),
+    )
+)
 def test_safe_loads_only_ever_raises_its_two_errors(raw):
     from curate.safe_pickle import BadPickleError, UnsafePickleError, safe_loads
 

@@ -1,0 +1,131 @@
+"""`train run`'s checkpoints: ``<run>/checkpoints/step-N/`` with the model (safetensors),
+processor, optimizer, step, sampler state, each process's RNG and any rollout batch still in use;
+written to a temporary folder renamed into place, the oldest beyond ``keep`` removed. Also the
+seeding and RNG state of a run."""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import random
+import shutil
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import torch
+
+STATE = "trainer_state.json"
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict:
+    """Python's, numpy's, torch's (and CUDA's) global RNG state as JSON-able data."""
+    py = random.getstate()
+    d = {
+        "python": [py[0], list(py[1]), py[2]],
+        "numpy": [x.tolist() if isinstance(x, np.ndarray) else x for x in np.random.get_state()],
+        "torch": base64.b64encode(torch.get_rng_state().numpy().tobytes()).decode(),
+    }
+    if torch.cuda.is_available():
+        d["cuda"] = base64.b64encode(torch.cuda.get_rng_state().numpy().tobytes()).decode()
+    return d
+
+
+def set_rng_state(d: dict) -> None:
+    random.setstate((d["python"][0], tuple(d["python"][1]), d["python"][2]))
+    kind, keys, pos, has_gauss, cached = d["numpy"]
+    np.random.set_state((kind, np.array(keys, dtype=np.uint32), pos, has_gauss, cached))
+    torch.set_rng_state(torch.frombuffer(bytearray(base64.b64decode(d["torch"])), dtype=torch.uint8))
+    if "cuda" in d and torch.cuda.is_available():
+        torch.cuda.set_rng_state(torch.frombuffer(bytearray(base64.b64decode(d["cuda"])), dtype=torch.uint8))
+
+
+def checkpoints(run_dir: Path) -> list[Path]:
+    """Complete checkpoints, oldest first (a folder is complete once its state file exists)."""
+    root = run_dir / "checkpoints"
+    # exactly step-<digits>: a step-N.tmp folder left by a kill between its state file and the
+    # rename is not a checkpoint (and its name does not parse as a step)
+    found = [
+        p
+        for p in (root.glob("step-*") if root.is_dir() else [])
+        if p.name[5:].isdigit() and p.is_dir() and (p / STATE).is_file()
+    ]
+    return sorted(found, key=lambda p: int(p.name.split("-")[1]))
+
+
+def save_checkpoint(
+    acc, run_dir: Path, step: int, model, processor, opt, sampler, buffer: list[dict] | None, keep: int
+) -> Path:
+    """Model (safetensors), processor, optimizer, step, sampler and every process's RNG and rollout
+    buffer (``RolloutBatch.state()`` each), written to a temporary folder that is renamed into
+    place: a crash mid-save leaves the previous checkpoint as the latest."""
+    final = run_dir / "checkpoints" / f"step-{step:06d}"
+    tmp = final.with_name(final.name + ".tmp")
+    if acc.is_main_process:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+    acc.wait_for_everyone()
+    rank = acc.process_index
+    (tmp / f"rng-{rank}.json").write_text(json.dumps(rng_state()))
+    if buffer is not None:
+        torch.save(buffer, tmp / f"buffer-{rank}.pt")
+    acc.wait_for_everyone()
+    if acc.is_main_process:
+        acc.unwrap_model(model).save_pretrained(tmp / "model", safe_serialization=True)
+        processor.save_pretrained(tmp / "model")
+        torch.save(opt.state_dict(), tmp / "optimizer.pt")
+        state = {
+            "step": step,
+            "sampler": sampler.state(),
+            "world_size": acc.num_processes,
+            "saved_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        }
+        (tmp / STATE).write_text(json.dumps(state))
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(tmp, final)
+        for old in checkpoints(run_dir)[:-keep]:
+            shutil.rmtree(old, ignore_errors=True)
+    acc.wait_for_everyone()
+    return final
+
+
+def load_checkpoint(acc, ckpt: Path, opt, sampler, device) -> tuple[int, list[dict] | None]:
+    """Restore the optimizer, sampler and this process's RNG; (step, its rollout buffer's states
+    or None)."""
+    state = json.loads((ckpt / STATE).read_text())
+    if state["world_size"] != acc.num_processes:
+        raise ValueError(
+            f"{ckpt} was written by {state['world_size']} processes; resume it with as many "
+            f"(this run has {acc.num_processes})"
+        )
+    opt.load_state_dict(torch.load(ckpt / "optimizer.pt", map_location=device, weights_only=True))
+    sampler.load_state(state["sampler"])
+    set_rng_state(json.loads((ckpt / f"rng-{acc.process_index}.json").read_text()))
+    buf_path = ckpt / f"buffer-{acc.process_index}.pt"
+    buffer = torch.load(buf_path, map_location=device, weights_only=True) if buf_path.is_file() else None
+    return int(state["step"]), buffer
+
+
+def find_resumable(runs_dir: str | Path, run_id: str | None) -> Path:
+    """The run to resume: ``run_id``'s folder, or the most recent run with a checkpoint."""
+    root = Path(runs_dir)
+    if run_id is not None:
+        run = root / run_id
+        if not checkpoints(run):
+            raise ValueError(f"run {run_id} has no checkpoint to resume from ({run})")
+        return run
+    runs = (
+        [p for p in root.glob("*") if (p / "config.toml").is_file() and checkpoints(p)]
+        if root.is_dir()
+        else []
+    )
+    if not runs:
+        raise ValueError(f"no run with a checkpoint under {root} to resume")
+    return max(runs, key=lambda p: (checkpoints(p)[-1] / STATE).stat().st_mtime)
