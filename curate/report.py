@@ -26,8 +26,9 @@ import numpy as np
 import polars as pl
 
 from curate import gallery
+from curate.errors import CurateError
 from curate.gallery import CAP, GalleryOutcome
-from curate.tier import TierError, resolve_run
+from curate.tier import TierError, resolve_run, spearman
 from curate.workspace import Workspace, write_file_atomic
 
 TIER_COLORS = {"easy": "#2a9d8f", "medium": "#e9c46a", "hard": "#e76f51"}
@@ -35,7 +36,7 @@ FLAGGED = "#8d99ae"
 TIER_ORDER = ("easy", "medium", "hard")
 
 
-class ReportError(Exception):
+class ReportError(CurateError):
     pass
 
 
@@ -107,8 +108,15 @@ def _plt():
     matplotlib.use("Agg")  # files only, no display
     import matplotlib.pyplot as plt
 
-    plt.rcParams.update({"figure.dpi": 110, "font.size": 9, "axes.titlesize": 10, "axes.spines.top": False,
-                         "axes.spines.right": False})  # fmt: skip
+    plt.rcParams.update(
+        {
+            "figure.dpi": 110,
+            "font.size": 9,
+            "axes.titlesize": 10,
+            "axes.spines.top": False,
+            "axes.spines.right": False,
+        }
+    )
     return plt
 
 
@@ -120,12 +128,26 @@ def fig_iou_scatter(d: ReportData):
     for t in TIER_ORDER:
         g = r.filter(pl.col("kept") & (pl.col("tier") == t))
         jx = rng.uniform(-0.004, 0.004, g.height)
-        ax.scatter(g["iou_mean"] + jx, g["iou_var"], s=9, alpha=0.6, color=TIER_COLORS[t], label=f"{t} ({g.height})",
-                   linewidths=0)  # fmt: skip
+        ax.scatter(
+            g["iou_mean"] + jx,
+            g["iou_var"],
+            s=9,
+            alpha=0.6,
+            color=TIER_COLORS[t],
+            label=f"{t} ({g.height})",
+            linewidths=0,
+        )
     f = r.filter(~pl.col("kept"))
     if f.height:
-        ax.scatter(f["iou_mean"], f["iou_var"], s=16, marker="x", color=FLAGGED, linewidths=0.8,
-                   label=f"flagged ({f.height})")  # fmt: skip
+        ax.scatter(
+            f["iou_mean"],
+            f["iou_var"],
+            s=16,
+            marker="x",
+            color=FLAGGED,
+            linewidths=0.8,
+            label=f"flagged ({f.height})",
+        )
     ax.set_xlabel("mean IoU of the G answers")
     ax.set_ylabel("IoU variance of the G answers")
     ax.set_xlim(-0.02, 1.02)
@@ -147,8 +169,13 @@ def fig_by_dataset(d: ReportData):
         g = d.rows.filter(pl.col("dataset") == name)
         stacks = [g.filter(pl.col("kept") & (pl.col("tier") == t))["s_diff"].to_numpy() for t in TIER_ORDER]
         stacks.append(g.filter(~pl.col("kept"))["s_diff"].to_numpy())
-        ax.hist(stacks, bins=bins, stacked=True, color=[*TIER_COLORS.values(), FLAGGED],
-                label=[*TIER_ORDER, "flagged"])  # fmt: skip
+        ax.hist(
+            stacks,
+            bins=bins,
+            stacked=True,
+            color=[*TIER_COLORS.values(), FLAGGED],
+            label=[*TIER_ORDER, "flagged"],
+        )
         ax.set_title(f"{name} (n={g.height})")
     for ax in axes.flat[len(names) :]:
         ax.set_visible(False)
@@ -201,8 +228,6 @@ def fig_heuristic(d: ReportData):
     has_h = d.rows["heuristic_tier"].null_count() < d.rows.height
     fig, axes = plt.subplots(1, 2 if has_h else 1, figsize=(10 if has_h else 5.5, 4.2), squeeze=False)
     ax = axes[0, 0]
-    from curate.tier import spearman
-
     for t in TIER_ORDER:
         g = d.rows.filter(pl.col("tier") == t)
         ax.scatter(g["h_diff"], g["s_diff"], s=7, alpha=0.5, color=TIER_COLORS[t], label=t, linewidths=0)
@@ -222,8 +247,14 @@ def fig_heuristic(d: ReportData):
         ax.imshow(m, cmap="Blues")
         for i in range(3):
             for j in range(3):
-                ax.text(j, i, str(m[i, j]), ha="center", va="center",
-                        color="white" if m[i, j] > m.max() / 2 else "black")  # fmt: skip
+                ax.text(
+                    j,
+                    i,
+                    str(m[i, j]),
+                    ha="center",
+                    va="center",
+                    color="white" if m[i, j] > m.max() / 2 else "black",
+                )
         ax.set_xticks(range(3), TIER_ORDER)
         ax.set_yticks(range(3), TIER_ORDER)
         ax.set_xlabel("heuristic tier")
@@ -267,13 +298,16 @@ def fig_stages(d: ReportData):
 
 
 FIGURES = {
-    "iou_scatter.png": (fig_iou_scatter, "Each dot is one sample: the mean and the variance of the IoU of its G answers."),
+    "iou_scatter.png": (
+        fig_iou_scatter,
+        "Each dot is one sample: the mean and the variance of the IoU of its G answers.",
+    ),
     "s_diff_by_dataset.png": (fig_by_dataset, "Where each dataset's samples fall on the difficulty scale."),
     "s_diff_by_category.png": (fig_by_category, "Difficulty per object category."),
     "s_diff_by_condition.png": (fig_by_condition, "Difficulty per driving condition (weather, time of day)."),
     "heuristic_vs_model.png": (fig_heuristic, "Does the heuristic scorer rank samples like the model does?"),
     "stages.png": (fig_stages, "What each curriculum stage holds and how its datasets are mixed."),
-}  # fmt: skip
+}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -319,9 +353,13 @@ def render_html(d: ReportData, images: list[tuple[str, str]], gallery_html: str 
     plan = ""
     if d.plan:
         plan = "<p>Manifests: {} schedule, {} stages, {} steps; from score run(s) {}.</p>".format(
-            html.escape(d.plan["schedule"]), len(d.plan["stages"]), d.plan["total_steps"],
-            html.escape(", ".join(r.get("run_id", "?") for r in d.plan.get("source", {}).get("score_runs", []))),
-        )  # fmt: skip
+            html.escape(d.plan["schedule"]),
+            len(d.plan["stages"]),
+            d.plan["total_steps"],
+            html.escape(
+                ", ".join(r.get("run_id", "?") for r in d.plan.get("source", {}).get("score_runs", []))
+            ),
+        )
     figs = "".join(
         f'<figure><img src="{html.escape(name)}" alt="{html.escape(name)}"><figcaption>{html.escape(cap)}'
         f"</figcaption></figure>"

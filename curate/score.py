@@ -25,7 +25,7 @@ import json
 import os
 import re
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -36,6 +36,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import data_schemas as ds
+from curate.config import config_dict
 from curate.difficulty import DEFAULT as DEFAULT_DIFFICULTY
 from curate.difficulty import DifficultyWeights, formulas, get_difficulty, s_diff_frame
 from curate.errors import CurateError
@@ -373,7 +374,7 @@ def _write_meta(run: Run, cfg: ScoreConfig, backend, started) -> dict:
         return _read_meta(run)
     meta = dict(
         run_id=run.run_id,
-        config={**asdict(cfg), "weights": asdict(cfg.weights)},
+        config=config_dict(cfg),
         model=cfg.model,
         model_fingerprint=backend.fingerprint,
         prompt_version=backend.prompt_version,

@@ -50,7 +50,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -58,6 +58,8 @@ import polars as pl
 import pyarrow as pa
 
 import data_schemas as ds
+from curate.config import config_dict
+from curate.errors import CurateError
 from curate.rewards import match_iou, no_spread, total_reward
 from curate.workspace import Workspace, now, replace_rows
 
@@ -70,7 +72,7 @@ TIERS = ("easy", "medium", "hard")
 REASONS = ("label_noise", "no_signal_right", "no_signal_wrong")
 
 
-class TierError(Exception):
+class TierError(CurateError):
     """A tiering that cannot run (no score run, bad fractions): one line."""
 
 
@@ -108,7 +110,7 @@ class TierConfig:
             raise TierError("heuristic weights must be non-negative and not all zero")
 
     def as_dict(self) -> dict[str, Any]:
-        return {**asdict(self), "heuristic": asdict(self.heuristic)}
+        return config_dict(self)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -300,8 +302,13 @@ def tier(
     df = (
         scores.select("sample_id", "iou_mean", "iou_var", "iou_max", "s_diff")
         .join(samples.select(feats), on="sample_id", how="inner")
-        .join(evidence.select("sample_id", "n_answers", "parsed_share", "iou_min", "reward_std", "consensus",
-                              "confidence"), on="sample_id", how="left")
+        .join(
+            evidence.select(
+                "sample_id", "n_answers", "parsed_share", "iou_min", "reward_std", "consensus", "confidence"
+            ),
+            on="sample_id",
+            how="left",
+        )
         .with_columns(
             pl.col("iou_min").fill_null(pl.col("iou_mean")),
             pl.col("parsed_share").fill_null(0.0),
@@ -309,7 +316,7 @@ def tier(
             pl.col("reward_std").fill_null(0.0),
             (pl.col("dataset") if cfg.per_dataset else pl.lit("all")).alias("pool"),
         )
-    )  # fmt: skip
+    )
     df = df.with_columns(heuristic_difficulty(df, "pool", cfg.heuristic).alias("h_diff"))
     df = df.with_columns(filter_reason(cfg).alias("filter_reason")).with_columns(
         pl.col("filter_reason").is_null().alias("kept")
@@ -420,12 +427,22 @@ def run_tier(ws: Workspace, cfg: TierConfig, run_id: str | None = None) -> TierO
             return TierOutcome(run_id, False, result.summary)
         s = result.summary
         run_row = dict(
-            run_id=run_id, scorer=cfg.by, created_at=now(), easy=cfg.easy, hard=cfg.hard,
-            per_dataset=cfg.per_dataset, n_in=s["n_in"], n_kept=s["n_kept"], n_flagged=s["n_flagged"],
-            flagged_by_reason=json.dumps(s["flagged_by_reason"], sort_keys=True), spearman=s["spearman"],
-            params=json.dumps(cfg.as_dict(), sort_keys=True), digest=dig, difficulty=difficulty,
+            run_id=run_id,
+            scorer=cfg.by,
+            created_at=now(),
+            easy=cfg.easy,
+            hard=cfg.hard,
+            per_dataset=cfg.per_dataset,
+            n_in=s["n_in"],
+            n_kept=s["n_kept"],
+            n_flagged=s["n_flagged"],
+            flagged_by_reason=json.dumps(s["flagged_by_reason"], sort_keys=True),
+            spearman=s["spearman"],
+            params=json.dumps(cfg.as_dict(), sort_keys=True),
+            digest=dig,
+            difficulty=difficulty,
             formula=s_diff_formula if cfg.by == "model" else H_DIFF_FORMULA,
-        )  # fmt: skip
+        )
         tables = {
             "tiers": ds.conform(result.table.to_arrow(), ds.TIERS),
             "tier_runs": pa.Table.from_pylist([run_row], schema=ds.TIER_RUNS),

@@ -307,9 +307,17 @@ def test_loss_value_gradient_and_metrics_match_trl(level, loss_type, beta, eps_h
     ours.loss.backward()
     trl_lp = logp.clone().requires_grad_(True)
     theirs, metrics = trl_loss(
-        trl_lp, old, ref, adv, mask, loss_type=loss_type, beta=beta, eps_low=0.2,
-        eps_high=0.2 if eps_high is None else eps_high, kl_ratio=kl_ratio,
-    )  # fmt: skip
+        trl_lp,
+        old,
+        ref,
+        adv,
+        mask,
+        loss_type=loss_type,
+        beta=beta,
+        eps_low=0.2,
+        eps_high=0.2 if eps_high is None else eps_high,
+        kl_ratio=kl_ratio,
+    )
     theirs.backward()
     assert ours.loss.item() == pytest.approx(theirs.item(), rel=1e-6, abs=1e-7)
     assert torch.allclose(mine_lp.grad, trl_lp.grad, rtol=1e-5, atol=1e-7)

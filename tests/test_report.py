@@ -72,7 +72,10 @@ def test_report_cli_and_its_errors(reported, fresh_workspace):
     from curate.models.fake import FakeBackend
     from curate.score import ScoreConfig, run_score
 
-    run_score(fresh_workspace, ScoreConfig(model="fake", n_samples=2, dataset="cctsdb", run_id="u"),
-              backend=FakeBackend())  # fmt: skip
+    run_score(
+        fresh_workspace,
+        ScoreConfig(model="fake", n_samples=2, dataset="cctsdb", run_id="u"),
+        backend=FakeBackend(),
+    )
     with pytest.raises(ReportError, match="curate tier --run-id u"):
         run_report(fresh_workspace, ["u"])

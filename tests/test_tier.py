@@ -39,8 +39,15 @@ GT = [100.0, 100.0, 200.0, 200.0]
 
 
 def sample_row(sid, dataset="coda", rel_size=0.01, occlusion=None, tokens=2, spatial=0, attr=0):
-    return dict(sample_id=sid, dataset=dataset, rel_size=rel_size, occlusion=occlusion, expr_tokens=tokens,
-                expr_spatial=spatial, expr_attr=attr)  # fmt: skip
+    return dict(
+        sample_id=sid,
+        dataset=dataset,
+        rel_size=rel_size,
+        occlusion=occlusion,
+        expr_tokens=tokens,
+        expr_spatial=spatial,
+        expr_attr=attr,
+    )
 
 
 def rollouts_for(sid, ious, boxes=None, lp=-0.2, parsed=None):
@@ -59,14 +66,27 @@ def frames(
     given; evidence with the trainer's reward weights alpha, beta)."""
     ro = pl.DataFrame(
         [r for g in groups.values() for r in g],
-        schema={"sample_id": pl.String, "k": pl.Int32, "parsed_ok": pl.Boolean,
-                "boxes": pl.List(pl.Array(pl.Float64, 4)), "iou": pl.Float64, "mean_logprob": pl.Float64},
-    )  # fmt: skip
+        schema={
+            "sample_id": pl.String,
+            "k": pl.Int32,
+            "parsed_ok": pl.Boolean,
+            "boxes": pl.List(pl.Array(pl.Float64, 4)),
+            "iou": pl.Float64,
+            "mean_logprob": pl.Float64,
+        },
+    )
     rows = []
     for sid, g in groups.items():
         ious = np.array([r["iou"] for r in g])
-        rows.append(dict(sample_id=sid, iou_mean=ious.mean(), iou_var=ious.var(), iou_max=ious.max(),
-                         s_diff=s_diff[sid] if s_diff else 1 - ious.mean()))  # fmt: skip
+        rows.append(
+            dict(
+                sample_id=sid,
+                iou_mean=ious.mean(),
+                iou_var=ious.var(),
+                iou_max=ious.max(),
+                s_diff=s_diff[sid] if s_diff else 1 - ious.mean(),
+            )
+        )
     samples = samples or [sample_row(sid) for sid in groups]
     return pl.DataFrame(rows), pl.DataFrame(samples), answer_evidence(ro, alpha, beta)
 
@@ -281,8 +301,13 @@ def test_heuristic_difficulty_ranks_size_occlusion_and_wording():
             sample_row("small_occluded_wordy", rel_size=0.001, occlusion=1.0, tokens=6, spatial=2, attr=1),
         ]
     ).with_columns(pl.lit("p").alias("pool"))
-    h = dict(zip(df["sample_id"], df.select(heuristic_difficulty(df, "pool", HeuristicWeights())).to_series(),
-                 strict=True))  # fmt: skip
+    h = dict(
+        zip(
+            df["sample_id"],
+            df.select(heuristic_difficulty(df, "pool", HeuristicWeights())).to_series(),
+            strict=True,
+        )
+    )
     assert h["small_occluded_wordy"] == max(h.values()) and h["big_plain"] == min(h.values())
     for harder in ("small_plain", "big_occluded", "big_wordy"):
         assert h[harder] > h["big_plain"]

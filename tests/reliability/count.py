@@ -26,14 +26,17 @@ GUARANTEES = {
     "test_fuzz.py": "Model output fuzzing: parser, sanitize, IoU, rewards (scoring and GRPO), difficulty and untrusted readers never raise; rewards finite and in range",
     "test_crashes.py": "Crashes: kill -9 scorer and trainer, resume equals an uninterrupted run; a second scorer on a run is refused",
     "test_storage.py": "Storage faults: read-only workspace, full disk, corrupted files give one line; nothing half-written is left",
-}  # fmt: skip
+}
 
 
 def collect() -> list[str]:
     out = subprocess.run(
         [sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider", str(HERE)],
-        capture_output=True, text=True, cwd=REPO, check=True,
-    ).stdout  # fmt: skip
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        check=True,
+    ).stdout
     return [line for line in out.splitlines() if "::" in line]
 
 
@@ -47,8 +50,10 @@ def hypothesis_budget() -> int:
 def run_results() -> dict[str, Counter]:
     out = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-rA", "-n", "2", "-p", "no:cacheprovider", str(HERE)],
-        capture_output=True, text=True, cwd=REPO,
-    ).stdout  # fmt: skip
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+    ).stdout
     res: dict[str, Counter] = {}
     for m in re.finditer(r"^(PASSED|FAILED|ERROR|SKIPPED)\S* (?:\[\d+\] )?(\S+?\.py)", out, re.M):
         res.setdefault(Path(m.group(2)).name, Counter())[m.group(1).lower()] += 1

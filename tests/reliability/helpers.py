@@ -95,9 +95,14 @@ def run_cli(*args: str, timeout: float = 300, **kw) -> subprocess.CompletedProce
     """A CLI in its own process (``curate`` or ``train``), as a user runs it."""
     exe, *rest = args
     return subprocess.run(
-        [str(BIN / exe), *map(str, rest)], capture_output=True, text=True, timeout=timeout, env=python_env(),
-        cwd=REPO, **kw,
-    )  # fmt: skip
+        [str(BIN / exe), *map(str, rest)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=python_env(),
+        cwd=REPO,
+        **kw,
+    )
 
 
 def read_json_lines(path: Path) -> list[dict]:

@@ -291,8 +291,11 @@ def remote_code_model(tmp_path) -> tuple[Path, Path]:
     """A model folder whose config asks for its own code; importing that code creates a marker."""
     folder, marker = tmp_path / "evil-model", tmp_path / "remote-code-ran"
     folder.mkdir()
-    auto = {"AutoConfig": "evil.EvilConfig", "AutoProcessor": "evil.EvilProcessor",
-            "AutoModelForImageTextToText": "evil.EvilModel"}  # fmt: skip
+    auto = {
+        "AutoConfig": "evil.EvilConfig",
+        "AutoProcessor": "evil.EvilProcessor",
+        "AutoModelForImageTextToText": "evil.EvilModel",
+    }
     (folder / "config.json").write_text(json.dumps({"model_type": "evil_vlm", "auto_map": auto}))
     (folder / "processor_config.json").write_text(
         json.dumps({"processor_class": "EvilProcessor", "auto_map": {"AutoProcessor": "evil.EvilProcessor"}})
@@ -308,11 +311,24 @@ def remote_code_model(tmp_path) -> tuple[Path, Path]:
 def _manifest(data: Path, path: Path) -> Path:
     img = sorted((data / "coda" / "val" / "images").glob("*.jpg"))[0]
     rows = [
-        dict(sample_id=f"s{i}", dataset="coda", split="val", task="rec", image_path=str(img), width=240,
-             height=180, prompt_text="the car", category="car", boxes=[[10.0, 10.0, 50.0, 40.0]], tier="easy",
-             s_diff=0.1, stage=1, weight=1.0)
+        dict(
+            sample_id=f"s{i}",
+            dataset="coda",
+            split="val",
+            task="rec",
+            image_path=str(img),
+            width=240,
+            height=180,
+            prompt_text="the car",
+            category="car",
+            boxes=[[10.0, 10.0, 50.0, 40.0]],
+            tier="easy",
+            s_diff=0.1,
+            stage=1,
+            weight=1.0,
+        )
         for i in range(4)
-    ]  # fmt: skip
+    ]
     pq.write_table(pa.Table.from_pylist(rows, schema=ds.MANIFEST), path)
     return path
 

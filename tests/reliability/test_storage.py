@@ -63,9 +63,14 @@ def _drop_dac_override():
 def run_restricted(*args: str) -> subprocess.CompletedProcess:
     exe, *rest = args
     return subprocess.run(
-        [str(BIN / exe), *map(str, rest)], capture_output=True, text=True, timeout=120, env=python_env(),
-        cwd=REPO, preexec_fn=_drop_dac_override if os.geteuid() == 0 else None,
-    )  # fmt: skip
+        [str(BIN / exe), *map(str, rest)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=python_env(),
+        cwd=REPO,
+        preexec_fn=_drop_dac_override if os.geteuid() == 0 else None,
+    )
 
 
 def make_read_only(root: Path) -> None:
@@ -150,8 +155,21 @@ def test_disk_full_while_scoring_leaves_only_whole_parts_and_resumes(
     from .test_crashes import copy_ws, scored
 
     ws = fresh_workspace
-    args = ["score", "--model", "fake", "--samples", "4", "--part-size", "16", "--dataset", "coda",
-            "--run-id", "full", "-w", ws.root]  # fmt: skip
+    args = [
+        "score",
+        "--model",
+        "fake",
+        "--samples",
+        "4",
+        "--part-size",
+        "16",
+        "--dataset",
+        "coda",
+        "--run-id",
+        "full",
+        "-w",
+        ws.root,
+    ]
     disk_full_after(4)  # selection.parquet and three parts fit, the fourth part does not
     assert_one_line_error(curate(*args), "No space left on device", "part-000003")
     run = Run(ws, "full")
@@ -161,8 +179,11 @@ def test_disk_full_while_scoring_leaves_only_whole_parts_and_resumes(
     res = curate(*args)
     assert res.exit_code == 0, res.output
     clean = copy_ws(sample_workspace, tmp_path / "clean")
-    run_score(clean, ScoreConfig(model="fake", n_samples=4, part_size=16, dataset="coda", run_id="full"),
-              backend=FakeBackend())  # fmt: skip
+    run_score(
+        clean,
+        ScoreConfig(model="fake", n_samples=4, part_size=16, dataset="coda", run_id="full"),
+        backend=FakeBackend(),
+    )
     assert scored(ws.root, "full") == scored(clean.root, "full")
 
 
@@ -184,9 +205,14 @@ def test_file_size_limit_during_convert_is_one_line_and_leaves_nothing_half_writ
     e = entries(data)["coda"]
     ws = tmp_path / "ws"
     proc = subprocess.run(
-        [str(BIN / "curate"), "convert", *entry_args(e), "-w", str(ws)], capture_output=True, text=True,
-        timeout=120, env=python_env(), cwd=REPO, preexec_fn=_limit_file_size(limit),
-    )  # fmt: skip
+        [str(BIN / "curate"), "convert", *entry_args(e), "-w", str(ws)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=python_env(),
+        cwd=REPO,
+        preexec_fn=_limit_file_size(limit),
+    )
     assert_one_line_error(cli_result(proc), "File too large")
     leftovers = [p for p in ws.rglob("*") if p.is_file() and p.name.startswith(".")]
     assert leftovers == []
@@ -205,8 +231,21 @@ def _garble(path: Path, keep: float = 0.5) -> None:
 
 def test_corrupted_score_part_is_named_and_the_run_recovers(fresh_workspace):
     ws = fresh_workspace
-    args = ["score", "--model", "fake", "--samples", "2", "--part-size", "32", "--dataset", "coda",
-            "--run-id", "c", "-w", ws.root]  # fmt: skip
+    args = [
+        "score",
+        "--model",
+        "fake",
+        "--samples",
+        "2",
+        "--part-size",
+        "32",
+        "--dataset",
+        "coda",
+        "--run-id",
+        "c",
+        "-w",
+        ws.root,
+    ]
     cfg = ScoreConfig(model="fake", n_samples=2, part_size=32, dataset="coda", run_id="c")
 
     class Stop(Exception):
