@@ -183,8 +183,7 @@ def score(
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Sample G answers per sample, score each (IoU, format), store difficulty (resumable)."""
-    from curate.models.backend import BackendError
-    from curate.score import ScoreConfig, ScoreError, dist_env, run_score  # torch
+    from curate.score import ScoreConfig, dist_env, run_score  # torch
 
     try:
         cfg = ScoreConfig(
@@ -234,7 +233,7 @@ def score(
     try:
         with progress:
             out = run_score(Workspace(workspace), cfg, progress=on_progress, on_start=on_start)
-    except (CurateError, ScoreError, BackendError, ValueError) as e:
+    except (CurateError, ValueError) as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
@@ -359,7 +358,7 @@ def tier(
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Tier a score run easy/medium/hard and flag samples without signal or with suspect labels."""
-    from curate.tier import HeuristicWeights, TierConfig, TierError, run_tier  # scipy
+    from curate.tier import HeuristicWeights, TierConfig, run_tier  # scipy
 
     try:
         cfg = TierConfig(
@@ -379,7 +378,7 @@ def tier(
             heuristic=HeuristicWeights(w_size, w_occlusion, w_expression),
         )
         outs = [run_tier(Workspace(workspace), cfg, r) for r in (run_id or [None])]
-    except (CurateError, TierError) as e:
+    except CurateError as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
@@ -529,13 +528,13 @@ def report(
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Difficulty pictures (PNG), the sample gallery and a one-page HTML under workspace/reports/."""
-    from curate.report import ReportError, run_report  # matplotlib
+    from curate.report import run_report  # matplotlib
 
     if cards < 0:
         fail(f"--cards {cards}: expected 0 or more")
     try:
         out = run_report(Workspace(workspace), tuple(run_id or ()), cards=cards)
-    except (CurateError, ReportError) as e:
+    except CurateError as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))

@@ -45,13 +45,11 @@ def pipeline(
     ] = None,
 ):
     """The whole curation pipeline on the embedded sample data (what `make curate` runs)."""
-    from curate.report import ReportError
-    from curate.tier import TierError
     from pipelines import curate_sample  # every stage: torch, scipy, matplotlib
 
     try:
         curate_sample.run(Workspace(workspace), data, console)
-    except (CurateError, TierError, ReportError) as e:
+    except CurateError as e:
         fail(str(e))
 
 

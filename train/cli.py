@@ -14,7 +14,7 @@ from curate.cli_options import EngineOpt, TensorParallelOpt, WorkspaceOpt, conso
 from curate.errors import CurateError
 from curate.workspace import Workspace, WorkspaceError
 from train.curriculum import from_examples, load_curriculum
-from train.data import DataError, from_workspace, load_manifest
+from train.data import from_workspace, load_manifest
 
 app = typer.Typer(
     help="Train grounding models on curated manifests: GRPO (run), the SFT baseline (sft), evaluation (eval).",
@@ -65,7 +65,6 @@ def sft(
 ):
     """Supervised fine-tuning on GRPO's schedule (the paper's SFT baseline): with the same --plan or
     --manifest, steps, seed and prompts per step it draws the prompts `train run` draws."""
-    from curate.models.backend import BackendError
     from train.sft import SFTConfig, train_sft
 
     ws = Workspace(workspace)
@@ -86,7 +85,7 @@ def sft(
             trust_remote_code=trust_remote_code,
         )
         path = train_sft(data, cfg, log=console.print)
-    except (CurateError, DataError, BackendError, ValueError, FloatingPointError) as e:
+    except (CurateError, ValueError, FloatingPointError) as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
@@ -165,8 +164,7 @@ def run(
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """GRPO on curated manifests (rollout -> IoU + format reward -> group advantage -> clipped loss)."""
-    from curate.models.backend import BackendError
-    from train.grpo import TrainingError, find_resumable, load_config, train_grpo
+    from train.grpo import find_resumable, load_config, train_grpo
 
     ws = Workspace(workspace)
     flags = dict(
@@ -208,7 +206,7 @@ def run(
         result = train_grpo(
             cfg, resume=resume, stop_at=stop_at, log=console.print, progress=progress, console=console
         )
-    except (CurateError, DataError, BackendError, TrainingError, ValueError) as e:
+    except (CurateError, ValueError) as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
@@ -244,7 +242,6 @@ def eval_(
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Acc@0.5 and mean IoU (rec), COCO AP and mean IoU (ground), per dataset/category/condition/size."""
-    from curate.models.backend import BackendError
     from curate.models.vllm_engine import load_engine
     from train.evaluate import conditions_from_workspace, evaluate
 
@@ -271,7 +268,7 @@ def eval_(
                 seed=seed,
                 conditions=conditions,
             )
-    except (CurateError, DataError, BackendError, ValueError) as e:
+    except (CurateError, ValueError) as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
