@@ -41,6 +41,17 @@ from pathlib import Path
 
 import torch
 
+import data_schemas as ds
+from curate.models.adapters import get_adapter, vision_token_ids
+from curate.models.backend import EMBEDDED_TINY, load_backend
+from curate.models.tinymodel import build_tiny
+from curate.rewards import score_answer
+from curate.workspace import Workspace
+from pipelines import curate_sample
+from train.config import GRPOConfig
+from train.data import from_workspace
+from train.grpo import batch_loss, rollout, train_grpo
+
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "bench" / "results"
 PROMPTS, G, NEW_TOKENS, BETA, LR = 4, 8, 24, 0.04, 1e-5
@@ -52,11 +63,6 @@ def make_data(tmp: Path):
     import pyarrow as pa
     import pyarrow.parquet as pq
     from rich.console import Console
-
-    import data_schemas as ds
-    from curate.workspace import Workspace
-    from pipelines import curate_sample
-    from train.data import from_workspace
 
     ws = Workspace(tmp / "ws")
     curate_sample.run(ws, None, Console(file=open(os.devnull, "w")), through="convert")
@@ -71,11 +77,8 @@ def make_data(tmp: Path):
 
 
 def model_dir(tmp: Path) -> tuple[str, str]:
-    from curate.models.backend import EMBEDDED_TINY
-
     if (EMBEDDED_TINY / "config.json").is_file():
         return str(EMBEDDED_TINY), "embedded tiny InternVL (curate/models/tiny)"
-    from curate.models.tinymodel import build_tiny
 
     return str(build_tiny("internvl", tmp / "tiny", seed=0)), "random tiny InternVL (build_tiny seed 0)"
 
@@ -83,8 +86,6 @@ def model_dir(tmp: Path) -> tuple[str, str]:
 # ----------------------------------------------------------------------------------------------
 # ours
 def our_config(model: str, manifest: Path, runs: Path, run_id: str, steps: int):
-    from train.config import GRPOConfig
-
     return GRPOConfig(
         model=model,
         manifests=(str(manifest),),
@@ -106,8 +107,6 @@ def our_config(model: str, manifest: Path, runs: Path, run_id: str, steps: int):
 
 
 def run_ours(model: str, manifest: Path, runs: Path, run_id: str, steps: int) -> dict:
-    from train.grpo import train_grpo
-
     cfg = our_config(model, manifest, runs, run_id, steps)
     res = train_grpo(cfg, progress=False, log=lambda *_: None)
     rows = [json.loads(x) for x in (res.run_dir / "metrics.jsonl").read_text().splitlines()]
@@ -127,9 +126,6 @@ def trl_trainer(model: str, rows, out: Path, steps: int):
     from transformers import AutoModelForImageTextToText, AutoProcessor, TrainerCallback
     from trl import GRPOConfig as TRLConfig
     from trl import GRPOTrainer
-
-    from curate.models.adapters import get_adapter, vision_token_ids
-    from curate.rewards import score_answer
 
     adapter = get_adapter("internvl")
     processor = AutoProcessor.from_pretrained(model)
@@ -215,8 +211,6 @@ def run_trl(model: str, rows, out: Path, steps: int) -> dict:
 # loss on identical inputs
 def loss_check(model: str, rows, tmp: Path) -> dict:
     """Our loss and TRL's ``_compute_loss`` on one rollout batch of ours, same initial weights."""
-    from curate.models.backend import load_backend
-    from train.grpo import batch_loss, rollout
 
     cfg = our_config(model, tmp / "unused.parquet", tmp / "runs", "check", 1)
     backend = load_backend(model, dtype="float32")

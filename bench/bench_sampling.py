@@ -34,6 +34,10 @@ import numpy as np
 import torch
 from PIL import Image
 
+from curate.models.adapters import get_adapter, vision_token_ids
+from curate.models.sampling import sample
+from curate.models.tinymodel import build_tiny
+
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "bench" / "results"
 
@@ -56,8 +60,6 @@ def _best(fn, repeats: int, device: str) -> float:
 
 
 def _inputs(family: str, proc, batch: int):
-    from curate.models.adapters import get_adapter
-
     ad = get_adapter(family)
     rng = np.random.default_rng(0)
     exprs = [
@@ -77,10 +79,6 @@ def _inputs(family: str, proc, batch: int):
 
 def run_case(family: str, long_prompt: bool, args, workdir: Path) -> list[dict]:
     from transformers import AutoModelForImageTextToText, AutoProcessor
-
-    from curate.models.adapters import vision_token_ids
-    from curate.models.sampling import sample
-    from curate.models.tinymodel import build_tiny
 
     path = build_tiny(
         family, workdir / f"{family}_{'long' if long_prompt else 'default'}", long_prompt=long_prompt

@@ -25,8 +25,14 @@ from pathlib import Path
 
 import torch
 
+from curate.models.backend import EMBEDDED_TINY
 from curate.models.hf import TransformersBackend
 from curate.models.protocol import Completion, request_seed
+from curate.models.tinymodel import build_tiny
+from curate.samples import SAMPLES_SQL
+from curate.score import ScoreConfig, score_chunk
+from curate.workspace import Workspace
+from pipelines import curate_sample
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -88,10 +94,6 @@ class NRSBackend(_GenerateBackend):
 def _rows(n: int):
     from rich.console import Console
 
-    from curate.samples import SAMPLES_SQL
-    from curate.workspace import Workspace
-    from pipelines import curate_sample
-
     tmp = Path(tempfile.mkdtemp(prefix="bench-score-"))
     ws = Workspace(tmp / "ws")
     curate_sample.convert_all(ws, ws.root / "sample_data", Console(quiet=True))
@@ -101,8 +103,6 @@ def _rows(n: int):
 
 
 def run_case(name: str, path: Path, rows, args) -> list[dict]:
-    from curate.score import ScoreConfig, score_chunk
-
     cfg = ScoreConfig(n_samples=args.g, max_new_tokens=args.new_tokens, batch_size=args.batch_size, seed=0)
     results = []
     for method, cls in (("separate", SeparateBackend), ("nrs", NRSBackend), ("shared", TransformersBackend)):
@@ -143,8 +143,6 @@ def main(argv=None) -> None:
     if args.quick:
         args.samples, args.repeats = 8, 1
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    from curate.models.backend import EMBEDDED_TINY
-    from curate.models.tinymodel import build_tiny
 
     rows = _rows(args.samples)
     long_path = build_tiny("internvl", Path(tempfile.mkdtemp(prefix="bench-long-")), long_prompt=True)

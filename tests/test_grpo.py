@@ -19,11 +19,18 @@ import torch
 from typer.testing import CliRunner
 
 import data_schemas as ds
+from curate.manifest import ManifestConfig, build, write
+from curate.models.backend import load_backend
+from curate.models.sampling import completion_logprobs, prefix_logprobs
+from curate.models.tinymodel import build_tiny
+from curate.plan import weights_at
+from curate.workspace import Workspace
+from train import losses
 from train.cli import app
 from train.config import GRPOConfig, config_toml, load_config
 from train.curriculum import CurriculumSampler, from_manifests, from_plan
 from train.data import DataError, from_workspace
-from train.grpo import train_grpo
+from train.grpo import accumulate, batch_loss, rollout, set_advantages, train_grpo
 from train.metrics import TIME_KEYS
 
 runner = CliRunner()
@@ -58,7 +65,6 @@ def refcoco_rows(converted):
 @pytest.fixture(scope="module")
 def tiny_models(tmp_path_factory):
     """Random-init tiny InternVL and Qwen2.5-VL (their answers never parse: reward 0)."""
-    from curate.models.tinymodel import build_tiny
 
     root = tmp_path_factory.mktemp("tiny-models")
     return {f: build_tiny(f, root / f, seed=0) for f in ("internvl", "qwen2_5_vl")}
@@ -168,10 +174,6 @@ def tier_rows(converted) -> pl.DataFrame:
 
 
 def test_plan_stages_blocks_and_easy_weight_follow_curate_manifest(converted, tmp_path):
-    from curate.manifest import ManifestConfig, build, write
-    from curate.plan import weights_at
-    from curate.workspace import Workspace
-
     mcfg = ManifestConfig(
         stages=3, total_steps=600, recompose_every=100, grounding_steps=0, m0=1.0, warmup=0.5
     )
@@ -202,9 +204,6 @@ def test_plan_stages_blocks_and_easy_weight_follow_curate_manifest(converted, tm
 
 
 def test_an_empty_plan_stage_hands_its_steps_on(converted, tmp_path):
-    from curate.manifest import ManifestConfig, build, write
-    from curate.workspace import Workspace
-
     rows = tier_rows(converted).filter(pl.col("tier") == "hard")  # stages 1 and 2 (easy, medium) are empty
     built = build(rows, ManifestConfig(stages=3, total_steps=300, recompose_every=100, grounding_steps=0))
     out = write(Workspace(tmp_path / "ws"), built)
@@ -223,9 +222,6 @@ def test_an_empty_plan_stage_hands_its_steps_on(converted, tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("family", ["internvl", "qwen2_5_vl"])
 def test_a_few_steps_on_each_architecture(family, tiny_models, refcoco_rows, tmp_path):
-    from curate.models.backend import load_backend
-    from train.grpo import batch_loss, rollout
-
     m = write_manifest(refcoco_rows[:8], tmp_path / "m.parquet")
     cfg = small(
         tmp_path,
@@ -501,10 +497,6 @@ def test_every_train_command_has_help():
 @pytest.mark.slow
 @pytest.mark.parametrize("model", ["internvl", "qwen2_5_vl", "tiny"])
 def test_shared_prefix_training_forward_equals_the_plain_one(model, tiny_models, refcoco_rows):
-    from curate.models.backend import load_backend
-    from curate.models.sampling import completion_logprobs
-    from train.grpo import prefix_logprobs, rollout
-
     backend = load_backend(str(tiny_models.get(model, model)), dtype="float32")
     rows = [refcoco_rows[0], refcoco_rows[5], refcoco_rows[9]]  # expressions of different lengths
     cfg = GRPOConfig(manifests=("m",), group_size=4, batch_size=12, micro_batch_size=12, max_new_tokens=40)
@@ -527,8 +519,6 @@ def test_shared_prefix_training_forward_equals_the_plain_one(model, tiny_models,
 def test_a_reused_rollout_batch_is_scored_against_the_policy_that_sampled_it(refcoco_rows):
     # num_iterations = 2: the first update records the sampling policy's log-probs; after a step
     # the second update sees ratios away from 1, and the clip acts on them.
-    from curate.models.backend import load_backend
-    from train.grpo import batch_loss, rollout
 
     backend = load_backend("tiny", dtype="float32")
     cfg = GRPOConfig(
@@ -583,8 +573,6 @@ def test_kl_to_the_reference_is_zero_at_step_0(precision, refcoco_rows, tmp_path
 def test_the_ratio_and_kl_use_the_log_probs_of_the_distribution_that_sampled(refcoco_rows):
     # 2,000 answers to one prompt at temperature 2: the share of the most frequent first token is
     # what the log-probs of the policy (old policy) and the reference say, not what temperature 1 says
-    from curate.models.backend import load_backend
-    from train.grpo import batch_loss, rollout, set_advantages
 
     backend = load_backend("tiny", dtype="float32")
     n = 2000
@@ -609,7 +597,6 @@ def test_the_ratio_and_kl_use_the_log_probs_of_the_distribution_that_sampled(ref
     assert torch.allclose(p_old, p_old[0]) and torch.allclose(p_ref, p_old, atol=1e-6)
     # binomial standard error sqrt(0.83 * 0.17 / 2000) = 0.008
     assert share == pytest.approx(p_old[0].item(), abs=0.03), (share, p_old[0].item())
-    from curate.models.sampling import completion_logprobs, prefix_logprobs
 
     with torch.no_grad():
         raw = prefix_logprobs(backend.model, batch.inputs, batch.tokens, batch.mask, n)[rows, 0].exp()
@@ -621,10 +608,6 @@ def test_the_ratio_and_kl_use_the_log_probs_of_the_distribution_that_sampled(ref
 def test_the_policy_gradient_variance_is_that_of_the_micro_batch_gradients(refcoco_rows):
     # accumulate(measure=True) over 3 micro-batches against each micro-batch's gradient taken alone
     from accelerate import Accelerator
-
-    from curate.models.backend import load_backend
-    from train import losses
-    from train.grpo import accumulate, batch_loss, rollout
 
     backend = load_backend("tiny", dtype="float32")
     model = backend.model

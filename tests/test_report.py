@@ -11,7 +11,10 @@ from typer.testing import CliRunner
 
 from curate.cli import app
 from curate.manifest import ManifestConfig, run_manifest
+from curate.models.fake import FakeBackend
 from curate.report import FIGURES, ReportError, run_report
+from curate.score import ScoreConfig, run_score
+from curate.workspace import Workspace
 
 runner = CliRunner()
 
@@ -51,8 +54,6 @@ def test_rerun_changes_no_file(reported):
 def test_without_manifests_the_stage_picture_is_left_out(reported, tmp_path):
     import shutil
 
-    from curate.workspace import Workspace
-
     ws = Workspace(tmp_path)
     shutil.copy2(reported[0].db_path, tmp_path / "curate.duckdb")
     out = run_report(ws, ["t"])
@@ -69,8 +70,6 @@ def test_report_cli_and_its_errors(reported, fresh_workspace):
     assert res.exit_code == 1 and "no finished score run" in res.output
     assert len(res.output.strip().splitlines()) == 1
     # a finished run without tiers: the error says which command to run
-    from curate.models.fake import FakeBackend
-    from curate.score import ScoreConfig, run_score
 
     run_score(
         fresh_workspace,

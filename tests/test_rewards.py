@@ -19,6 +19,7 @@ from curate.rewards import (
     score_answer,
     total_reward,
 )
+from train.losses import group_advantages
 
 # ---------------------------------------------------------------------------- parse_answer: accepted forms
 
@@ -359,8 +360,6 @@ NO_SIGNAL_CASES = [
 @pytest.mark.parametrize("iou, fmt, alpha, beta, expected", NO_SIGNAL_CASES)
 def test_no_signal_is_the_trainers_zero_spread(iou, fmt, alpha, beta, expected):
     import torch
-
-    from train.losses import group_advantages
 
     assert no_signal(iou, fmt, alpha, beta) is expected
     # the trainer's advantages of the same group, from its own reward: all 0 exactly when no signal

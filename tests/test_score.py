@@ -23,6 +23,7 @@ from curate.difficulty import DIFFICULTIES, DifficultyWeights, s_diff_frame
 from curate.models.fake import FakeBackend
 from curate.rewards import label_agrees
 from curate.score import Run, ScoreConfig, run_score
+from curate.tier import TierConfig, run_tier
 from curate.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]
@@ -183,7 +184,6 @@ def test_each_run_records_its_difficulty_function_and_formula(fresh_workspace):
         f"WHERE run_id = '{passes.run_id}' AND abs(s.s_diff - (1 - r.passed)) > 1e-12",
     )[0]
     assert bad == 0
-    from curate.tier import TierConfig, run_tier
 
     for by in ("model", "heuristic"):
         run_tier(ws, TierConfig(by=by), passes.run_id)

@@ -12,9 +12,16 @@ import pytest
 import torch
 
 import data_schemas as ds
+from curate.manifest import ManifestConfig, build, write
+from curate.models.backend import load_backend
+from curate.models.fake import FakeBackend
+from curate.models.tinymodel import build_tiny
+from curate.workspace import Workspace
+from train.cli import app
 from train.curriculum import CurriculumSampler, from_examples, load_curriculum
 from train.data import DataError, from_workspace, load_manifest
 from train.losses import lr_at
+from train.sft import SFTConfig, sft_loss, train_sft
 
 
 def test_warmup_then_cosine_by_hand():
@@ -74,9 +81,6 @@ def test_sft_draws_the_prompts_grpo_draws_from_the_same_plan(sample_workspace, t
     # GRPO run samples (the grounding stage 10% of the steps, the CODA share 60% -> 80%), not on
     # every stage's rows pooled (which gave RefCOCO a quarter of the draws).
     import train.sft as sft
-    from curate.manifest import ManifestConfig, build, write
-    from curate.models.backend import load_backend
-    from curate.workspace import Workspace
 
     mcfg = ManifestConfig(total_steps=100, recompose_every=10, grounding_steps=10)
     plan = write(Workspace(tmp_path / "ws"), build(tiered_rows(sample_workspace), mcfg)).out_dir / "plan.json"
@@ -102,8 +106,6 @@ def test_sft_draws_the_prompts_grpo_draws_from_the_same_plan(sample_workspace, t
 
 def test_sft_cli_wants_one_source_and_fails_in_one_line(sample_workspace, tmp_path):
     from typer.testing import CliRunner
-
-    from train.cli import app
 
     runner = CliRunner()
     ws = ["-w", str(sample_workspace.root)]
@@ -142,16 +144,11 @@ def test_manifest_errors_are_one_line(sample_workspace, tmp_path):
 
 @pytest.fixture(scope="module")
 def tiny_internvl(tmp_path_factory):
-    from curate.models.tinymodel import build_tiny
-
     return build_tiny("internvl", tmp_path_factory.mktemp("tiny"), seed=0, init_std=0.02)
 
 
 @pytest.mark.slow
 def test_sft_learns_the_answer_format_on_a_fixed_batch(sample_workspace, tiny_internvl, tmp_path):
-    from curate.models.backend import load_backend
-    from train.sft import SFTConfig, sft_loss, train_sft
-
     rows = from_workspace(sample_workspace, "refcoco", "train")[:4]
     backend = load_backend(str(tiny_internvl))
     with torch.no_grad():
@@ -168,9 +165,6 @@ def test_sft_learns_the_answer_format_on_a_fixed_batch(sample_workspace, tiny_in
 
 
 def test_sft_refuses_the_fake_backend(sample_workspace, tmp_path):
-    from curate.models.fake import FakeBackend
-    from train.sft import SFTConfig, train_sft
-
     rows = from_workspace(sample_workspace, "coda", None)[:2]
     with pytest.raises(ValueError, match="transformers model"):
         train_sft(rows, SFTConfig(out=str(tmp_path)), backend=FakeBackend())

@@ -28,6 +28,7 @@ from curate.tier import (
     tier,
 )
 from curate.workspace import Workspace
+from train.losses import group_advantages
 
 runner = CliRunner()
 G = 8
@@ -226,8 +227,6 @@ def test_no_signal_means_no_grpo_advantage_under_the_trainers_reward():
     assert got["close"]["filter_reason"] is None and got["format_split"]["filter_reason"] is None
     # the same rule as the trainer's: the flag is exactly "every advantage is 0"
     import torch
-
-    from train.losses import group_advantages
 
     for sid, g in groups.items():
         rewards = torch.tensor([[r["iou"] + float(r["parsed_ok"]) for r in g]], dtype=torch.float32)

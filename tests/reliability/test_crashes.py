@@ -24,6 +24,8 @@ import data_schemas as ds
 from curate.models.fake import FakeBackend
 from curate.score import RankLock, Run, ScoreConfig, ScoreError, run_score
 from curate.workspace import Workspace
+from train.checkpoint import STATE, checkpoints
+from train.data import from_workspace
 
 from .helpers import BIN, REPO, db, python_env, read_json_lines
 
@@ -245,8 +247,6 @@ def train_cmd(ws: Path, manifest: Path, run_id: str, *extra: str) -> list[str]:
 
 @pytest.fixture(scope="module")
 def refcoco_manifest(sample_workspace, tmp_path_factory) -> Path:
-    from train.data import from_workspace
-
     rows = from_workspace(sample_workspace, "refcoco", "train")[:8]
     path = tmp_path_factory.mktemp("manifest") / "m.parquet"
     pq.write_table(pa.Table.from_pylist([r.__dict__ for r in rows], schema=ds.MANIFEST), path)
@@ -292,8 +292,6 @@ def test_kill_9_the_trainer_then_resume_continues_the_metrics_exactly(refcoco_ma
 
 
 def test_a_checkpoint_folder_left_mid_rename_is_ignored(tmp_path):
-    from train.checkpoint import STATE, checkpoints
-
     root = tmp_path / "run" / "checkpoints"
     for name in ("step-000002", "step-000003.tmp", "step-000004"):
         (root / name).mkdir(parents=True)

@@ -18,7 +18,14 @@ import polars as pl
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from curate.convert.cctsdb import ImageIndex, read_voc_file
+from curate.convert.core import Collector
+from curate.convert.vlmr1 import extract_expression, parse_box
+from curate.difficulty import s_diff_frame
+from curate.models.adapters import get_adapter
 from curate.rewards import iou_matrix, match_iou, parse_answer, sanitize, score_answer
+from curate.safe_pickle import BadPickleError, UnsafePickleError, safe_loads
+from train.grpo import score_group
 
 # ----------------------------------------------------------------------------------------------
 # the parser and the rewards (moved here from tests/test_rewards.py)
@@ -202,9 +209,6 @@ answer_text = (
     st.lists(st.lists(st.floats(0, 500), min_size=4, max_size=4), min_size=0, max_size=3),
 )
 def test_grpo_rewards_are_finite_and_in_range_for_any_answer(texts, family, w, h, alpha, beta, gt):
-    from curate.models.adapters import get_adapter
-    from train.grpo import score_group
-
     backend = _Decoder(texts, get_adapter(family))
     example = SimpleNamespace(width=w, height=h, boxes=gt)
     cfg = SimpleNamespace(iou_weight=alpha, format_weight=beta)
@@ -231,8 +235,6 @@ def test_grpo_rewards_are_finite_and_in_range_for_any_answer(texts, family, w, h
     )
 )
 def test_difficulty_is_finite_and_in_range_for_any_rollouts(rows):
-    from curate.difficulty import s_diff_frame
-
     df = pl.DataFrame(
         [dict(sample_id=s, iou=i, parsed_ok=ok, label_ok=lab, mean_logprob=lp) for s, i, ok, lab, lp in rows],
         schema={
@@ -268,8 +270,6 @@ def test_difficulty_is_finite_and_in_range_for_any_rollouts(rows):
     )
 )
 def test_exchange_answer_and_prompt_parsers_never_raise(value):
-    from curate.convert.vlmr1 import extract_expression, parse_box
-
     box, reason = parse_box(value)
     assert (box is None) != (reason is None)
     if box is not None:
@@ -316,9 +316,6 @@ xml_text = st.lists(
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(xml_text.map(str.encode) | st.binary(max_size=200))
 def test_voc_reader_turns_any_bytes_into_one_image_or_one_reject(tmp_path, raw):
-    from curate.convert.cctsdb import ImageIndex, read_voc_file
-    from curate.convert.core import Collector
-
     path = tmp_path / "a.xml"
     path.write_bytes(raw)
     col = Collector("cctsdb", tmp_path)
@@ -343,8 +340,6 @@ def test_voc_reader_turns_any_bytes_into_one_image_or_one_reject(tmp_path, raw):
     )
 )
 def test_safe_loads_only_ever_raises_its_two_errors(raw):
-    from curate.safe_pickle import BadPickleError, UnsafePickleError, safe_loads
-
     try:
         safe_loads(raw)
     except (BadPickleError, UnsafePickleError) as e:

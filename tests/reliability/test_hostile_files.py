@@ -22,6 +22,8 @@ import pyarrow.parquet as pq
 import pytest
 
 import data_schemas as ds
+from curate.models.backend import load_backend
+from curate.models.protocol import BackendError
 from curate.safe_pickle import safe_load
 
 from .helpers import assert_one_line_error, convert_counts, curate, db, entries, entry_args, train
@@ -335,8 +337,6 @@ def _manifest(data: Path, path: Path) -> Path:
 
 @pytest.mark.slow
 def test_remote_code_runs_only_with_the_flag(remote_code_model, data, tmp_path):
-    from curate.models.backend import BackendError, load_backend
-
     folder, marker = remote_code_model
     m = _manifest(data, tmp_path / "m.parquet")
     ws = ["-w", str(tmp_path / "ws")]
