@@ -15,9 +15,11 @@ night / fog / rain, clutter, the expressions and their complexity, and whether (
 annotation was corrupted.
 
 ``sample_truth(ws, latent)`` joins the converted samples back to those objects and gives every
-sample its latent difficulty (below) and a ``corrupted`` flag (one of its target boxes carries
-injected noise). Latent difficulty is a definition, made before looking at any score: within each
-(dataset, split) pool each factor becomes a percentile rank in [0, 1] (ties averaged), and
+sample its latent difficulty (below) and a ``corrupted`` flag: one of its target boxes carries
+injected noise, or (``lost``) it is a ``ground`` sample one of whose targets was relabelled into
+another category's sample. Latent difficulty is a definition, made before looking at any score:
+within each (dataset, split) pool each factor becomes a percentile rank in [0, 1] (ties
+averaged), and
 
     latent = mean(r(-size), r(occlusion), r(truncation), r(weather), r(clutter), r(expression))
 
@@ -26,7 +28,8 @@ largest of its targets', weather = night + fog density + 0.5 rain, clutter = obj
 frame, expression = the annotated expression's complexity (refer: the generator's count of
 attributes and relations it used; templated CODA / BDD expressions: their spatial and attribute
 words; ``ground`` prompts, a bare category: 0). ``bucket`` cuts it into tertiles per pool:
-easy / medium / hard.
+easy / medium / hard. ``latent_unread`` is the same mean over truncation, weather and clutter only,
+the factors the heuristic scorer does not read (it reads size, occlusion and the expression).
 
 Sizes: ``FULL`` (about 5,000 samples after conversion) and ``QUICK`` (a few hundred).
 """
@@ -62,6 +65,11 @@ QUICK = {
     "bdd_test": 4,
 }
 FACTORS = ("size", "occlusion", "truncation", "weather", "clutter", "expression")
+# the factors the heuristic scorer (curate/tier.py: size, occlusion, expression) does not read: a
+# ground truth that does not favour it
+UNREAD = ("truncation", "weather", "clutter")
+NOISE_KINDS = ("shift", "rescale", "swap")
+LOST = "lost"  # a ground sample whose target was relabelled away (swap) into another category's sample
 BUCKETS = ("easy", "medium", "hard")
 
 
@@ -144,11 +152,12 @@ def _frame(con, sql: str) -> pl.DataFrame:
 
 def sample_truth(ws: Workspace, latent_path: Path) -> pl.DataFrame:
     """One row per converted sample: its latent factors, ``latent`` difficulty, ``bucket`` and
-    ``corrupted`` / ``noise`` (the injected noise kinds of its targets). Every sample must find
+    ``latent_unread`` (the mean rank of the ``UNREAD`` factors), ``corrupted`` / ``noise`` (the
+    injected noise kinds of its targets, and ``lost`` for a target relabelled away). Every sample must find
     every one of its target objects in ``latent_path``; one that does not is an error."""
     latent = pl.read_parquet(latent_path).select(
         "dataset", "split", "file_name", "source_id", "corrupted", "noise", "size", "occlusion", "truncation",
-        "night", "fog", "rain", "clutter", "expressions", "expr_complexity",
+        "night", "fog", "rain", "clutter", "expressions", "expr_complexity", "orig_category",
     )  # fmt: skip
     # BDD100K labels are identified by frame name and position (the converter's object id); the
     # latent rows of a frame are in label order
@@ -161,8 +170,9 @@ def sample_truth(ws: Workspace, latent_path: Path) -> pl.DataFrame:
     with ws.connect(read_only=True) as con:
         samples = _frame(
             con,
-            "SELECT sample_id, dataset, split, task, prompt_text, expr_source, expr_spatial, expr_attr, "
-            "object_ids FROM samples",
+            "SELECT s.sample_id, s.dataset, s.split, s.task, s.category, s.prompt_text, s.expr_source, "
+            "s.expr_spatial, s.expr_attr, s.object_ids, i.file_name AS image_file "
+            "FROM samples s JOIN images i USING (image_id)",
         )
         objects = _frame(
             con,
@@ -202,8 +212,38 @@ def sample_truth(ws: Workspace, latent_path: Path) -> pl.DataFrame:
         pl.col("corrupted").any(),
         pl.col("noise").drop_nulls().unique().sort().str.join(",").alias("noise"),
     )
+    # a relabelled (swapped) box also corrupts the ground sample of the category it left: that
+    # sample lost a target (its own targets are clean, so only this join can see it)
+    left = (
+        latent.filter(pl.col("noise") == "swap")
+        .select(
+            "dataset",
+            "split",
+            pl.col("file_name").alias("image_file"),
+            pl.col("orig_category").alias("category"),
+        )
+        .unique()
+        .with_columns(lost_target=pl.lit(True))
+    )
+    lost_ids = (
+        samples.filter(pl.col("task") == "ground")
+        .join(left, on=["dataset", "split", "image_file", "category"], how="inner")
+        .select("sample_id", "lost_target")
+    )
+    per = (
+        per.join(lost_ids, on="sample_id", how="left")
+        .with_columns(pl.col("lost_target").fill_null(False))
+        .with_columns(
+            corrupted=pl.col("corrupted") | pl.col("lost_target"),
+            noise=pl.concat_str(
+                [pl.col("noise"), pl.when(pl.col("lost_target")).then(pl.lit(LOST)).otherwise(pl.lit(""))],
+                separator=",",
+                ignore_nulls=True,
+            ).str.strip_chars(","),
+        )
+    )
     df = (
-        samples.drop("object_ids")
+        samples.drop("object_ids", "image_file", "category")
         .join(per, on="sample_id")
         .join(expr, on="sample_id", how="left")
         .with_columns(
@@ -223,7 +263,10 @@ def sample_truth(ws: Workspace, latent_path: Path) -> pl.DataFrame:
     df = (
         df.sort("sample_id")
         .with_columns(ranks)
-        .with_columns(latent=pl.mean_horizontal([f"r_{f}" for f in FACTORS]))
+        .with_columns(
+            latent=pl.mean_horizontal([f"r_{f}" for f in FACTORS]),
+            latent_unread=pl.mean_horizontal([f"r_{f}" for f in UNREAD]),
+        )
     )
     n = pl.len().over("dataset", "split")
     q = (pl.col("latent").rank("ordinal").over("dataset", "split") - 1) * 3 // n
@@ -241,7 +284,10 @@ __all__ = [
     "BUCKETS",
     "FACTORS",
     "FULL",
+    "LOST",
+    "NOISE_KINDS",
     "QUICK",
+    "UNREAD",
     "BenchmarkError",
     "bench_params",
     "entries",

@@ -1,20 +1,12 @@
-"""The reproduction's numbers, tables, curves and claim-by-claim report (``pipelines.reproduce``).
-
-Pure functions over what the runs left (evaluation files, metrics, the workspace's score and tier
-tables, the benchmark's truth), then ``write(out, ...)``:
+"""The reproduction's report: tables, curves and the claim-by-claim text (``pipelines.reproduce``),
+rendered from the numbers of ``pipelines.repro_metrics``. ``write(out, ...)`` leaves:
 
     report.md         claim by claim: what the paper says, what the miniature measured, a verdict
     results.json      every number of the report, and the settings and the command that made it
+    summary.json      the fixed keys regressions are tracked by (``repro_metrics.summary``)
     tables/*.csv      the tables of the report
     curves.png        reward, IoU and policy-gradient variance per step, per method (mean of seeds)
     sweeps.png        the four ablation sweeps on val
-
-Definitions: a per-sample IoU is ``match_iou`` of the greedy answer (``train.evaluate``); Acc@0.5
-is the share of ``rec`` samples with IoU >= 0.5; mIoU is the mean over every sample of the split
-(``rec`` and ``ground``). ``driving`` pools the CODA and BDD100K test samples. Means +- sample
-standard deviation over seeds (n = number of seeds; with one seed the std is 0). A verdict says
-"agrees" when the direction the paper claims holds for the seed means; "within noise" when the
-gap is smaller than the larger of the two seed standard deviations.
 """
 
 from __future__ import annotations
@@ -25,20 +17,41 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import matplotlib
 import numpy as np
 import polars as pl
 
-from curate.tier import spearman
-from curate.workspace import Workspace, write_file_atomic
+from curate.workspace import Workspace, now, write_file_atomic
+from pipelines.repro_metrics import (
+    CLAIM_B,
+    SPLITS,
+    collect,
+    mean_std,
+    method_table,
+    predictive,
+    summary,
+    sweep_table,
+    sweep_verdict,
+    validity,
+    verdicts,
+)
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (after the backend is chosen)
 
 METHOD_NAMES = {
     "base": "starting model",
+    "grounding": "grounding stage: GRPO on RefCOCO/+/g (every run below starts here)",
+    "grounding-sft": "grounding stage by SFT instead (control)",
     "sft": "SFT",
     "random": "GRPO, random mixing",
     "easy-only": "GRPO, easy only",
     "hard-only": "GRPO, hard only",
     "full": "GRPO, full set",
-    "curriculum": "GRPO, curriculum",
+    "curriculum": "GRPO, curriculum (S_diff tiers)",
+    "heuristic": "GRPO, curriculum by heuristic tiers",
+    "pass-rate": "GRPO, curriculum by pass-rate tiers",
+    "drop-all-wrong": "GRPO, curriculum, all-wrong filter on",
     "oracle": "GRPO, curriculum by true difficulty (control)",
 }
 SWEEP_NAMES = {
@@ -47,312 +60,12 @@ SWEEP_NAMES = {
     "beta": "KL coefficient",
     "stages": "curriculum stages (stage length = steps / stages)",
 }
-SPLITS = ("refcoco/val", "refcoco/testA", "refcoco/testB", "coda/test", "bdd100k/test")
-
-
-# ----------------------------------------------------------------------------------------------
-# statistics
-
-
-def auroc(score: Sequence[float] | np.ndarray, label: Sequence[bool] | np.ndarray) -> float | None:
-    """Area under the ROC curve of ``score`` for ``label`` (Mann-Whitney U with average ranks for
-    ties); None without both classes."""
-    s = np.asarray(score, dtype=np.float64)
-    y = np.asarray(label, dtype=bool)
-    keep = np.isfinite(s)
-    s, y = s[keep], y[keep]
-    n1, n0 = int(y.sum()), int((~y).sum())
-    if n1 == 0 or n0 == 0:
-        return None
-    ranks = pl.Series(s).rank("average").to_numpy()
-    return float((ranks[y].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
-
-
-def mean_std(xs: Sequence[float]) -> tuple[float | None, float | None]:
-    xs = [x for x in xs if x is not None and math.isfinite(x)]
-    if not xs:
-        return None, None
-    return float(np.mean(xs)), float(np.std(xs, ddof=1)) if len(xs) > 1 else 0.0
 
 
 def fmt_ms(m: float | None, s: float | None, pct: bool = True) -> str:
     if m is None:
         return "—"
-    k = 100.0 if pct else 1.0
-    return f"{m * k:.1f} ± {s * k:.1f}" if pct else f"{m:.3f} ± {s:.3f}"
-
-
-# ----------------------------------------------------------------------------------------------
-# claim (c): difficulty validity
-
-
-def validity(ws: Workspace, truth: pl.DataFrame, run_id: str) -> dict[str, Any]:
-    """S_diff (model) and h_diff (heuristic) against the latent difficulty and the injected noise,
-    over the scored train samples."""
-    with ws.connect(read_only=True) as con:
-        frame = pl.from_arrow(
-            con.sql(
-                "SELECT s.sample_id, s.s_diff, s.iou_mean, s.iou_var, s.iou_max, s.p_sem, "
-                "m.consensus, m.confidence, m.filter_reason, m.tier AS tier_model, h.h_diff, h.tier AS tier_heuristic "
-                "FROM scores s JOIN tiers m ON m.run_id = s.run_id AND m.sample_id = s.sample_id AND m.scorer = 'model' "
-                "JOIN tiers h ON h.run_id = s.run_id AND h.sample_id = s.sample_id AND h.scorer = 'heuristic' "
-                "WHERE s.run_id = $run",
-                params={"run": run_id},
-            ).to_arrow_table()
-        )
-    df = frame.join(truth, on="sample_id", how="inner").with_columns(
-        noise_evidence=pl.col("consensus").fill_null(0.0)
-        * pl.col("confidence").fill_null(0.0)
-        * (1 - pl.col("iou_max")),
-        flagged_noise=pl.col("filter_reason") == "label_noise",
-    )
-    scorers = {"model (S_diff)": "s_diff", "heuristic (h_diff)": "h_diff"}
-    out: dict[str, Any] = {"n": df.height, "n_corrupted": int(df["corrupted"].sum())}
-    rows = []
-    for name, col in scorers.items():
-        r = {"scorer": name, "spearman_latent": spearman(df[col], df["latent"])}
-        for d in sorted(df["dataset"].unique()):
-            sub = df.filter(pl.col("dataset") == d)
-            r[f"spearman_{d}"] = spearman(sub[col], sub["latent"])
-        for f in ("size", "occlusion", "truncation", "weather", "clutter", "expression"):
-            r[f"spearman_r_{f}"] = spearman(df[col], df[f"r_{f}"])
-        r["auroc_noise"] = auroc(df[col], df["corrupted"])
-        rows.append(r)
-    # the model's noise detector: agreeing, confident answers that all miss the annotation
-    ev = {"scorer": "model noise evidence (consensus x confidence x (1 - max IoU))"}
-    ev["auroc_noise"] = auroc(df["noise_evidence"], df["corrupted"])
-    rows.append(ev)
-    flagged = df["flagged_noise"].fill_null(False)
-    tp = int((flagged & df["corrupted"]).sum())
-    out["flag"] = {
-        "flagged": int(flagged.sum()),
-        "true_positives": tp,
-        "precision": tp / int(flagged.sum()) if int(flagged.sum()) else None,
-        "recall": tp / out["n_corrupted"] if out["n_corrupted"] else None,
-    }
-    # the share of corrupted samples each tiering puts in its hard tier (what a filter would hit)
-    out["corrupted_in_hard"] = {
-        name: float(df.filter(pl.col("corrupted"))[f"tier_{key}"].eq("hard").mean() or 0.0)
-        for name, key in (("model", "model"), ("heuristic", "heuristic"))
-    }
-    by_kind = (
-        df.filter(pl.col("corrupted"))
-        .group_by("noise")
-        .agg(
-            pl.len().alias("n"),
-            pl.col("flagged_noise").fill_null(False).mean().alias("flagged"),
-            pl.col("iou_mean").mean().alias("iou_mean"),
-        )  # fmt: skip
-        .sort("noise")
-    )
-    out["by_noise_kind"] = by_kind.to_dicts()
-    # what the scores can see: a sample's answers spread only where the model is sometimes right
-    out["model_iou_mean"] = float(df["iou_mean"].mean())
-    out["share_ever_right"] = float((df["iou_max"] >= 0.5).mean())
-    out["filtered"] = {r: int(n) for r, n in df.group_by("filter_reason").len().iter_rows() if r is not None}
-    out["rows"] = rows
-    return out
-
-
-# ----------------------------------------------------------------------------------------------
-# evaluation results
-
-
-def per_sample(path: str | Path) -> pl.DataFrame:
-    d = json.loads(Path(path).read_text())
-    return pl.DataFrame(
-        [{k: s[k] for k in ("sample_id", "dataset", "split", "task", "iou", "ok")} for s in d["samples"]],
-        schema={"sample_id": pl.String, "dataset": pl.String, "split": pl.String, "task": pl.String,
-                "iou": pl.Float64, "ok": pl.Boolean},
-    )  # fmt: skip
-
-
-def split_metrics(samples: pl.DataFrame, truth: pl.DataFrame) -> dict[str, dict[str, float | None]]:
-    """{group: {acc50, miou, format}}: every dataset/split, ``driving`` (CODA + BDD100K test or
-    val) and the driving samples by latent-difficulty bucket."""
-    df = samples.join(truth.select("sample_id", "bucket"), on="sample_id", how="left").with_columns(
-        group=pl.col("dataset") + "/" + pl.col("split")
-    )
-    drive = df.filter(pl.col("dataset").is_in(["coda", "bdd100k"]))
-    groups = {g: df.filter(pl.col("group") == g) for g in sorted(df["group"].unique())}
-    groups["driving"] = drive
-    for b in ("easy", "medium", "hard"):
-        groups[f"driving/{b}"] = drive.filter(pl.col("bucket") == b)
-    out = {}
-    for g, sub in groups.items():
-        rec = sub.filter(pl.col("task") == "rec")
-        out[g] = {
-            "n": sub.height,
-            "acc50": float((rec["iou"] >= 0.5).mean()) if rec.height else None,
-            "miou": float(sub["iou"].mean()) if sub.height else None,
-            "format": float(sub["ok"].mean()) if sub.height else None,
-        }
-    return out
-
-
-def curve_stats(metrics: list[dict[str, Any]]) -> dict[str, float | None]:
-    """Training-time summaries: mean reward / IoU of the last quarter; over the run, the mean
-    policy-gradient variance (``grad_var``, over the steps that measured it; also relative to the
-    squared gradient norm), reward std and share of zero-spread groups."""
-    if not metrics:
-        return {}
-    q = metrics[-max(1, len(metrics) // 4) :]
-
-    def m(rows, k):
-        xs = [r[k] for r in rows if r.get(k) is not None]
-        return float(np.mean(xs)) if xs else None
-
-    return {
-        "reward_last": m(q, "reward"),
-        "iou_last": m(q, "iou"),
-        "format_last": m(q, "format"),
-        "grad_var": m(metrics, "grad_var"),
-        "grad_var_rel": m(metrics, "grad_var_rel"),
-        "reward_std": m(metrics, "reward_std"),
-        "grad_norm": m(metrics, "grad_norm"),
-        "zero_spread": m(metrics, "zero_spread"),
-        "loss_last": m(q, "loss"),
-    }
-
-
-def collect(results: dict[str, dict[str, Any]], truth: pl.DataFrame, base: dict[str, str]) -> dict[str, Any]:
-    """{name: {"method", "seed", "test": split metrics, "val": ..., "curve": ...}} for every job."""
-    runs: dict[str, Any] = {"base-s0": {"method": "base", "seed": 0, "curve": {}}}
-    for which, path in base.items():
-        runs["base-s0"][which] = split_metrics(per_sample(path), truth)
-    for name, r in results.items():
-        if "error" in r:
-            runs[name] = {"method": name.rsplit("-s", 1)[0], "error": r["error"]}
-            continue
-        job = r["job"]
-        entry: dict[str, Any] = {
-            "method": job["name"].rsplit("-s", 1)[0] if not job["name"].startswith("sweep-") else job["name"],
-            "seed": job["seed"],
-            "kind": job["kind"],
-            "curve": curve_stats(r["metrics"]) if job["kind"] == "grpo" else {},
-            "train_s": r["train_s"],
-        }
-        for which, path in r["evals"].items():
-            entry[which] = split_metrics(per_sample(path), truth)
-        runs[name] = entry
-    return runs
-
-
-def method_table(
-    runs: dict[str, Any], methods: Sequence[str], which: str, groups: Sequence[str], metric: str
-):
-    """{method: {group: (mean, std, n)}} over the seeds of each method."""
-    table = {}
-    for meth in methods:
-        rows = [r for r in runs.values() if r.get("method") == meth and which in r]
-        table[meth] = {}
-        for g in groups:
-            vals = [r[which].get(g, {}).get(metric) for r in rows]
-            m, s = mean_std(vals)
-            table[meth][g] = (m, s, len([v for v in vals if v is not None]))
-    return table
-
-
-# ----------------------------------------------------------------------------------------------
-# verdicts
-
-
-def _verdict(
-    better: tuple[float | None, float | None],
-    worse: tuple[float | None, float | None],
-    words: tuple[str, str] = ("agrees", "does not reproduce"),
-) -> str:
-    """``words[0]`` when ``better``'s mean exceeds ``worse``'s, else ``words[1]``; "(within noise)"
-    when the gap is no larger than the larger of the two standard deviations."""
-    (mb, sb), (mw, sw) = better, worse
-    if mb is None or mw is None:
-        return "not measured"
-    gap = mb - mw
-    noise = max(sb or 0.0, sw or 0.0)
-    if gap > 0:
-        return words[0] + (" (within noise)" if gap <= noise else "")
-    return words[1] + (" (within noise)" if -gap <= noise else "")
-
-
-def verdicts(runs: dict[str, Any], val: dict[str, Any], settings: dict[str, Any]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    acc = method_table(runs, ("sft", "curriculum"), "test", SPLITS[:3], "acc50")
-    out["a"] = {
-        g: {"grpo": acc["curriculum"][g][:2], "sft": acc["sft"][g][:2],
-            "verdict": _verdict(acc["curriculum"][g][:2], acc["sft"][g][:2])}
-        for g in SPLITS[:3]
-    }  # fmt: skip
-    drive = method_table(runs, ("sft", "curriculum"), "test", ("driving",), "miou")
-    out["a_driving"] = _verdict(drive["curriculum"]["driving"][:2], drive["sft"]["driving"][:2])
-    mi = method_table(
-        runs,
-        ("curriculum", "random", "easy-only", "hard-only", "full", "oracle"),
-        "test",
-        ("driving",),
-        "miou",
-    )
-    cur = mi["curriculum"]["driving"][:2]
-    out["b"] = {m: {"curriculum": cur, "baseline": mi[m]["driving"][:2], "verdict": _verdict(cur, mi[m]["driving"][:2])}
-                for m in ("random", "easy-only", "hard-only", "full")}  # fmt: skip
-    orc = mi["oracle"]["driving"][:2]
-    out["b_oracle"] = {m: {"oracle": orc, "other": mi[m]["driving"][:2], "verdict": _verdict(orc, mi[m]["driving"][:2], ("better", "not better"))}
-                       for m in ("curriculum", "random")}  # fmt: skip
-    pg = {
-        m: mean_std(
-            [r["curve"].get("grad_var") for r in runs.values() if r.get("method") == m and r.get("curve")]
-        )
-        for m in ("curriculum", "random", "full")
-    }
-    # the paper: lower policy-gradient variance with the curriculum (a lower value is "better");
-    # grad_var is the variance of the micro-batch gradient estimates (train.losses.gradient_variance)
-    out["b_grad_var"] = {
-        m: {"curriculum": pg["curriculum"], "baseline": pg[m],
-            "verdict": _verdict((-pg["curriculum"][0], pg["curriculum"][1]), (-pg[m][0], pg[m][1]))
-            if pg[m][0] is not None and pg["curriculum"][0] is not None else "not measured"}
-        for m in ("random", "full")
-    }  # fmt: skip
-    model = next(r for r in val["rows"] if r["scorer"].startswith("model (S_diff)"))
-    heur = next(r for r in val["rows"] if r["scorer"].startswith("heuristic"))
-    evid = next(r for r in val["rows"] if r["scorer"].startswith("model noise"))
-    rho, rho_h = model["spearman_latent"], heur["spearman_latent"]
-    au = max((x for x in (model["auroc_noise"], evid["auroc_noise"]) if x is not None), default=None)
-    au_h = heur["auroc_noise"]
-    out["c"] = {
-        "spearman": rho, "spearman_heuristic": rho_h, "auroc": au, "auroc_heuristic": au_h,
-        "spearman_target_met": rho is not None and rho >= 0.5,
-        "auroc_target_met": au is not None and au >= 0.8,
-        "beats_heuristic_spearman": rho is not None and rho_h is not None and rho > rho_h,
-        "beats_heuristic_auroc": au is not None and au_h is not None and au > au_h,
-    }  # fmt: skip
-    return out
-
-
-def sweep_table(runs: dict[str, Any], settings: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
-    """{knob: [{value, metrics on val, curve stats}]}, the default point from the curriculum run."""
-    default = {"lr": settings["lr"], "iou_weight": settings["iou_weight"], "beta": settings["beta"],
-               "stages": settings["stages"]}  # fmt: skip
-    first = settings["seeds"][0]
-    base_run = runs.get(f"curriculum-s{first}")
-    out = {}
-    for knob, values in settings["sweeps"].items():
-        rows = []
-        for v in values:
-            r = base_run if v == default[knob] else runs.get(f"sweep-{knob}-{v:g}")
-            if r is None or "error" in r or "val" not in r:
-                rows.append({"value": v, "missing": True})
-                continue
-            vm = r["val"]
-            rows.append({
-                "value": v, "default": v == default[knob],
-                "refcoco_val_acc50": vm.get("refcoco/val", {}).get("acc50"),
-                "coda_val_miou": vm.get("coda/val", {}).get("miou"),
-                "bdd_val_miou": vm.get("bdd100k/val", {}).get("miou"),
-                "driving_val_miou": vm.get("driving", {}).get("miou"),
-                "format": vm.get("driving", {}).get("format"),
-                **{k: r["curve"].get(k) for k in ("reward_last", "grad_var", "reward_std", "grad_norm")},
-            })  # fmt: skip
-        out[knob] = rows
-    return out
+    return f"{m * 100:.1f} ± {(s or 0.0) * 100:.1f}" if pct else f"{m:.3f} ± {s or 0.0:.3f}"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -368,18 +81,22 @@ def _smooth(y: np.ndarray, k: int) -> np.ndarray:
 
 
 def plot_curves(results: dict[str, dict[str, Any]], path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     keys = (
         ("reward", "reward"),
         ("iou", "IoU of the rollouts"),
         ("grad_var", "policy-gradient variance (across micro-batches)"),
     )
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
-    for meth in ("curriculum", "random", "easy-only", "hard-only", "full", "oracle"):
+    for meth in (
+        "curriculum",
+        "random",
+        "easy-only",
+        "hard-only",
+        "full",
+        "heuristic",
+        "pass-rate",
+        "oracle",
+    ):
         runs = [r for n, r in results.items() if n.startswith(f"{meth}-s") and "metrics" in r]
         if not runs:
             continue
@@ -408,11 +125,6 @@ def plot_curves(results: dict[str, dict[str, Any]], path: Path) -> Path:
 
 
 def plot_sweeps(sweeps: dict[str, list[dict[str, Any]]], path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     fig, axes = plt.subplots(1, len(sweeps), figsize=(4 * max(1, len(sweeps)), 3.6), squeeze=False)
     for ax, (knob, rows) in zip(axes[0], sweeps.items(), strict=True):
         rows = [r for r in rows if not r.get("missing")]
@@ -463,11 +175,25 @@ def _f(x: float | None, pct: bool = False, nd: int = 3) -> str:
     return f"{100 * x:.1f}" if pct else f"{x:.{nd}f}"
 
 
+def _table(md: list[str], out: Path, name: str, head: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
+    md.append(_md_table(head, rows) + "\n")
+    _csv(out / "tables" / f"{name}.csv", head, rows)
+
+
 def write(
-    out: Path, *, settings: dict[str, Any], curation: dict[str, Any], truth: pl.DataFrame, ws: Workspace,
-    base: dict[str, str], results: dict[str, dict[str, Any]], timings: list[dict[str, Any]], command: str,
+    out: Path,
+    *,
+    settings: dict[str, Any],
+    curation: dict[str, Any],
+    truth: pl.DataFrame,
+    ws: Workspace,
+    base: dict[str, str],
+    results: dict[str, dict[str, Any]],
+    timings: list[dict[str, Any]],
+    command: str,
     jobs: int = 1,
-) -> Path:  # fmt: skip
+    summary_dir: Path | None = None,
+) -> Path:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     spent = {
@@ -475,51 +201,66 @@ def write(
         for k in dict.fromkeys(t["phase"] for t in timings)
     }
     n_calls = sum(t["phase"] == "invocation" for t in timings)
-    # the phases whose output this report uses (a superseded setting's phase stays in timings.json)
-    used = {
-        "pretrain",
-        "curate",
-        "train + evaluate",
-        *(f"scorer +{k}" for k in settings.get("scorer_steps", ())),
-    }
+    used = ("data", "grounding stage", "curate", "train + evaluate")  # the phases this report's numbers need
     elapsed_s = sum(v for k, v in spent.items() if k in used)
-    all_s = spent.get("invocation", 0.0) + spent.get("pretrain", 0.0)
-    val = validity(ws, truth, curation["score_run"])
+    val = validity(ws, truth, curation["score_runs"]["train"])
     runs = collect(results, truth, base)
-    verdict = verdicts(runs, val, settings)
+    claim_b_evals = {
+        name: r["evals"]["test"]
+        for name, r in results.items()
+        if "error" not in r and runs[name]["method"] in ("curriculum", *CLAIM_B) and "test" in r["evals"]
+    }
+    pred = predictive(ws, truth, curation["score_runs"]["test"], claim_b_evals)
+    vd = verdicts(runs, val, pred)
+    spread = vd["seed_spread_driving_miou"]
     sweeps = sweep_table(runs, settings)
     seeds = len(settings["seeds"])
-    md: list[str] = []
-    quick = settings["quick"]
-    md.append("# Miniature reproduction of the paper's claims\n")
-    if quick:
-        md.append("**QUICK MODE**: a tiny benchmark and a few optimizer steps, one seed. These numbers show "
-                  "that the pipeline runs; they say nothing about the claims.\n")  # fmt: skip
-    start = (
-        f"`{settings['base_model']}`" if settings.get("base_model") else
-        f"the embedded tiny InternVL (1.5M parameters) after {settings['pretrain_steps']} SFT steps on a clean "
-        "corpus of other scenes (benchmark seed + 1; `reproduce.base_model`)"
-    )  # fmt: skip
+    md: list[str] = ["# Miniature reproduction of the paper's claims\n"]
+    if settings["quick"]:
+        md.append(
+            "**QUICK MODE**: a tiny benchmark and a few optimizer steps, one seed. These numbers show "
+            "that the pipeline runs; they say nothing about the claims.\n"
+        )
     md.append(
-        f"Produced by `{command}`: {elapsed_s / 60:.1f} min of work on this machine, pre-training included, "
-        f"over {n_calls} invocation(s) (see Cost). Benchmark: "
-        f"`pipelines.repro_data` seed {settings['bench_seed']}, {100 * settings['noise']:.0f}% corrupted train "
-        f"boxes; {truth.height} samples ({truth.filter(pl.col('split') == 'train').height} train). Starting "
-        f"model: {start}. Every run: {settings['steps']} optimizer steps of "
-        f"{settings['batch_size'] // settings['group_size']} prompts (GRPO: G = {settings['group_size']} "
-        f"answers each; SFT: the same prompts with their labels), AdamW, 10% warm-up then cosine, "
-        f"lr {settings['lr']:g} (SFT {settings['sft_lr']:g}), KL beta {settings['beta']:g}, reward "
-        f"{settings['iou_weight']:g} x IoU + {settings['format_weight']:g} x format; {seeds} seed(s). The GRPO "
-        f"methods read the manifests `curate manifest --schedule S` wrote from the same score run "
-        f"(same rows, same steps: {max(1, settings['steps'] // 10)} grounding steps on RefCOCO first); SFT "
-        f"draws the prompts of the curriculum run of its seed (its plan, seed and prompts per step, through "
-        f"GRPO's sampler). Test numbers: greedy answers on the test splits; sweeps: val splits. "
-        f"± is the standard deviation over seeds.\n"
+        f"Produced by `{command}`: {elapsed_s / 60:.1f} min of work on this machine over {n_calls} "
+        f"invocation(s) (see Cost). Benchmark: `pipelines.repro_data` seed {settings['bench_seed']}, "
+        f"{100 * settings['noise']:.0f}% corrupted train boxes; {truth.height} samples "
+        f"({truth.filter(pl.col('split') == 'train').height} train). The paper's order of work (Fig. 2-1): "
+        f"the starting model `{settings['base_model']}` is trained {settings['grounding_steps']} GRPO steps "
+        "on the RefCOCO-family train splits (the grounding stage); that checkpoint scores the CODA and BDD100K "
+        f"train splits (G = {settings['score_samples']}), the tiers and manifests come from those scores, and "
+        f"every compared run starts from that checkpoint: {settings['steps']} optimizer steps of "
+        f"{settings['batch_size'] // settings['group_size']} prompts on CODA / BDD100K (GRPO: "
+        f"G = {settings['group_size']} answers each; SFT: the same prompts with their labels), AdamW, 10% "
+        f"warm-up then cosine, lr {settings['lr']:g} (SFT {settings['sft_lr']:g}), KL beta {settings['beta']:g}, "
+        f"reward {settings['iou_weight']:g} x IoU + {settings['format_weight']:g} x format; {seeds} seed(s). "
+        "Test numbers: greedy answers on the test splits; sweeps: val splits. ± is the standard deviation "
+        "over seeds.\n"
+    )
+    md.append(
+        "Verdicts follow one rule written before the run (`repro_metrics.verdict`): one named score per "
+        "verdict; the paper's side must lead by more than the seed spread to **agree**, trail by more than it "
+        "to **not reproduce**, else the verdict is **within noise**. The seed spread is the pooled standard "
+        "deviation over seeds of claim (b)'s five schedules on driving test mIoU: "
+        f"{_f(spread, True)} points"
+        + (" (one seed: no spread could be measured, so every gap counts)" if seeds == 1 else "")
+        + ".\n"
+    )
+    # ---- the scorer
+    md.append("## The scorer: the grounding-stage checkpoint on the driving train splits\n")
+    md.append(
+        f"Its G = {settings['score_samples']} answers (temperature {settings['temperature']:g}) on the "
+        f"{val['n']} CODA / BDD100K train samples: mean IoU {_f(val['model_iou_mean'])}; "
+        f"{_f(val['share_ever_right'], True)}% of the samples get at least one answer at IoU >= 0.5, "
+        f"{_f(val['share_all_below_0_1'], True)}% have all {settings['score_samples']} below 0.1. The filters set aside "
+        + (", ".join(f"{n} as {r}" for r, n in sorted(val["filtered"].items())) or "nothing")
+        + ". Where every answer misses, IoU mean and variance cannot rank samples.\n"
     )
     # ---- claim (a)
     md.append("## Claim (a): GRPO beats SFT on grounding\n")
-    acc = method_table(runs, ("base", "sft", "curriculum"), "test", SPLITS + ("driving",), "acc50")
-    miou = method_table(runs, ("base", "sft", "curriculum"), "test", SPLITS + ("driving",), "miou")
+    meths = ("base", "grounding", "grounding-sft", "sft", "curriculum")
+    acc = method_table(runs, meths, "test", SPLITS + ("driving",), "acc50")
+    miou = method_table(runs, meths, "test", SPLITS + ("driving",), "miou")
     head = [
         "method",
         *(f"{g} Acc@0.5" for g in SPLITS[:3]),
@@ -528,55 +269,103 @@ def write(
         "driving mIoU",
     ]
     rows = [
-        [METHOD_NAMES[m], *(fmt_ms(*acc[m][g][:2]) for g in SPLITS[:3]),
-         *(fmt_ms(*miou[m][g][:2]) for g in ("coda/test", "bdd100k/test", "driving"))]
-        for m in ("base", "sft", "curriculum")
-    ]  # fmt: skip
+        [
+            METHOD_NAMES[m],
+            *(fmt_ms(*acc[m][g][:2]) for g in SPLITS[:3]),
+            *(fmt_ms(*miou[m][g][:2]) for g in ("coda/test", "bdd100k/test", "driving")),
+        ]
+        for m in meths
+    ]
     md.append("Paper Table 4-1 layout (RefCOCO, Acc@0.5 in %), with the driving test splits (mIoU in %).\n")
-    md.append(_md_table(head, rows) + "\n")
-    _csv(out / "tables" / "claim_a.csv", head, rows)
-    a = verdict["a"]
+    _table(md, out, "claim_a", head, rows)
+    a = vd["a"]
     md.append(
-        "Verdict: " + "; ".join(f"{g}: GRPO {fmt_ms(*a[g]['grpo'])} vs SFT {fmt_ms(*a[g]['sft'])}, **{a[g]['verdict']}**"
-                                for g in SPLITS[:3])
-        + f"; driving mIoU: **{verdict['a_driving']}**.\n"
-    )  # fmt: skip
+        f"Verdict, from the grounding checkpoint on CODA / BDD100K (curriculum GRPO vs SFT on the same prompts): "
+        f"driving mIoU {fmt_ms(*a['driving_miou']['grpo'])} vs {fmt_ms(*a['driving_miou']['sft'])}, "
+        f"**{a['driving_miou']['verdict']}**; RefCOCO val Acc@0.5 {fmt_ms(*a['refcoco_val_acc']['grpo'])} vs "
+        f"{fmt_ms(*a['refcoco_val_acc']['sft'])}, **{a['refcoco_val_acc']['verdict']}**. The grounding stage "
+        f"itself (one run each, from the starting model): RefCOCO val Acc@0.5 GRPO "
+        f"{_f(a['grounding_refcoco_val_acc']['grpo'], True)} vs SFT {_f(a['grounding_refcoco_val_acc']['sft'], True)}, "
+        f"**{a['grounding_refcoco_val_acc']['verdict']}** (judged against the RefCOCO val seed spread, "
+        f"{_f(vd['seed_spread_refcoco_val_acc'], True)}).\n"
+    )
     # ---- claim (b)
     md.append("## Claim (b): the curriculum beats random mixing, easy-only, hard-only and the full set\n")
-    methods = ("sft", "random", "easy-only", "hard-only", "full", "curriculum", "oracle")
+    methods = (
+        "sft",
+        "random",
+        "easy-only",
+        "hard-only",
+        "full",
+        "curriculum",
+        "heuristic",
+        "pass-rate",
+        "drop-all-wrong",
+        "oracle",
+    )
     groups = ("coda/test", "bdd100k/test", "driving", "driving/easy", "driving/medium", "driving/hard")
     mt = method_table(runs, methods, "test", groups, "miou")
     at = method_table(runs, methods, "test", ("coda/test", "bdd100k/test"), "acc50")
-    head = ["method", "CODA Acc@0.5", "CODA mIoU", "BDD100K Acc@0.5", "BDD100K mIoU", "driving mIoU",
-            "latent easy", "latent medium", "latent hard"]  # fmt: skip
+    head = [
+        "method",
+        "CODA Acc@0.5",
+        "CODA mIoU",
+        "BDD100K Acc@0.5",
+        "BDD100K mIoU",
+        "driving mIoU",
+        "latent easy",
+        "latent medium",
+        "latent hard",
+    ]
     rows = [
-        [METHOD_NAMES[m], fmt_ms(*at[m]["coda/test"][:2]), fmt_ms(*mt[m]["coda/test"][:2]),
-         fmt_ms(*at[m]["bdd100k/test"][:2]), fmt_ms(*mt[m]["bdd100k/test"][:2]), fmt_ms(*mt[m]["driving"][:2]),
-         *(fmt_ms(*mt[m][f"driving/{b}"][:2]) for b in ("easy", "medium", "hard"))]
+        [
+            METHOD_NAMES[m],
+            fmt_ms(*at[m]["coda/test"][:2]),
+            fmt_ms(*mt[m]["coda/test"][:2]),
+            fmt_ms(*at[m]["bdd100k/test"][:2]),
+            fmt_ms(*mt[m]["bdd100k/test"][:2]),
+            fmt_ms(*mt[m]["driving"][:2]),
+            *(fmt_ms(*mt[m][f"driving/{b}"][:2]) for b in ("easy", "medium", "hard")),
+        ]
         for m in methods
-    ]  # fmt: skip
-    md.append("Paper Table 4-3 layout: test splits, in %; the last three columns split the driving test "
-              "samples by their latent difficulty (tertiles of the benchmark's truth, not of any score).\n")  # fmt: skip
-    md.append(_md_table(head, rows) + "\n")
-    _csv(out / "tables" / "claim_b.csv", head, rows)
-    b = verdict["b"]
-    md.append("Verdict (driving mIoU, curriculum vs each): " + "; ".join(
-        f"{m}: {fmt_ms(*b[m]['curriculum'])} vs {fmt_ms(*b[m]['baseline'])}, **{b[m]['verdict']}**" for m in b) + ".\n")  # fmt: skip
-    bo = verdict["b_oracle"]
+    ]
     md.append(
-        "Control: the same curriculum with its tiers cut from the benchmark's true difficulty instead of S_diff "
-        "(same rows, same steps) — does ordering by real difficulty help where the scorer's ordering does not? "
+        "Paper Table 4-3 layout: test splits, in %; the last three columns split the driving test samples by "
+        "their latent difficulty (tertiles of the benchmark's truth, not of any score). Below the paper's "
+        "five rows, what a user would choose between: the same curriculum cut by the heuristic, by the pass "
+        "rate, with the all-wrong filter on, and by the true difficulty (the control).\n"
+    )
+    _table(md, out, "claim_b", head, rows)
+    b = vd["b"]
+    md.append(
+        "Verdict (driving test mIoU, the curriculum by S_diff vs each): "
+        + "; ".join(
+            f"{m}: {fmt_ms(*b[m]['curriculum'])} vs {fmt_ms(*b[m]['baseline'])}, **{b[m]['verdict']}**"
+            for m in b
+        )
+        + ".\n"
+    )
+    bo = vd["b_oracle"]
+    md.append(
+        "Control: the curriculum with its tiers cut from the benchmark's true difficulty (same rows, same "
+        "steps) — does ordering by real difficulty help where the scorer's ordering does not? "
         + "; ".join(
             f"vs {m}: {fmt_ms(*bo[m]['oracle'])} vs {fmt_ms(*bo[m]['other'])}, **{bo[m]['verdict']}**"
             for m in bo
         )
         + ".\n"
     )
-    pgt = verdict["b_grad_var"]
-    md.append("Policy-gradient variance over training (the variance across a step's micro-batches of their "
-              "gradient estimates, `grad_var`; the paper: lower with the curriculum): " + "; ".join(
-        f"curriculum {fmt_ms(*pgt[m]['curriculum'], pct=False)} vs {m} {fmt_ms(*pgt[m]['baseline'], pct=False)}, "
-        f"**{pgt[m]['verdict']}**" for m in pgt) + ". Curves: `curves.png`.\n")  # fmt: skip
+    pgt = vd["b_grad_var"]
+    md.append(
+        "Policy-gradient variance over training (the variance across a step's micro-batches of their gradient "
+        "estimates, `grad_var`; the paper: lower with the curriculum; judged against its own seed spread): "
+        + "; ".join(
+            f"curriculum {fmt_ms(*pgt[m]['curriculum'], pct=False)} vs {m} {fmt_ms(*pgt[m]['baseline'], pct=False)}, "
+            f"**{pgt[m]['verdict']}**"
+            for m in pgt
+        )
+        + ". Curves: `curves.png`.\n"
+    )
     md.append("![training curves](curves.png)\n")
     head = [
         "method",
@@ -590,31 +379,88 @@ def write(
     rows = []
     for m in methods[1:]:
         cs = [r["curve"] for r in runs.values() if r.get("method") == m and r.get("curve")]
-        rows.append([METHOD_NAMES[m], *(fmt_ms(*mean_std([c.get(k) for c in cs]), pct=False)
-                                        for k in ("reward_last", "iou_last", "grad_var", "grad_var_rel", "reward_std",
-                                                  "zero_spread"))])  # fmt: skip
-    md.append(_md_table(head, rows) + "\n")
-    _csv(out / "tables" / "training.csv", head, rows)
+        keys = ("reward_last", "iou_last", "grad_var", "grad_var_rel", "reward_std", "zero_spread")
+        rows.append([METHOD_NAMES[m], *(fmt_ms(*mean_std([c.get(k) for c in cs]), pct=False) for k in keys)])
+    _table(md, out, "training", head, rows)
     # ---- claim (c)
     md.append("## Claim (c): the multi-sample IoU difficulty tracks real difficulty and finds noisy labels\n")
     md.append(
-        f"{val['n']} scored train samples, {val['n_corrupted']} with an injected corruption. Latent difficulty: "
-        "the mean percentile rank of the generator's factors (see `pipelines/repro_data.py`). Spearman rho of "
-        "each scorer with it, and the AUROC of each score for telling corrupted samples from clean ones.\n"
+        f"{val['n']} scored train samples, {val['n_corrupted']} corrupted (a target box shifted, rescaled or "
+        "relabelled, or a `ground` sample whose target was relabelled away). Three ground truths: (i) the latent "
+        "composite (the mean percentile rank of the generator's six factors, `pipelines/repro_data.py`); "
+        "(ii) only the factors the heuristic does not read (truncation, light and weather, clutter), since the "
+        "composite includes the heuristic's own inputs (size, occlusion, expression); (iii) predictive "
+        "validity, below. Spearman rho of each score with (i) and (ii), and its AUROC for corrupted vs clean.\n"
     )
-    datasets = sorted({k.removeprefix("spearman_") for r in val["rows"] for k in r
-                       if k.startswith("spearman_") and not k.startswith("spearman_r_") and k != "spearman_latent"})  # fmt: skip
-    head = ["score", "rho (all)", *(f"rho {d}" for d in datasets), "noise AUROC"]
-    rows = [[r["scorer"], _f(r.get("spearman_latent")), *(_f(r.get(f"spearman_{d}")) for d in datasets), _f(r["auroc_noise"])]
-            for r in val["rows"]]  # fmt: skip
-    md.append(_md_table(head, rows) + "\n")
-    _csv(out / "tables" / "claim_c.csv", head, rows)
+    datasets = sorted(
+        {
+            k.removeprefix("spearman_")
+            for r in val["rows"]
+            for k in r
+            if k.startswith("spearman_")
+            and k.count("_") == 1
+            and k not in ("spearman_latent", "spearman_unread")
+        }
+    )
+    head = [
+        "score",
+        "rho latent (all)",
+        *(f"rho latent {d}" for d in datasets),
+        "rho unread factors",
+        "noise AUROC",
+    ]
+    rows = [
+        [
+            r["scorer"],
+            _f(r.get("spearman_latent")),
+            *(_f(r.get(f"spearman_{d}")) for d in datasets),
+            _f(r.get("spearman_unread")),
+            _f(r["auroc_noise"]),
+        ]
+        for r in val["rows"]
+    ]
+    _table(md, out, "claim_c", head, rows)
     facs = ("size", "occlusion", "truncation", "weather", "clutter", "expression")
-    head = ["score", *facs]
-    rows = [[r["scorer"], *(_f(r.get(f"spearman_r_{f}")) for f in facs)] for r in val["rows"][:2]]
     md.append("Spearman rho with each latent factor (percentile ranks):\n")
-    md.append(_md_table(head, rows) + "\n")
-    _csv(out / "tables" / "claim_c_factors.csv", head, rows)
+    _table(
+        md,
+        out,
+        "claim_c_factors",
+        ["score", *facs],
+        [[r["scorer"], *(_f(r.get(f"spearman_r_{f}")) for f in facs)] for r in val["rows"][:2]],
+    )
+    md.append(
+        "Label noise by kind: each kind's samples against the clean ones. `1 - mean IoU` is what IoU alone sees, "
+        "`1 - P_sem` what the answers' label agreement and confidence see; the `label_noise` filter's recall on "
+        "the kind and its precision against the clean samples. `lost`: a `ground` sample whose target was "
+        "relabelled into another category's sample.\n"
+    )
+    head = [
+        "kind",
+        "n",
+        "AUROC S_diff",
+        "AUROC h_diff",
+        "AUROC 1 - mean IoU",
+        "AUROC 1 - P_sem",
+        "mean IoU",
+        "filter recall",
+        "filter precision",
+    ]
+    rows = [
+        [
+            k["kind"],
+            k["n"],
+            _f(k["auroc_s_diff"]),
+            _f(k["auroc_h_diff"]),
+            _f(k["auroc_iou"]),
+            _f(k["auroc_p_sem"]),
+            _f(k["iou_mean"]),
+            _f(k["recall"]),
+            _f(k["precision"]),
+        ]
+        for k in val["by_noise_kind"]
+    ]
+    _table(md, out, "claim_c_noise_kinds", head, rows)
     fl = val["flag"]
     md.append(
         f"The `label_noise` filter flagged {fl['flagged']} samples, {fl['true_positives']} of them corrupted "
@@ -623,60 +469,70 @@ def write(
         "(30% would be chance).\n"
     )
     md.append(
-        f"What the scores could see: the starting model's answers on these samples have a mean IoU of "
-        f"{_f(val['model_iou_mean'])}, and on {_f(100 * val['share_ever_right'], nd=1)}% of the samples at least one "
-        f"of the G answers reaches IoU 0.5; the filters set aside "
-        + (", ".join(f"{n} as {r}" for r, n in sorted(val["filtered"].items())) or "nothing")
-        + ". Where every answer misses, IoU mean and variance cannot rank samples (they are all 0), which caps "
-        "the correlation S_diff can reach with a weak starting model.\n"
+        f"(iii) Predictive validity: the scorer also answered the {pred['n_test_scored']} driving *test* samples "
+        f"(G = {settings['score_samples']}, no training on them); for each of claim (b)'s runs, the AUROC of "
+        f"each score for the samples that run fails (greedy IoU < 0.5), then the mean over the "
+        f"{len(pred['runs'])} runs: S_diff {fmt_ms(*pred['auroc_s_diff'], pct=False)}, h_diff "
+        f"{fmt_ms(*pred['auroc_h_diff'], pct=False)}. On the test samples, rho with the latent difficulty: "
+        f"S_diff {_f(pred['spearman_s_diff_latent'])}, h_diff {_f(pred['spearman_h_diff_latent'])}.\n"
     )
-    # dose-response: the same scores from the base trained longer (only claim (c) uses these)
-    extra = {label: validity(ws, truth, rid) for label, rid in curation.get("extra_score_runs", {}).items()}
-    if extra:
-        head = ["scorer", "mean IoU of its answers", "share with an answer >= 0.5", "rho S_diff vs latent",
-                "S_diff noise AUROC", "noise-evidence AUROC", "label_noise flags (precision)"]  # fmt: skip
-        rows = []
-        for label, v in {"starting model (the curriculum's scorer)": val, **extra}.items():
-            sd = next(r for r in v["rows"] if r["scorer"].startswith("model (S_diff)"))
-            ev = next(r for r in v["rows"] if r["scorer"].startswith("model noise"))
-            rows.append([label, _f(v["model_iou_mean"]), _f(v["share_ever_right"]), _f(sd["spearman_latent"]),
-                         _f(sd["auroc_noise"]), _f(ev["auroc_noise"]),
-                         f"{v['flag']['flagged']} ({_f(v['flag']['precision'])})"])  # fmt: skip
-        md.append("Does the validity of S_diff grow with the scorer's competence? The same train samples scored by "
-                  "the starting model trained longer on the same clean corpus (scoring only: every training run "
-                  "above uses the starting model's tiers):\n")  # fmt: skip
-        md.append(_md_table(head, rows) + "\n")
-        _csv(out / "tables" / "claim_c_scorers.csv", head, rows)
-    c = verdict["c"]
+    c = vd["c"]
     md.append(
-        f"Verdict: S_diff rho {_f(c['spearman'])} (target >= 0.5: **{'met' if c['spearman_target_met'] else 'missed'}**; "
-        f"heuristic {_f(c['spearman_heuristic'])}: **{'better' if c['beats_heuristic_spearman'] else 'not better'}**); "
-        f"best model noise AUROC {_f(c['auroc'])} (target >= 0.8: **{'met' if c['auroc_target_met'] else 'missed'}**; "
-        f"heuristic {_f(c['auroc_heuristic'])}: **{'better' if c['beats_heuristic_auroc'] else 'not better'}**).\n"
+        f"Verdict: S_diff rho with the latent composite {_f(c['spearman'])} (target >= 0.5: "
+        f"**{'met' if c['spearman_target_met'] else 'missed'}**; heuristic {_f(c['spearman_heuristic'])}); on "
+        f"the factors the heuristic does not read S_diff {_f(c['spearman_unread'])} vs heuristic "
+        f"{_f(c['spearman_unread_heuristic'])}: S_diff **{c['unread_verdict']}**; S_diff noise AUROC "
+        f"{_f(c['auroc'])} (target >= 0.8: **{'met' if c['auroc_target_met'] else 'missed'}**; heuristic "
+        f"{_f(c['auroc_heuristic'])}: S_diff **{c['auroc_verdict']}**); test-failure AUROC S_diff "
+        f"{_f(c['auroc_test_failure'])} vs heuristic {_f(c['auroc_test_failure_heuristic'])}: S_diff "
+        f"**{c['test_failure_verdict']}**.\n"
     )
     # ---- sweeps
     md.append("## Ablations: the four hyper-parameter sweeps (val splits, seed 0, curriculum)\n")
-    md.append("Paper Tables 4-4 to 4-7; the paper finds the moderate value best in each.\n")
+    md.append(
+        "Paper Tables 4-4 to 4-7; the paper finds the moderate value best in each. One seed per value: each "
+        f"verdict is judged against claim (b)'s seed spread ({_f(spread, True)} points of mIoU).\n"
+    )
+    sweep_verdicts = {}
     for knob, rows_ in sweeps.items():
-        head = ["value", "RefCOCO val Acc@0.5", "CODA val mIoU", "BDD100K val mIoU", "driving val mIoU",
-                "format", "reward (last 25%)", "gradient variance", "grad norm"]  # fmt: skip
-        rows = [
-            [f"{r['value']:g}" + (" (default)" if r.get("default") else ""), *(
-                ("missing",) * 8 if r.get("missing") else (
-                    _f(r["refcoco_val_acc50"], True), _f(r["coda_val_miou"], True), _f(r["bdd_val_miou"], True),
-                    _f(r["driving_val_miou"], True), _f(r["format"], True), _f(r["reward_last"]), _f(r["grad_var"]),
-                    _f(r["grad_norm"])))]
-            for r in rows_
-        ]  # fmt: skip
-        present = [r for r in rows_ if not r.get("missing") and r["driving_val_miou"] is not None]
-        best = max(present, key=lambda r: r["driving_val_miou"]) if present else None
-        mid = rows_[len(rows_) // 2]["value"] if rows_ else None
+        head = [
+            "value",
+            "RefCOCO val Acc@0.5",
+            "CODA val mIoU",
+            "BDD100K val mIoU",
+            "driving val mIoU",
+            "format",
+            "reward (last 25%)",
+            "gradient variance",
+            "grad norm",
+        ]
+        rows = []
+        for r in rows_:
+            label = f"{r['value']:g}" + (" (default)" if r.get("default") else "")
+            if r.get("missing"):
+                rows.append([label, *("missing",) * 8])
+                continue
+            rows.append(
+                [
+                    label,
+                    _f(r["refcoco_val_acc50"], True),
+                    _f(r["coda_val_miou"], True),
+                    _f(r["bdd_val_miou"], True),
+                    _f(r["driving_val_miou"], True),
+                    _f(r["format"], True),
+                    _f(r["reward_last"]),
+                    _f(r["grad_var"]),
+                    _f(r["grad_norm"]),
+                ]
+            )
         md.append(f"### {SWEEP_NAMES.get(knob, knob)}\n")
-        md.append(_md_table(head, rows) + "\n")
-        if best is not None:
-            md.append(f"Best driving val mIoU at {best['value']:g}; the moderate value is {mid:g}: "
-                      f"**{'agrees' if best['value'] == mid else 'does not reproduce'}**.\n")  # fmt: skip
-        _csv(out / "tables" / f"sweep_{knob}.csv", head, rows)
+        _table(md, out, f"sweep_{knob}", head, rows)
+        sv = sweep_verdicts[knob] = sweep_verdict(rows_, spread)
+        if sv["verdict"] != "not measured":
+            md.append(
+                f"The moderate value {sv['moderate']:g}: {_f(sv['moderate_miou'], True)} driving val mIoU; the best "
+                f"other value {sv['best_other']:g}: {_f(sv['best_other_miou'], True)}: **{sv['verdict']}**.\n"
+            )
     md.append("![sweeps](sweeps.png)\n")
     plot_curves(results, out / "curves.png")
     plot_sweeps(sweeps, out / "sweeps.png")
@@ -689,18 +545,40 @@ def write(
     md.append(
         f"Wall time of the phases this report uses, summed over the {n_calls} invocation(s) that made it "
         "(`timings.json` in the work folder): "
-        + ", ".join(f"{k} {v / 60:.1f} min" for k, v in spent.items() if k in used)
-        + f"; in all {elapsed_s / 60:.1f} min ({all_s / 60:.1f} min with report-only reruns and superseded "
-        f"phases). {len(train_s)} runs, {sum(train_s) / 60:.1f} min of training summed over runs (each run one "
+        + ", ".join(f"{k} {spent[k] / 60:.1f} min" for k in used if k in spent)
+        + f"; in all {elapsed_s / 60:.1f} min ({spent.get('invocation', 0.0) / 60:.1f} min with report-only "
+        f"reruns). {len(train_s)} runs, {sum(train_s) / 60:.1f} min of training summed over runs (each run one "
         f"process with one thread, {jobs} at a time).\n"
     )
-    report = out / "report.md"
+    summ = summary(
+        generated_at=now().isoformat(timespec="seconds"),
+        quick=settings["quick"],
+        val=val,
+        pred=pred,
+        runs=runs,
+        verdict_=vd,
+        cost_minutes=elapsed_s / 60,
+    )
     payload = {
-        "command": command, "elapsed_s": elapsed_s, "timings": timings, "settings": settings, "curation": curation,
-        "validity": val, "validity_stronger_scorers": extra, "verdicts": verdict, "runs": runs, "sweeps": sweeps, "failed": failed,
-    }  # fmt: skip
+        "command": command,
+        "elapsed_s": elapsed_s,
+        "timings": timings,
+        "settings": settings,
+        "curation": curation,
+        "validity": val,
+        "predictive": pred,
+        "verdicts": vd,
+        "sweep_verdicts": sweep_verdicts,
+        "runs": runs,
+        "sweeps": sweeps,
+        "failed": failed,
+    }
     write_file_atomic(
         out / "results.json", json.dumps(_finite(payload), indent=1, default=str, allow_nan=False) + "\n"
     )
+    dest = Path(summary_dir) if summary_dir is not None else out
+    dest.mkdir(parents=True, exist_ok=True)
+    write_file_atomic(dest / "summary.json", json.dumps(summ, indent=1, allow_nan=False) + "\n")
+    report = out / "report.md"
     write_file_atomic(report, "\n".join(md))
     return report

@@ -1,4 +1,4 @@
-"""`make reproduce`: the paper's three claims, tested end to end on the synthetic repro_data.
+"""`make reproduce`: the paper's three claims, tested end to end on the synthetic benchmark.
 
     python -m pipelines.reproduce [--quick] [--out pipelines/results] [--work DIR] [--jobs N]
                                   [--seeds N] [--steps N] [--base-model PATH]
@@ -7,32 +7,30 @@ Claims (shared docs/paper.txt): (a) GRPO beats SFT on grounding; (b) curriculum 
 random mixing, easy-only, hard-only and the full set from the start; (c) the multi-sample IoU
 difficulty tracks real difficulty and filters noisy samples. The benchmark
 (``pipelines.repro_data``) knows every sample's latent difficulty and which train labels were
-corrupted, so each claim can be checked against the truth.
+corrupted, so each claim is checked against the truth.
 
-Steps (every one resumable: rerunning the command skips what is done; ``<work>`` defaults to
-``workspace/reproduce``):
+The order of work is the paper's (Fig. 2-1); every step is resumable (a rerun skips what is done;
+``<work>`` defaults to ``workspace/reproduce``):
 
-0. start    the starting model of every run, ``<work>/base``: the embedded tiny model after
-            ``pretrain_steps`` of SFT on a clean corpus of other scenes (benchmark seed + 1), so
-            that it has seen more than the few hundred images it was built on; or ``--base-model``.
-1. curate   write the benchmark, convert every split, score the train splits with the starting
-            model (G = 8, ``curate score`` under torchrun with ``--jobs`` processes), tier them by
-            the model and by the heuristic, and write one manifest set per schedule (curriculum,
-            random, easy-only, hard-only, full; plus the curriculum with other stage counts for
-            the stage-length sweep) under ``<work>/manifests/<name>``. For claim (c) only, the same
-            samples are scored again by the starting model trained ``scorer_steps`` longer.
-2. train    at equal steps and equal data, one process per run, ``--jobs`` at a time: SFT and
-            GRPO under each schedule, for every seed (SFT draws the curriculum run's prompts: its
-            plan, seed and prompts per step, through GRPO's sampler); then the four sweeps of the paper's ablation
-            (learning rate, IoU reward weight, KL coefficient, stage length) around the default,
-            seed 0, curriculum schedule. Every model is evaluated greedily on the test splits
-            (methods) and the val splits (sweeps: hyper-parameters are chosen on val).
-3. report   ``<out>/report.md`` (claim by claim, with the numbers: S_diff and the heuristic against
-            the latent difficulty and the injected corruptions, the method and sweep tables),
-            ``results.json``, the tables as CSV and the curves as PNG (``pipelines.repro_report``).
+1. data       write the benchmark and convert every split.
+2. grounding  GRPO from the starting model (the embedded ``base``, or ``--base-model``) on the
+              RefCOCO-family train splits for ``grounding_steps``: the grounding-stage checkpoint
+              that every later run starts from. An SFT run on the same prompts and steps beside it
+              is claim (a)'s control on RefCOCO.
+3. curate     that checkpoint scores the CODA / BDD100K train splits (G = 8, ``curate score``
+              under torchrun with ``--jobs`` processes) and, for claim (c)'s predictive validity
+              only, their test splits; tiers by the model (S_diff) and by the heuristic; one
+              manifest set per compared method under ``<work>/manifests/<name>``.
+4. train      at equal steps, from the grounding checkpoint, one process per run, ``--jobs`` at a
+              time: SFT and GRPO under each schedule and tiering, for every seed, then the four
+              sweeps of the paper's ablation (seed 0, curriculum). Every model is evaluated
+              greedily on the test splits (methods) or the val splits (sweeps).
+5. report     ``<out>/report.md``, ``results.json``, ``summary.json``, tables and curves
+              (``pipelines.repro_report`` over ``pipelines.repro_metrics``).
 
 ``--quick`` runs the same steps on a tiny benchmark with a few optimizer steps and one seed: it
-shows that the pipeline runs and the report is complete (CI runs it), not that any claim holds.
+shows that the pipeline runs and the report is complete (the tests run it), not that any claim
+holds; its summary.json goes to its work folder.
 """
 
 from __future__ import annotations
@@ -40,6 +38,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import multiprocessing as mp
 import os
 import shutil
 import subprocess
@@ -51,19 +50,40 @@ from pathlib import Path
 from typing import Any
 
 import polars as pl
+import torch
 from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 
+from curate.manifest import ManifestConfig, build, load_rows, run_manifest, write
+from curate.models.backend import load_backend
+from curate.plan import GROUNDING
+from curate.tier import TierConfig, assign_tiers, filter_reason, run_tier
 from curate.workspace import Workspace, now, write_file_atomic
-from pipelines import repro_data
+from pipelines import repro_data, repro_report
+from pipelines.curate_sample import convert_entries
+from train.curriculum import load_curriculum
+from train.data import DataError, from_workspace
+from train.evaluate import conditions_from_workspace, evaluate
+from train.grpo import checkpoints, load_config, train_grpo
+from train.sft import SFTConfig, train_sft
 
-PRETRAIN = {"refer": 300, "coda_train": 300, "coda_val": 1, "coda_test": 1, "bdd_train": 300, "bdd_val": 1,
-            "bdd_test": 1}  # fmt: skip
-PRETRAIN_SEED_OFFSET = 1  # the corpus seed is the benchmark's + this: other scenes, same generator
+DRIVING = ("coda", "bdd100k")
 SCHEDULES = ("curriculum", "random", "easy-only", "hard-only", "full")
-# the control of claim (b): the same curriculum with its tiers cut from the benchmark's true
-# (latent) difficulty instead of the scorer's S_diff; same rows, same steps
+# the other tierings a user would choose between, each under the curriculum's schedule, from the
+# same score run and the same steps: the heuristic's tiers, pass-rate tiers, the benchmark's true
+# difficulty (the control), and the curriculum with the all-wrong filter on (the only one that
+# trains on fewer rows: that is the filter)
+ALTERNATIVES = ("heuristic", "pass-rate", "oracle", "drop-all-wrong")
 ORACLE = "oracle"
-METHODS = ("sft", *SCHEDULES, ORACLE)
+METHODS = ("sft", *SCHEDULES, *ALTERNATIVES)
+GROUNDING_RUN, GROUNDING_SFT = "grounding", "grounding-sft"
 TEST_SETS = (
     ("refcoco", "val"),
     ("refcoco", "testA"),
@@ -83,19 +103,22 @@ class Settings:
     noise: float = 0.10
     sizes: dict[str, int] = field(default_factory=lambda: dict(repro_data.FULL))
     seeds: tuple[int, ...] = (0, 1, 2)
-    steps: int = 120
+    base_model: str = "base"  # the starting model: the embedded base, a model folder or a hub id
+    grounding_steps: int = 120  # the grounding stage (GRPO on the RefCOCO family), once, shared
+    steps: int = 120  # every compared run on CODA / BDD100K, from the grounding checkpoint
     batch_size: int = 32  # completions per step (4 prompts x G = 8)
     group_size: int = 8
     micro_batch_size: int = 16
-    max_new_tokens: int = 48
+    max_new_tokens: int | None = None  # None: the token budget of the targets (curate.models.budget)
     temperature: float = 1.0
-    lr: float = 2e-4  # the tiny model's scale (the paper's 5e-7 is for a 1B-parameter model)
+    lr: float = 2e-4  # the embedded models' scale (the paper's 5e-7 is for a 1B-parameter model)
     beta: float = 0.04
     iou_weight: float = 1.0
     format_weight: float = 1.0
     grad_var_every: int = 1  # claim (b)'s policy-gradient variance, every step (cheap at this size)
     stages: int = 3
     sft_lr: float = 2e-4
+    # the four sweeps run seed 0 only: their verdicts are judged against claim (b)'s seed spread
     sweeps: dict[str, tuple[float, ...]] = field(
         default_factory=lambda: {
             "lr": (5e-5, 2e-4, 8e-4),
@@ -106,15 +129,6 @@ class Settings:
     )
     score_samples: int = 8
     eval_batch: int = 16
-    # the starting model: the embedded tiny model, fine-tuned (SFT) on a separate, clean synthetic
-    # corpus (its own seed, never the benchmark's images) so that it localises unseen scenes a little
-    pretrain_sizes: dict[str, int] = field(default_factory=lambda: dict(PRETRAIN))
-    pretrain_steps: int = 1500
-    pretrain_lr: float = 1e-3
-    pretrain_batch: int = 16
-    pretrain_seed: int = 0  # of the SFT (sampler and torch)
-    base_model: str | None = None  # a model folder or hub id to start from instead (no pre-training)
-    scorer_steps: tuple[int, ...] = (1500,)  # claim (c) also scored by the base trained this much longer
 
     @property
     def prompts_per_step(self) -> int:
@@ -123,91 +137,17 @@ class Settings:
 
 FULL = Settings()
 QUICK = Settings(
-    quick=True, sizes=dict(repro_data.QUICK), seeds=(0,), steps=8, micro_batch_size=16,
-    pretrain_sizes=dict(repro_data.QUICK), pretrain_steps=4, scorer_steps=(4,),
-)  # fmt: skip
+    quick=True,
+    sizes=dict(repro_data.QUICK),
+    seeds=(0,),
+    grounding_steps=4,
+    steps=8,
+    micro_batch_size=16,
+)
 
 
-# ----------------------------------------------------------------------------------------------
-# 1. curate
-
-
-def _convert(ws: Workspace, entries: dict[str, dict[str, Any]]) -> dict[str, dict[str, int]]:
-    from pipelines.curate_sample import convert_entries
-
-    return {
-        name: {k: dict(v) for k, v in result.counts.items() if v["in"]}
-        for name, result in convert_entries(ws, entries)
-    }
-
-
-def _pretrain_examples(work: Path, s: Settings) -> list:
-    """The clean pre-training corpus (written and converted once; a rerun finds it)."""
-    from train.data import from_workspace
-
-    ws = Workspace(work / "pretrain" / "ws")
-    data = work / "pretrain" / "data"
-    entries = repro_data.write_benchmark(
-        data, s.bench_seed + PRETRAIN_SEED_OFFSET, noise=0.0, sizes=s.pretrain_sizes
-    )
-    if not ws.db_path.exists():
-        _convert(ws, entries)
-    return [
-        e
-        for d in ("refcoco", "refcoco+", "refcocog", "coda", "bdd100k")
-        for e in from_workspace(ws, d, "train")
-    ]
-
-
-def _sft_model(
-    work: Path, s: Settings, dest: Path, start: str, steps: int, what: str, console: Console
-) -> Path:
-    """SFT ``start`` for ``steps`` on the pre-training corpus into ``dest`` (atomic: a folder
-    appears complete or not at all; a finished one is reused)."""
-    from train.sft import SFTConfig, train_sft
-
-    if (dest / "config.json").is_file():
-        return dest
-    t0 = time.perf_counter()
-    examples = _pretrain_examples(work, s)
-    tmp = dest.with_name(f".{dest.name}.tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    cfg = SFTConfig(
-        model=start, out=str(tmp), steps=steps, batch_size=s.pretrain_batch, lr=s.pretrain_lr,
-        seed=s.pretrain_seed, log_every=max(1, steps // 10),
-    )  # fmt: skip
-    console.print(
-        f"{what}: SFT of {start} for {steps} steps on {len(examples)} clean samples of other scenes ..."
-    )
-    train_sft(examples, cfg, log=lambda m: console.print(m, highlight=False))
-    (tmp / "pretrain.json").write_text(
-        json.dumps({"from": start, "examples": len(examples), **asdict(cfg)}, indent=1) + "\n"
-    )
-    os.replace(tmp, dest)
-    record(work, what, time.perf_counter() - t0)
-    console.print(f"{what} ready in {time.perf_counter() - t0:.0f} s: {dest}", highlight=False)
-    return dest
-
-
-def base_model(work: Path, s: Settings, console: Console) -> Path:
-    """The starting model of every run: ``--base-model``, or the embedded tiny model after
-    ``pretrain_steps`` of SFT on a clean corpus of other scenes, in ``<work>/base``."""
-    if s.base_model:
-        return Path(s.base_model)
-    return _sft_model(work, s, work / "base", "tiny", s.pretrain_steps, "pretrain", console)
-
-
-def stronger_scorers(work: Path, s: Settings, console: Console) -> dict[str, Path]:
-    """Claim (c)'s dose-response check: the starting model trained ``k`` more SFT steps on the same
-    corpus, for each ``k`` of ``scorer_steps``; these only score (the curriculum uses the base)."""
-    if s.base_model:
-        return {}
-    base = str(work / "base")
-    return {
-        f"+{k} SFT steps": _sft_model(work, s, work / f"scorer-plus{k}", base, k, f"scorer +{k}", console)
-        for k in s.scorer_steps
-    }
+def _write_json(path: Path, obj: Any) -> None:
+    write_file_atomic(path, json.dumps(obj, indent=1, default=str, allow_nan=False) + "\n")
 
 
 def record(work: Path, phase: str, seconds: float) -> list[dict[str, Any]]:
@@ -220,160 +160,22 @@ def record(work: Path, phase: str, seconds: float) -> list[dict[str, Any]]:
     return rows
 
 
-def model_path(work: Path, s: Settings) -> str:
-    """What every run starts from: ``--base-model``, or the pre-trained ``<work>/base``."""
-    return s.base_model or str(work / "base")
-
-
 def _manifest_dir(work: Path, name: str) -> Path:
     return work / "manifests" / name
 
 
-def score_train(work: Path, s: Settings, n_procs: int, console: Console, model: str, run_id: str) -> str:
-    """`curate score` of every train split with ``model``, G answers each; with more than one
-    process under torchrun (the scorer deals its parts out by RANK / WORLD_SIZE)."""
-    args = ["-m", "curate.cli", "score", "-w", str(work / "ws"), "--samples", str(s.score_samples),
-            "--split", "train", "--model", model, "--run-id", run_id]  # fmt: skip
-    launcher = [sys.executable]
-    if n_procs > 1:
-        launcher += ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(n_procs)]
-    cmd = launcher + args
-    console.print(f"scoring the train splits: {' '.join(cmd[1:])}", highlight=False, soft_wrap=True)
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    done = subprocess.run(cmd, env=env, check=False)
-    if done.returncode != 0:
-        raise RuntimeError(f"curate score exited with {done.returncode}")
-    return run_id
-
-
-def curate(work: Path, s: Settings, n_procs: int, console: Console) -> tuple[dict[str, Any], pl.DataFrame]:
-    """Benchmark -> workspace -> score run -> tiers -> one manifest folder per schedule. Returns
-    the curation record and the benchmark's per-sample truth (``repro_data.sample_truth``)."""
-    from curate.manifest import ManifestConfig, run_manifest
-    from curate.tier import TierConfig, run_tier
-
-    ws = Workspace(work / "ws")
-    t0 = time.perf_counter()
-    with console.status("writing the benchmark and converting every split ..."):
-        entries = repro_data.write_benchmark(work / "data", s.bench_seed, noise=s.noise, sizes=s.sizes)
-        counts = _convert(ws, entries)
-    truth = repro_data.sample_truth(ws, work / "data" / "latent.parquet")
-    console.print(f"benchmark converted in {time.perf_counter() - t0:.1f} s", highlight=False)
-    run_id = score_train(work, s, n_procs, console, model_path(work, s), f"bench-train-g{s.score_samples}")
-    tiers = {by: run_tier(ws, TierConfig(by=by), run_id).summary for by in ("model", "heuristic")}
-    extra_runs = {}
-    t_sft = time.perf_counter()
-    scorers = stronger_scorers(work, s, console)  # their SFT time is recorded as its own phase
-    t_sft = time.perf_counter() - t_sft
-    for label, model in scorers.items():
-        rid = score_train(
-            work, s, n_procs, console, str(model), f"bench-train-g{s.score_samples}-{model.name}"
-        )
-        for by in ("model", "heuristic"):
-            run_tier(ws, TierConfig(by=by), rid)
-        extra_runs[label] = rid
-    grounding = max(1, s.steps // 10)  # the paper: 500 of 5,000 steps on RefCOCO first
-    recompose = max(1, (s.steps - grounding) // 9)
-    plans = {}
-
-    def keep(name: str, built) -> None:  # the manifest folder of one schedule, out of ws/manifests
-        dest = _manifest_dir(work, name)
-        if dest.exists():
-            shutil.rmtree(dest)
-        shutil.copytree(built.out_dir, dest)
-        plans[name] = {"file": str(dest / "plan.json"), "stages": [st["rows"] for st in built.plan["stages"]]}
-
-    common = {"run_ids": (run_id,), "total_steps": s.steps, "grounding_steps": grounding,
-              "recompose_every": recompose, "stages": s.stages}  # fmt: skip
-    variants = {name: {"schedule": name} for name in SCHEDULES}
-    for k in s.sweeps.get("stages", ()):
-        if int(k) != s.stages:
-            variants[f"curriculum-stages{int(k)}"] = {"schedule": "curriculum", "stages": int(k)}
-    for name, extra in variants.items():
-        keep(name, run_manifest(ws, ManifestConfig(**{**common, **extra})))
-    keep(ORACLE, oracle_manifest(ws, ManifestConfig(**common), truth))
-    console.print(f"curated in {time.perf_counter() - t0:.1f} s: score run {run_id}", highlight=False)
-    done = {
-        "score_run": run_id,
-        "extra_score_runs": extra_runs,
-        "convert": counts,
-        "tiers": tiers,
-        "manifests": plans,
-        "seconds": time.perf_counter() - t0 - t_sft,
-    }
-    return done, truth
-
-
-def oracle_manifest(ws: Workspace, mcfg, truth):
-    """The curriculum's manifests with tiers from the latent difficulty: the rows the model's tiers
-    keep (equal data), cut into easy / medium / hard at the same quantiles by ``truth.latent``
-    within each dataset. Built with the manifest writer's own ``build``; nothing is written to
-    the database (no fake score run appears in the tables users query)."""
-    from curate.manifest import build, load_rows, write
-    from curate.tier import TierConfig, assign_tiers
-
-    with ws.connect(read_only=True) as con:
-        rows, source = load_rows(con, mcfg)
-    cols = rows.columns
-    t = TierConfig()
-    rows = (
-        rows.filter(pl.col("kept"))
-        .drop("tier", "rank", "s_diff")
-        .join(truth.select("sample_id", pl.col("latent").alias("s_diff")), on="sample_id", how="left")
-    )
-    if rows["s_diff"].null_count():
-        raise RuntimeError("oracle manifest: some kept rows have no latent difficulty")
-    rows = assign_tiers(rows, "s_diff", t.easy, t.hard).select(cols).sort("sample_id")
-    return write(ws, build(rows, mcfg, {**source, "tiers": "latent difficulty of the benchmark (oracle)"}))
-
-
-# ----------------------------------------------------------------------------------------------
-# 3. train: one job = one model trained and evaluated, in its own process
-
-
-@dataclass(frozen=True)
-class Job:
-    name: str
-    kind: str  # "grpo" | "sft"
-    plan: str  # manifest folder name under <work>/manifests
-    seed: int
-    overrides: dict[str, Any] = field(default_factory=dict)  # GRPO settings that differ from Settings
-    evals: tuple[str, ...] = ("test",)
-
-
-def jobs(s: Settings) -> list[Job]:
-    out = []
-    for seed in s.seeds:
-        # SFT follows the curriculum run's plan with its seed and prompts per step: the same prompts,
-        # with their labels, at every step
-        out.append(
-            Job(
-                f"sft-s{seed}",
-                "sft",
-                "curriculum",
-                seed,
-                evals=("test", "val") if seed == s.seeds[0] else ("test",),
-            )
-        )
-        for sched in (*SCHEDULES, ORACLE):
-            evals = ("test", "val") if sched == "curriculum" and seed == s.seeds[0] else ("test",)
-            out.append(Job(f"{sched}-s{seed}", "grpo", sched, seed, evals=evals))
-    base = {"lr": s.lr, "iou_weight": s.iou_weight, "beta": s.beta, "stages": s.stages}
-    for knob, values in s.sweeps.items():
-        for v in values:
-            if v == base[knob]:
-                continue  # the default point is the curriculum run of the first seed
-            plan = f"curriculum-stages{int(v)}" if knob == "stages" else "curriculum"
-            over = {} if knob == "stages" else {knob: v}
-            out.append(Job(f"sweep-{knob}-{v:g}", "grpo", plan, s.seeds[0], over, evals=("val",)))
-    return out
+def _keep(work: Path, name: str, built) -> dict[str, Any]:
+    """Copy the manifest folder just written into ``<work>/manifests/<name>``."""
+    dest = _manifest_dir(work, name)
+    if dest.exists():
+        shutil.rmtree(dest)
+    shutil.copytree(built.out_dir, dest)
+    return {"file": str(dest / "plan.json"), "stages": [st["rows"] for st in built.plan["stages"]]}
 
 
 def _examples(ws: Workspace, sets) -> list:
     """The samples of every (dataset, split) of ``sets`` that has any (a tiny --quick benchmark
     can leave a RefCOCO test split empty)."""
-    from train.data import DataError, from_workspace
-
     out = []
     for d, sp in sets:
         try:
@@ -384,19 +186,249 @@ def _examples(ws: Workspace, sets) -> list:
     return out
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    write_file_atomic(path, json.dumps(obj, indent=1, default=str, allow_nan=False) + "\n")
+# ----------------------------------------------------------------------------------------------
+# 1. data
+
+
+def _convert(ws: Workspace, entries: dict[str, dict[str, Any]]) -> dict[str, dict[str, int]]:
+    return {
+        name: {k: dict(v) for k, v in result.counts.items() if v["in"]}
+        for name, result in convert_entries(ws, entries)
+    }
+
+
+def prepare(work: Path, s: Settings, console: Console) -> tuple[dict[str, Any], pl.DataFrame]:
+    """The benchmark, converted into ``<work>/ws``, and its per-sample truth."""
+    ws = Workspace(work / "ws")
+    with console.status("writing the benchmark and converting every split ..."):
+        entries = repro_data.write_benchmark(work / "data", s.bench_seed, noise=s.noise, sizes=s.sizes)
+        counts = _convert(ws, entries)
+    truth = repro_data.sample_truth(ws, work / "data" / "latent.parquet")
+    truth.write_parquet(work / "truth.parquet")
+    return counts, truth
+
+
+# ----------------------------------------------------------------------------------------------
+# 2. the grounding stage
+
+
+def grounding_manifest(work: Path, s: Settings) -> dict[str, Any]:
+    """Every RefCOCO-family train sample, one stage of ``grounding_steps``, through the manifest
+    writer's own ``build`` (nothing is scored before the grounding stage, so nothing is tiered:
+    every row is kept, in one pool per dataset; RefCOCO takes the primary share of the draws)."""
+    ws = Workspace(work / "ws")
+    rows = pl.DataFrame([asdict(e) for e in _examples(ws, [(d, "train") for d in GROUNDING])])
+    rows = rows.with_columns(
+        tier=pl.lit("medium"),
+        s_diff=pl.lit(0.5),
+        kept=pl.lit(True),
+        filter_reason=pl.lit(None, pl.String),
+        pool=pl.col("dataset"),
+        rank=(pl.int_range(pl.len()).over("dataset") + 1).cast(pl.Int64),
+    ).drop("stage", "weight")
+    cfg = ManifestConfig(
+        schedule="full",
+        stages=1,
+        datasets=GROUNDING,
+        grounding_datasets=(),
+        grounding_steps=0,
+        primary="refcoco",
+        total_steps=s.grounding_steps,
+        recompose_every=s.grounding_steps,
+    )
+    source = {"tiers": "none: the grounding stage comes before any scoring (every train sample kept)"}
+    return _keep(work, GROUNDING_RUN, write(ws, build(rows, cfg, source)))
+
+
+def grounding_model(work: Path) -> Path:
+    """The grounding-stage checkpoint every compared run starts from."""
+    return work / "ws" / "runs" / GROUNDING_RUN / "model"
+
+
+# ----------------------------------------------------------------------------------------------
+# 3. curate: the grounding checkpoint scores CODA / BDD100K, tiers, manifests
+
+
+def score_split(
+    work: Path, s: Settings, n_procs: int, console: Console, model: str, dataset: str, split: str
+) -> str:
+    """`curate score` of one dataset's split with ``model``, G answers each; with more than one
+    process under torchrun (the scorer deals its parts out by RANK / WORLD_SIZE)."""
+    run_id = f"bench-{dataset}-{split}-g{s.score_samples}"
+    args = [
+        "-m",
+        "curate.cli",
+        "score",
+        "-w",
+        str(work / "ws"),
+        "--samples",
+        str(s.score_samples),
+        "--dataset",
+        dataset,
+        "--split",
+        split,
+        "--model",
+        model,
+        "--run-id",
+        run_id,
+    ]
+    launcher = [sys.executable]
+    if n_procs > 1:
+        launcher += ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(n_procs)]
+    cmd = launcher + args
+    console.print(f"scoring {dataset}/{split}: {' '.join(cmd[1:])}", highlight=False, soft_wrap=True)
+    done = subprocess.run(cmd, env={**os.environ, "OMP_NUM_THREADS": "1"}, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"curate score of {dataset}/{split} exited with {done.returncode}")
+    return run_id
+
+
+def _retiered(ws: Workspace, mcfg: ManifestConfig, how: str, truth: pl.DataFrame) -> Any:
+    """The curriculum's manifests with other tiers, built with the manifest writer's own ``build``;
+    nothing is written to the database (no fake score run appears in the tables users query).
+
+    ``oracle``: the rows the model's tiers keep, cut at the same quantiles by the latent difficulty;
+    ``pass-rate``: the same rows cut by 1 - (share of the G answers with IoU >= 0.5);
+    ``drop-all-wrong``: the model's tiers with the all-wrong filter on (``TierConfig.drop_all_wrong``,
+    the same rule ``curate tier --drop-all-wrong`` applies), recut over the rows it keeps."""
+    t = TierConfig(drop_all_wrong=how == "drop-all-wrong")
+    with ws.connect(read_only=True) as con:
+        rows, source = load_rows(con, mcfg)
+        run_ids = [r["run_id"] for r in source["score_runs"]]
+        stats = pl.from_arrow(
+            con.sql(
+                "SELECT t.sample_id, p.n_answers, p.parsed_share, t.iou_min, t.consensus, t.confidence, "
+                "t.reward_std, s.iou_max, p.pass_rate FROM tiers t JOIN scores s USING (run_id, sample_id) "
+                "JOIN (SELECT run_id, sample_id, count(*) AS n_answers, avg(parsed_ok::DOUBLE) AS parsed_share, "
+                "avg((coalesce(iou, 0) >= 0.5)::DOUBLE) AS pass_rate FROM rollouts GROUP BY ALL) p "
+                "USING (run_id, sample_id) WHERE t.scorer = 'model' AND t.run_id IN (SELECT unnest($runs))",
+                params={"runs": run_ids},
+            ).to_arrow_table()
+        )
+    cols = rows.columns
+    if how == "drop-all-wrong":
+        rows = rows.join(stats, on="sample_id", how="left").with_columns(
+            filter_reason(t).alias("filter_reason")
+        )
+        rows = rows.with_columns(kept=pl.col("filter_reason").is_null())
+        what = "the model's S_diff, with the all-wrong filter on"
+    else:
+        if how == ORACLE:
+            key, what = truth.select("sample_id", pl.col("latent").alias("_d")), "latent difficulty (oracle)"
+        else:
+            key, what = stats.select("sample_id", (1 - pl.col("pass_rate")).alias("_d")), "1 - pass rate"
+        rows = rows.filter(pl.col("kept")).join(key, on="sample_id", how="left")
+        if rows["_d"].null_count():
+            raise RuntimeError(f"{how} manifest: some kept rows have no difficulty")
+        rows = rows.with_columns(s_diff=pl.col("_d"))
+    rows = assign_tiers(rows.drop("tier", "rank"), "s_diff", t.easy, t.hard).select(cols).sort("sample_id")
+    return write(ws, build(rows, mcfg, {**source, "tiers": what}))
+
+
+def curate(work: Path, s: Settings, n_procs: int, console: Console, truth: pl.DataFrame) -> dict[str, Any]:
+    """Score run per driving split -> tiers -> one manifest folder per compared method."""
+    ws = Workspace(work / "ws")
+    t0 = time.perf_counter()
+    scorer = str(grounding_model(work))
+    train_runs = tuple(score_split(work, s, n_procs, console, scorer, d, "train") for d in DRIVING)
+    test_runs = tuple(score_split(work, s, n_procs, console, scorer, d, "test") for d in DRIVING)
+    tiers = {
+        run_id: {by: run_tier(ws, TierConfig(by=by), run_id).summary for by in ("model", "heuristic")}
+        for run_id in train_runs + test_runs
+    }
+    recompose = max(1, s.steps // 9)
+    common = {
+        "run_ids": train_runs,
+        "total_steps": s.steps,
+        "grounding_steps": 0,
+        "recompose_every": recompose,
+        "stages": s.stages,
+    }
+    plans = {}
+    variants = {name: {"schedule": name} for name in SCHEDULES}
+    variants["heuristic"] = {"schedule": "curriculum", "by": "heuristic"}
+    for k in s.sweeps.get("stages", ()):
+        if int(k) != s.stages:
+            variants[f"curriculum-stages{int(k)}"] = {"schedule": "curriculum", "stages": int(k)}
+    for name, extra in variants.items():
+        plans[name] = _keep(work, name, run_manifest(ws, ManifestConfig(**{**common, **extra})))
+    for how in ("pass-rate", ORACLE, "drop-all-wrong"):
+        plans[how] = _keep(work, how, _retiered(ws, ManifestConfig(**common), how, truth))
+    seconds = time.perf_counter() - t0
+    console.print(
+        f"curated in {seconds:.1f} s: score runs {', '.join(train_runs + test_runs)}", highlight=False
+    )
+    return {
+        "scorer": scorer,
+        "score_runs": {"train": list(train_runs), "test": list(test_runs)},
+        "tiers": tiers,
+        "manifests": plans,
+        "seconds": seconds,
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# 4. train: one job = one model trained and evaluated, in its own process
+
+
+@dataclass(frozen=True)
+class Job:
+    name: str
+    kind: str  # "grpo" | "sft"
+    plan: str  # manifest folder name under <work>/manifests
+    seed: int
+    overrides: dict[str, Any] = field(default_factory=dict)  # GRPO settings that differ from Settings
+    evals: tuple[str, ...] = ("test",)
+    start: str = GROUNDING_RUN  # "base" (the grounding stage) or the grounding checkpoint
+
+
+def grounding_jobs(s: Settings) -> list[Job]:
+    """The grounding stage (its checkpoint starts every other run) and its SFT control."""
+    first = s.seeds[0]
+    return [
+        Job(GROUNDING_RUN, "grpo", GROUNDING_RUN, first, evals=("test", "val"), start="base"),
+        Job(GROUNDING_SFT, "sft", GROUNDING_RUN, first, evals=("test",), start="base"),
+    ]
+
+
+def jobs(s: Settings) -> list[Job]:
+    """Every run on CODA / BDD100K: the methods for every seed, then the sweeps (seed 0)."""
+    out = []
+    first = s.seeds[0]
+    for seed in s.seeds:
+        # SFT follows the curriculum run's plan with its seed and prompts per step: the same prompts,
+        # with their labels, at every step
+        evals = ("test", "val") if seed == first else ("test",)
+        out.append(Job(f"sft-s{seed}", "sft", "curriculum", seed, evals=evals))
+        for meth in (*SCHEDULES, *ALTERNATIVES):
+            evals = ("test", "val") if meth == "curriculum" and seed == first else ("test",)
+            out.append(Job(f"{meth}-s{seed}", "grpo", meth, seed, evals=evals))
+    default = {"lr": s.lr, "iou_weight": s.iou_weight, "beta": s.beta, "stages": s.stages}
+    for knob, values in s.sweeps.items():
+        for v in values:
+            if v == default[knob]:
+                continue  # the default point is the curriculum run of the first seed
+            plan = f"curriculum-stages{int(v)}" if knob == "stages" else "curriculum"
+            over = {} if knob == "stages" else {knob: v}
+            out.append(Job(f"sweep-{knob}-{v:g}", "grpo", plan, first, over, evals=("val",)))
+    return out
+
+
+def _start(work: Path, s: Settings, job: Job) -> str:
+    return s.base_model if job.start == "base" else str(grounding_model(work))
 
 
 def _evaluate(backend, ws: Workspace, s: Settings, which: str, path: Path):
     """Greedy evaluation of ``backend`` on the test or val sets, written to ``path``."""
-    from train.evaluate import conditions_from_workspace, evaluate
-
     examples = _examples(ws, TEST_SETS if which == "test" else VAL_SETS)
     res = evaluate(
-        backend, examples, batch_size=s.eval_batch, max_new_tokens=s.max_new_tokens, seed=0,
+        backend,
+        examples,
+        batch_size=s.eval_batch,
+        max_new_tokens=s.max_new_tokens,
+        seed=0,
         conditions=conditions_from_workspace(ws, [e.sample_id for e in examples]),
-    )  # fmt: skip
+    )
     res.to_json(path)
     return res
 
@@ -404,14 +436,11 @@ def _evaluate(backend, ws: Workspace, s: Settings, which: str, path: Path):
 def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
     """Train and evaluate one model (in a worker process); the result is also written to
     ``<work>/jobs/<name>.json``, which makes a rerun skip the job."""
-    import torch
-
     torch.set_num_threads(1)
-    from curate.models.backend import load_backend
-
     ws = Workspace(work / "ws")
     log_path = work / "logs" / f"{job.name}.log"
     log_path.parent.mkdir(parents=True, exist_ok=True)
+    steps = s.grounding_steps if job.plan == GROUNDING_RUN else s.steps
     t0 = time.perf_counter()
     with open(log_path, "w") as logf, contextlib.redirect_stdout(logf), contextlib.redirect_stderr(logf):
 
@@ -420,27 +449,39 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
             logf.flush()
 
         run_dir = ws.root / "runs" / job.name
+        plan = _manifest_dir(work, job.plan) / "plan.json"
         if job.kind == "sft":
-            from train.curriculum import load_curriculum
-            from train.sft import SFTConfig, train_sft
-
-            schedule = load_curriculum(_manifest_dir(work, job.plan) / "plan.json", (), s.steps)
+            schedule = load_curriculum(plan, (), steps)
             cfg = SFTConfig(
-                model=model_path(work, s), out=str(run_dir), steps=s.steps, batch_size=s.prompts_per_step, lr=s.sft_lr,
+                model=_start(work, s, job),
+                out=str(run_dir),
+                steps=steps,
+                batch_size=s.prompts_per_step,
+                lr=s.sft_lr,
                 seed=job.seed,
-            )  # fmt: skip
+            )
             model_dir = train_sft(schedule, cfg, log=log)
         else:
-            from train.grpo import checkpoints, load_config, train_grpo
-
             knobs = {"lr": s.lr, "iou_weight": s.iou_weight, "beta": s.beta, **job.overrides}
             cfg = load_config(
-                None, model=model_path(work, s), plan=str(_manifest_dir(work, job.plan) / "plan.json"), run_id=job.name,
-                runs_dir=str(ws.root / "runs"), max_steps=s.steps, batch_size=s.batch_size,
-                micro_batch_size=s.micro_batch_size, group_size=s.group_size, max_new_tokens=s.max_new_tokens,
-                temperature=s.temperature, format_weight=s.format_weight, seed=job.seed, grad_var_every=s.grad_var_every,
-                checkpoint_every=max(1, s.steps // 4), log_every=max(1, s.steps // 10), **knobs,
-            )  # fmt: skip
+                None,
+                model=_start(work, s, job),
+                plan=str(plan),
+                run_id=job.name,
+                runs_dir=str(ws.root / "runs"),
+                max_steps=steps,
+                batch_size=s.batch_size,
+                micro_batch_size=s.micro_batch_size,
+                group_size=s.group_size,
+                max_new_tokens=s.max_new_tokens,
+                temperature=s.temperature,
+                format_weight=s.format_weight,
+                seed=job.seed,
+                grad_var_every=s.grad_var_every,
+                checkpoint_every=max(1, steps // 4),
+                log_every=max(1, steps // 10),
+                **knobs,
+            )
             resume = bool(checkpoints(run_dir)) if run_dir.is_dir() else False
             if run_dir.exists() and not resume:
                 shutil.rmtree(run_dir)  # a run killed before its first checkpoint starts over
@@ -468,12 +509,8 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
 
 
 def base_eval(work: Path, s: Settings) -> dict[str, str]:
-    """The starting model (``base_model``) on test and val: the step-0 row."""
-    import torch
-
+    """The starting model on test and val: the step-0 row."""
     torch.set_num_threads(1)
-    from curate.models.backend import load_backend
-
     ws = Workspace(work / "ws")
     backend = None  # loaded only when an evaluation is missing (a rerun finds both)
     out = {}
@@ -481,54 +518,49 @@ def base_eval(work: Path, s: Settings) -> dict[str, str]:
         path = work / "evals" / f"base-{which}.json"
         if not path.exists():
             if backend is None:
-                backend = load_backend(model_path(work, s), batch_size=s.eval_batch)
+                backend = load_backend(s.base_model, batch_size=s.eval_batch)
             _evaluate(backend, ws, s, which, path)
         out[which] = str(path)
     return out
 
 
-def train_all(work: Path, s: Settings, n_jobs: int, console: Console) -> dict[str, dict[str, Any]]:
-    """Every job, ``n_jobs`` processes at a time; finished jobs (their json exists) are skipped."""
-    import multiprocessing as mp
-
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
+def train_all(
+    work: Path, s: Settings, todo_jobs: list[Job], n_jobs: int, console: Console, what: str
+) -> dict[str, dict[str, Any]]:
+    """``todo_jobs``, ``n_jobs`` processes at a time; finished jobs (their json exists) are skipped."""
     todo, results = [], {}
-    for job in jobs(s):
+    for job in todo_jobs:
         done = work / "jobs" / f"{job.name}.json"
         if done.exists():
             results[job.name] = json.loads(done.read_text())
         else:
             todo.append(job)
-    if todo:
-        ctx = mp.get_context("spawn")  # a clean interpreter per run: no torch state shared
-        with (
-            Progress(
-                TextColumn("train + eval"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                TimeRemainingColumn(), TextColumn("{task.fields[last]}"), console=console,
-            ) as bar,
-            ProcessPoolExecutor(max_workers=n_jobs, mp_context=ctx, max_tasks_per_child=1) as pool,
-        ):  # fmt: skip
-            task = bar.add_task("jobs", total=len(todo), last="")
-            futures = {pool.submit(run_job, job, s, work): job for job in todo}
-            for fut in as_completed(futures):
-                job = futures[fut]
-                try:
-                    results[job.name] = fut.result()
-                except Exception as e:  # one failed run is reported, the others go on
-                    first = (str(e).splitlines() or [type(e).__name__])[0]
-                    results[job.name] = {"job": asdict(job), "error": f"{type(e).__name__}: {first}"}
-                    console.print(
-                        f"[red]job {job.name} failed: {first} (log: {work / 'logs' / job.name}.log)"
-                    )
-                bar.update(task, advance=1, last=job.name)
+    if not todo:
+        return results
+    ctx = mp.get_context("spawn")  # a clean interpreter per run: no torch state shared
+    columns = (
+        TextColumn(what),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[last]}"),
+    )
+    with (
+        Progress(*columns, console=console) as bar,
+        ProcessPoolExecutor(max_workers=n_jobs, mp_context=ctx, max_tasks_per_child=1) as pool,
+    ):
+        task = bar.add_task("jobs", total=len(todo), last="")
+        futures = {pool.submit(run_job, job, s, work): job for job in todo}
+        for fut in as_completed(futures):
+            job = futures[fut]
+            try:
+                results[job.name] = fut.result()
+            except Exception as e:  # one failed run is reported, the others go on
+                first = (str(e).splitlines() or [type(e).__name__])[0]
+                results[job.name] = {"job": asdict(job), "error": f"{type(e).__name__}: {first}"}
+                console.print(f"[red]job {job.name} failed: {first} (log: {work / 'logs' / job.name}.log)")
+            bar.update(task, advance=1, last=job.name)
     return results
 
 
@@ -539,8 +571,12 @@ def train_all(work: Path, s: Settings, n_jobs: int, console: Console) -> dict[st
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m pipelines.reproduce", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="tiny benchmark, few steps, one seed (CI)")
-    ap.add_argument("--out", type=Path, default=None, help="report folder (default pipelines/results, or "
-                    "workspace/reproduce-quick/results with --quick)")  # fmt: skip
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="report folder (default pipelines/results, or <work>/results with --quick)",
+    )
     ap.add_argument(
         "--work",
         type=Path,
@@ -549,15 +585,24 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--jobs", type=int, default=max(1, min(4, os.cpu_count() or 1)), help="runs at a time")
     ap.add_argument("--seeds", type=int, default=None, help="number of seeds (default 3, quick 1)")
-    ap.add_argument("--steps", type=int, default=None, help="optimizer steps per run")
-    ap.add_argument("--base-model", default=None, help="start every run from this model folder or hub id "
-                    "instead of pre-training the embedded tiny model (e.g. a real InternVL checkpoint on GPUs)")  # fmt: skip
+    ap.add_argument("--steps", type=int, default=None, help="optimizer steps per compared run")
+    ap.add_argument(
+        "--grounding-steps", type=int, default=None, help="optimizer steps of the grounding stage"
+    )
+    ap.add_argument(
+        "--base-model",
+        default=None,
+        help="the starting model: a model folder or hub id instead of the embedded base (e.g. a real "
+        "InternVL checkpoint on GPUs)",
+    )
     a = ap.parse_args(argv)
     s = QUICK if a.quick else FULL
     if a.seeds is not None:
         s = replace(s, seeds=tuple(range(a.seeds)))
     if a.steps is not None:
         s = replace(s, steps=a.steps)
+    if a.grounding_steps is not None:
+        s = replace(s, grounding_steps=a.grounding_steps)
     if a.base_model is not None:
         s = replace(s, base_model=a.base_model)
     work = a.work or Path("workspace") / ("reproduce-quick" if s.quick else "reproduce")
@@ -567,8 +612,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def reproduce(s: Settings, work: Path, out: Path, n_jobs: int, console: Console) -> int:
-    from pipelines import repro_report
-
     t0 = time.perf_counter()
     work.mkdir(parents=True, exist_ok=True)
     settings_file = work / "settings.json"
@@ -577,22 +620,40 @@ def reproduce(s: Settings, work: Path, out: Path, n_jobs: int, console: Console)
         console.print(f"[red]{work}: made with other settings; remove it or pass another --work")
         return 2
     _write_json(settings_file, mine)
-    base_model(work, s, console)
-    cur, truth = curate(work, s, n_jobs, console)
-    truth.write_parquet(work / "truth.parquet")
+    t = time.perf_counter()
+    counts, truth = prepare(work, s, console)
+    record(work, "data", time.perf_counter() - t)
+    grounding_manifest(work, s)
+    t = time.perf_counter()
+    results = train_all(work, s, grounding_jobs(s), n_jobs, console, "grounding stage")
+    record(work, "grounding stage", time.perf_counter() - t)
+    if "error" in results[GROUNDING_RUN]:
+        console.print(f"[red]the grounding stage failed: {results[GROUNDING_RUN]['error']}")
+        return 1
+    cur = curate(work, s, n_jobs, console, truth)
+    cur["convert"] = counts
+    record(work, "curate", cur["seconds"])
     with console.status("evaluating the starting model ..."):
         base = base_eval(work, s)
-    t1 = time.perf_counter()
-    results = train_all(work, s, n_jobs, console)
+    t = time.perf_counter()
+    results |= train_all(work, s, jobs(s), n_jobs, console, "train + eval")
+    record(work, "train + evaluate", time.perf_counter() - t)
     failed = sorted(k for k, v in results.items() if "error" in v)
-    record(work, "curate", cur["seconds"])
-    record(work, "train + evaluate", time.perf_counter() - t1)
     elapsed = time.perf_counter() - t0
     timings = record(work, "invocation", elapsed)
     report = repro_report.write(
-        out, settings=mine, curation=cur, truth=truth, ws=Workspace(work / "ws"), base=base,
-        results=results, timings=timings, jobs=n_jobs, command=" ".join(["python -m pipelines.reproduce", *sys.argv[1:]]),
-    )  # fmt: skip
+        out,
+        summary_dir=work if s.quick else out,
+        settings=mine,
+        curation=cur,
+        truth=truth,
+        ws=Workspace(work / "ws"),
+        base=base,
+        results=results,
+        timings=timings,
+        jobs=n_jobs,
+        command=" ".join(["python -m pipelines.reproduce", *sys.argv[1:]]),
+    )
     console.print(f"report: {report} ({elapsed / 60:.1f} min)", highlight=False)
     if failed:
         console.print(f"[red]{len(failed)} run(s) failed: {', '.join(failed)}")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from itertools import product
-from pathlib import Path
 
 import numpy as np
 import polars as pl
@@ -12,11 +11,21 @@ import pytest
 
 from curate.workspace import Workspace
 from pipelines import repro_data
-from pipelines.repro_report import auroc, mean_std, split_metrics
-from pipelines.reproduce import QUICK, Job, _convert, jobs
+from pipelines.repro_metrics import (
+    auroc,
+    mean_std,
+    method_of,
+    noise_by_kind,
+    seed_spread,
+    split_metrics,
+    summary,
+    sweep_verdict,
+    verdict,
+)
+from pipelines.reproduce import GROUNDING_RUN, METHODS, QUICK, Job, _convert, grounding_jobs, jobs
 
 # every method of the comparison, seed 0 (the quick run's one seed)
-METHOD_RUNS = ("sft-s0", "curriculum-s0", "random-s0", "easy-only-s0", "hard-only-s0", "full-s0", "oracle-s0")
+METHOD_RUNS = tuple(f"{m}-s0" for m in METHODS)
 SMALL = {
     "refer": 8,
     "coda_train": 8,
@@ -43,8 +52,17 @@ def test_benchmark_has_every_split_in_its_real_format(bench):
     assert (root / "data" / "bdd100k" / "labels" / "det_20" / "det_test.json").is_file()
     with ws.connect(read_only=True) as con:
         have = set(con.sql("SELECT DISTINCT dataset || '/' || split FROM samples").fetchall())
-    want = {"coda/train", "coda/val", "coda/test", "bdd100k/train", "bdd100k/val", "bdd100k/test",
-            "refcoco/train", "refcoco/val", "refcocog/train"}  # fmt: skip
+    want = {
+        "coda/train",
+        "coda/val",
+        "coda/test",
+        "bdd100k/train",
+        "bdd100k/val",
+        "bdd100k/test",
+        "refcoco/train",
+        "refcoco/val",
+        "refcocog/train",
+    }
     assert want <= {h[0] for h in have}
     for c in counts.values():  # nothing lost in conversion
         for k in c.values():
@@ -135,7 +153,7 @@ def test_mean_std_and_split_metrics():
             "task": ["rec", "ground", "rec", "rec"],
             "iou": [0.6, 0.2, 0.4, 0.9],
             "ok": [True, True, False, True],
-        }  # fmt: skip
+        }
     )
     truth = pl.DataFrame({"sample_id": ["a", "b", "c", "d"], "bucket": ["easy", "hard", "hard", "easy"]})
     m = split_metrics(samples, truth)
@@ -149,12 +167,139 @@ def test_jobs_cover_methods_seeds_and_sweeps():
     js = jobs(QUICK)
     names = {j.name for j in js}
     assert set(METHOD_RUNS) <= names
+    assert {method_of(n) for n in METHOD_RUNS} == set(METHODS)
     sweeps = [j for j in js if j.name.startswith("sweep-")]
     # 4 knobs x 3 values, the default value of each shared with curriculum-s0
     assert len(sweeps) == 8 and all(j.evals == ("val",) for j in sweeps)
     stage_jobs = [j for j in sweeps if "stages" in j.name]
     assert {j.plan for j in stage_jobs} == {"curriculum-stages2", "curriculum-stages6"}
     assert all(isinstance(j, Job) for j in js)
+    # the paper's order: every compared run starts from the grounding checkpoint, which alone
+    # (and its SFT control) starts from the base model
+    assert all(j.start == GROUNDING_RUN for j in js)
+    g = grounding_jobs(QUICK)
+    assert [j.start for j in g] == ["base", "base"] and {j.kind for j in g} == {"grpo", "sft"}
+    assert all(j.plan == GROUNDING_RUN for j in g)
+
+
+def test_the_verdict_rule_counts_a_gap_only_beyond_the_seed_spread():
+    assert verdict(0.30, 0.20, 0.05) == "agrees"
+    assert verdict(0.20, 0.30, 0.05) == "does not reproduce"
+    assert verdict(0.23, 0.20, 0.05) == "within noise"
+    assert verdict(0.20, 0.23, 0.05) == "within noise"
+    assert verdict(0.21, 0.20, 0.0) == "agrees"  # one seed: no spread, every gap counts
+    assert verdict(None, 0.2, 0.1) == "not measured"
+    runs = {
+        f"{m}-s{s}": {"method": m, "test": {"driving": {"miou": v}}}
+        for m, vals in (("curriculum", (0.2, 0.4)), ("random", (0.3, 0.3)))
+        for s, v in enumerate(vals)
+    }
+    # pooled over the methods with seeds: sqrt(mean(var)) = sqrt((0.02 + 0) / 2)
+    assert seed_spread(runs) == pytest.approx(np.sqrt(0.01))
+    rows = [{"value": v, "driving_val_miou": m} for v, m in ((1, 0.20), (2, 0.26), (3, 0.22))]
+    assert sweep_verdict(rows, 0.05)["verdict"] == "within noise"
+    assert sweep_verdict(rows, 0.01)["verdict"] == "agrees"
+    rows[2]["driving_val_miou"] = 0.40
+    sv = sweep_verdict(rows, 0.05)
+    assert sv["best_other"] == 3 and sv["verdict"] == "does not reproduce"
+
+
+def test_a_relabel_also_corrupts_the_ground_sample_it_left(bench):
+    root, ws, *_ = bench
+    truth = repro_data.sample_truth(ws, root / "data" / "latent.parquet")
+    lat = pl.read_parquet(root / "data" / "latent.parquet")
+    swaps = lat.filter(pl.col("noise") == "swap")
+    lost = truth.filter(pl.col("lost_target"))
+    assert swaps.height and lost.height  # SMALL at 20% noise relabels some boxes
+    assert (lost["task"] == "ground").all() and lost["corrupted"].all()
+    assert lost["noise"].str.contains(repro_data.LOST).all()
+    with ws.connect(read_only=True) as con:
+        got = con.sql(
+            "SELECT s.sample_id, s.dataset, s.split, s.category, i.file_name FROM samples s JOIN images i "
+            "USING (image_id) WHERE s.task = 'ground'"
+        ).pl()
+    # every lost sample is the ground sample of a swapped box's original category in its image
+    want = got.join(
+        swaps.select("dataset", "split", "file_name", pl.col("orig_category").alias("category")).unique(),
+        on=["dataset", "split", "file_name", "category"],
+    )
+    assert set(lost["sample_id"]) == set(want["sample_id"])
+    assert truth["latent_unread"].is_between(0, 1).all()
+
+
+def test_noise_by_kind_counts_each_kind_against_the_clean_samples():
+    df = pl.DataFrame(
+        {
+            "sample_id": list("abcdef"),
+            "task": ["rec", "rec", "ground", "ground", "rec", "ground"],
+            "noise": ["shift", "swap", "lost", None, None, "shift,lost"],
+            "corrupted": [True, True, True, False, False, True],
+            "s_diff": [0.9, 0.2, 0.8, 0.1, 0.3, 0.7],
+            "h_diff": [0.5] * 6,
+            "iou_mean": [0.0, 0.9, 0.1, 0.9, 0.8, 0.2],
+            "p_sem": [0.5] * 6,
+            "flagged_noise": [True, False, False, True, False, True],
+        }
+    )
+    k = {r["kind"]: r for r in noise_by_kind(df)}
+    assert k["shift"]["n"] == 2 and k["lost"]["n"] == 2 and k["swap (rec)"]["n"] == 1
+    # a relabelled rec sample keeps its box: its answers hit it (IoU 0.9), so IoU cannot see it
+    assert k["shift"]["auroc_s_diff"] == 1.0 and k["swap"]["auroc_s_diff"] == 0.5
+    assert k["swap"]["auroc_iou"] == 0.25 and k["shift"]["auroc_iou"] == 1.0
+    assert k["shift"]["recall"] == 1.0 and k["shift"]["precision"] == pytest.approx(2 / 3)
+    assert (
+        k["rescale"]["n"] == 0 and k["rescale"]["auroc_s_diff"] is None and k["rescale"]["precision"] is None
+    )
+
+
+def test_summary_has_exactly_the_tracked_keys():
+    val = {
+        "rows": [
+            {"scorer": "model (S_diff)", "spearman_latent": 0.3, "spearman_unread": 0.1, "auroc_noise": 0.6},
+            {
+                "scorer": "heuristic (h_diff)",
+                "spearman_latent": 0.4,
+                "spearman_unread": 0.0,
+                "auroc_noise": 0.5,
+            },
+        ],
+        "model_iou_mean": 0.2,
+        "share_ever_right": 0.3,
+        "share_all_below_0_1": 0.4,
+    }
+    pred = {"auroc_s_diff": (0.7, 0.0), "auroc_h_diff": (None, None)}
+    runs = {"curriculum-s0": {"method": "curriculum", "test": {"driving": {"miou": 0.25}}}}
+    s = summary(
+        generated_at="2026-01-01T00:00:00+00:00",
+        quick=True,
+        val=val,
+        pred=pred,
+        runs=runs,
+        verdict_={"seed_spread_driving_miou": 0.0},
+        cost_minutes=3.0,
+    )
+    assert set(s) == {"generated_at", "quick", "scorer", "claim_a", "claim_b", "claim_c", "cost_minutes"}
+    assert set(s["claim_b"]) == {
+        "curriculum_driving_miou",
+        "random_driving_miou",
+        "full_driving_miou",
+        "easy_only_driving_miou",
+        "hard_only_driving_miou",
+        "seed_spread_driving_miou",
+    }
+    assert set(s["claim_c"]) == {
+        "rho_s_diff_latent",
+        "rho_h_diff_latent",
+        "rho_s_diff_unread_factors",
+        "rho_h_diff_unread_factors",
+        "auroc_s_diff_test_failure",
+        "auroc_h_diff_test_failure",
+        "auroc_noise_s_diff",
+        "auroc_noise_h_diff",
+    }
+    assert s["claim_b"]["curriculum_driving_miou"] == 0.25 and s["claim_b"]["random_driving_miou"] is None
+    assert s["claim_c"]["auroc_h_diff_test_failure"] is None
+    json.dumps(s, allow_nan=False)
 
 
 @pytest.mark.slow
@@ -168,8 +313,15 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
     rc = reproduce(QUICK, work, out, 2, Console(file=open(tmp_path / "log.txt", "w")))
     assert rc == 0, (tmp_path / "log.txt").read_text()[-2000:]
     report = (out / "report.md").read_text()
-    for heading in ("## Claim (a)", "## Claim (b)", "## Claim (c)", "### learning rate", "### IoU reward weight",
-                    "### KL coefficient", "### curriculum stages"):  # fmt: skip
+    for heading in (
+        "## Claim (a)",
+        "## Claim (b)",
+        "## Claim (c)",
+        "### learning rate",
+        "### IoU reward weight",
+        "### KL coefficient",
+        "### curriculum stages",
+    ):
         assert heading in report
     assert "missing" not in report and "Failed runs" not in report
     assert "QUICK MODE" in report
@@ -177,15 +329,27 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
         assert (out / png).stat().st_size > 10_000
     res = json.loads((out / "results.json").read_text())
     assert not res["failed"]
-    assert {"sft-s0", "curriculum-s0", "sweep-lr-5e-05"} <= set(res["runs"])
+    assert {"grounding", "grounding-sft", "sft-s0", "curriculum-s0", "sweep-lr-5e-05"} <= set(res["runs"])
     for meth in METHOD_RUNS:
         t = res["runs"][meth]["test"]
         assert {"coda/test", "bdd100k/test", "refcoco/val", "driving/easy"} <= set(t)
     assert res["validity"]["rows"][0]["spearman_latent"] is not None
-    for csv in ("claim_a", "claim_b", "claim_c", "claim_c_scorers", "sweep_lr", "sweep_beta"):
+    # the paper's order: the grounding checkpoint scored the driving data and started every run
+    assert res["curation"]["scorer"].endswith("runs/grounding/model")
+    assert res["settings"]["grounding_steps"] == QUICK.grounding_steps
+    assert len(res["predictive"]["runs"]) == len([m for m in METHODS if m not in ("sft", "oracle")])
+    for csv in ("claim_a", "claim_b", "claim_c", "claim_c_noise_kinds", "sweep_lr", "sweep_beta"):
         assert pl.read_csv(out / "tables" / f"{csv}.csv").height >= 2
+    # the plans: driving rows only, the drop-all-wrong one never holds more rows than the curriculum
+    plans = res["curation"]["manifests"]
+    assert sum(plans["drop-all-wrong"]["stages"]) <= sum(plans["curriculum"]["stages"])
+    g = json.loads((work / "manifests" / "grounding" / "plan.json").read_text())
+    assert set(g["params"]["datasets"]) == {"refcoco", "refcoco+", "refcocog"}
+    # quick: summary.json in the work folder, not beside the report
+    summ = json.loads((work / "summary.json").read_text())
+    assert summ["quick"] is True and not (out / "summary.json").exists()
+    assert summ["scorer"]["mean_iou"] is not None and summ["claim_b"]["curriculum_driving_miou"] is not None
     # a rerun resumes: every job is found done, nothing retrains
     mtime = (work / "jobs" / "sft-s0.json").stat().st_mtime
     assert reproduce(QUICK, work, out, 2, Console(file=open(tmp_path / "log2.txt", "w"))) == 0
     assert (work / "jobs" / "sft-s0.json").stat().st_mtime == mtime
-    assert isinstance(Path(out / "report.md").read_text(), str)
