@@ -68,10 +68,12 @@ from curate.tier import TierConfig, assign_tiers, filter_reason, run_tier
 from curate.workspace import Workspace, now, write_file_atomic
 from pipelines import repro_data, repro_report
 from pipelines.curate_sample import convert_entries
+from train.checkpoint import checkpoints
+from train.config import load_config
 from train.curriculum import load_curriculum
 from train.data import DataError, from_workspace
 from train.evaluate import conditions_from_workspace, evaluate
-from train.grpo import checkpoints, load_config, train_grpo
+from train.grpo import train_grpo
 from train.sft import SFTConfig, train_sft
 
 DRIVING = ("coda", "bdd100k")

@@ -164,7 +164,9 @@ def run(
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """GRPO on curated manifests (rollout -> IoU + format reward -> group advantage -> clipped loss)."""
-    from train.grpo import find_resumable, load_config, train_grpo
+    from train.checkpoint import find_resumable
+    from train.config import load_config
+    from train.grpo import train_grpo
 
     ws = Workspace(workspace)
     flags = dict(

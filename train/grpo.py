@@ -66,17 +66,8 @@ from curate.models.sampling import prefix_logprobs, sample
 from curate.rewards import score_answer
 from curate.samples import gt_boxes, requests_for
 from train import losses
-from train.checkpoint import (
-    checkpoints,
-    find_resumable,  # noqa: F401  (train/cli.py imports it from here)
-    load_checkpoint,
-    save_checkpoint,
-)
-from train.config import (
-    GRPOConfig,
-    config_toml,
-    load_config,  # noqa: F401  (train/cli.py, pipelines/reproduce.py import it here)
-)
+from train.checkpoint import checkpoints, load_checkpoint, save_checkpoint
+from train.config import GRPOConfig, config_toml
 from train.curriculum import Curriculum, CurriculumSampler, load_curriculum
 from train.data import Example
 from train.metrics import progress_bar, step_metrics, summary_line
