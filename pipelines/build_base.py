@@ -1,7 +1,7 @@
 """Build the embedded base model (``curate/models/base/``): an InternVL that sees unseen scenes.
 
     make base-model                      # = python -m pipelines.build_base (resumes where it stopped)
-    python -m pipelines.build_base --steps 6000 --seed 0
+    python -m pipelines.build_base --steps 5000 --seed 0
 
 The embedded ``tiny`` model (1.5M parameters, one 112 px tile, 16 image tokens) memorises its
 corpus; this one is trained to generalise, on a stream of freshly generated worlds that the
@@ -66,7 +66,7 @@ class BaseBuildConfig:
     out: str = str(REPO / "curate" / "models" / "base")
     work: str = str(REPO / "build" / "base")
     seed: int = 0
-    steps: int = 6000
+    steps: int = 5000  # planned at 6,000; the committed build was shortened to 5,000 at step 3,800
     batch_size: int = 16
     lr: float = 1e-3
     warmup: int = 300
