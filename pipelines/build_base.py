@@ -50,7 +50,7 @@ from curate.models.tinymodel import COORD_TOKENS, build_tiny
 from curate.workspace import Workspace, write_file_atomic
 from pipelines import repro_data
 from pipelines.curate_sample import convert_entries
-from train.data import DataError, from_workspace
+from train.data import samples_of
 from train.evaluate import evaluate
 from train.sft import sft_loss
 
@@ -142,14 +142,7 @@ def world(work: Path, seed: int, quick: bool = False) -> list:
         )
         for _ in convert_entries(ws, entries):
             pass
-    out = []
-    for d in DATASETS:
-        for s in SPLITS:
-            try:
-                out += from_workspace(ws, d, s)
-            except DataError:  # a split this dataset does not have
-                continue
-    return out
+    return samples_of(ws, [(d, s) for d in DATASETS for s in SPLITS])
 
 
 def eval_draw(examples: list, n: int, seed: int) -> list:

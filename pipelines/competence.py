@@ -41,7 +41,7 @@ from pipelines import repro_data
 from pipelines.curate_sample import convert_entries
 from pipelines.synth import entries as sample_entries
 from pipelines.synth import write_all
-from train.data import DataError, from_workspace
+from train.data import samples_of
 from train.evaluate import evaluate, score_sample
 
 REFER = ("refcoco", "refcoco+", "refcocog")
@@ -57,10 +57,7 @@ TEST_SPLITS = {
 
 def _examples(ws: Workspace, dataset: str, split: str, limit: int = 0) -> list:
     """The samples of one split; ``limit`` > 0 keeps a fixed random draw of that many."""
-    try:
-        ex = from_workspace(ws, dataset, split)
-    except DataError:
-        return []
+    ex = samples_of(ws, [(dataset, split)])
     if limit and len(ex) > limit:
         ex = random.Random(0).sample(ex, limit)
     return ex

@@ -71,7 +71,7 @@ from pipelines.curate_sample import convert_entries
 from train.checkpoint import checkpoints
 from train.config import load_config
 from train.curriculum import load_curriculum
-from train.data import DataError, from_workspace
+from train.data import samples_of
 from train.evaluate import conditions_from_workspace, evaluate
 from train.grpo import train_grpo
 from train.sft import SFTConfig, train_sft
@@ -175,19 +175,6 @@ def _keep(work: Path, name: str, built) -> dict[str, Any]:
     return {"file": str(dest / "plan.json"), "stages": [st["rows"] for st in built.plan["stages"]]}
 
 
-def _examples(ws: Workspace, sets) -> list:
-    """The samples of every (dataset, split) of ``sets`` that has any (a tiny --quick benchmark
-    can leave a RefCOCO test split empty)."""
-    out = []
-    for d, sp in sets:
-        try:
-            out += from_workspace(ws, d, sp)
-        except DataError as e:
-            if "no samples" not in str(e):
-                raise
-    return out
-
-
 # ----------------------------------------------------------------------------------------------
 # 1. data
 
@@ -219,7 +206,7 @@ def grounding_manifest(work: Path, s: Settings) -> dict[str, Any]:
     writer's own ``build`` (nothing is scored before the grounding stage, so nothing is tiered:
     every row is kept, in one pool per dataset; RefCOCO takes the primary share of the draws)."""
     ws = Workspace(work / "ws")
-    rows = pl.DataFrame([asdict(e) for e in _examples(ws, [(d, "train") for d in GROUNDING])])
+    rows = pl.DataFrame([asdict(e) for e in samples_of(ws, [(d, "train") for d in GROUNDING])])
     rows = rows.with_columns(
         tier=pl.lit("medium"),
         s_diff=pl.lit(0.5),
@@ -422,7 +409,7 @@ def _start(work: Path, s: Settings, job: Job) -> str:
 
 def _evaluate(backend, ws: Workspace, s: Settings, which: str, path: Path):
     """Greedy evaluation of ``backend`` on the test or val sets, written to ``path``."""
-    examples = _examples(ws, TEST_SETS if which == "test" else VAL_SETS)
+    examples = samples_of(ws, TEST_SETS if which == "test" else VAL_SETS)
     res = evaluate(
         backend,
         examples,

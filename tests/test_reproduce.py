@@ -23,6 +23,7 @@ from pipelines.repro_metrics import (
     verdict,
 )
 from pipelines.reproduce import GROUNDING_RUN, METHODS, QUICK, Job, _convert, grounding_jobs, jobs
+from train.data import DataError, from_workspace, samples_of
 
 # every method of the comparison, seed 0 (the quick run's one seed)
 METHOD_RUNS = tuple(f"{m}-s0" for m in METHODS)
@@ -67,6 +68,16 @@ def test_benchmark_has_every_split_in_its_real_format(bench):
     for c in counts.values():  # nothing lost in conversion
         for k in c.values():
             assert k["in"] == k["out"] + k["rejected"]
+
+
+def test_samples_of_skips_a_split_a_dataset_does_not_have(bench):
+    _, ws, *_ = bench
+    val = from_workspace(ws, "refcoco", "val")
+    with pytest.raises(DataError, match="no samples"):
+        from_workspace(ws, "refcocog", "testA")  # refcocog (umd) has val / test, no testA
+    got = samples_of(ws, [("refcoco", "val"), ("refcocog", "testA"), ("coda", "test")])
+    assert [e.sample_id for e in got[: len(val)]] == [e.sample_id for e in val]
+    assert len(got) == len(val) + len(from_workspace(ws, "coda", "test"))
 
 
 def test_noise_only_in_train_and_at_the_requested_rate(bench):

@@ -85,16 +85,28 @@ UNCURATED = {
 }
 
 
-def from_workspace(ws, dataset: str | None, split: str | None, task: str | None = None, check_images=True):
-    """Manifest rows for every sample of ``dataset``/``split`` in the workspace database."""
+def _rows(ws, dataset: str | None, split: str | None, task: str | None, check_images: bool) -> list[Example]:
     with ws.connect(read_only=True) as con:
         table = select_samples(con, dataset, split, task)
     n = table.num_rows
     for name, (value, kind) in UNCURATED.items():
         table = table.append_column(name, pa.array([value] * n, kind))
-    if n == 0:
-        raise DataError(f"{ws.db_path}: no samples for dataset={dataset} split={split} task={task}")
     rows = _examples(ds.conform(table, ds.MANIFEST))
     if check_images:
         check_image_paths(rows, f"dataset {dataset} split {split}")
     return rows
+
+
+def from_workspace(ws, dataset: str | None, split: str | None, task: str | None = None, check_images=True):
+    """Manifest rows for every sample of ``dataset``/``split`` in the workspace database."""
+    rows = _rows(ws, dataset, split, task, check_images)
+    if not rows:
+        raise DataError(f"{ws.db_path}: no samples for dataset={dataset} split={split} task={task}")
+    return rows
+
+
+def samples_of(ws, sets, check_images: bool = True) -> list[Example]:
+    """Every sample of the ``(dataset, split)`` pairs of ``sets``, in order; a pair without samples
+    (a split that dataset does not have, a tiny benchmark's empty split) adds none, where
+    ``from_workspace`` refuses it."""
+    return [r for d, sp in sets for r in _rows(ws, d, sp, None, check_images)]
