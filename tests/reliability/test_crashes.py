@@ -142,8 +142,14 @@ def test_a_second_scorer_on_the_same_run_is_refused_and_the_first_finishes(fresh
     deadline = time.time() + 60
     while len(run.done_chunks()) < 2 and first.poll() is None and time.time() < deadline:
         time.sleep(0.01)
-    assert first.poll() is None, "the first scorer ended before the second started"
-    second = subprocess.run(cmd, capture_output=True, text=True, env=python_env(), cwd=REPO, timeout=120)
+    # paused mid-run (its lock held) while the second starts: the second's start-up can outlast
+    # the first's remaining work on a busy machine, which would make this a race
+    os.killpg(first.pid, signal.SIGSTOP)
+    try:
+        assert first.poll() is None, "the first scorer ended before the second started"
+        second = subprocess.run(cmd, capture_output=True, text=True, env=python_env(), cwd=REPO, timeout=120)
+    finally:
+        os.killpg(first.pid, signal.SIGCONT)
     out, err = first.communicate(timeout=300)
     assert first.returncode == 0, err
     assert second.returncode == 1
