@@ -29,7 +29,7 @@ from curate.models.backend import EMBEDDED_TINY
 from curate.models.hf import TransformersBackend
 from curate.models.protocol import Completion, request_seed
 from curate.models.tinymodel import build_tiny
-from curate.samples import SAMPLES_SQL
+from curate.samples import select_samples
 from curate.score import ScoreConfig, score_chunk
 from curate.workspace import Workspace
 from pipelines import curate_sample
@@ -91,14 +91,15 @@ class NRSBackend(_GenerateBackend):
     nrs = True
 
 
-def _rows(n: int):
+def coda_rows(n: int, prefix: str = "bench-score-") -> list[dict]:
+    """The first ``n`` CODA samples of the embedded sample data, converted into a fresh workspace."""
     from rich.console import Console
 
-    tmp = Path(tempfile.mkdtemp(prefix="bench-score-"))
+    tmp = Path(tempfile.mkdtemp(prefix=prefix))
     ws = Workspace(tmp / "ws")
     curate_sample.convert_all(ws, ws.root / "sample_data", Console(quiet=True))
     with ws.connect(read_only=True) as con:
-        rows = con.sql(SAMPLES_SQL, params={"dataset": "coda", "split": None, "task": None}).to_arrow_table()
+        rows = select_samples(con, "coda")
     return rows.slice(0, n).to_pylist()
 
 
@@ -144,7 +145,7 @@ def main(argv=None) -> None:
         args.samples, args.repeats = 8, 1
     torch.set_num_threads(max(1, torch.get_num_threads()))
 
-    rows = _rows(args.samples)
+    rows = coda_rows(args.samples)
     long_path = build_tiny("internvl", Path(tempfile.mkdtemp(prefix="bench-long-")), long_prompt=True)
     results = run_case("embedded", EMBEDDED_TINY, rows, args) + run_case("long_prompt", long_path, rows, args)
     out = REPO / "bench" / "results" / ("score_quick.json" if args.quick else "score.json")

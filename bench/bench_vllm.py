@@ -37,21 +37,6 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 
 
-def _rows(n: int):
-    from rich.console import Console
-
-    from curate.samples import SAMPLES_SQL
-    from curate.workspace import Workspace
-    from pipelines import curate_sample
-
-    tmp = Path(tempfile.mkdtemp(prefix="bench-vllm-"))
-    ws = Workspace(tmp / "ws")
-    curate_sample.convert_all(ws, ws.root / "sample_data", Console(quiet=True))
-    with ws.connect(read_only=True) as con:
-        rows = con.sql(SAMPLES_SQL, params={"dataset": "coda", "split": None, "task": None}).to_arrow_table()
-    return rows.slice(0, n).to_pylist()
-
-
 def run_case(name: str, path: Path, rows, args) -> list[dict]:
     """Both engines loaded side by side, timed in alternation (a shared machine's load hits both)."""
     from curate.models.hf import TransformersBackend
@@ -121,7 +106,9 @@ def main(argv=None) -> None:
         print(f"bench_vllm skipped: {e}")
         return
     load_at_start = os.getloadavg()
-    rows = _rows(args.samples)
+    from bench.bench_score import coda_rows
+
+    rows = coda_rows(args.samples, "bench-vllm-")
     results = run_case("embedded", EMBEDDED_TINY, rows, args)
     if not args.quick:
         long_path = build_tiny("internvl", Path(tempfile.mkdtemp(prefix="bench-long-")), long_prompt=True)

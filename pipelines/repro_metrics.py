@@ -340,6 +340,11 @@ def seed_spread(runs: dict[str, Any], group: str = "driving", metric: str = "mio
 # verdicts
 
 
+def scorer_rows(val: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``validity``'s rows of S_diff and of h_diff (its first two)."""
+    return val["rows"][0], val["rows"][1]
+
+
 def _neg(x: float | None) -> float | None:  # lower is better: compare the negatives
     return None if x is None else -x
 
@@ -348,7 +353,7 @@ def verdicts(runs: dict[str, Any], val: dict[str, Any], pred: dict[str, Any]) ->
     spread = seed_spread(runs)
     spread_acc = seed_spread(runs, "refcoco/val", "acc50")
     out: dict[str, Any] = {"seed_spread_driving_miou": spread, "seed_spread_refcoco_val_acc": spread_acc}
-    mi = method_table(runs, ("sft", *SPREAD_METHODS, *CLAIM_B[4:], "oracle"), "test", ("driving",), "miou")
+    mi = method_table(runs, ("sft", "curriculum", *CLAIM_B, "oracle"), "test", ("driving",), "miou")
     acc = method_table(runs, ("sft", "curriculum"), "test", ("refcoco/val",), "acc50")
     cur = mi["curriculum"]["driving"][0]
     # (a) after the grounding stage, both from its checkpoint on CODA / BDD100K; and the grounding
@@ -410,8 +415,7 @@ def verdicts(runs: dict[str, Any], val: dict[str, Any], pred: dict[str, Any]) ->
         }
         for m in ("random", "full")
     }
-    model = next(r for r in val["rows"] if r["scorer"].startswith("model (S_diff)"))
-    heur = next(r for r in val["rows"] if r["scorer"].startswith("heuristic"))
+    model, heur = scorer_rows(val)
     rho, rho_h = model["spearman_latent"], heur["spearman_latent"]
     ru, ru_h = model["spearman_unread"], heur["spearman_unread"]
     au, au_h = model["auroc_noise"], heur["auroc_noise"]
@@ -502,8 +506,7 @@ def summary(
     def mean(method: str, group: str, metric: str) -> float | None:
         return f(method_table(runs, (method,), "test", (group,), metric)[method][group][0])
 
-    model = next(r for r in val["rows"] if r["scorer"].startswith("model (S_diff)"))
-    heur = next(r for r in val["rows"] if r["scorer"].startswith("heuristic"))
+    model, heur = scorer_rows(val)
     return {
         "generated_at": generated_at,
         "quick": bool(quick),

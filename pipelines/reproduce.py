@@ -289,7 +289,8 @@ def _retiered(ws: Workspace, mcfg: ManifestConfig, how: str, truth: pl.DataFrame
                 "SELECT t.sample_id, p.n_answers, p.parsed_share, t.iou_min, t.consensus, t.confidence, "
                 "t.reward_std, s.iou_max, p.pass_rate FROM tiers t JOIN scores s USING (run_id, sample_id) "
                 "JOIN (SELECT run_id, sample_id, count(*) AS n_answers, avg(parsed_ok::DOUBLE) AS parsed_share, "
-                "avg((coalesce(iou, 0) >= 0.5)::DOUBLE) AS pass_rate FROM rollouts GROUP BY ALL) p "
+                "avg((coalesce(iou, 0) >= 0.5)::DOUBLE) AS pass_rate FROM rollouts "
+                "WHERE run_id IN (SELECT unnest($runs)) GROUP BY ALL) p "
                 "USING (run_id, sample_id) WHERE t.scorer = 'model' AND t.run_id IN (SELECT unnest($runs))",
                 params={"runs": run_ids},
             ).to_arrow_table()
