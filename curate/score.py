@@ -49,6 +49,7 @@ from curate.samples import load_image, request_for, select_samples
 from curate.workspace import (
     Workspace,
     WorkspaceError,
+    finished_score_run,
     now,
     read_parquet,
     replace_rows,
@@ -399,14 +400,7 @@ def _finished(ws: Workspace, run_id: str) -> bool:
     if not ws.db_path.exists():
         return False
     with ws.connect(read_only=True) as con:
-        try:
-            return bool(
-                con.execute(
-                    "SELECT count(*) FROM score_runs WHERE run_id = ? AND finished_at IS NOT NULL", [run_id]
-                ).fetchone()[0]
-            )
-        except Exception:  # an old database without the table
-            return False
+        return finished_score_run(con, run_id) is not None
 
 
 # ----------------------------------------------------------------------------------------------

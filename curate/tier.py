@@ -61,7 +61,7 @@ import data_schemas as ds
 from curate.config import config_dict
 from curate.errors import CurateError
 from curate.rewards import match_iou, no_spread, total_reward
-from curate.workspace import Workspace, now, replace_rows
+from curate.workspace import Workspace, finished_score_run, now, replace_rows
 
 BY = ("model", "heuristic")
 H_DIFF_FORMULA = (
@@ -365,23 +365,19 @@ def digest(table: pl.DataFrame, cfg: TierConfig, run_id: str) -> str:
 # ----------------------------------------------------------------------------------------------
 # the workspace side
 
-LATEST_RUN_SQL = "SELECT run_id FROM score_runs WHERE finished_at IS NOT NULL ORDER BY finished_at DESC, run_id DESC LIMIT 1"
-
 
 def resolve_run(con, run_id: str | None) -> str:
-    """``run_id`` if it names a finished score run, else the latest finished one."""
+    """``run_id`` if it names a finished score run, else the latest finished one; a TierError naming
+    the known runs otherwise."""
+    found = finished_score_run(con, run_id)
+    if found is not None:
+        return found
     if run_id is None:
-        rows = con.execute(LATEST_RUN_SQL).fetchall()
-        if not rows:
-            raise TierError("no finished score run in this workspace: run `curate score` first")
-        return rows[0][0]
-    rows = con.execute("SELECT finished_at FROM score_runs WHERE run_id = ?", [run_id]).fetchall()
-    if not rows or rows[0][0] is None:
-        known = [r[0] for r in con.execute("SELECT run_id FROM score_runs ORDER BY run_id").fetchall()]
-        raise TierError(
-            f"--run-id {run_id}: no finished score run of that id (known: {', '.join(known) or 'none'})"
-        )
-    return run_id
+        raise TierError("no finished score run in this workspace: run `curate score` first")
+    known = [r[0] for r in con.execute("SELECT run_id FROM score_runs ORDER BY run_id").fetchall()]
+    raise TierError(
+        f"--run-id {run_id}: no finished score run of that id (known: {', '.join(known) or 'none'})"
+    )
 
 
 @dataclass

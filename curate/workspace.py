@@ -230,5 +230,21 @@ def now() -> datetime:
     return datetime.now(UTC)
 
 
+LATEST_RUN_SQL = "SELECT run_id FROM score_runs WHERE finished_at IS NOT NULL ORDER BY finished_at DESC, run_id DESC LIMIT 1"
+
+
+def finished_score_run(con: duckdb.DuckDBPyConnection, run_id: str | None) -> str | None:
+    """The one score-run resolver: ``run_id`` if it names a finished score run, the latest finished
+    run when ``run_id`` is None, else None (also in a database without ``score_runs`` yet)."""
+    try:
+        if run_id is None:
+            rows = con.execute(LATEST_RUN_SQL).fetchall()
+            return rows[0][0] if rows else None
+        rows = con.execute("SELECT finished_at FROM score_runs WHERE run_id = ?", [run_id]).fetchall()
+    except duckdb.CatalogException:
+        return None
+    return run_id if rows and rows[0][0] is not None else None
+
+
 def to_json(obj) -> str:
     return json.dumps(obj, sort_keys=True, default=str)
