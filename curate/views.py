@@ -24,7 +24,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
-CACHE_VERSION = 1  # bump when LIVE_SQL changes: the fingerprint includes it, so caches rebuild
+CACHE_VERSION = 2  # bump when LIVE_SQL changes: the fingerprint includes it, so caches rebuild
 
 LIVE_SQL = """
 WITH latest AS (
@@ -39,7 +39,7 @@ WITH latest AS (
     GROUP BY u.sample_id
 )
 SELECT sm.*, c.any_corner_case,
-       l.run_id, l.model, l.n_samples AS n_answers, l.iou_mean, l.iou_var, l.iou_max, l.format_rate,
+       l.run_id, l.model, l.n_samples, l.iou_mean, l.iou_var, l.iou_max, l.format_rate,
        l.p_sem, l.s_diff,
        t.tier, t.rank AS tier_rank, t.pool AS tier_pool, t.kept, t.filter_reason,
        t.iou_min, t.consensus, t.confidence,

@@ -65,7 +65,7 @@ from curate.manifest import ManifestConfig, build, load_rows, run_manifest, writ
 from curate.models.backend import load_backend
 from curate.plan import GROUNDING
 from curate.tier import TierConfig, assign_tiers, filter_reason, run_tier
-from curate.workspace import Workspace, now, write_file_atomic
+from curate.workspace import Workspace, finished_score_run, now, write_file_atomic
 from pipelines import repro_data, repro_report
 from pipelines.curate_sample import convert_entries
 from train.checkpoint import checkpoints
@@ -138,13 +138,18 @@ class Settings:
 
 
 FULL = Settings()
+# the quick run shows that every phase runs and the report is complete, not that a claim holds: it
+# starts from the 1.5M-parameter tiny model (8x faster a step than base) and sweeps one value beside
+# each default
 QUICK = Settings(
     quick=True,
     sizes=dict(repro_data.QUICK),
     seeds=(0,),
+    base_model="tiny",
     grounding_steps=4,
     steps=8,
     micro_batch_size=16,
+    sweeps={"lr": (5e-5, 2e-4), "iou_weight": (1.0, 2.0), "beta": (0.0, 0.04), "stages": (2, 3)},
 )
 
 
@@ -244,6 +249,10 @@ def score_split(
     """`curate score` of one dataset's split with ``model``, G answers each; with more than one
     process under torchrun (the scorer deals its parts out by RANK / WORLD_SIZE)."""
     run_id = f"bench-{dataset}-{split}-g{s.score_samples}"
+    ws = Workspace(work / "ws")
+    with ws.connect(read_only=True) as con:
+        if finished_score_run(con, run_id) is not None:
+            return run_id  # a rerun: the split is scored already (no scorer processes started)
     args = [
         "-m",
         "curate.cli",

@@ -38,14 +38,15 @@ def test_coverage_shares_count_groups_of_g_answers(quick_ws):
 
 @pytest.mark.slow
 def test_report_covers_every_test_split_tertile_and_the_unseen_world(tmp_path):
+    # a fixed draw of 6 samples per split (the unseen world's splits hold hundreds)
     res = competence.run(
-        "tiny", tmp_path, train_limit=8, world_seed=5, quick=True, console=Console(quiet=True)
+        "tiny", tmp_path, train_limit=8, world_seed=5, quick=True, console=Console(quiet=True), per_split=6
     )
     ws = Workspace(tmp_path / "bench-quick" / "ws")
     with ws.connect(read_only=True) as con:
         sql = "SELECT count(*) FROM samples WHERE dataset = 'coda' AND split = 'test'"
         n_coda = con.sql(sql).fetchall()[0][0]
-    assert res["test"]["coda/test"]["n"] == min(40, n_coda)
+    assert res["test"]["coda/test"]["n"] == min(6, n_coda) and res["per_split"] == 6
     assert set(res["tertile"]) == {"refer", "driving"}
     assert set(res["tertile"]["driving"]) == set(repro_data.BUCKETS)
     tert = sum(res["tertile"]["driving"][b]["n"] for b in repro_data.BUCKETS)

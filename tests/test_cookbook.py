@@ -74,7 +74,7 @@ def test_difficulty_view_has_one_row_per_sample_with_the_latest_scores(tiered, t
     )
     assert got == {"coda": ["newer"], "bdd100k": ["t"]}
     assert q("SELECT count(*) FROM difficulty WHERE dataset = 'coda' AND tier IS NOT NULL") == [(0,)]
-    assert q("SELECT min(n_answers), max(n_answers) FROM difficulty WHERE dataset = 'coda'") == [(2, 2)]
+    assert q("SELECT min(n_samples), max(n_samples) FROM difficulty WHERE dataset = 'coda'") == [(2, 2)]
 
 
 def test_curate_sql_on_the_view_formats_and_errors(tiered):

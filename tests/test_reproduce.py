@@ -22,7 +22,7 @@ from pipelines.repro_metrics import (
     sweep_verdict,
     verdict,
 )
-from pipelines.reproduce import GROUNDING_RUN, METHODS, QUICK, Job, _convert, grounding_jobs, jobs
+from pipelines.reproduce import FULL, GROUNDING_RUN, METHODS, QUICK, Job, _convert, grounding_jobs, jobs
 from train.data import DataError, from_workspace, samples_of
 
 # every method of the comparison, seed 0 (the quick run's one seed)
@@ -175,15 +175,18 @@ def test_mean_std_and_split_metrics():
 
 
 def test_jobs_cover_methods_seeds_and_sweeps():
-    js = jobs(QUICK)
+    js = jobs(FULL)
     names = {j.name for j in js}
-    assert set(METHOD_RUNS) <= names
+    assert {f"{m}-s{seed}" for m in METHODS for seed in FULL.seeds} <= names
     assert {method_of(n) for n in METHOD_RUNS} == set(METHODS)
     sweeps = [j for j in js if j.name.startswith("sweep-")]
     # 4 knobs x 3 values, the default value of each shared with curriculum-s0
     assert len(sweeps) == 8 and all(j.evals == ("val",) for j in sweeps)
     stage_jobs = [j for j in sweeps if "stages" in j.name]
     assert {j.plan for j in stage_jobs} == {"curriculum-stages2", "curriculum-stages6"}
+    # the quick run: one value beside each default, the same methods
+    quick = [j.name for j in jobs(QUICK)]
+    assert set(METHOD_RUNS) <= set(quick) and sum(n.startswith("sweep-") for n in quick) == 4
     assert all(isinstance(j, Job) for j in js)
     # the paper's order: every compared run starts from the grounding checkpoint, which alone
     # (and its SFT control) starts from the base model
@@ -364,3 +367,4 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
     mtime = (work / "jobs" / "sft-s0.json").stat().st_mtime
     assert reproduce(QUICK, work, out, 2, Console(file=open(tmp_path / "log2.txt", "w"))) == 0
     assert (work / "jobs" / "sft-s0.json").stat().st_mtime == mtime
+    assert "scoring " not in (tmp_path / "log2.txt").read_text()  # no scorer restarted for a scored split

@@ -223,13 +223,13 @@ def collect(acc, backend, ref_model, prompts: list[Example], step: int, cfg, aut
     per_rank = len(prompts) // acc.num_processes
     first = acc.process_index * per_rank
     mine = prompts[first : first + per_rank]
-    k = cfg.micro_batch_size // cfg.group_size
+    per_micro = cfg.micro_batch_size // cfg.group_size  # prompts per micro-batch
     out, failure = [], None
-    for i in range(0, per_rank, k):
+    for i in range(0, per_rank, per_micro):
         try:
-            out.append(rollout(backend, ref_model, mine[i : i + k], step, first + i, cfg, autocast))
+            out.append(rollout(backend, ref_model, mine[i : i + per_micro], step, first + i, cfg, autocast))
         except (RuntimeError, ValueError) as e:  # e.g. NaN probabilities in torch.multinomial
-            failure = f"step {step + 1} batch {i // k + 1}: rollout failed: {_line(e)}"
+            failure = f"step {step + 1} batch {i // per_micro + 1}: rollout failed: {_line(e)}"
             break
     if _agree(acc, failure is not None):
         raise TrainingError(failure or f"step {step + 1}: a rollout failed on another process")
