@@ -113,6 +113,25 @@ def load_checkpoint(acc, ckpt: Path, opt, sampler, device) -> tuple[int, list[di
     return int(state["step"]), buffer
 
 
+def start_run_files(run_dir: Path, config: str, curriculum: dict, resumed_at: int | None) -> None:
+    """A run's config.toml and curriculum.json; metrics.jsonl emptied, or on a resume cut back to
+    the checkpoint's step (the lines after it are trained again)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.toml").write_text(config)
+    (run_dir / "curriculum.json").write_text(json.dumps(curriculum, indent=2, default=str))
+    path = run_dir / "metrics.jsonl"
+    lines = path.read_text().splitlines() if resumed_at is not None and path.exists() else []
+    kept = [x for x in lines if x.strip() and json.loads(x)["step"] <= resumed_at]
+    path.write_text("".join(x + "\n" for x in kept))
+
+
+def save_final(acc, model, processor, folder: Path) -> None:
+    """The final policy as a normal model folder (safetensors and processor)."""
+    shutil.rmtree(folder, ignore_errors=True)
+    acc.unwrap_model(model).save_pretrained(folder, safe_serialization=True)
+    processor.save_pretrained(folder)
+
+
 def find_resumable(runs_dir: str | Path, run_id: str | None) -> Path:
     """The run to resume: ``run_id``'s folder, or the most recent run with a checkpoint."""
     root = Path(runs_dir)

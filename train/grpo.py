@@ -41,7 +41,6 @@ import dataclasses
 import hashlib
 import json
 import random
-import shutil
 import time
 import warnings
 from collections.abc import Callable
@@ -52,7 +51,6 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.distributed as dist
 from accelerate import Accelerator
 from accelerate.utils import broadcast_object_list
 from transformers.utils import logging as hf_logging
@@ -66,11 +64,11 @@ from curate.models.sampling import prefix_logprobs, sample
 from curate.rewards import score_answer
 from curate.samples import gt_boxes, requests_for
 from train import losses
-from train.checkpoint import checkpoints, load_checkpoint, save_checkpoint
+from train.checkpoint import checkpoints, load_checkpoint, save_checkpoint, save_final, start_run_files
 from train.config import GRPOConfig, config_toml
 from train.curriculum import Curriculum, CurriculumSampler, load_curriculum
 from train.data import Example
-from train.metrics import progress_bar, step_metrics, summary_line
+from train.metrics import policy_gradient_variance, progress_bar, step_metrics, summary_line
 from train.plots import plot_metrics
 
 
@@ -300,34 +298,12 @@ def accumulate(acc, wrapped, bare, buffer: list[RolloutBatch], step: int, cfg, a
                 )
             out.loss.backward()
         if measure:
-            unit_sq += _gradient_change(params, before)
+            unit_sq += losses.gradient_change(params, before)
         outs.append(out)
         total += out.loss.item() / world
     if measure and world > 1:
-        _average_gradients(params, world)
+        losses.average_gradients(params, world)
     return outs, total, (float(unit_sq) if measure else None)
-
-
-@torch.no_grad()
-def _gradient_change(params: list[torch.Tensor], before: list[torch.Tensor]) -> torch.Tensor:
-    """||grad - before||^2 over every parameter (float64); ``before`` becomes the gradient."""
-    sq = torch.zeros((), dtype=torch.float64, device=before[0].device if before else None)
-    for p, b in zip(params, before, strict=True):
-        if p.grad is None:
-            continue  # no gradient yet: nothing added since ``before`` (zeros)
-        sq += torch.linalg.vector_norm(p.grad - b, dtype=torch.float64).square()
-        b.copy_(p.grad)
-    return sq
-
-
-@torch.no_grad()
-def _average_gradients(params: list[torch.Tensor], world: int) -> None:
-    """What DDP does to the gradients, by hand: their mean over the processes."""
-    for p in params:
-        if p.grad is None:
-            p.grad = torch.zeros_like(p)
-        dist.all_reduce(p.grad)
-        p.grad.div_(world)
 
 
 def _agree(acc, bad: bool) -> bool:
@@ -429,15 +405,7 @@ def train_grpo(
         buffer = [RolloutBatch.from_state(d, device) for d in states] if states is not None else None
         say(f"resumed {run_dir.name} from {latest.name} (step {start})")
     if main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.toml").write_text(config_toml(cfg))
-        (run_dir / "curriculum.json").write_text(json.dumps(curriculum.describe(), indent=2, default=str))
-        path = run_dir / "metrics.jsonl"
-        kept = path.read_text().splitlines() if resume and path.exists() else []
-        kept = [
-            x for x in kept if x.strip() and json.loads(x)["step"] <= start
-        ]  # lines after the checkpoint go
-        path.write_text("".join(x + "\n" for x in kept))
+        start_run_files(run_dir, config_toml(cfg), curriculum.describe(), start if resume else None)
     acc.wait_for_everyone()
     for note in curriculum.notes:
         say(f"note: {note}")
@@ -472,12 +440,7 @@ def train_grpo(
                 measure = cfg.grad_var_every > 0 and (step + 1) % cfg.grad_var_every == 0
                 outs, loss, unit_sq = accumulate(acc, wrapped, bare, buffer, step, cfg, autocast, measure)
                 grad_norm = float(acc.clip_grad_norm_(bare.parameters(), cfg.max_grad_norm))
-                grad_var = None
-                if unit_sq is not None:  # the policy-gradient variance over the step's micro-batches
-                    if world > 1:
-                        t = torch.tensor([unit_sq], dtype=torch.float64, device=device)
-                        unit_sq = float(acc.reduce(t, reduction="sum").item())
-                    grad_var = losses.gradient_variance(unit_sq, len(buffer) * world, grad_norm**2, 1 / world)
+                grad_var = policy_gradient_variance(acc, unit_sq, len(buffer), grad_norm)
                 if not np.isfinite(grad_norm):
                     raise TrainingError(
                         f"step {step + 1}: non-finite gradient norm ({grad_norm}) after all batches"
@@ -537,10 +500,7 @@ def train_grpo(
 
     # ---- the end: the final policy as a model folder, and the curves
     if end == cfg.max_steps and end > start and main:
-        final = run_dir / "model"
-        shutil.rmtree(final, ignore_errors=True)
-        acc.unwrap_model(wrapped).save_pretrained(final, safe_serialization=True)
-        backend.processor.save_pretrained(final)
+        save_final(acc, wrapped, backend.processor, run_dir / "model")
         plot_metrics(run_dir / "metrics.jsonl", run_dir / "plots")
     if end == start:
         say(f"run {run_dir.name} is at step {start} of {cfg.max_steps}: nothing to do")

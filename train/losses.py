@@ -38,6 +38,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.distributed as dist
 
 from curate.rewards import no_spread  # the zero-spread rule, shared with `curate tier`'s no-signal filter
 
@@ -212,6 +213,28 @@ def gradient_variance(
         return None
     nw = n_units * weight
     return max((nw * nw * unit_sq_sum - n_units * step_sq_norm) / (n_units - 1), 0.0)
+
+
+@torch.no_grad()
+def gradient_change(params: list[torch.Tensor], before: list[torch.Tensor]) -> torch.Tensor:
+    """||grad - before||^2 over every parameter (float64); ``before`` becomes the gradient."""
+    sq = torch.zeros((), dtype=torch.float64, device=before[0].device if before else None)
+    for p, b in zip(params, before, strict=True):
+        if p.grad is None:
+            continue  # no gradient yet: nothing added since ``before`` (zeros)
+        sq += torch.linalg.vector_norm(p.grad - b, dtype=torch.float64).square()
+        b.copy_(p.grad)
+    return sq
+
+
+@torch.no_grad()
+def average_gradients(params: list[torch.Tensor], world: int) -> None:
+    """What DDP does to the gradients, by hand: their mean over the processes."""
+    for p in params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+        dist.all_reduce(p.grad)
+        p.grad.div_(world)
 
 
 def lr_at(step: int, total: int, peak: float, warmup_frac: float = 0.1, min_ratio: float = 0.0) -> float:

@@ -91,6 +91,18 @@ def step_metrics(acc, buffer: list, outs: list[losses.LossOut], loss: float, cfg
     }
 
 
+def policy_gradient_variance(acc, unit_sq: float | None, n_micro: int, grad_norm: float) -> float | None:
+    """The step's policy-gradient variance over its micro-batches on every process (None when not
+    measured this step): ``unit_sq`` is this process's sum of ||g_m||^2 (``grpo.accumulate``)."""
+    if unit_sq is None:
+        return None
+    world = acc.num_processes
+    if world > 1:
+        t = torch.tensor([unit_sq], dtype=torch.float64, device=acc.device)
+        unit_sq = float(acc.reduce(t, reduction="sum").item())
+    return losses.gradient_variance(unit_sq, n_micro * world, grad_norm**2, 1 / world)
+
+
 def summary_line(m: dict[str, Any], short: bool = False) -> str:
     kl = "-" if m.get("kl") is None else f"{m['kl']:.4f}"
     if short:  # the progress bar's line
