@@ -107,11 +107,11 @@ class FakeBackend:
         insize = _fake_input_size(self.family, r.size)
         return kind, self.adapter.answer_text(boxes, label, r.size, insize)
 
-    def sample(self, requests: Sequence[Request], k: int, gen: GenConfig) -> list[list[Completion]]:
+    def sample(self, requests: Sequence[Request], n_samples: int, gen: GenConfig) -> list[list[Completion]]:
         out = []
         for r in requests:
             group = []
-            for j in range(k):
+            for j in range(n_samples):
                 kk = 0 if gen.temperature == 0 else j
                 kind, text = self._answer(r, kk, gen.seed)
                 lo, hi = {"good": (0.05, 0.4), "noisy": (0.4, 1.5), "malformed": (1.5, 3.5)}[kind]

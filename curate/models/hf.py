@@ -19,8 +19,8 @@ from curate.models.protocol import BackendError, Completion, GenConfig, Request,
 class TransformersBackend:
     """A ``transformers`` image-text-to-text model with its processor.
 
-    Requests are processed in chunks of ``batch_size`` prompts; each chunk samples ``k`` answers per
-    prompt with ``sampling.sample`` (one prefill per prompt, shared by its k answers).
+    Requests are processed in chunks of ``batch_size`` prompts; each chunk samples ``n_samples`` answers per
+    prompt with ``sampling.sample`` (one prefill per prompt, shared by its answers).
     """
 
     prompt_version = PROMPT_VERSION
@@ -113,7 +113,7 @@ class TransformersBackend:
             yield slice(i, min(n, i + self.batch_size))
 
     # ---- protocol -------------------------------------------------------------------------------
-    def sample(self, requests: Sequence[Request], k: int, gen: GenConfig) -> list[list[Completion]]:
+    def sample(self, requests: Sequence[Request], n_samples: int, gen: GenConfig) -> list[list[Completion]]:
         import torch
 
         from curate.models.sampling import sample  # imports torch: not at the module's top
@@ -126,7 +126,7 @@ class TransformersBackend:
             roll = sample(
                 self.model,
                 inputs,
-                k,
+                n_samples,
                 max_new_tokens=gen.max_new_tokens,
                 temperature=gen.temperature,
                 top_p=gen.top_p,
@@ -143,8 +143,8 @@ class TransformersBackend:
             fin = roll.finished.tolist()
             for b in range(len(chunk)):
                 group = []
-                for g in range(k):
-                    i = b * k + g
+                for g in range(n_samples):
+                    i = b * n_samples + g
                     text = self.decode(ids[i], fin[i])
                     group.append(Completion.of(text, ids[i], lps[i], sizes[b], fin[i]))
                 out.append(group)

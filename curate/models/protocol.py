@@ -116,7 +116,9 @@ class Backend(Protocol):
     adapter: Adapter
     prompt_version: str
 
-    def sample(self, requests: Sequence[Request], k: int, gen: GenConfig) -> list[list[Completion]]: ...
+    def sample(
+        self, requests: Sequence[Request], n_samples: int, gen: GenConfig
+    ) -> list[list[Completion]]: ...
 
     def logprobs(
         self, requests: Sequence[Request], answers: Sequence[Sequence[str]]

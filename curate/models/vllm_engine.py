@@ -358,11 +358,11 @@ class VLLMBackend:
             yield slice(i, min(n, i + self.batch_size))
 
     # ---- protocol -------------------------------------------------------------------------------
-    def sample(self, requests, k: int, gen):
+    def sample(self, requests, n_samples: int, gen):
         from curate.models.protocol import BackendError, Completion, request_seed
 
-        if k < 1:
-            raise ValueError(f"k must be >= 1, got {k}")
+        if n_samples < 1:
+            raise ValueError(f"n_samples must be >= 1, got {n_samples}")
         if gen.temperature > MAX_TEMPERATURE:
             raise BackendError(
                 f"--engine vllm samples at --temperature 0 to 2 (vLLM's range), not {gen.temperature}"
@@ -378,7 +378,7 @@ class VLLMBackend:
                 dict(
                     op="generate",
                     requests=rows,
-                    n=k,
+                    n=n_samples,
                     temperature=gen.temperature,
                     top_p=gen.top_p,
                     max_tokens=gen.max_new_tokens,
