@@ -97,6 +97,10 @@ class GRPOConfig:
     def prompts_per_step(self) -> int:
         return self.batch_size // self.group_size
 
+    @property
+    def prompts_per_micro(self) -> int:
+        return self.micro_batch_size // self.group_size
+
 
 def load_config(path: str | Path | None = None, base: GRPOConfig | None = None, **overrides) -> GRPOConfig:
     """``base`` (default: the defaults) updated by a TOML file's keys (flat or a ``[grpo]`` table),

@@ -221,7 +221,7 @@ def collect(acc, backend, ref_model, prompts: list[Example], step: int, cfg, aut
     per_rank = len(prompts) // acc.num_processes
     first = acc.process_index * per_rank
     mine = prompts[first : first + per_rank]
-    per_micro = cfg.micro_batch_size // cfg.group_size  # prompts per micro-batch
+    per_micro = cfg.prompts_per_micro
     out, failure = [], None
     for i in range(0, per_rank, per_micro):
         try:
@@ -347,7 +347,7 @@ def train_grpo(
     acc = Accelerator(cpu=not torch.cuda.is_available())
     rank, world, main = acc.process_index, acc.num_processes, acc.is_main_process
     say = log if main else (lambda *_: None)
-    per_micro = cfg.micro_batch_size // cfg.group_size
+    per_micro = cfg.prompts_per_micro
     if cfg.prompts_per_step % world or (cfg.prompts_per_step // world) % per_micro:
         raise ValueError(
             f"{cfg.prompts_per_step} prompts a step (batch_size {cfg.batch_size} / group_size {cfg.group_size}) "
