@@ -46,13 +46,16 @@ import numpy as np
 import torch
 
 from curate.models.backend import TransformersBackend
+from curate.models.sampling import completion_logits
 from curate.models.tinymodel import COORD_TOKENS, build_tiny
+from curate.samples import requests_for
 from curate.workspace import Workspace, write_file_atomic
 from pipelines import repro_data
 from pipelines.curate_sample import convert_entries
 from train.data import samples_of
 from train.evaluate import evaluate
-from train.sft import sft_loss
+from train.losses import soft_coordinate_nll
+from train.sft import answer_tokens, pad_right
 
 REPO = Path(__file__).resolve().parents[1]
 WORLD_SEED0 = 10_000  # training worlds: 10_000, 10_001, ...
@@ -79,8 +82,12 @@ class BaseBuildConfig:
     quick_worlds: bool = False  # repro_data.QUICK-sized worlds (tests)
     eval_every: int = 400
     eval_n: int = 48  # per family (rec / ground) and per world
+    tf_n: int = 256  # per family: held-out samples of the teacher-forced coordinate error
     ckpt_every: int = 200
     autocast: bool = True
+    coord_sigma: float = 0.0  # > 0: a Gaussian target over the coordinate tokens (soft_coordinate_nll)
+    sorted_boxes: bool = False  # several targets answered left to right (x1, then y1), not in file order
+    aux_weight: float = 0.0  # > 0: the dense "what is where" objective on the image tokens (SceneMaps)
     # architecture
     image_size: int = 224
     max_tiles: int = 1
@@ -153,9 +160,139 @@ def eval_draw(examples: list, n: int, seed: int) -> list:
     return rng.sample(rec, min(n, len(rec))) + rng.sample(ground, min(n, len(ground)))
 
 
+class SceneMaps:
+    """Dense targets for the image tokens: which categories cover each cell, and where it is.
+    ``grid``: the tokens of one tile per side (8 for 224 px: 16 x 16 patches pixel-shuffled).
+
+    Every annotated box of an image (the union over all its samples in a world: a RefCOCO image
+    carries several referred objects, a CODA/BDD ``ground`` sample every instance of a category)
+    marks the cells of the 8 x 8 token grid it covers by a quarter of a cell or whose centre it
+    holds. A linear head on the projector's output predicts the multi-hot categories of its cell
+    (binary cross-entropy) and the cell's centre (squared error). The head is trained beside the
+    answers and dropped: the saved model is the plain InternVL. It exists because, trained on the
+    answers alone, the model learned the answers' priors and ignored the image (coordinates under
+    teacher forcing were as good with every image swapped for another); the dense targets give
+    the vision tower a gradient that only the image can satisfy.
+    """
+
+    def __init__(self, categories: list[str], grid: int = 8):
+        self.categories = {c: i for i, c in enumerate(categories)}
+        self.grid = grid
+        self.boxes: dict[str, list[tuple[int, float, float, float, float]]] = {}
+
+    def add_world(self, examples: list) -> None:
+        for e in examples:
+            cat = self.categories.get(e.category or "")
+            if cat is None:
+                continue
+            have = self.boxes.setdefault(e.image_path, [])
+            for x1, y1, x2, y2 in e.boxes:
+                b = (cat, x1 / e.width, y1 / e.height, x2 / e.width, y2 / e.height)
+                if not any(max(abs(u - v) for u, v in zip(o, b, strict=True)) < 1e-3 for o in have):
+                    have.append(b)  # a box already marked by another sample of the image counts once
+
+    def targets(self, batch: list) -> torch.Tensor:
+        """[B, grid * grid, n_categories] multi-hot, cells in raster order (the tokens' order)."""
+        g = self.grid
+        out = torch.zeros(len(batch), g, g, len(self.categories))
+        for i, e in enumerate(batch):
+            for cat, x1, y1, x2, y2 in self.boxes.get(e.image_path, []):
+                for r in range(max(0, int(y1 * g)), min(g, int(y2 * g) + 1)):
+                    for c in range(max(0, int(x1 * g)), min(g, int(x2 * g) + 1)):
+                        cover = (min(x2, (c + 1) / g) - max(x1, c / g)) * (
+                            min(y2, (r + 1) / g) - max(y1, r / g)
+                        )
+                        if cover * g * g >= 0.25:
+                            out[i, r, c, cat] = 1.0
+                cr, cc = min(g - 1, int((y1 + y2) / 2 * g)), min(g - 1, int((x1 + x2) / 2 * g))
+                out[i, max(cr, 0), max(cc, 0), cat] = 1.0
+        return out.flatten(1, 2)
+
+    def loss(self, head: torch.nn.Linear, features: torch.Tensor, batch: list) -> torch.Tensor:
+        """The head's loss on projector outputs [B, grid * grid, d]."""
+        g, k = self.grid, len(self.categories)
+        pred = head(features.float())
+        cats = torch.nn.functional.binary_cross_entropy_with_logits(pred[..., :k], self.targets(batch))
+        rows, cols = torch.meshgrid(torch.arange(g), torch.arange(g), indexing="ij")
+        where = (torch.stack([rows.flatten(), cols.flatten()], -1).float() + 0.5) / g  # [g*g, 2]
+        return cats + torch.nn.functional.mse_loss(pred[..., k:], where.expand_as(pred[..., k:]))
+
+
+def build_loss(
+    backend,
+    batch: list,
+    sigma: float,
+    coord_ids: torch.Tensor,
+    sorted_boxes: bool = False,
+    aux: tuple[SceneMaps, torch.nn.Linear, float] | None = None,
+):
+    """(loss, coordinate-token NLL) of the target answers: ``train.sft.sft_loss`` with the
+    coordinate tokens' targets softened to a Gaussian of width ``sigma`` (0: the same loss).
+
+    ``sorted_boxes``: a ``ground`` answer lists its boxes left to right rather than in the
+    annotation file's order, so that one target sequence stands for one scene (scoring matches
+    boxes by Hungarian assignment, so the order is free)."""
+    if sorted_boxes:
+        batch = [replace(e, boxes=sorted(e.boxes, key=lambda b: (b[0], b[1]))) for e in batch]
+    inputs, sizes = backend.prepare(requests_for(batch))
+    ids, mask = pad_right(answer_tokens(backend, batch, sizes), backend.pad_id)
+    seen: list[torch.Tensor] = []
+    hook = None
+    if aux is not None:
+        projector = backend.model.model.multi_modal_projector
+        hook = projector.register_forward_hook(lambda mod, args, out: seen.append(out))
+    try:
+        logits = completion_logits(backend.model, inputs, ids, mask, 1)
+    finally:
+        if hook is not None:
+            hook.remove()
+    loss, coord_nll = soft_coordinate_nll(logits, ids, mask, coord_ids, sigma)
+    parts = {"coord_nll": coord_nll}
+    if aux is not None:
+        maps, head, weight = aux
+        features = seen[0]
+        if features.shape[:2] != (len(batch), maps.grid**2):
+            raise ValueError(
+                f"the dense objective needs one {maps.grid}x{maps.grid} tile per image, got {tuple(features.shape)}"
+            )
+        parts["aux"] = maps.loss(head, features, batch)
+        loss = loss + weight * parts["aux"]
+    return loss, {k: float(v.detach()) for k, v in parts.items()}
+
+
+@torch.no_grad()
+def teacher_forced(backend, examples: list, coord_ids: torch.Tensor, batch_size: int = 32) -> dict:
+    """Coordinate tokens under teacher forcing: their one-hot NLL and the mean distance (0-1000
+    units) between the most likely coordinate and the true one. One forward per batch and no
+    decoding, so a draw of hundreds of samples costs seconds: the low-noise point of the curve,
+    beside greedy IoU on a few dozen."""
+    value_of = torch.full((backend.model.config.text_config.vocab_size,), -1, dtype=torch.long)
+    value_of[coord_ids] = torch.arange(len(coord_ids))
+    nll, err, n = 0.0, 0.0, 0
+    for i in range(0, len(examples), batch_size):
+        batch = examples[i : i + batch_size]
+        inputs, sizes = backend.prepare(requests_for(batch))
+        ids, mask = pad_right(answer_tokens(backend, batch, sizes), backend.pad_id)
+        logits = completion_logits(backend.model, inputs, ids, mask, 1)
+        value = value_of[ids]
+        at = (value >= 0) & mask
+        lp = logits[at].log_softmax(-1)  # [M, V]
+        nll += float(-lp.gather(-1, ids[at][:, None]).sum())
+        err += float((lp[:, coord_ids].argmax(-1) - value[at]).abs().sum())
+        n += int(at.sum())
+    return {"coord_nll": nll / max(1, n), "coord_err": err / max(1, n)}
+
+
+def shuffled_images(examples: list, seed: int = 0) -> list:
+    """The examples with their images dealt out again at random (the blind control)."""
+    paths = [e.image_path for e in examples]
+    random.Random(seed).shuffle(paths)
+    return [replace(e, image_path=p) for e, p in zip(examples, paths, strict=True)]
+
+
 # ----------------------------------------------------------------------------------------------
 # checkpoints
-def _save(backend, path: Path, state: dict, opt=None, dtype=None) -> None:
+def _save(backend, path: Path, state: dict, opt=None, dtype=None, head=None) -> None:
     tmp = path.with_name(path.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -168,7 +305,10 @@ def _save(backend, path: Path, state: dict, opt=None, dtype=None) -> None:
     backend.processor.save_pretrained(tmp)
     model.generation_config.save_pretrained(tmp)
     if opt is not None:
-        torch.save({"opt": opt.state_dict(), "torch_rng": torch.get_rng_state()}, tmp / "optimizer.pt")
+        extra = {"opt": opt.state_dict(), "torch_rng": torch.get_rng_state()}
+        if head is not None:
+            extra["aux_head"] = head.state_dict()
+        torch.save(extra, tmp / "optimizer.pt")
     write_file_atomic(tmp / "build.json", json.dumps(state, indent=1) + "\n")
     old = path.with_name(path.name + ".old")
     shutil.rmtree(old, ignore_errors=True)
@@ -188,8 +328,17 @@ def lr_at(step: int, cfg: BaseBuildConfig, warm_from: int) -> float:
     return cfg.lr
 
 
-def _curve_point(backend, step: int, held: list, train: list, max_new_tokens: int) -> dict:
+def _curve_point(
+    backend, step: int, held: list, train: list, max_new_tokens: int, held_tf: list, coord_ids
+) -> dict:
     point = {"step": step}
+    for fam in ("rec", "ground"):
+        tf = teacher_forced(backend, [e for e in held_tf if e.task == fam], coord_ids)
+        point.update({f"heldout_{fam}_{k}": v for k, v in tf.items()})
+    # the same answers, each under another sample's image: how much of the error the image removes
+    point["heldout_coord_err_shuffled"] = teacher_forced(backend, shuffled_images(held_tf), coord_ids)[
+        "coord_err"
+    ]
     for name, ex in (("heldout", held), ("train", train)):
         r = evaluate(backend, ex, batch_size=32, max_new_tokens=max_new_tokens)  # fixed: one curve
         for fam, task in (("rec", "rec"), ("ground", "ground")):
@@ -236,15 +385,26 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
         warm_from = 0 if src == ckpt else start
         log(f"resuming from {src} at step {start}")
     model = backend.model
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.98))
+    held_all = world(work, HELDOUT_SEED, cfg.quick_worlds)
+    maps = head = None
+    if cfg.aux_weight > 0:  # the category list is the held-out world's (every generator category)
+        grid = round(model.config.image_seq_length**0.5)  # image tokens of one tile, a square grid
+        maps = SceneMaps(sorted({e.category for e in held_all if e.category}), grid)
+        torch.manual_seed(cfg.seed + 1)
+        head = torch.nn.Linear(model.config.text_config.hidden_size, len(maps.categories) + 2)
+    params = list(model.parameters()) + (list(head.parameters()) if head is not None else [])
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.98))
     if src == ckpt and (ckpt / "optimizer.pt").is_file():
         extra = torch.load(ckpt / "optimizer.pt", weights_only=True)
         opt.load_state_dict(extra["opt"])
+        if head is not None and "aux_head" in extra:
+            head.load_state_dict(extra["aux_head"])
         torch.set_rng_state(extra["torch_rng"])
-    held_all = world(work, HELDOUT_SEED, cfg.quick_worlds)
     held = eval_draw([e for e in held_all if e.split != "train"], cfg.eval_n, cfg.seed)
+    held_tf = eval_draw([e for e in held_all if e.split != "train"], cfg.tf_n, cfg.seed + 1)
     pools: dict[int, list] = {}
     pool: list = []
+    coord_ids = torch.tensor(backend.tokenizer.convert_tokens_to_ids(COORD_TOKENS))
 
     def state(step: int) -> dict:
         return {
@@ -260,7 +420,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
         }
 
     t_last = time.perf_counter()
-    ema = None
+    ema: dict[str, float] = {}  # loss and its parts, 0.98 exponential moving averages
     for step in range(start, cfg.steps):
         w = step // cfg.world_steps
         for old in [k for k in pools if k <= w - cfg.pool]:
@@ -271,6 +431,8 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
             for k in wanted:
                 if k not in pools:
                     pools[k] = world(work, WORLD_SEED0 + k, cfg.quick_worlds)
+                    if maps is not None:
+                        maps.add_world(pools[k])
             pool = [e for k in sorted(pools) for e in pools[k]]
         rng = np.random.default_rng([cfg.seed, step])
         batch = [pool[i] for i in rng.integers(0, len(pool), cfg.batch_size)]
@@ -279,29 +441,32 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
             g["lr"] = lr
         model.train()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.autocast):
-            loss, _ = sft_loss(backend, batch)
+            aux = (maps, head, cfg.aux_weight) if maps is not None else None
+            loss, parts = build_loss(backend, batch, cfg.coord_sigma, coord_ids, cfg.sorted_boxes, aux)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"non-finite loss at step {step}")
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+        torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
         opt.step()
-        ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
+        for k, v in {"loss": loss.item(), **parts}.items():
+            ema[k] = v if k not in ema else 0.98 * ema[k] + 0.02 * v
         done = step + 1
         now = time.perf_counter()
         seconds += now - t_last
         t_last = now
         if done % 50 == 0:
             log(
-                f"step {done}/{cfg.steps} loss {ema:.4f} lr {lr:.2e} world {WORLD_SEED0 + w} {seconds / 60:.1f} min"
+                f"step {done}/{cfg.steps} "
+                + " ".join(f"{k} {v:.4f}" for k, v in ema.items())
+                + f" lr {lr:.2e} world {WORLD_SEED0 + w} {seconds / 60:.1f} min"
             )
         if done % cfg.eval_every == 0 or done == cfg.steps:
             model.eval()
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.autocast):
-                point = _curve_point(
-                    backend, done, held, eval_draw(pools[w], cfg.eval_n, cfg.seed + done), 96
-                )
-            point["loss_ema"] = ema
+                train_draw = eval_draw(pools[w], cfg.eval_n, cfg.seed + done)
+                point = _curve_point(backend, done, held, train_draw, 96, held_tf, coord_ids)
+            point.update({f"{k}_ema": v for k, v in ema.items()})  # loss_ema, coord_nll_ema, aux_ema
             point["lr"] = lr
             curve.append(point)
             log(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in point.items()}))
@@ -317,7 +482,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
                 write_file_atomic(out / "build.json", json.dumps(rec, indent=1) + "\n")
             t_last = time.perf_counter()
         if done % cfg.ckpt_every == 0 or done == cfg.steps:
-            _save(backend, ckpt, state(done), opt)
+            _save(backend, ckpt, state(done), opt, head=head)
             t_last = time.perf_counter()
     return out
 

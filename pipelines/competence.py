@@ -240,11 +240,14 @@ def plot_curve(build_json: Path, png: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    curve = json.loads(build_json.read_text()).get("curve") or []
+    record = json.loads(build_json.read_text())
+    curve = record.get("curve") or []
     if not curve:
         return None
     df = pl.DataFrame(curve)
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 3.6))
+    levers = record.get("levers") or {}  # recipe probes: name -> their held-out points
+    fig, axes = plt.subplots(1, 3 if levers else 2, figsize=(15 if levers else 10, 3.6))
+    ax, bx = axes[0], axes[1]
     for col, style in (
         ("heldout_rec_miou", "C0-"), ("train_rec_miou", "C0--"),
         ("heldout_ground_miou", "C1-"), ("train_ground_miou", "C1--"),
@@ -259,6 +262,16 @@ def plot_curve(build_json: Path, png: Path) -> Path | None:
     bx.set_xlabel("step")
     bx.set_ylabel("SFT loss (EMA)")
     bx.set_yscale("log")
+    if levers:
+        cx = axes[2]
+        for i, (name, points) in enumerate(levers.items()):
+            steps = [p["step"] for p in points if p.get("heldout_coord_err") is not None]
+            errs = [p["heldout_coord_err"] for p in points if p.get("heldout_coord_err") is not None]
+            cx.plot(steps, errs, f"C{i}o-", label=name)
+        cx.set_xlabel("step")
+        cx.set_ylabel("coordinate error, 0-1000 (teacher-forced)")
+        cx.set_title("recipe probes, same seed and data")
+        cx.legend(fontsize=7)
     fig.tight_layout()
     data = io.BytesIO()
     fig.savefig(data, format="png", dpi=110)

@@ -13,9 +13,19 @@ from curate.models.backend import EMBEDDED_BASE, TransformersBackend
 from curate.models.tinymodel import COORD_TOKENS, build_tokenizer
 from curate.workspace import Workspace
 from pipelines import repro_data
-from pipelines.build_base import HELDOUT_SEED, BaseBuildConfig, build, eval_draw, lr_at, sincos
+from pipelines.build_base import (
+    HELDOUT_SEED,
+    BaseBuildConfig,
+    SceneMaps,
+    build,
+    build_loss,
+    eval_draw,
+    lr_at,
+    shuffled_images,
+    sincos,
+)
 from pipelines.curate_sample import convert_entries
-from train.data import from_workspace
+from train.data import Example, from_workspace
 from train.evaluate import evaluate
 
 SMALL = dict(
@@ -67,6 +77,65 @@ def test_lr_schedule_warms_up_holds_then_cools_down():
     assert lr_at(600, BaseBuildConfig(steps=1000, resume_warmup=50), 600) < 1e-4
 
 
+def test_sorted_boxes_give_one_target_per_scene_and_sigma_zero_is_plain_sft(tmp_path):
+    """Two orders of the same boxes train toward one answer with ``sorted_boxes``, two without;
+    ``coord_sigma=0`` is exactly ``sft_loss``."""
+    from PIL import Image
+
+    from train.sft import sft_loss
+
+    Image.new("RGB", (320, 180), (90, 90, 90)).save(tmp_path / "scene.png")
+    backend = TransformersBackend.from_pretrained(EMBEDDED_BASE, name="base", device="cpu", dtype="float32")
+    coord_ids = torch.tensor(backend.tokenizer.convert_tokens_to_ids(COORD_TOKENS))
+    boxes = [[200.0, 90.0, 260.0, 120.0], [10.0, 100.0, 60.0, 150.0]]
+
+    def example(order):
+        return _example(str(tmp_path / "scene.png"), "ground", "car", [boxes[i] for i in order])
+
+    with torch.no_grad():
+        a, b = ([example(o)] for o in ((0, 1), (1, 0)))
+        plain = [build_loss(backend, x, 0.0, coord_ids)[0].item() for x in (a, b)]
+        ordered = [build_loss(backend, x, 15.0, coord_ids, sorted_boxes=True)[0].item() for x in (a, b)]
+        assert plain[0] == pytest.approx(sft_loss(backend, a)[0].item(), rel=1e-5)
+    assert plain[0] != pytest.approx(plain[1], rel=1e-4)
+    assert ordered[0] == pytest.approx(ordered[1], rel=1e-6)
+
+
+def _example(path: str, task: str, category: str, boxes, size=(320, 180)) -> Example:
+    return Example(
+        "s", "coda", "train", task, path, size[0], size[1], category, category, boxes, "none", 0.0, 0, 1.0
+    )
+
+
+def test_scene_maps_mark_the_cells_each_box_covers_once_per_image():
+    maps = SceneMaps(["car", "debris"])
+    left_car = [0.0, 90.0, 160.0, 180.0]  # the lower-left quarter of a 320 x 180 frame
+    tiny = [300.0, 10.0, 304.0, 13.0]  # less than a quarter of a cell: marked by its centre
+    maps.add_world([
+        _example("a.jpg", "rec", "car", [left_car]),
+        _example("a.jpg", "ground", "car", [left_car]),  # the same box from another sample
+        _example("a.jpg", "ground", "debris", [tiny]),
+        _example("b.jpg", "rec", "car", [[0.0, 0.0, 320.0, 180.0]]),
+    ])  # fmt: skip
+    assert len(maps.boxes["a.jpg"]) == 2
+    t = maps.targets([_example("a.jpg", "rec", "car", [left_car]), _example("c.jpg", "rec", "car", [])])
+    car = t[0, :, 0].view(8, 8)
+    assert car[4:, :4].all() and car[:4].sum() == 0 and car[:, 4:].sum() == 0
+    debris = t[0, :, 1].view(8, 8)
+    assert debris.sum() == 1 and debris[0, 7] == 1
+    assert t[1].sum() == 0  # an image without annotations teaches "nothing here"
+    head = torch.nn.Linear(16, 4)
+    assert maps.loss(head, torch.randn(2, 64, 16), [_example("b.jpg", "rec", "car", [])] * 2).item() > 0
+
+
+def test_shuffled_images_keep_every_answer_and_deal_the_images_again():
+    ex = [_example(f"{i}.jpg", "rec", "car", [[i, i, i + 5.0, i + 5.0]]) for i in range(20)]
+    blind = shuffled_images(ex)
+    assert [e.boxes for e in blind] == [e.boxes for e in ex]
+    assert sorted(e.image_path for e in blind) == sorted(e.image_path for e in ex)
+    assert sum(a.image_path != b.image_path for a, b in zip(ex, blind, strict=True)) >= 15
+
+
 @pytest.mark.slow
 def test_build_runs_keeps_best_and_resumes(tmp_path):
     cfg = BaseBuildConfig(
@@ -81,12 +150,18 @@ def test_build_runs_keeps_best_and_resumes(tmp_path):
         eval_n=2,
         ckpt_every=2,
         quick_worlds=True,
+        coord_sigma=15.0,
+        aux_weight=1.0,
+        tf_n=4,
         **SMALL,
     )
     out = build(cfg, log=lambda m: None)
     rec = json.loads((out / "build.json").read_text())
     assert [p["step"] for p in rec["curve"]] == [2, 4]
-    assert {"heldout_rec_miou", "train_ground_miou", "loss_ema"} <= set(rec["curve"][0])
+    assert {"heldout_rec_miou", "train_ground_miou", "loss_ema", "heldout_coord_err_shuffled"} <= set(
+        rec["curve"][0]
+    )
+    assert "aux_head" in torch.load(tmp_path / "work" / "ckpt" / "optimizer.pt", weights_only=True)
     assert rec["heldout_seed"] not in range(rec["world_seeds"][0], rec["world_seeds"][1] + 1)
     # old worlds leave the pool and the disk
     worlds = sorted(p.name for p in (tmp_path / "work" / "worlds").iterdir())

@@ -66,5 +66,13 @@ def test_curve_png_from_a_build_record(tmp_path):
     (tmp_path / "build.json").write_text(json.dumps({"curve": curve}))
     png = competence.plot_curve(tmp_path / "build.json", tmp_path / "curve.png")
     assert png is not None and Image.open(png).size[0] > 500
+    # recipe probes beside the build draw a third panel
+    levers = {
+        "a": [{"step": 100, "heldout_coord_err": 90.0}],
+        "b": [{"step": 100, "heldout_coord_err": 80.0}],
+    }
+    (tmp_path / "levers.json").write_text(json.dumps({"curve": curve, "levers": levers}))
+    wide = competence.plot_curve(tmp_path / "levers.json", tmp_path / "levers.png")
+    assert Image.open(wide).size[0] > Image.open(png).size[0]
     (tmp_path / "empty.json").write_text(json.dumps({"curve": []}))
     assert competence.plot_curve(tmp_path / "empty.json", tmp_path / "none.png") is None

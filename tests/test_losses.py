@@ -17,6 +17,7 @@ from train.losses import (
     grpo_loss,
     k3_kl,
     masked_sum_and_count,
+    soft_coordinate_nll,
 )
 
 E = math.e
@@ -339,3 +340,50 @@ def test_advantages_match_trl_formula_with_nan_rewards():
     std = nanstd(rewards, dim=1, keepdim=True)
     theirs = torch.nan_to_num((rewards - mean) / (std + 1e-4), nan=0.0)
     assert torch.allclose(ours, theirs, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------------------------
+# soft coordinate targets (the base model's build)
+def _peaked(vocab: int, at: list[int], height: float = 8.0) -> torch.Tensor:
+    """[1, T, V] logits, each position peaked at token ``at[t]``."""
+    logits = torch.zeros(1, len(at), vocab)
+    for t, tok in enumerate(at):
+        logits[0, t, tok] = height
+    return logits
+
+
+def test_soft_coordinates_reward_a_near_miss_that_cross_entropy_cannot_tell_from_a_far_one():
+    coord_ids = torch.arange(5, 5 + 101)  # tokens 5..105 hold the values 0..100
+    targets = torch.tensor([[5 + 50]])  # the value 50
+    mask = torch.ones_like(targets, dtype=torch.bool)
+    near = _peaked(110, [5 + 52])
+    far = _peaked(110, [5 + 95])
+    hard_near, c_near = soft_coordinate_nll(near, targets, mask, coord_ids, sigma=0.0)
+    hard_far, c_far = soft_coordinate_nll(far, targets, mask, coord_ids, sigma=0.0)
+    assert hard_near.item() == pytest.approx(hard_far.item())  # one-hot: both simply wrong
+    soft_near, _ = soft_coordinate_nll(near, targets, mask, coord_ids, sigma=3.0)
+    soft_far, _ = soft_coordinate_nll(far, targets, mask, coord_ids, sigma=3.0)
+    assert soft_near.item() < soft_far.item() - 0.5
+    assert c_near.item() == pytest.approx(c_far.item())  # the reported NLL is the one-hot one
+
+
+def test_soft_coordinates_leave_other_tokens_and_padding_alone():
+    coord_ids = torch.arange(5, 5 + 101)
+    targets = torch.tensor([[2, 3, 0]])
+    mask = torch.tensor([[True, True, False]])
+    logits = torch.randn(1, 3, 110)
+    soft, coord = soft_coordinate_nll(logits, targets, mask, coord_ids, sigma=10.0)
+    lp = logits.log_softmax(-1)
+    assert soft.item() == pytest.approx(-(lp[0, 0, 2] + lp[0, 1, 3]).item() / 2, rel=1e-6)
+    assert coord.item() == 0.0  # no coordinate token in the answer
+
+
+def test_soft_coordinate_gradient_points_toward_the_true_value():
+    coord_ids = torch.arange(0, 101)
+    targets = torch.tensor([[50]])
+    mask = torch.ones_like(targets, dtype=torch.bool)
+    logits = _peaked(101, [60], height=3.0).requires_grad_(True)
+    soft, _ = soft_coordinate_nll(logits, targets, mask, coord_ids, sigma=5.0)
+    soft.backward()
+    g = -logits.grad[0, 0]  # descent direction
+    assert g[52].item() > 0 > g[70].item()  # mass moves from beyond the peak toward 50

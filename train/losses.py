@@ -245,3 +245,35 @@ def lr_at(step: int, total: int, peak: float, warmup_frac: float = 0.1, min_rati
         return peak * (step + 1) / warm
     progress = (step - warm) / max(1, total - warm)
     return peak * (min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
+
+
+def soft_coordinate_nll(
+    logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor, coord_ids: torch.Tensor, sigma: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Teacher-forced NLL in which a coordinate token's target is a Gaussian over the coordinate
+    tokens (``coord_ids[v]`` is the token of value ``v``) centred on its value, ``sigma`` wide.
+
+    With one-hot cross-entropy an answer 2 units off earns the same loss as one 500 off; here the
+    neighbours of the true value share its target mass, so a near miss is rewarded and the gradient
+    says which way to move (Pix2Seq's binned coordinates, softened as in distribution focal loss).
+    Other tokens keep their one-hot target; ``sigma <= 0`` is plain cross-entropy.
+    logits [N, T, V], targets and mask [N, T]. Returns (mean loss over the masked tokens, mean
+    one-hot NLL of the coordinate tokens alone: the number to compare across sigmas).
+    """
+    logp = logits.float().log_softmax(-1)
+    hard = -logp.gather(-1, targets[..., None]).squeeze(-1)  # [N, T]
+    value_of = torch.full((logits.shape[-1],), -1, dtype=torch.long, device=logits.device)
+    value_of[coord_ids] = torch.arange(len(coord_ids), device=logits.device)
+    value = value_of[targets]
+    is_coord = (value >= 0) & mask
+    per_token = hard
+    if sigma > 0 and bool(is_coord.any()):
+        grid = torch.arange(len(coord_ids), device=logits.device, dtype=torch.float32)
+        v = value[is_coord].float()
+        q = (-((grid[None, :] - v[:, None]) ** 2) / (2 * sigma**2)).softmax(-1)  # [M, n_coord]
+        soft = -(q * logp[is_coord][:, coord_ids]).sum(-1)
+        per_token = hard.masked_scatter(is_coord, soft)
+    m = mask.to(per_token.dtype)
+    loss = (per_token * m).sum() / m.sum().clamp(min=1)
+    coord_nll = (hard * is_coord).sum() / is_coord.sum().clamp(min=1)
+    return loss, coord_nll.detach()

@@ -313,10 +313,21 @@ def completion_logprobs(
     runs once per prompt and its features are repeated. Gradients flow when enabled (the trainer's
     policy forward); wrap in ``torch.no_grad()`` for scoring.
     """
+    if completions.shape[1] == 0:
+        _check_completions(inputs["input_ids"], completions, k)
+        return torch.zeros(completions.shape, dtype=torch.float32, device=completions.device)
+    logits = completion_logits(model, inputs, completions, completion_mask, k)
+    lp = (logits / temperature).log_softmax(-1).gather(-1, completions[..., None]).squeeze(-1)
+    return lp * completion_mask.to(lp.dtype)
+
+
+def completion_logits(
+    model, inputs: dict[str, Any], completions: torch.Tensor, completion_mask: torch.Tensor, k: int
+) -> torch.Tensor:
+    """[B*k, T, V] fp32 next-token logits at each completion position (teacher forcing, T >= 1):
+    what ``completion_logprobs`` gathers from, and what a loss over the whole vocabulary reads."""
     ids, pmask = inputs["input_ids"], inputs["attention_mask"]
     t = _check_completions(ids, completions, k)
-    if t == 0:
-        return torch.zeros(completions.shape, dtype=torch.float32, device=completions.device)
     mrope = _uses_mrope(model)
     pos, nxt = prompt_positions(model, inputs)
     mm = encode_images(model, inputs)
@@ -339,9 +350,7 @@ def completion_logprobs(
         logits_to_keep=t + 1,
         **extra,
     )
-    logits = out.logits[:, :-1].float()  # position L-1+j predicts completion token j
-    lp = (logits / temperature).log_softmax(-1).gather(-1, completions[..., None]).squeeze(-1)
-    return lp * completion_mask.to(lp.dtype)
+    return out.logits[:, :-1].float()  # position L-1+j predicts completion token j
 
 
 def prefix_logprobs(
