@@ -88,6 +88,8 @@ class BaseBuildConfig:
     coord_sigma: float = 0.0  # > 0: a Gaussian target over the coordinate tokens (soft_coordinate_nll)
     sorted_boxes: bool = False  # several targets answered left to right (x1, then y1), not in file order
     aux_weight: float = 0.0  # > 0: the dense "what is where" objective on the image tokens (SceneMaps)
+    aux_boxes: bool = False  # ... and each token regresses the box of the object on it
+    route_weight: float = 0.0  # > 0: one head per text layer (from the 2nd) is taught to look at the target
     # architecture
     image_size: int = 224
     max_tiles: int = 1
@@ -168,16 +170,20 @@ class SceneMaps:
     carries several referred objects, a CODA/BDD ``ground`` sample every instance of a category)
     marks the cells of the 8 x 8 token grid it covers by a quarter of a cell or whose centre it
     holds. A linear head on the projector's output predicts the multi-hot categories of its cell
-    (binary cross-entropy) and the cell's centre (squared error). The head is trained beside the
+    (binary cross-entropy) and the cell's centre (squared error); with ``boxes``, also the box of
+    the smallest object on the cell (L1, 0-1 units), so that a token carries the answer itself
+    and the text model has only to find the token and copy it. The head is trained beside the
     answers and dropped: the saved model is the plain InternVL. It exists because, trained on the
     answers alone, the model learned the answers' priors and ignored the image (coordinates under
     teacher forcing were as good with every image swapped for another); the dense targets give
     the vision tower a gradient that only the image can satisfy.
     """
 
-    def __init__(self, categories: list[str], grid: int = 8):
+    def __init__(self, categories: list[str], grid: int = 8, boxes: bool = False):
         self.categories = {c: i for i, c in enumerate(categories)}
         self.grid = grid
+        self.with_boxes = boxes
+        self.outputs = len(categories) + 2 + (4 if boxes else 0)  # the head's width
         self.boxes: dict[str, list[tuple[int, float, float, float, float]]] = {}
 
     def add_world(self, examples: list) -> None:
@@ -191,12 +197,15 @@ class SceneMaps:
                 if not any(max(abs(u - v) for u, v in zip(o, b, strict=True)) < 1e-3 for o in have):
                     have.append(b)  # a box already marked by another sample of the image counts once
 
-    def targets(self, batch: list) -> torch.Tensor:
-        """[B, grid * grid, n_categories] multi-hot, cells in raster order (the tokens' order)."""
+    def targets(self, batch: list) -> tuple[torch.Tensor, torch.Tensor]:
+        """[B, grid * grid, n_categories] multi-hot and [B, grid * grid, 4] the box of the smallest
+        object marking each cell (NaN where none does), cells in raster order (the tokens')."""
         g = self.grid
         out = torch.zeros(len(batch), g, g, len(self.categories))
+        where = torch.full((len(batch), g, g, 4), float("nan"))
         for i, e in enumerate(batch):
-            for cat, x1, y1, x2, y2 in self.boxes.get(e.image_path, []):
+            by_area = sorted(self.boxes.get(e.image_path, []), key=lambda b: -(b[3] - b[1]) * (b[4] - b[2]))
+            for cat, x1, y1, x2, y2 in by_area:  # largest first: a smaller object overwrites its cells
                 for r in range(max(0, int(y1 * g)), min(g, int(y2 * g) + 1)):
                     for c in range(max(0, int(x1 * g)), min(g, int(x2 * g) + 1)):
                         cover = (min(x2, (c + 1) / g) - max(x1, c / g)) * (
@@ -204,18 +213,61 @@ class SceneMaps:
                         )
                         if cover * g * g >= 0.25:
                             out[i, r, c, cat] = 1.0
-                cr, cc = min(g - 1, int((y1 + y2) / 2 * g)), min(g - 1, int((x1 + x2) / 2 * g))
-                out[i, max(cr, 0), max(cc, 0), cat] = 1.0
-        return out.flatten(1, 2)
+                            where[i, r, c] = torch.tensor([x1, y1, x2, y2])
+                cr, cc = (
+                    max(0, min(g - 1, int((y1 + y2) / 2 * g))),
+                    max(0, min(g - 1, int((x1 + x2) / 2 * g))),
+                )
+                out[i, cr, cc, cat] = 1.0
+                where[i, cr, cc] = torch.tensor([x1, y1, x2, y2])
+        return out.flatten(1, 2), where.flatten(1, 2)
 
     def loss(self, head: torch.nn.Linear, features: torch.Tensor, batch: list) -> torch.Tensor:
         """The head's loss on projector outputs [B, grid * grid, d]."""
         g, k = self.grid, len(self.categories)
         pred = head(features.float())
-        cats = torch.nn.functional.binary_cross_entropy_with_logits(pred[..., :k], self.targets(batch))
+        cat_t, box_t = self.targets(batch)
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(pred[..., :k], cat_t)
         rows, cols = torch.meshgrid(torch.arange(g), torch.arange(g), indexing="ij")
-        where = (torch.stack([rows.flatten(), cols.flatten()], -1).float() + 0.5) / g  # [g*g, 2]
-        return cats + torch.nn.functional.mse_loss(pred[..., k:], where.expand_as(pred[..., k:]))
+        centre = (torch.stack([rows.flatten(), cols.flatten()], -1).float() + 0.5) / g  # [g*g, 2]
+        loss = loss + torch.nn.functional.mse_loss(
+            pred[..., k : k + 2], centre.expand_as(pred[..., k : k + 2])
+        )
+        marked = ~box_t[..., 0].isnan()
+        if self.with_boxes and bool(marked.any()):
+            loss = loss + torch.nn.functional.l1_loss(pred[..., k + 2 :][marked], box_t[marked])
+        return loss
+
+
+def target_cells(e, grid: int) -> torch.Tensor:
+    """[grid * grid] bool: the image-token cells whose centre lies in one of the sample's boxes
+    (or, for a box smaller than a cell, the cell holding its centre)."""
+    out = torch.zeros(grid, grid, dtype=torch.bool)
+    centres = (torch.arange(grid) + 0.5) / grid
+    for x1, y1, x2, y2 in e.boxes:
+        xs = (centres >= x1 / e.width) & (centres <= x2 / e.width)
+        ys = (centres >= y1 / e.height) & (centres <= y2 / e.height)
+        out |= ys[:, None] & xs[None, :]
+        r = min(grid - 1, max(0, int((y1 + y2) / 2 / e.height * grid)))
+        c = min(grid - 1, max(0, int((x1 + x2) / 2 / e.width * grid)))
+        out[r, c] = True
+    return out.flatten()
+
+
+def route_loss(
+    weights: list[torch.Tensor], full_ids: torch.Tensor, is_coord: torch.Tensor, cells, image_token_id
+):
+    """Attention supervision: at every position that predicts a coordinate, the supervised heads'
+    attention over the image tokens should fall on the target's cells: -log of that share.
+    ``weights``: [B, T, T] per supervised head; ``cells``: [B, n_image_tokens] bool (one tile a row)."""
+    b, t = full_ids.shape
+    idx = (full_ids == image_token_id).nonzero()[:, 1].view(b, -1)  # [B, n]: the image positions
+    total = torch.zeros((), dtype=torch.float32)
+    for a in weights:
+        on_img = a.float().gather(-1, idx[:, None, :].expand(b, t, idx.shape[1]))  # [B, T, n]
+        share = (on_img * cells[:, None, :]).sum(-1) / on_img.sum(-1).clamp(min=1e-9)  # [B, T]
+        total = total - (share[is_coord] + 1e-6).log().mean()
+    return total / max(1, len(weights))
 
 
 def build_loss(
@@ -225,6 +277,7 @@ def build_loss(
     coord_ids: torch.Tensor,
     sorted_boxes: bool = False,
     aux: tuple[SceneMaps, torch.nn.Linear, float] | None = None,
+    route: float = 0.0,
 ):
     """(loss, coordinate-token NLL) of the target answers: ``train.sft.sft_loss`` with the
     coordinate tokens' targets softened to a Gaussian of width ``sigma`` (0: the same loss).
@@ -237,17 +290,37 @@ def build_loss(
     inputs, sizes = backend.prepare(requests_for(batch))
     ids, mask = pad_right(answer_tokens(backend, batch, sizes), backend.pad_id)
     seen: list[torch.Tensor] = []
-    hook = None
+    attn: list[torch.Tensor] = []
+    hooks = []
     if aux is not None:
         projector = backend.model.model.multi_modal_projector
-        hook = projector.register_forward_hook(lambda mod, args, out: seen.append(out))
+        hooks.append(projector.register_forward_hook(lambda mod, args, out: seen.append(out)))
+    text_cfg = backend.model.config.text_config
+    impl = text_cfg._attn_implementation
+    if route > 0:  # eager attention returns its weights; head 0 of every layer from the second
+        text_cfg._attn_implementation = "eager"
+        for layer in backend.model.model.language_model.layers[1:]:
+            hooks.append(
+                layer.self_attn.register_forward_hook(lambda mod, args, out: attn.append(out[1][:, 0]))
+            )
     try:
         logits = completion_logits(backend.model, inputs, ids, mask, 1)
     finally:
-        if hook is not None:
-            hook.remove()
+        text_cfg._attn_implementation = impl
+        for h in hooks:
+            h.remove()
     loss, coord_nll = soft_coordinate_nll(logits, ids, mask, coord_ids, sigma)
     parts = {"coord_nll": coord_nll}
+    if route > 0:
+        grid = round(backend.model.config.image_seq_length**0.5)
+        cells = torch.stack([target_cells(e, grid) for e in batch])
+        full = torch.cat([inputs["input_ids"], ids], 1)
+        value_of = torch.zeros(text_cfg.vocab_size, dtype=torch.bool)
+        value_of[coord_ids] = True
+        is_coord = torch.zeros_like(full, dtype=torch.bool)  # the positions that predict a coordinate
+        is_coord[:, inputs["input_ids"].shape[1] - 1 : -1] = value_of[ids] & mask
+        parts["route"] = route_loss(attn, full, is_coord, cells, backend.model.config.image_token_id)
+        loss = loss + route * parts["route"]
     if aux is not None:
         maps, head, weight = aux
         features = seen[0]
@@ -280,7 +353,7 @@ def teacher_forced(backend, examples: list, coord_ids: torch.Tensor, batch_size:
         nll += float(-lp.gather(-1, ids[at][:, None]).sum())
         err += float((lp[:, coord_ids].argmax(-1) - value[at]).abs().sum())
         n += int(at.sum())
-    return {"coord_nll": nll / max(1, n), "coord_err": err / max(1, n)}
+    return {"coord_nll": nll / max(1, n), "coord_err": err / max(1, n), "coord_tokens": n}
 
 
 def shuffled_images(examples: list, seed: int = 0) -> list:
@@ -332,13 +405,17 @@ def _curve_point(
     backend, step: int, held: list, train: list, max_new_tokens: int, held_tf: list, coord_ids
 ) -> dict:
     point = {"step": step}
-    for fam in ("rec", "ground"):
-        tf = teacher_forced(backend, [e for e in held_tf if e.task == fam], coord_ids)
-        point.update({f"heldout_{fam}_{k}": v for k, v in tf.items()})
+    parts = {
+        f: teacher_forced(backend, [e for e in held_tf if e.task == f], coord_ids) for f in ("rec", "ground")
+    }
+    for fam, tf in parts.items():
+        point[f"heldout_{fam}_coord_nll"] = tf["coord_nll"]
+        point[f"heldout_{fam}_coord_err"] = tf["coord_err"]
+    n = max(1, sum(tf["coord_tokens"] for tf in parts.values()))
+    point["heldout_coord_err"] = sum(tf["coord_err"] * tf["coord_tokens"] for tf in parts.values()) / n
     # the same answers, each under another sample's image: how much of the error the image removes
-    point["heldout_coord_err_shuffled"] = teacher_forced(backend, shuffled_images(held_tf), coord_ids)[
-        "coord_err"
-    ]
+    blind = teacher_forced(backend, shuffled_images(held_tf), coord_ids)
+    point["heldout_coord_err_shuffled"] = blind["coord_err"]
     for name, ex in (("heldout", held), ("train", train)):
         r = evaluate(backend, ex, batch_size=32, max_new_tokens=max_new_tokens)  # fixed: one curve
         for fam, task in (("rec", "rec"), ("ground", "ground")):
@@ -389,9 +466,9 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
     maps = head = None
     if cfg.aux_weight > 0:  # the category list is the held-out world's (every generator category)
         grid = round(model.config.image_seq_length**0.5)  # image tokens of one tile, a square grid
-        maps = SceneMaps(sorted({e.category for e in held_all if e.category}), grid)
+        maps = SceneMaps(sorted({e.category for e in held_all if e.category}), grid, cfg.aux_boxes)
         torch.manual_seed(cfg.seed + 1)
-        head = torch.nn.Linear(model.config.text_config.hidden_size, len(maps.categories) + 2)
+        head = torch.nn.Linear(model.config.text_config.hidden_size, maps.outputs)
     params = list(model.parameters()) + (list(head.parameters()) if head is not None else [])
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.98))
     if src == ckpt and (ckpt / "optimizer.pt").is_file():
@@ -442,7 +519,9 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
         model.train()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.autocast):
             aux = (maps, head, cfg.aux_weight) if maps is not None else None
-            loss, parts = build_loss(backend, batch, cfg.coord_sigma, coord_ids, cfg.sorted_boxes, aux)
+            loss, parts = build_loss(
+                backend, batch, cfg.coord_sigma, coord_ids, cfg.sorted_boxes, aux, cfg.route_weight
+            )
         if not torch.isfinite(loss):
             raise FloatingPointError(f"non-finite loss at step {step}")
         opt.zero_grad(set_to_none=True)

@@ -21,8 +21,10 @@ from pipelines.build_base import (
     build_loss,
     eval_draw,
     lr_at,
+    route_loss,
     shuffled_images,
     sincos,
+    target_cells,
 )
 from pipelines.curate_sample import convert_entries
 from train.data import Example, from_workspace
@@ -118,14 +120,41 @@ def test_scene_maps_mark_the_cells_each_box_covers_once_per_image():
         _example("b.jpg", "rec", "car", [[0.0, 0.0, 320.0, 180.0]]),
     ])  # fmt: skip
     assert len(maps.boxes["a.jpg"]) == 2
-    t = maps.targets([_example("a.jpg", "rec", "car", [left_car]), _example("c.jpg", "rec", "car", [])])
+    t, boxes = maps.targets(
+        [_example("a.jpg", "rec", "car", [left_car]), _example("c.jpg", "rec", "car", [])]
+    )
     car = t[0, :, 0].view(8, 8)
     assert car[4:, :4].all() and car[:4].sum() == 0 and car[:, 4:].sum() == 0
     debris = t[0, :, 1].view(8, 8)
     assert debris.sum() == 1 and debris[0, 7] == 1
     assert t[1].sum() == 0  # an image without annotations teaches "nothing here"
-    head = torch.nn.Linear(16, 4)
-    assert maps.loss(head, torch.randn(2, 64, 16), [_example("b.jpg", "rec", "car", [])] * 2).item() > 0
+    # each marked cell holds the box of the smallest object on it, in 0-1 units
+    assert torch.allclose(boxes[0, 7], torch.tensor([300 / 320, 10 / 180, 304 / 320, 13 / 180]))
+    assert torch.allclose(boxes[0, 4 * 8], torch.tensor([0.0, 0.5, 0.5, 1.0]))
+    assert boxes[0, 0].isnan().all() and boxes[1].isnan().all()
+    for with_boxes in (False, True):
+        m = SceneMaps(["car", "debris"], boxes=with_boxes)
+        m.add_world([_example("b.jpg", "rec", "car", [[0.0, 0.0, 320.0, 180.0]])])
+        head = torch.nn.Linear(16, m.outputs)
+        assert m.loss(head, torch.randn(2, 64, 16), [_example("b.jpg", "rec", "car", [])] * 2).item() > 0
+
+
+def test_route_loss_is_low_when_attention_falls_on_the_target_cells():
+    e = _example("a.jpg", "rec", "car", [[0.0, 0.0, 160.0, 180.0]])  # the left half of the frame
+    cells = target_cells(e, 2)
+    assert cells.tolist() == [True, False, True, False]
+    tiny = target_cells(_example("a.jpg", "rec", "car", [[300.0, 170.0, 302.0, 172.0]]), 2)
+    assert tiny.tolist() == [False, False, False, True]  # smaller than a cell: the cell of its centre
+    ids = torch.tensor([[7, 5, 5, 5, 5, 8, 9]])  # text, four image tokens (id 5), text
+    is_coord = torch.zeros(1, 7, dtype=torch.bool)
+    is_coord[0, 6] = True
+    on_target = torch.zeros(1, 7, 7)
+    on_target[0, 6, [1, 3]] = 0.5  # all the image attention on the two target cells
+    uniform = torch.zeros(1, 7, 7)
+    uniform[0, 6, 1:5] = 0.25
+    good = route_loss([on_target], ids, is_coord, cells[None], 5).item()
+    chance = route_loss([uniform], ids, is_coord, cells[None], 5).item()
+    assert good < 1e-3 and chance == pytest.approx(-torch.log(torch.tensor(0.5)).item(), rel=1e-3)
 
 
 def test_shuffled_images_keep_every_answer_and_deal_the_images_again():
@@ -152,15 +181,21 @@ def test_build_runs_keeps_best_and_resumes(tmp_path):
         quick_worlds=True,
         coord_sigma=15.0,
         aux_weight=1.0,
+        aux_boxes=True,
+        route_weight=1.0,
         tf_n=4,
         **SMALL,
     )
     out = build(cfg, log=lambda m: None)
     rec = json.loads((out / "build.json").read_text())
     assert [p["step"] for p in rec["curve"]] == [2, 4]
-    assert {"heldout_rec_miou", "train_ground_miou", "loss_ema", "heldout_coord_err_shuffled"} <= set(
-        rec["curve"][0]
-    )
+    assert {
+        "heldout_rec_miou",
+        "train_ground_miou",
+        "loss_ema",
+        "heldout_coord_err",
+        "heldout_coord_err_shuffled",
+    } <= set(rec["curve"][0])
     assert "aux_head" in torch.load(tmp_path / "work" / "ckpt" / "optimizer.pt", weights_only=True)
     assert rec["heldout_seed"] not in range(rec["world_seeds"][0], rec["world_seeds"][1] + 1)
     # old worlds leave the pool and the disk
