@@ -25,6 +25,11 @@ use. What it is, and why (measured probes in the README's "The base model" secti
   held-out world (``HELDOUT_SEED``) and of the current training world; the best held-out
   checkpoint is the one kept (stopping on the curve).
 
+Recipe probes, off by default (the committed recipe; README "The embedded base model"):
+``--coord-sigma`` (soft coordinate targets), ``--sorted-boxes``, ``--aux-weight`` / ``--aux-boxes``
+(the dense objective on the image tokens, ``SceneMaps``) and ``--route-weight`` (attention
+supervision, ``route_loss``); ``pipelines.probe_base`` tells whether a checkpoint reads the image.
+
 Resumable: ``<work>/ckpt`` holds the model, optimizer and build state (atomic folder swap); a
 killed build restarts from it. Across sessions the committed ``curate/models/base/`` folder
 (weights + ``build.json`` with the step and the curve) is a resume point too: the optimizer's
@@ -279,12 +284,15 @@ def build_loss(
     aux: tuple[SceneMaps, torch.nn.Linear, float] | None = None,
     route: float = 0.0,
 ):
-    """(loss, coordinate-token NLL) of the target answers: ``train.sft.sft_loss`` with the
-    coordinate tokens' targets softened to a Gaussian of width ``sigma`` (0: the same loss).
+    """(loss, its parts as floats) for one batch: ``train.sft.sft_loss`` with the coordinate
+    tokens' targets softened to a Gaussian of width ``sigma`` (0: the same loss), plus the probes.
 
     ``sorted_boxes``: a ``ground`` answer lists its boxes left to right rather than in the
     annotation file's order, so that one target sequence stands for one scene (scoring matches
-    boxes by Hungarian assignment, so the order is free)."""
+    boxes by Hungarian assignment, so the order is free). ``aux`` = (maps, head, weight): the
+    dense objective on the projector's output (``SceneMaps``). ``route``: the weight of the
+    attention supervision (``route_loss``) on head 0 of every text layer after the first.
+    Parts: ``coord_nll`` (one-hot NLL of the coordinate tokens), ``aux``, ``route``."""
     if sorted_boxes:
         batch = [replace(e, boxes=sorted(e.boxes, key=lambda b: (b[0], b[1]))) for e in batch]
     inputs, sizes = backend.prepare(requests_for(batch))

@@ -265,13 +265,14 @@ def plot_curve(build_json: Path, png: Path) -> Path | None:
     if levers:
         cx = axes[2]
         for i, (name, points) in enumerate(levers.items()):
-            steps = [p["step"] for p in points if p.get("heldout_coord_err") is not None]
-            errs = [p["heldout_coord_err"] for p in points if p.get("heldout_coord_err") is not None]
-            cx.plot(steps, errs, f"C{i}o-", label=name)
+            pts = [p for p in points if p.get("heldout_coord_err") is not None]
+            cx.plot([p["step"] for p in pts], [p["heldout_coord_err"] for p in pts], f"C{i}o-", label=name)
+            blind = [p for p in pts if p.get("heldout_coord_err_shuffled") is not None]
+            cx.plot([p["step"] for p in blind], [p["heldout_coord_err_shuffled"] for p in blind], f"C{i}:")
         cx.set_xlabel("step")
         cx.set_ylabel("coordinate error, 0-1000 (teacher-forced)")
-        cx.set_title("recipe probes, same seed and data")
-        cx.legend(fontsize=7)
+        cx.set_title("probes: own image (solid), shuffled (dotted)")
+        cx.legend(fontsize=6)
     fig.tight_layout()
     data = io.BytesIO()
     fig.savefig(data, format="png", dpi=110)
