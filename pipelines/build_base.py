@@ -59,7 +59,7 @@ from pipelines import repro_data
 from pipelines.curate_sample import convert_entries
 from train.data import samples_of
 from train.evaluate import evaluate
-from train.losses import soft_coordinate_nll
+from train.losses import coordinate_values, soft_coordinate_nll
 from train.sft import answer_tokens, pad_right
 
 REPO = Path(__file__).resolve().parents[1]
@@ -259,18 +259,40 @@ def target_cells(e, grid: int) -> torch.Tensor:
     return out.flatten()
 
 
+def token_grid(model) -> int:
+    """Image tokens per side of one tile (8 for 224 px: 16 x 16 patches pixel-shuffled)."""
+    return round(model.config.image_seq_length**0.5)
+
+
+def coordinate_positions(
+    prompt_ids: torch.Tensor, ids: torch.Tensor, mask: torch.Tensor, coord_ids, vocab: int
+):
+    """[B, L + T] bool over prompt + answer: the positions whose next token is a coordinate."""
+    full = torch.zeros(ids.shape[0], prompt_ids.shape[1] + ids.shape[1], dtype=torch.bool)
+    full[:, prompt_ids.shape[1] - 1 : -1] = (coordinate_values(ids, coord_ids, vocab) >= 0) & mask
+    return full
+
+
+def target_share(
+    a: torch.Tensor, full_ids: torch.Tensor, cells: torch.Tensor, image_token_id: int
+) -> torch.Tensor:
+    """[B, T]: the share of one head's attention ``a`` [B, T, T] over the image tokens that falls on
+    the ``cells`` [B, n_image_tokens] (one tile a row)."""
+    b, t = full_ids.shape
+    idx = (full_ids == image_token_id).nonzero()[:, 1].view(b, -1)  # [B, n]: the image positions
+    on_img = a.float().gather(-1, idx[:, None, :].expand(b, t, idx.shape[1]))  # [B, T, n]
+    return (on_img * cells[:, None, :]).sum(-1) / on_img.sum(-1).clamp(min=1e-9)
+
+
 def route_loss(
     weights: list[torch.Tensor], full_ids: torch.Tensor, is_coord: torch.Tensor, cells, image_token_id
 ):
     """Attention supervision: at every position that predicts a coordinate, the supervised heads'
     attention over the image tokens should fall on the target's cells: -log of that share.
     ``weights``: [B, T, T] per supervised head; ``cells``: [B, n_image_tokens] bool (one tile a row)."""
-    b, t = full_ids.shape
-    idx = (full_ids == image_token_id).nonzero()[:, 1].view(b, -1)  # [B, n]: the image positions
     total = torch.zeros((), dtype=torch.float32)
     for a in weights:
-        on_img = a.float().gather(-1, idx[:, None, :].expand(b, t, idx.shape[1]))  # [B, T, n]
-        share = (on_img * cells[:, None, :]).sum(-1) / on_img.sum(-1).clamp(min=1e-9)  # [B, T]
+        share = target_share(a, full_ids, cells.float(), image_token_id)
         total = total - (share[is_coord] + 1e-6).log().mean()
     return total / max(1, len(weights))
 
@@ -320,13 +342,9 @@ def build_loss(
     loss, coord_nll = soft_coordinate_nll(logits, ids, mask, coord_ids, sigma)
     parts = {"coord_nll": coord_nll}
     if route > 0:
-        grid = round(backend.model.config.image_seq_length**0.5)
-        cells = torch.stack([target_cells(e, grid) for e in batch])
+        cells = torch.stack([target_cells(e, token_grid(backend.model)) for e in batch])
         full = torch.cat([inputs["input_ids"], ids], 1)
-        value_of = torch.zeros(text_cfg.vocab_size, dtype=torch.bool)
-        value_of[coord_ids] = True
-        is_coord = torch.zeros_like(full, dtype=torch.bool)  # the positions that predict a coordinate
-        is_coord[:, inputs["input_ids"].shape[1] - 1 : -1] = value_of[ids] & mask
+        is_coord = coordinate_positions(inputs["input_ids"], ids, mask, coord_ids, text_cfg.vocab_size)
         parts["route"] = route_loss(attn, full, is_coord, cells, backend.model.config.image_token_id)
         loss = loss + route * parts["route"]
     if aux is not None:
@@ -347,15 +365,14 @@ def teacher_forced(backend, examples: list, coord_ids: torch.Tensor, batch_size:
     units) between the most likely coordinate and the true one. One forward per batch and no
     decoding, so a draw of hundreds of samples costs seconds: the low-noise point of the curve,
     beside greedy IoU on a few dozen."""
-    value_of = torch.full((backend.model.config.text_config.vocab_size,), -1, dtype=torch.long)
-    value_of[coord_ids] = torch.arange(len(coord_ids))
+    vocab = backend.model.config.text_config.vocab_size
     nll, err, n = 0.0, 0.0, 0
     for i in range(0, len(examples), batch_size):
         batch = examples[i : i + batch_size]
         inputs, sizes = backend.prepare(requests_for(batch))
         ids, mask = pad_right(answer_tokens(backend, batch, sizes), backend.pad_id)
         logits = completion_logits(backend.model, inputs, ids, mask, 1)
-        value = value_of[ids]
+        value = coordinate_values(ids, coord_ids, vocab)
         at = (value >= 0) & mask
         lp = logits[at].log_softmax(-1)  # [M, V]
         nll += float(-lp.gather(-1, ids[at][:, None]).sum())
@@ -473,8 +490,9 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
     held_all = world(work, HELDOUT_SEED, cfg.quick_worlds)
     maps = head = None
     if cfg.aux_weight > 0:  # the category list is the held-out world's (every generator category)
-        grid = round(model.config.image_seq_length**0.5)  # image tokens of one tile, a square grid
-        maps = SceneMaps(sorted({e.category for e in held_all if e.category}), grid, cfg.aux_boxes)
+        maps = SceneMaps(
+            sorted({e.category for e in held_all if e.category}), token_grid(model), cfg.aux_boxes
+        )
         torch.manual_seed(cfg.seed + 1)
         head = torch.nn.Linear(model.config.text_config.hidden_size, maps.outputs)
     params = list(model.parameters()) + (list(head.parameters()) if head is not None else [])

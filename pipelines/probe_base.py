@@ -36,10 +36,13 @@ from curate.workspace import write_file_atomic
 from pipelines.build_base import (
     HELDOUT_SEED,
     build_loss,
+    coordinate_positions,
     eval_draw,
     shuffled_images,
     target_cells,
+    target_share,
     teacher_forced,
+    token_grid,
     world,
 )
 from train.sft import answer_tokens, pad_right
@@ -96,19 +99,14 @@ def attention_on_target(backend, folder: Path, examples: list, coord_ids: torch.
     out = model(
         input_ids=full, attention_mask=att, pixel_values=inputs["pixel_values"], output_attentions=True
     )
-    grid = round(model.config.image_seq_length**0.5)
-    cells = torch.stack([target_cells(e, grid) for e in examples]).float()  # [B, n]
-    is_coord = torch.zeros_like(full, dtype=torch.bool)
-    value = torch.zeros(model.config.text_config.vocab_size, dtype=torch.bool)
-    value[coord_ids] = True
-    is_coord[:, inputs["input_ids"].shape[1] - 1 : -1] = value[ids] & mask
-    idx = (full == model.config.image_token_id).nonzero()[:, 1].view(len(examples), -1)
+    cells = torch.stack([target_cells(e, token_grid(model)) for e in examples]).float()  # [B, n]
+    vocab = model.config.text_config.vocab_size
+    is_coord = coordinate_positions(inputs["input_ids"], ids, mask, coord_ids, vocab)
     chance = float(cells.mean())
     heads = {}
     for layer, a in enumerate(out.attentions):  # [B, H, T, T]
         for h in range(a.shape[1]):
-            on_img = a[:, h].gather(-1, idx[:, None, :].expand(-1, full.shape[1], -1))  # [B, T, n]
-            share = (on_img * cells[:, None, :]).sum(-1) / on_img.sum(-1).clamp(min=1e-9)
+            share = target_share(a[:, h], full, cells, model.config.image_token_id)
             heads[f"L{layer}H{h}"] = float(share[is_coord].mean())
     return {"chance": chance, "heads": heads, "best": max(heads.values())}
 

@@ -247,6 +247,14 @@ def lr_at(step: int, total: int, peak: float, warmup_frac: float = 0.1, min_rati
     return peak * (min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
+def coordinate_values(tokens: torch.Tensor, coord_ids: torch.Tensor, vocab_size: int) -> torch.Tensor:
+    """The value of each coordinate token (``coord_ids[v]`` is the token of value ``v``), -1 for
+    every other token; same shape as ``tokens``."""
+    value_of = torch.full((vocab_size,), -1, dtype=torch.long, device=tokens.device)
+    value_of[coord_ids.to(tokens.device)] = torch.arange(len(coord_ids), device=tokens.device)
+    return value_of[tokens]
+
+
 def soft_coordinate_nll(
     logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor, coord_ids: torch.Tensor, sigma: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -262,9 +270,7 @@ def soft_coordinate_nll(
     """
     logp = logits.float().log_softmax(-1)
     hard = -logp.gather(-1, targets[..., None]).squeeze(-1)  # [N, T]
-    value_of = torch.full((logits.shape[-1],), -1, dtype=torch.long, device=logits.device)
-    value_of[coord_ids] = torch.arange(len(coord_ids), device=logits.device)
-    value = value_of[targets]
+    value = coordinate_values(targets, coord_ids, logits.shape[-1])
     is_coord = (value >= 0) & mask
     per_token = hard
     if sigma > 0 and bool(is_coord.any()):
