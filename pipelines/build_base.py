@@ -15,7 +15,8 @@ use. What it is, and why (measured probes in the README's "The base model" secti
 - structure in the initialisation, not in the architecture: 2-D sine-cosine patch position
   embeddings, and sine-cosine coordinate embeddings (input and output rows), so that neighbouring
   positions and neighbouring coordinates start out similar;
-- bf16 autocast on the CPU (AVX-512 BF16 / AMX), fp32 master weights;
+- bf16 autocast on a CPU with native bf16 matrix units (AVX-512 BF16 / AMX), fp32 master weights;
+  elsewhere fp32 (``cpu_bf16``: emulated bf16 on an AVX2-only CPU made a step 6x slower);
 - AdamW, linear warm-up, constant learning rate, linear cool-down over the last ``cooldown``
   share of the steps (the loss keeps falling at a constant rate; a cosine would decay too early);
 - data: world ``w`` (generator seed ``WORLD_SEED0 + w``, benchmark layout: RefCOCO/+/g, CODA,
@@ -42,9 +43,10 @@ import argparse
 import json
 import math
 import random
+import re
 import shutil
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -69,6 +71,20 @@ DATASETS = ("refcoco", "refcoco+", "refcocog", "coda", "bdd100k")
 SPLITS = ("train", "val", "test", "testA", "testB")
 
 
+def cpu_bf16(cpuinfo: str | None = None) -> bool:
+    """Whether this CPU computes bf16 natively (AVX-512 BF16 or AMX): there bf16 autocast is about
+    twice as fast as fp32; without them (AVX2 only) torch emulates it and a step is several times
+    slower, so the build and the probes run fp32."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return False
+    lines = [line for line in cpuinfo.splitlines() if line.startswith("flags")]
+    flags = set(re.findall(r"[a-z0-9_]+", " ".join(lines)))
+    return bool(flags & {"avx512_bf16", "amx_bf16"})
+
+
 @dataclass(frozen=True)
 class BaseBuildConfig:
     out: str = str(REPO / "curate" / "models" / "base")
@@ -89,7 +105,7 @@ class BaseBuildConfig:
     eval_n: int = 48  # per family (rec / ground) and per world
     tf_n: int = 256  # per family: held-out samples of the teacher-forced coordinate error
     ckpt_every: int = 200
-    autocast: bool = True
+    autocast: bool = field(default_factory=lambda: cpu_bf16())  # bf16 autocast where the CPU is fast at it
     coord_sigma: float = 0.0  # > 0: a Gaussian target over the coordinate tokens (soft_coordinate_nll)
     sorted_boxes: bool = False  # several targets answered left to right (x1, then y1), not in file order
     aux_weight: float = 0.0  # > 0: the dense "what is where" objective on the image tokens (SceneMaps)

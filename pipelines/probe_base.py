@@ -37,6 +37,7 @@ from pipelines.build_base import (
     HELDOUT_SEED,
     build_loss,
     coordinate_positions,
+    cpu_bf16,
     eval_draw,
     shuffled_images,
     target_cells,
@@ -117,7 +118,7 @@ def probe(folder: Path, n: int = 128, work: Path = Path("build") / "base", quick
     coord_ids = torch.tensor(backend.tokenizer.convert_tokens_to_ids(COORD_TOKENS))
     held = eval_draw([e for e in world(work, HELDOUT_SEED, quick) if e.split != "train"], n, 1)
     res: dict = {"model": str(folder), "n": len(held)}
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cpu_bf16()):
         for fam in ("rec", "ground"):
             ex = [e for e in held if e.task == fam]
             res[fam] = {

@@ -19,6 +19,7 @@ from pipelines.build_base import (
     SceneMaps,
     build,
     build_loss,
+    cpu_bf16,
     eval_draw,
     lr_at,
     route_loss,
@@ -77,6 +78,14 @@ def test_lr_schedule_warms_up_holds_then_cools_down():
     assert lr_at(999, cfg, 0) < 1e-5
     # resuming from weights alone re-warms the fresh optimizer over resume_warmup steps
     assert lr_at(600, BaseBuildConfig(steps=1000, resume_warmup=50), 600) < 1e-4
+
+
+def test_bf16_autocast_only_where_the_cpu_has_native_bf16():
+    amx = "processor\t: 0\nflags\t\t: fpu sse avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n"
+    avx2 = "processor\t: 0\nflags\t\t: fpu sse avx2 fma\nbugs\t\t: amx_bf16_is_not_a_flag_here\n"
+    assert cpu_bf16(amx) and cpu_bf16("flags : avx512f avx512_bf16")
+    assert not cpu_bf16(avx2) and not cpu_bf16("")
+    assert BaseBuildConfig().autocast == cpu_bf16()  # the default follows the machine
 
 
 def test_sorted_boxes_give_one_target_per_scene_and_sigma_zero_is_plain_sft(tmp_path):
