@@ -1,7 +1,7 @@
 """Build the embedded base model (``curate/models/base/``): an InternVL that sees unseen scenes.
 
     make base-model                      # = python -m pipelines.build_base (resumes where it stopped)
-    python -m pipelines.build_base --steps 5000 --seed 0
+    python -m pipelines.build_base --steps 4000 --seed 0
 
 The embedded ``tiny`` model (1.5M parameters, one 112 px tile, 16 image tokens) memorises its
 corpus; this one is trained to generalise, on a stream of freshly generated worlds that the
@@ -26,10 +26,14 @@ use. What it is, and why (measured probes in the README's "The base model" secti
   held-out world (``HELDOUT_SEED``) and of the current training world; the best held-out
   checkpoint is the one kept (stopping on the curve).
 
-Recipe probes, off by default (the committed recipe; README "The embedded base model"):
-``--coord-sigma`` (soft coordinate targets), ``--sorted-boxes``, ``--aux-weight`` / ``--aux-boxes``
-(the dense objective on the image tokens, ``SceneMaps``) and ``--route-weight`` (attention
-supervision, ``route_loss``); ``pipelines.probe_base`` tells whether a checkpoint reads the image.
+The objective (README "The embedded base model", where each part was measured as a probe):
+soft coordinate targets (``--coord-sigma 15``: a Gaussian over the coordinate tokens), the dense
+"what is where" objective on the image tokens (``--aux-weight 1``, ``SceneMaps``, its head dropped
+at save time) and attention supervision (``--route-weight 1``, ``route_loss``: one head per text
+layer taught to look at the target's cells). ``--coord-sigma 0 --aux-weight 0 --route-weight 0``
+is the previous one-hot recipe, which learned to answer from the text alone; ``--sorted-boxes`` and
+``--aux-boxes`` stay probes, off. ``pipelines.probe_base`` tells whether a checkpoint reads the
+image.
 
 Resumable: ``<work>/ckpt`` holds the model, optimizer and build state (atomic folder swap); a
 killed build restarts from it. Across sessions the committed ``curate/models/base/`` folder
@@ -90,7 +94,7 @@ class BaseBuildConfig:
     out: str = str(REPO / "curate" / "models" / "base")
     work: str = str(REPO / "build" / "base")
     seed: int = 0
-    steps: int = 5000  # planned at 6,000; the committed build was shortened to 5,000 at step 3,800
+    steps: int = 4000  # ~90 min on an idle 2-core CPU (fp32, two threads)
     batch_size: int = 16
     lr: float = 1e-3
     warmup: int = 300
@@ -106,11 +110,11 @@ class BaseBuildConfig:
     tf_n: int = 256  # per family: held-out samples of the teacher-forced coordinate error
     ckpt_every: int = 200
     autocast: bool = field(default_factory=lambda: cpu_bf16())  # bf16 autocast where the CPU is fast at it
-    coord_sigma: float = 0.0  # > 0: a Gaussian target over the coordinate tokens (soft_coordinate_nll)
+    coord_sigma: float = 15.0  # > 0: a Gaussian target over the coordinate tokens (soft_coordinate_nll)
     sorted_boxes: bool = False  # several targets answered left to right (x1, then y1), not in file order
-    aux_weight: float = 0.0  # > 0: the dense "what is where" objective on the image tokens (SceneMaps)
+    aux_weight: float = 1.0  # > 0: the dense "what is where" objective on the image tokens (SceneMaps)
     aux_boxes: bool = False  # ... and each token regresses the box of the object on it
-    route_weight: float = 0.0  # > 0: one head per text layer (from the 2nd) is taught to look at the target
+    route_weight: float = 1.0  # > 0: one head per text layer (from the 2nd) is taught to look at the target
     # architecture
     image_size: int = 224
     max_tiles: int = 1

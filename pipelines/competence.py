@@ -260,7 +260,7 @@ def plot_curve(build_json: Path, png: Path) -> Path | None:
     ax.legend(fontsize=7)
     bx.plot(df["step"], df["loss_ema"], "k-")
     bx.set_xlabel("step")
-    bx.set_ylabel("SFT loss (EMA)")
+    bx.set_ylabel("training loss, every part (EMA)")
     bx.set_yscale("log")
     if levers:
         cx = axes[2]
