@@ -226,8 +226,10 @@ def test_build_runs_keeps_best_and_resumes(tmp_path):
 @pytest.mark.slow
 def test_embedded_base_model_loads_through_auto_classes_and_sees(tmp_path):
     """The committed model: loaded as any checkpoint, its greedy answers on fixed scenes of a world
-    it never trained on parse and land near their targets (a floor far under its curve, so that a
-    broken build, tokenizer or coordinate map fails, not a checkpoint that is merely weaker)."""
+    it never trained on parse, land near their targets and depend on the image: dealing every image
+    to another sample costs IoU (floors far under what it measures, 0.18 own / 0.06-0.07 shuffled,
+    so that a broken build, tokenizer or coordinate map, or a model answering from the text alone
+    as the previous base did, fails, not a checkpoint that is merely weaker)."""
     processor = AutoProcessor.from_pretrained(EMBEDDED_BASE)
     model = AutoModelForImageTextToText.from_pretrained(EMBEDDED_BASE, dtype=torch.float32)
     assert model.config.model_type == "internvl"
@@ -238,6 +240,9 @@ def test_embedded_base_model_loads_through_auto_classes_and_sees(tmp_path):
     ws = Workspace(tmp_path / "ws")
     list(convert_entries(ws, entries))
     examples = [e for d in ("refcoco", "coda", "bdd100k") for e in from_workspace(ws, d, "val")]
-    res = evaluate(backend, eval_draw(examples, 12, 0), batch_size=12)
+    draw = eval_draw(examples, 12, 0)
+    res = evaluate(backend, draw, batch_size=12)
     assert res.overall.format_rate >= 0.9
-    assert res.overall.miou >= 0.03
+    assert res.overall.miou >= 0.1
+    blind = evaluate(backend, shuffled_images(draw), batch_size=12)
+    assert res.overall.miou - blind.overall.miou >= 0.05
