@@ -76,9 +76,9 @@ SPLITS = ("train", "val", "test", "testA", "testB")
 
 
 def cpu_bf16(cpuinfo: str | None = None) -> bool:
-    """Whether this CPU computes bf16 natively (AVX-512 BF16 or AMX): there bf16 autocast is about
-    twice as fast as fp32; without them (AVX2 only) torch emulates it and a step is several times
-    slower, so the build and the probes run fp32."""
+    """Whether this CPU computes bf16 natively (AVX-512 BF16 or AMX): there bf16 autocast is faster
+    than fp32 (README: 0.80 against 0.87 s a step); without them (AVX2 only) torch emulates it and a
+    step is several times slower, so the build and the probes run fp32."""
     if cpuinfo is None:
         try:
             cpuinfo = Path("/proc/cpuinfo").read_text()
@@ -109,7 +109,7 @@ class BaseBuildConfig:
     eval_n: int = 48  # per family (rec / ground) and per world
     tf_n: int = 256  # per family: held-out samples of the teacher-forced coordinate error
     ckpt_every: int = 200
-    autocast: bool = field(default_factory=lambda: cpu_bf16())  # bf16 autocast where the CPU is fast at it
+    autocast: bool = field(default_factory=cpu_bf16)  # bf16 autocast where the CPU is fast at it
     coord_sigma: float = 15.0  # > 0: a Gaussian target over the coordinate tokens (soft_coordinate_nll)
     sorted_boxes: bool = False  # several targets answered left to right (x1, then y1), not in file order
     aux_weight: float = 1.0  # > 0: the dense "what is where" objective on the image tokens (SceneMaps)
