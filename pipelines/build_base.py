@@ -436,6 +436,46 @@ def _save(backend, path: Path, state: dict, opt=None, dtype=None, head=None) -> 
     shutil.rmtree(old, ignore_errors=True)
 
 
+# what ``build`` writes into build.json; any other key of a record it resumes from is carried over
+RECORD_KEYS = frozenset(
+    {"command", "segments", "config", "world_seeds", "heldout_seed", "parameters", "step", "best"}
+    | {"curve", "seconds", "latest_step"}
+)
+
+
+def continued(record: dict, start: int, steps: int, fresh_optimizer: bool) -> list[dict]:
+    """The build's segments once it resumes ``record`` at ``start`` towards ``steps``.
+
+    An exact resume (the checkpoint's optimizer, the same target) continues the last segment; a
+    fresh optimizer (resuming the committed folder: a work folder without a checkpoint) or a new
+    step target starts a new one, so the record says how the weights came to be, e.g. 4,000 steps,
+    then on to 9,000 from them with a fresh optimizer re-warmed over ``resume_warmup`` steps.
+    """
+    segments = [dict(sg) for sg in record.get("segments") or []] or [
+        {"from_step": 0, "steps": record["config"]["steps"], "optimizer": "fresh", "work": "build/base"}
+    ]
+    if fresh_optimizer:
+        segments.append(
+            {
+                "from_step": start,
+                "steps": steps,
+                "optimizer": "fresh, re-warmed",
+                "work": f"build/base-from-{start}",
+            }
+        )
+    elif segments[-1]["steps"] != steps:
+        segments.append(
+            {"from_step": start, "steps": steps, "optimizer": "restored", "work": segments[-1]["work"]}
+        )
+    return segments
+
+
+def segment_command(segment: dict, seed: int) -> str:
+    """The command that runs one segment (the first from the seed, a continuation in its own work)."""
+    cmd = f"python -m pipelines.build_base --steps {segment['steps']} --seed {seed}"
+    return cmd if segment["work"] == "build/base" else f"{cmd} --work {segment['work']}"
+
+
 def lr_at(step: int, cfg: BaseBuildConfig, warm_from: int) -> float:
     warm = cfg.warmup if warm_from == 0 else cfg.resume_warmup
     if step - warm_from < warm:
@@ -477,6 +517,8 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
     ckpt = work / "ckpt"
     torch.manual_seed(cfg.seed)
     start, curve, warm_from, best, seconds = 0, [], 0, None, 0.0
+    carried: dict = {}  # the source record's notes that the build does not write (levers, previous)
+    segments = [{"from_step": 0, "steps": cfg.steps, "optimizer": "fresh", "work": "build/base"}]
     if (ckpt / "build.json").is_file():
         src = ckpt
     elif (out / "build.json").is_file() and json.loads((out / "build.json").read_text()).get("step"):
@@ -505,6 +547,8 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
         # the committed folder's curve runs past its (best) weights: keep the points those weights saw
         curve = [pt for pt in state["curve"] if pt["step"] <= start]
         warm_from = 0 if src == ckpt else start
+        carried = {k: v for k, v in state.items() if k not in RECORD_KEYS}
+        segments = continued(state, start, cfg.steps, fresh_optimizer=src != ckpt)
         log(f"resuming from {src} at step {start}")
     model = backend.model
     held_all = world(work, HELDOUT_SEED, cfg.quick_worlds)
@@ -530,9 +574,10 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
     coord_ids = torch.tensor(backend.tokenizer.convert_tokens_to_ids(COORD_TOKENS))
 
     def state(step: int) -> dict:
-        return {
-            "command": f"python -m pipelines.build_base --steps {cfg.steps} --seed {cfg.seed}",
-            "config": asdict(cfg) | {"out": "curate/models/base", "work": "build/base"},
+        return carried | {
+            "command": " && ".join(segment_command(sg, cfg.seed) for sg in segments),
+            "segments": segments,
+            "config": asdict(cfg) | {"out": "curate/models/base", "work": segments[-1]["work"]},
             "world_seeds": [WORLD_SEED0, WORLD_SEED0 + step // cfg.world_steps],
             "heldout_seed": HELDOUT_SEED,
             "parameters": sum(p.numel() for p in model.parameters()),

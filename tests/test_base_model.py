@@ -216,6 +216,29 @@ def test_build_runs_keeps_best_and_resumes(tmp_path):
     assert any("resuming" in m and "step 4" in m for m in logs)
     ck = json.loads((tmp_path / "work" / "ckpt" / "build.json").read_text())
     assert ck["step"] == 6 and [p["step"] for p in ck["curve"]] == [2, 4, 6]
+    assert [(sg["from_step"], sg["steps"], sg["optimizer"]) for sg in ck["segments"]] == [
+        (0, 4, "fresh"),
+        (4, 6, "restored"),
+    ]
+    # continuing the committed folder in a new work folder: a fresh optimizer, the record says so
+    # and keeps the notes it does not write itself
+    rec = json.loads((out / "build.json").read_text())
+    kept = rec["step"]
+    rec["levers"] = {"a probe": [{"step": 2}]}
+    (out / "build.json").write_text(json.dumps(rec))
+    logs.clear()
+    build(BaseBuildConfig(**{**cfg.__dict__, "steps": 8, "work": str(tmp_path / "work2")}), log=logs.append)
+    assert any("resuming" in m and str(out) in m for m in logs)
+    ck2 = json.loads((tmp_path / "work2" / "ckpt" / "build.json").read_text())
+    assert ck2["levers"] == {"a probe": [{"step": 2}]} and ck2["step"] == 8
+    assert ck2["segments"][-1] == {
+        "from_step": kept,
+        "steps": 8,
+        "optimizer": "fresh, re-warmed",
+        "work": f"build/base-from-{kept}",
+    }
+    assert ck2["command"].endswith(f"--steps 8 --seed 0 --work build/base-from-{kept}")
+    assert ck2["config"]["work"] == f"build/base-from-{kept}"
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
     AutoProcessor.from_pretrained(out)
