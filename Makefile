@@ -48,9 +48,11 @@ bench: $(STAMP)
 reproduce: $(STAMP)
 	$(PY) -m pipelines.reproduce $(if $(QUICK),--quick,)
 
-# the embedded base model (curate/models/base/): rebuilt from its seed, resumes where it stopped
+# the embedded base model (curate/models/base/): rebuilt from its seed, resumes where it stopped;
+# 4,000 steps, then continued to 9,000 from the kept weights with a fresh optimizer (build.json segments)
 base-model: $(STAMP)
-	$(PY) -u -m pipelines.build_base
+	$(PY) -u -m pipelines.build_base --steps 4000
+	$(PY) -u -m pipelines.build_base --steps 9000 --work build/base-from-4000
 
 # what the base model sees: competence per test split and latent tertile, G=8 coverage, an unseen world
 competence: $(STAMP)

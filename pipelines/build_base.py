@@ -1,7 +1,8 @@
 """Build the embedded base model (``curate/models/base/``): an InternVL that sees unseen scenes.
 
-    make base-model                      # = python -m pipelines.build_base (resumes where it stopped)
+    make base-model                      # the two segments below (each resumes where it stopped)
     python -m pipelines.build_base --steps 4000 --seed 0
+    python -m pipelines.build_base --steps 9000 --seed 0 --work build/base-from-4000
 
 The embedded ``tiny`` model (1.5M parameters, one 112 px tile, 16 image tokens) memorises its
 corpus; this one is trained to generalise, on a stream of freshly generated worlds that the
@@ -38,7 +39,8 @@ image.
 Resumable: ``<work>/ckpt`` holds the model, optimizer and build state (atomic folder swap); a
 killed build restarts from it. Across sessions the committed ``curate/models/base/`` folder
 (weights + ``build.json`` with the step and the curve) is a resume point too: the optimizer's
-moments restart from zero with a short warm-up (``resume_warmup``).
+moments restart from zero with a short warm-up (``resume_warmup``), and ``build.json`` records
+the continuation as a new segment (the committed base: 4,000 steps, then on to 9,000).
 """
 
 from __future__ import annotations
