@@ -233,6 +233,26 @@ def markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def probe_series(record: dict) -> list[tuple[str, list[dict], bool]]:
+    """What the probe panel draws: (label, teacher-forced points, is the build) per line, each
+    recipe probe's, then the build's own.
+
+    A probe whose points are all points of the build's own curve (the build recorded as a probe
+    of an earlier segment) is drawn once, as the build.
+    """
+    own = [p for p in record.get("curve") or [] if p.get("heldout_coord_err") is not None]
+    seen = {(p["step"], p["heldout_coord_err"]) for p in own}
+    series = []
+    for name, points in (record.get("levers") or {}).items():
+        pts = [p for p in points if p.get("heldout_coord_err") is not None]
+        if pts and not all((p["step"], p["heldout_coord_err"]) in seen for p in pts):
+            series.append((name, pts, False))
+    if series and own:
+        kept = (record.get("best") or {}).get("step", record.get("step", own[-1]["step"]))
+        series.append((f"this build, {own[-1]['step']:,} steps (kept: step {kept:,})", own, True))
+    return series
+
+
 def plot_curve(build_json: Path, png: Path) -> Path | None:
     """The build's held-out curve (train vs held-out IoU per step) as a PNG; None without one."""
     import matplotlib
@@ -245,8 +265,8 @@ def plot_curve(build_json: Path, png: Path) -> Path | None:
     if not curve:
         return None
     df = pl.DataFrame(curve)
-    levers = record.get("levers") or {}  # recipe probes: name -> their held-out points
-    fig, axes = plt.subplots(1, 3 if levers else 2, figsize=(15 if levers else 10, 3.6))
+    probes = probe_series(record)  # recipe probes (and the build) as teacher-forced points
+    fig, axes = plt.subplots(1, 3 if probes else 2, figsize=(15 if probes else 10, 3.6))
     ax, bx = axes[0], axes[1]
     for col, style in (
         ("heldout_rec_miou", "C0-"), ("train_rec_miou", "C0--"),
@@ -262,13 +282,13 @@ def plot_curve(build_json: Path, png: Path) -> Path | None:
     bx.set_xlabel("step")
     bx.set_ylabel("training loss, every part (EMA)")
     bx.set_yscale("log")
-    if levers:
+    if probes:
         cx = axes[2]
-        for i, (name, points) in enumerate(levers.items()):
-            pts = [p for p in points if p.get("heldout_coord_err") is not None]
-            cx.plot([p["step"] for p in pts], [p["heldout_coord_err"] for p in pts], f"C{i}o-", label=name)
+        for i, (name, pts, is_build) in enumerate(probes):
+            color = "k" if is_build else f"C{i}"
+            cx.plot([p["step"] for p in pts], [p["heldout_coord_err"] for p in pts], f"{color}o-", label=name)
             blind = [p for p in pts if p.get("heldout_coord_err_shuffled") is not None]
-            cx.plot([p["step"] for p in blind], [p["heldout_coord_err_shuffled"] for p in blind], f"C{i}:")
+            cx.plot([p["step"] for p in blind], [p["heldout_coord_err_shuffled"] for p in blind], f"{color}:")
         cx.set_xlabel("step")
         cx.set_ylabel("coordinate error, 0-1000 (teacher-forced)")
         cx.set_title("probes: own image (solid), shuffled (dotted)")

@@ -76,3 +76,25 @@ def test_curve_png_from_a_build_record(tmp_path):
     assert Image.open(wide).size[0] > Image.open(png).size[0]
     (tmp_path / "empty.json").write_text(json.dumps({"curve": []}))
     assert competence.plot_curve(tmp_path / "empty.json", tmp_path / "none.png") is None
+
+
+def test_probe_panel_draws_the_build_once_and_to_its_last_step():
+    # a build continued past an earlier segment that was recorded as a probe: the probe panel draws
+    # the other probes, then the whole build (to its last point) once, not the stale segment copy
+    curve = [{"step": s, "heldout_coord_err": 100.0 - s / 100, "heldout_coord_err_shuffled": 110.0}
+             for s in (400, 800, 1200, 1600)]  # fmt: skip
+    record = {
+        "curve": curve,
+        "best": {"step": 1200},
+        "levers": {
+            "first segment": curve[:2],
+            "a probe": [{"step": 400, "heldout_coord_err": 150.0}, {"step": 800, "greedy only": 1}],
+            "greedy only": [{"step": 400}],
+        },
+    }
+    series = competence.probe_series(record)
+    assert [(name, len(pts), is_build) for name, pts, is_build in series] == [
+        ("a probe", 1, False),
+        ("this build, 1,600 steps (kept: step 1,200)", 4, True),
+    ]
+    assert competence.probe_series({"curve": curve}) == []  # no probes: no third panel
