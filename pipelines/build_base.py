@@ -1,8 +1,9 @@
 """Build the embedded base model (``curate/models/base/``): an InternVL that sees unseen scenes.
 
-    make base-model                      # the two segments below (each resumes where it stopped)
-    python -m pipelines.build_base --steps 4000 --seed 0
+    make base-model                      # the three segments below (each resumes where it stopped)
+    python -m pipelines.build_base --steps 4000 --seed 0 --from-seed
     python -m pipelines.build_base --steps 9000 --seed 0 --work build/base-from-4000
+    python -m pipelines.build_base --steps 15000 --seed 0 --work build/base-from-8400
 
 The embedded ``tiny`` model (1.5M parameters, one 112 px tile, 16 image tokens) memorises its
 corpus; this one is trained to generalise, on a stream of freshly generated worlds that the
@@ -40,7 +41,10 @@ Resumable: ``<work>/ckpt`` holds the model, optimizer and build state (atomic fo
 killed build restarts from it. Across sessions the committed ``curate/models/base/`` folder
 (weights + ``build.json`` with the step and the curve) is a resume point too: the optimizer's
 moments restart from zero with a short warm-up (``resume_warmup``), and ``build.json`` records
-the continuation as a new segment (the committed base: 4,000 steps, then on to 9,000).
+the continuation as a new segment (the committed base: 4,000 steps, then on to 9,000 from the
+kept step 4,000, then on to 15,000 from the kept step 8,400). A segment whose ``--steps`` the
+committed build has already run past is a no-op; ``--from-seed`` ignores the committed folder
+(only its own ``<work>/ckpt`` is resumed), so the first line rebuilds from the seed.
 """
 
 from __future__ import annotations
@@ -96,6 +100,7 @@ class BaseBuildConfig:
     out: str = str(REPO / "curate" / "models" / "base")
     work: str = str(REPO / "build" / "base")
     seed: int = 0
+    from_seed: bool = False  # start from the seed even where the committed folder could be resumed
     steps: int = 4000  # ~90 min on an idle 2-core CPU (fp32, two threads)
     batch_size: int = 16
     lr: float = 1e-3
@@ -445,13 +450,25 @@ RECORD_KEYS = frozenset(
 )
 
 
-def continued(record: dict, start: int, steps: int, fresh_optimizer: bool) -> list[dict]:
+def work_label(work: str | Path, start: int) -> str:
+    """How the record names a segment's work folder: as given when it lies in the repository,
+    else the default's name (a machine path never goes into build.json)."""
+    try:
+        return Path(work).resolve().relative_to(REPO).as_posix()
+    except ValueError:
+        return "build/base" if start == 0 else f"build/base-from-{start}"
+
+
+def continued(
+    record: dict, start: int, steps: int, fresh_optimizer: bool, work: str | None = None
+) -> list[dict]:
     """The build's segments once it resumes ``record`` at ``start`` towards ``steps``.
 
     An exact resume (the checkpoint's optimizer, the same target) continues the last segment; a
     fresh optimizer (resuming the committed folder: a work folder without a checkpoint) or a new
     step target starts a new one, so the record says how the weights came to be, e.g. 4,000 steps,
     then on to 9,000 from them with a fresh optimizer re-warmed over ``resume_warmup`` steps.
+    ``work``: the new segment's work folder as the record names it (``work_label``).
     """
     segments = [dict(sg) for sg in record.get("segments") or []] or [
         {"from_step": 0, "steps": record["config"]["steps"], "optimizer": "fresh", "work": "build/base"}
@@ -462,7 +479,7 @@ def continued(record: dict, start: int, steps: int, fresh_optimizer: bool) -> li
                 "from_step": start,
                 "steps": steps,
                 "optimizer": "fresh, re-warmed",
-                "work": f"build/base-from-{start}",
+                "work": work or f"build/base-from-{start}",
             }
         )
     elif segments[-1]["steps"] != steps:
@@ -475,6 +492,8 @@ def continued(record: dict, start: int, steps: int, fresh_optimizer: bool) -> li
 def segment_command(segment: dict, seed: int) -> str:
     """The command that runs one segment (the first from the seed, a continuation in its own work)."""
     cmd = f"python -m pipelines.build_base --steps {segment['steps']} --seed {seed}"
+    if segment["from_step"] == 0:
+        cmd += " --from-seed"
     return cmd if segment["work"] == "build/base" else f"{cmd} --work {segment['work']}"
 
 
@@ -520,13 +539,20 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
     torch.manual_seed(cfg.seed)
     start, curve, warm_from, best, seconds = 0, [], 0, None, 0.0
     carried: dict = {}  # the source record's notes that the build does not write (levers, previous)
-    segments = [{"from_step": 0, "steps": cfg.steps, "optimizer": "fresh", "work": "build/base"}]
+    segments = [{"from_step": 0, "steps": cfg.steps, "optimizer": "fresh", "work": work_label(work, 0)}]
+    src = None
     if (ckpt / "build.json").is_file():
         src = ckpt
-    elif (out / "build.json").is_file() and json.loads((out / "build.json").read_text()).get("step"):
-        src = out
-    else:
-        src = None
+    elif not cfg.from_seed and (out / "build.json").is_file():
+        committed = json.loads((out / "build.json").read_text())
+        if committed.get("step"):
+            reached = max(committed["step"], committed.get("latest_step") or 0)
+            if reached >= cfg.steps:  # this segment is behind the committed build: nothing to do
+                log(
+                    f"{out}: built to step {reached} (kept {committed['step']}), not below --steps {cfg.steps}"
+                )
+                return out
+            src = out
     if src is None:
         init = work / "init"
         build_tiny(
@@ -550,7 +576,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
         curve = [pt for pt in state["curve"] if pt["step"] <= start]
         warm_from = 0 if src == ckpt else start
         carried = {k: v for k, v in state.items() if k not in RECORD_KEYS}
-        segments = continued(state, start, cfg.steps, fresh_optimizer=src != ckpt)
+        segments = continued(state, start, cfg.steps, src != ckpt, work_label(work, start))
         log(f"resuming from {src} at step {start}")
     model = backend.model
     held_all = world(work, HELDOUT_SEED, cfg.quick_worlds)

@@ -15,6 +15,7 @@ from curate.workspace import Workspace
 from pipelines import repro_data
 from pipelines.build_base import (
     HELDOUT_SEED,
+    REPO,
     BaseBuildConfig,
     SceneMaps,
     build,
@@ -23,9 +24,11 @@ from pipelines.build_base import (
     eval_draw,
     lr_at,
     route_loss,
+    segment_command,
     shuffled_images,
     sincos,
     target_cells,
+    work_label,
 )
 from pipelines.curate_sample import convert_entries
 from train.data import Example, from_workspace
@@ -244,6 +247,44 @@ def test_build_runs_keeps_best_and_resumes(tmp_path):
     AutoProcessor.from_pretrained(out)
     model = AutoModelForImageTextToText.from_pretrained(out)
     assert model.config.model_type == "internvl"
+    # an earlier segment's line on a build that ran past it (a fresh clone's `make base-model`):
+    # nothing to do, the committed weights stay as they are
+    weights = (out / "model.safetensors").read_bytes()
+    logs.clear()
+    build(BaseBuildConfig(**{**cfg.__dict__, "steps": 6, "work": str(tmp_path / "work3")}), log=logs.append)
+    assert any("not below --steps 6" in m for m in logs) and not (tmp_path / "work3" / "ckpt").exists()
+    assert (out / "model.safetensors").read_bytes() == weights
+    # --from-seed ignores the committed folder: a new first segment, the command says so
+    logs.clear()
+    cfg4 = BaseBuildConfig(**{**cfg.__dict__, "steps": 2, "work": str(tmp_path / "work4"), "from_seed": True})
+    build(cfg4, log=logs.append)
+    assert not any("resuming" in m for m in logs)
+    rec4 = json.loads((out / "build.json").read_text())
+    assert rec4["step"] == 2 and [(sg["from_step"], sg["optimizer"]) for sg in rec4["segments"]] == [
+        (0, "fresh")
+    ]
+    assert rec4["command"] == "python -m pipelines.build_base --steps 2 --seed 0 --from-seed"
+
+
+def test_record_names_work_folders_inside_the_repository_only():
+    assert work_label(REPO / "build" / "base-from-8400", 8400) == "build/base-from-8400"
+    assert work_label(REPO / "build" / "elsewhere", 8400) == "build/elsewhere"
+    assert work_label("/somewhere/else", 8400) == "build/base-from-8400"
+    assert work_label("/somewhere/else", 0) == "build/base"
+
+
+def test_make_base_model_runs_the_committed_builds_segments():
+    """`make base-model` rebuilds the committed weights: one Makefile line per segment of its
+    build.json, each the record's own command for it (seed 0 is the default)."""
+    record = json.loads((EMBEDDED_BASE / "build.json").read_text())
+    recipe = (REPO / "Makefile").read_text().split("\nbase-model:")[1].split("\n\n")[0]
+    lines = [
+        ln.split("-m pipelines.build_base")[1].split() for ln in recipe.splitlines() if "build_base" in ln
+    ]
+    wanted = [segment_command(sg, 0).replace(" --seed 0", "") for sg in record["segments"]]
+    assert lines == [w.split("-m pipelines.build_base")[1].split() for w in wanted]
+    assert record["command"] == " && ".join(segment_command(sg, 0) for sg in record["segments"])
+    assert record["step"] > record["segments"][-1]["from_step"]
 
 
 @pytest.mark.slow
