@@ -459,9 +459,7 @@ def work_label(work: str | Path, start: int) -> str:
         return "build/base" if start == 0 else f"build/base-from-{start}"
 
 
-def continued(
-    record: dict, start: int, steps: int, fresh_optimizer: bool, work: str | None = None
-) -> list[dict]:
+def continued(record: dict, start: int, steps: int, fresh_optimizer: bool, work: str) -> list[dict]:
     """The build's segments once it resumes ``record`` at ``start`` towards ``steps``.
 
     An exact resume (the checkpoint's optimizer, the same target) continues the last segment; a
@@ -479,7 +477,7 @@ def continued(
                 "from_step": start,
                 "steps": steps,
                 "optimizer": "fresh, re-warmed",
-                "work": work or f"build/base-from-{start}",
+                "work": work,
             }
         )
     elif segments[-1]["steps"] != steps:
