@@ -459,14 +459,17 @@ def work_label(work: str | Path, start: int) -> str:
         return "build/base" if start == 0 else f"build/base-from-{start}"
 
 
-def continued(record: dict, start: int, steps: int, fresh_optimizer: bool, work: str) -> list[dict]:
+def continued(
+    record: dict, start: int, steps: int, fresh_optimizer: bool, work: str, cooldown: float
+) -> list[dict]:
     """The build's segments once it resumes ``record`` at ``start`` towards ``steps``.
 
     An exact resume (the checkpoint's optimizer, the same target) continues the last segment; a
     fresh optimizer (resuming the committed folder: a work folder without a checkpoint) or a new
     step target starts a new one, so the record says how the weights came to be, e.g. 4,000 steps,
     then on to 9,000 from them with a fresh optimizer re-warmed over ``resume_warmup`` steps.
-    ``work``: the new segment's work folder as the record names it (``work_label``).
+    ``work``: the new segment's work folder as the record names it (``work_label``); ``cooldown``:
+    the running segment's cool-down share (a segment without one ran at the default).
     """
     segments = [dict(sg) for sg in record.get("segments") or []] or [
         {"from_step": 0, "steps": record["config"]["steps"], "optimizer": "fresh", "work": "build/base"}
@@ -484,6 +487,15 @@ def continued(record: dict, start: int, steps: int, fresh_optimizer: bool, work:
         segments.append(
             {"from_step": start, "steps": steps, "optimizer": "restored", "work": segments[-1]["work"]}
         )
+    return _with_cooldown(segments, cooldown)
+
+
+def _with_cooldown(segments: list[dict], cooldown: float) -> list[dict]:
+    """The running (last) segment records a cool-down share other than the default."""
+    if cooldown != BaseBuildConfig.cooldown:
+        segments[-1]["cooldown"] = cooldown
+    else:
+        segments[-1].pop("cooldown", None)
     return segments
 
 
@@ -492,6 +504,8 @@ def segment_command(segment: dict, seed: int) -> str:
     cmd = f"python -m pipelines.build_base --steps {segment['steps']} --seed {seed}"
     if segment["from_step"] == 0:
         cmd += " --from-seed"
+    if "cooldown" in segment:
+        cmd += f" --cooldown {segment['cooldown']}"
     return cmd if segment["work"] == "build/base" else f"{cmd} --work {segment['work']}"
 
 
@@ -537,7 +551,10 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
     torch.manual_seed(cfg.seed)
     start, curve, warm_from, best, seconds = 0, [], 0, None, 0.0
     carried: dict = {}  # the source record's notes that the build does not write (levers, previous)
-    segments = [{"from_step": 0, "steps": cfg.steps, "optimizer": "fresh", "work": work_label(work, 0)}]
+    segments = _with_cooldown(
+        [{"from_step": 0, "steps": cfg.steps, "optimizer": "fresh", "work": work_label(work, 0)}],
+        cfg.cooldown,
+    )
     src = None
     if (ckpt / "build.json").is_file():
         src = ckpt
@@ -574,7 +591,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
         curve = [pt for pt in state["curve"] if pt["step"] <= start]
         warm_from = 0 if src == ckpt else start
         carried = {k: v for k, v in state.items() if k not in RECORD_KEYS}
-        segments = continued(state, start, cfg.steps, src != ckpt, work_label(work, start))
+        segments = continued(state, start, cfg.steps, src != ckpt, work_label(work, start), cfg.cooldown)
         log(f"resuming from {src} at step {start}")
     model = backend.model
     held_all = world(work, HELDOUT_SEED, cfg.quick_worlds)

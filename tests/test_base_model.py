@@ -224,13 +224,15 @@ def test_build_runs_keeps_best_and_resumes(tmp_path):
         (4, 6, "restored"),
     ]
     # continuing the committed folder in a new work folder: a fresh optimizer, the record says so
-    # and keeps the notes it does not write itself
+    # (and the segment's own cool-down share, which its command repeats) and keeps the notes it
+    # does not write itself
     rec = json.loads((out / "build.json").read_text())
     kept = rec["step"]
     rec["levers"] = {"a probe": [{"step": 2}]}
     (out / "build.json").write_text(json.dumps(rec))
     logs.clear()
-    build(BaseBuildConfig(**{**cfg.__dict__, "steps": 8, "work": str(tmp_path / "work2")}), log=logs.append)
+    cfg2 = BaseBuildConfig(**{**cfg.__dict__, "steps": 8, "work": str(tmp_path / "work2"), "cooldown": 0.5})
+    build(cfg2, log=logs.append)
     assert any("resuming" in m and str(out) in m for m in logs)
     ck2 = json.loads((tmp_path / "work2" / "ckpt" / "build.json").read_text())
     assert ck2["levers"] == {"a probe": [{"step": 2}]} and ck2["step"] == 8
@@ -239,8 +241,10 @@ def test_build_runs_keeps_best_and_resumes(tmp_path):
         "steps": 8,
         "optimizer": "fresh, re-warmed",
         "work": f"build/base-from-{kept}",
+        "cooldown": 0.5,
     }
-    assert ck2["command"].endswith(f"--steps 8 --seed 0 --work build/base-from-{kept}")
+    assert "cooldown" not in ck2["segments"][0]  # the default share
+    assert ck2["command"].endswith(f"--steps 8 --seed 0 --cooldown 0.5 --work build/base-from-{kept}")
     assert ck2["config"]["work"] == f"build/base-from-{kept}"
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
