@@ -200,7 +200,7 @@ def write(
         k: sum(t["seconds"] for t in timings if t["phase"] == k)
         for k in dict.fromkeys(t["phase"] for t in timings)
     }
-    n_calls = sum(t["phase"] == "invocation" for t in timings)
+    n_calls = sum(t["phase"] == "data" for t in timings)  # every invocation, a stopped one too
     used = ("data", "grounding stage", "curate", "train + evaluate")  # the phases this report's numbers need
     elapsed_s = sum(v for k, v in spent.items() if k in used)
     val = validity(ws, truth, curation["score_runs"]["train"])
@@ -546,8 +546,8 @@ def write(
         f"Wall time of the phases this report uses, summed over the {n_calls} invocation(s) that made it "
         "(`timings.json` in the work folder): "
         + ", ".join(f"{k} {spent[k] / 60:.1f} min" for k in used if k in spent)
-        + f"; in all {elapsed_s / 60:.1f} min ({spent.get('invocation', 0.0) / 60:.1f} min with report-only "
-        f"reruns). {len(train_s)} runs, {sum(train_s) / 60:.1f} min of training summed over runs (each run one "
+        + f"; in all {elapsed_s / 60:.1f} min (the invocations that ran to the end, report-only reruns "
+        f"included: {spent.get('invocation', 0.0) / 60:.1f} min). {len(train_s)} runs, {sum(train_s) / 60:.1f} min of training summed over runs (each run one "
         f"process with one thread, {jobs} at a time).\n"
     )
     summ = summary(

@@ -524,9 +524,11 @@ def base_eval(work: Path, s: Settings) -> dict[str, str]:
 
 
 def train_all(
-    work: Path, s: Settings, todo_jobs: list[Job], n_jobs: int, console: Console, what: str
+    work: Path, s: Settings, todo_jobs: list[Job], n_jobs: int, console: Console, what: str, phase: str
 ) -> dict[str, dict[str, Any]]:
-    """``todo_jobs``, ``n_jobs`` processes at a time; finished jobs (their json exists) are skipped."""
+    """``todo_jobs``, ``n_jobs`` processes at a time; finished jobs (their json exists) are skipped.
+    Each finished job records the wall time since the last one under ``phase`` in ``timings.json``,
+    so an invocation stopped midway still accounts for the runs it finished."""
     todo, results = [], {}
     for job in todo_jobs:
         done = work / "jobs" / f"{job.name}.json"
@@ -551,6 +553,7 @@ def train_all(
     ):
         task = bar.add_task("jobs", total=len(todo), last="")
         futures = {pool.submit(run_job, job, s, work): job for job in todo}
+        mark = time.perf_counter()
         for fut in as_completed(futures):
             job = futures[fut]
             try:
@@ -560,6 +563,8 @@ def train_all(
                 results[job.name] = {"job": asdict(job), "error": f"{type(e).__name__}: {first}"}
                 console.print(f"[red]job {job.name} failed: {first} (log: {work / 'logs' / job.name}.log)")
             bar.update(task, advance=1, last=job.name)
+            record(work, phase, time.perf_counter() - mark)
+            mark = time.perf_counter()
     return results
 
 
@@ -623,9 +628,7 @@ def reproduce(s: Settings, work: Path, out: Path, n_jobs: int, console: Console)
     counts, truth = prepare(work, s, console)
     record(work, "data", time.perf_counter() - t)
     grounding_manifest(work, s)
-    t = time.perf_counter()
-    results = train_all(work, s, grounding_jobs(s), n_jobs, console, "grounding stage")
-    record(work, "grounding stage", time.perf_counter() - t)
+    results = train_all(work, s, grounding_jobs(s), n_jobs, console, "grounding stage", "grounding stage")
     if "error" in results[GROUNDING_RUN]:
         console.print(f"[red]the grounding stage failed: {results[GROUNDING_RUN]['error']}")
         return 1
@@ -634,9 +637,7 @@ def reproduce(s: Settings, work: Path, out: Path, n_jobs: int, console: Console)
     record(work, "curate", cur["seconds"])
     with console.status("evaluating the starting model ..."):
         base = base_eval(work, s)
-    t = time.perf_counter()
-    results |= train_all(work, s, jobs(s), n_jobs, console, "train + eval")
-    record(work, "train + evaluate", time.perf_counter() - t)
+    results |= train_all(work, s, jobs(s), n_jobs, console, "train + eval", "train + evaluate")
     failed = sorted(k for k, v in results.items() if "error" in v)
     elapsed = time.perf_counter() - t0
     timings = record(work, "invocation", elapsed)

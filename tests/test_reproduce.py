@@ -363,8 +363,17 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
     summ = json.loads((work / "summary.json").read_text())
     assert summ["quick"] is True and not (out / "summary.json").exists()
     assert summ["scorer"]["mean_iou"] is not None and summ["claim_b"]["curriculum_driving_miou"] is not None
-    # a rerun resumes: every job is found done, nothing retrains
+    # the time of each run is recorded as it lands (a stopped invocation keeps what it finished)
+    timings = json.loads((work / "timings.json").read_text())
+    runs_timed = [t for t in timings if t["phase"] == "train + evaluate"]
+    assert len(runs_timed) == len(jobs(QUICK))
+    assert len([t for t in timings if t["phase"] == "grounding stage"]) == len(grounding_jobs(QUICK))
+    invocation = next(t["seconds"] for t in timings if t["phase"] == "invocation")
+    assert 0 < sum(t["seconds"] for t in runs_timed) <= invocation
+    # a rerun resumes: every job is found done, nothing retrains, no run time is added
     mtime = (work / "jobs" / "sft-s0.json").stat().st_mtime
     assert reproduce(QUICK, work, out, 2, Console(file=open(tmp_path / "log2.txt", "w"))) == 0
     assert (work / "jobs" / "sft-s0.json").stat().st_mtime == mtime
+    again = json.loads((work / "timings.json").read_text())
+    assert [t for t in again if t["phase"] == "train + evaluate"] == runs_timed
     assert "scoring " not in (tmp_path / "log2.txt").read_text()  # no scorer restarted for a scored split
