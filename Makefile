@@ -49,12 +49,14 @@ reproduce: $(STAMP)
 	$(PY) -m pipelines.reproduce $(if $(QUICK),--quick,)
 
 # the embedded base model (curate/models/base/): rebuilt from its seed, resumes where it stopped;
-# 4,000 steps, then continued to 9,000 and to 15,000, each from the kept weights with a fresh
-# optimizer (build.json segments); a segment the committed build has run past is a no-op
+# 4,000 steps, then continued to 9,000, to 15,000 and to 20,000 (the last with a 25% cool-down),
+# each from the kept weights with a fresh optimizer (build.json segments), each stopped where the
+# next starts (--stop); a segment the committed build has run past is a no-op
 base-model: $(STAMP)
 	$(PY) -u -m pipelines.build_base --steps 4000 --from-seed
-	$(PY) -u -m pipelines.build_base --steps 9000 --work build/base-from-4000
-	$(PY) -u -m pipelines.build_base --steps 15000 --work build/base-from-8400
+	$(PY) -u -m pipelines.build_base --steps 9000 --stop 8400 --work build/base-from-4000
+	$(PY) -u -m pipelines.build_base --steps 15000 --stop 14000 --work build/base-from-8400
+	$(PY) -u -m pipelines.build_base --steps 20000 --cooldown 0.25 --work build/base-from-14000
 
 # what the base model sees: competence per test split and latent tertile, G=8 coverage, an unseen world
 competence: $(STAMP)

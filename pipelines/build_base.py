@@ -1,9 +1,12 @@
 """Build the embedded base model (``curate/models/base/``): an InternVL that sees unseen scenes.
 
-    make base-model                      # the three segments below (each resumes where it stopped)
+    make base-model                      # the four segments below (each resumes where it stopped)
     python -m pipelines.build_base --steps 4000 --seed 0 --from-seed
-    python -m pipelines.build_base --steps 9000 --seed 0 --work build/base-from-4000
-    python -m pipelines.build_base --steps 15000 --seed 0 --work build/base-from-8400
+    python -m pipelines.build_base --steps 9000 --seed 0 --stop 8400 --work build/base-from-4000
+    python -m pipelines.build_base --steps 15000 --seed 0 --stop 14000 --work build/base-from-8400
+    python -m pipelines.build_base --steps 20000 --seed 0 --cooldown 0.25 --work build/base-from-14000
+
+(``--stop``: a segment runs its ``--steps`` schedule only up to the step the next one starts from.)
 
 The embedded ``tiny`` model (1.5M parameters, one 112 px tile, 16 image tokens) memorises its
 corpus; this one is trained to generalise, on a stream of freshly generated worlds that the
@@ -102,6 +105,7 @@ class BaseBuildConfig:
     seed: int = 0
     from_seed: bool = False  # start from the seed even where the committed folder could be resumed
     steps: int = 4000  # ~90 min on an idle 2-core CPU (fp32, two threads)
+    stop: int = 0  # > 0: stop after this step, on the schedule of ``steps`` (a rebuild's segment)
     batch_size: int = 16
     lr: float = 1e-3
     warmup: int = 300
@@ -499,14 +503,24 @@ def _with_cooldown(segments: list[dict], cooldown: float) -> list[dict]:
     return segments
 
 
-def segment_command(segment: dict, seed: int) -> str:
-    """The command that runs one segment (the first from the seed, a continuation in its own work)."""
+def segment_command(segment: dict, seed: int, until: int | None = None) -> str:
+    """The command that runs one segment (the first from the seed, a continuation in its own work).
+    ``until``: the step the next segment starts from; a rebuild stops there (``--stop``), since the
+    steps after it never reach the kept weights."""
     cmd = f"python -m pipelines.build_base --steps {segment['steps']} --seed {seed}"
     if segment["from_step"] == 0:
         cmd += " --from-seed"
+    if until is not None and until < segment["steps"]:
+        cmd += f" --stop {until}"
     if "cooldown" in segment:
         cmd += f" --cooldown {segment['cooldown']}"
     return cmd if segment["work"] == "build/base" else f"{cmd} --work {segment['work']}"
+
+
+def rebuild_command(segments: list[dict], seed: int) -> str:
+    """The commands that rebuild the kept weights from the seed, one per segment, joined by ``&&``."""
+    untils = [sg["from_step"] for sg in segments[1:]] + [None]
+    return " && ".join(segment_command(sg, seed, u) for sg, u in zip(segments, untils, strict=True))
 
 
 def lr_at(step: int, cfg: BaseBuildConfig, warm_from: int) -> float:
@@ -551,6 +565,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
     torch.manual_seed(cfg.seed)
     start, curve, warm_from, best, seconds = 0, [], 0, None, 0.0
     carried: dict = {}  # the source record's notes that the build does not write (levers, previous)
+    end = min(cfg.stop, cfg.steps) if cfg.stop > 0 else cfg.steps
     segments = _with_cooldown(
         [{"from_step": 0, "steps": cfg.steps, "optimizer": "fresh", "work": work_label(work, 0)}],
         cfg.cooldown,
@@ -562,10 +577,9 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
         committed = json.loads((out / "build.json").read_text())
         if committed.get("step"):
             reached = max(committed["step"], committed.get("latest_step") or 0)
-            if reached >= cfg.steps:  # this segment is behind the committed build: nothing to do
-                log(
-                    f"{out}: built to step {reached} (kept {committed['step']}), not below --steps {cfg.steps}"
-                )
+            if reached >= end:  # this segment is behind the committed build: nothing to do
+                flag = f"--stop {end}" if cfg.stop else f"--steps {end}"
+                log(f"{out}: built to step {reached} (kept {committed['step']}), not below {flag}")
                 return out
             src = out
     if src is None:
@@ -618,7 +632,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
 
     def state(step: int) -> dict:
         return carried | {
-            "command": " && ".join(segment_command(sg, cfg.seed) for sg in segments),
+            "command": rebuild_command(segments, cfg.seed),
             "segments": segments,
             "config": asdict(cfg) | {"out": "curate/models/base", "work": segments[-1]["work"]},
             "world_seeds": [WORLD_SEED0, WORLD_SEED0 + step // cfg.world_steps],
@@ -632,7 +646,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
 
     t_last = time.perf_counter()
     ema: dict[str, float] = {}  # loss and its parts, 0.98 exponential moving averages
-    for step in range(start, cfg.steps):
+    for step in range(start, end):
         w = step // cfg.world_steps
         for old in [k for k in pools if k <= w - cfg.pool]:
             del pools[old]
@@ -674,7 +688,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
                 + " ".join(f"{k} {v:.4f}" for k, v in ema.items())
                 + f" lr {lr:.2e} world {WORLD_SEED0 + w} {seconds / 60:.1f} min"
             )
-        if done % cfg.eval_every == 0 or done == cfg.steps:
+        if done % cfg.eval_every == 0 or done == end:
             model.eval()
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.autocast):
                 train_draw = eval_draw(pools[w], cfg.eval_n, cfg.seed + done)
@@ -694,7 +708,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
                 rec["curve"], rec["latest_step"] = curve, done
                 write_file_atomic(out / "build.json", json.dumps(rec, indent=1) + "\n")
             t_last = time.perf_counter()
-        if done % cfg.ckpt_every == 0 or done == cfg.steps:
+        if done % cfg.ckpt_every == 0 or done == end:
             _save(backend, ckpt, state(done), opt, head=head)
             t_last = time.perf_counter()
     return out

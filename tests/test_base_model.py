@@ -23,8 +23,8 @@ from pipelines.build_base import (
     cpu_bf16,
     eval_draw,
     lr_at,
+    rebuild_command,
     route_loss,
-    segment_command,
     shuffled_images,
     sincos,
     target_cells,
@@ -268,6 +268,35 @@ def test_build_runs_keeps_best_and_resumes(tmp_path):
         (0, "fresh")
     ]
     assert rec4["command"] == "python -m pipelines.build_base --steps 2 --seed 0 --from-seed"
+    # --stop: a continuation runs its --steps schedule only up to --stop, and a line whose --stop
+    # the committed build has reached does nothing
+    cfg5 = BaseBuildConfig(**{**cfg.__dict__, "steps": 8, "stop": 4, "work": str(tmp_path / "work5")})
+    build(cfg5, log=lambda m: None)
+    ck5 = json.loads((tmp_path / "work5" / "ckpt" / "build.json").read_text())
+    assert ck5["step"] == 4 and ck5["curve"][-1]["step"] == 4
+    assert ck5["segments"][-1]["steps"] == 8 and ck5["curve"][-1]["lr"] == lr_at(3, cfg5, 2)
+    logs.clear()
+    build(BaseBuildConfig(**{**cfg5.__dict__, "work": str(tmp_path / "work6")}), log=logs.append)
+    assert any("not below --stop 4" in m for m in logs) and not (tmp_path / "work6" / "ckpt").exists()
+
+
+def test_the_rebuild_stops_each_segment_where_the_next_one_starts():
+    segments = [
+        {"from_step": 0, "steps": 4000, "optimizer": "fresh", "work": "build/base"},
+        {"from_step": 4000, "steps": 9000, "optimizer": "fresh, re-warmed", "work": "build/b4"},
+        {
+            "from_step": 8400,
+            "steps": 15000,
+            "optimizer": "fresh, re-warmed",
+            "work": "build/b8",
+            "cooldown": 0.25,
+        },
+    ]
+    assert rebuild_command(segments, 0).split(" && ") == [
+        "python -m pipelines.build_base --steps 4000 --seed 0 --from-seed",
+        "python -m pipelines.build_base --steps 9000 --seed 0 --stop 8400 --work build/b4",
+        "python -m pipelines.build_base --steps 15000 --seed 0 --cooldown 0.25 --work build/b8",
+    ]
 
 
 def test_record_names_work_folders_inside_the_repository_only():
@@ -279,15 +308,16 @@ def test_record_names_work_folders_inside_the_repository_only():
 
 def test_make_base_model_runs_the_committed_builds_segments():
     """`make base-model` rebuilds the committed weights: one Makefile line per segment of its
-    build.json, each the record's own command for it (seed 0 is the default)."""
+    build.json, each the record's own command for it, stopped where the next segment starts (seed
+    0 is the default)."""
     record = json.loads((EMBEDDED_BASE / "build.json").read_text())
     recipe = (REPO / "Makefile").read_text().split("\nbase-model:")[1].split("\n\n")[0]
     lines = [
         ln.split("-m pipelines.build_base")[1].split() for ln in recipe.splitlines() if "build_base" in ln
     ]
-    wanted = [segment_command(sg, 0).replace(" --seed 0", "") for sg in record["segments"]]
+    wanted = rebuild_command(record["segments"], 0).replace(" --seed 0", "").split(" && ")
     assert lines == [w.split("-m pipelines.build_base")[1].split() for w in wanted]
-    assert record["command"] == " && ".join(segment_command(sg, 0) for sg in record["segments"])
+    assert record["command"] == rebuild_command(record["segments"], 0)
     assert record["step"] > record["segments"][-1]["from_step"]
 
 
