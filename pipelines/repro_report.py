@@ -547,7 +547,8 @@ def write(
         "(`timings.json` in the work folder): "
         + ", ".join(f"{k} {spent[k] / 60:.1f} min" for k in used if k in spent)
         + f"; in all {elapsed_s / 60:.1f} min (the invocations that ran to the end, report-only reruns "
-        f"included: {spent.get('invocation', 0.0) / 60:.1f} min). {len(train_s)} runs, {sum(train_s) / 60:.1f} min of training summed over runs (each run one "
+        f"included: {spent.get('invocation', 0.0) / 60:.1f} min). {len(train_s)} runs, "
+        f"{sum(train_s) / 60:.1f} min of training summed over runs (each run one "
         f"process with one thread, {jobs} at a time).\n"
     )
     summ = summary(

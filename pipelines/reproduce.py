@@ -524,7 +524,7 @@ def base_eval(work: Path, s: Settings) -> dict[str, str]:
 
 
 def train_all(
-    work: Path, s: Settings, todo_jobs: list[Job], n_jobs: int, console: Console, what: str, phase: str
+    work: Path, s: Settings, todo_jobs: list[Job], n_jobs: int, console: Console, phase: str
 ) -> dict[str, dict[str, Any]]:
     """``todo_jobs``, ``n_jobs`` processes at a time; finished jobs (their json exists) are skipped.
     Each finished job records the wall time since the last one under ``phase`` in ``timings.json``,
@@ -540,7 +540,7 @@ def train_all(
         return results
     ctx = mp.get_context("spawn")  # a clean interpreter per run: no torch state shared
     columns = (
-        TextColumn(what),
+        TextColumn(phase),
         BarColumn(),
         MofNCompleteColumn(),
         TimeElapsedColumn(),
@@ -628,7 +628,7 @@ def reproduce(s: Settings, work: Path, out: Path, n_jobs: int, console: Console)
     counts, truth = prepare(work, s, console)
     record(work, "data", time.perf_counter() - t)
     grounding_manifest(work, s)
-    results = train_all(work, s, grounding_jobs(s), n_jobs, console, "grounding stage", "grounding stage")
+    results = train_all(work, s, grounding_jobs(s), n_jobs, console, "grounding stage")
     if "error" in results[GROUNDING_RUN]:
         console.print(f"[red]the grounding stage failed: {results[GROUNDING_RUN]['error']}")
         return 1
@@ -637,7 +637,7 @@ def reproduce(s: Settings, work: Path, out: Path, n_jobs: int, console: Console)
     record(work, "curate", cur["seconds"])
     with console.status("evaluating the starting model ..."):
         base = base_eval(work, s)
-    results |= train_all(work, s, jobs(s), n_jobs, console, "train + eval", "train + evaluate")
+    results |= train_all(work, s, jobs(s), n_jobs, console, "train + evaluate")
     failed = sorted(k for k, v in results.items() if "error" in v)
     elapsed = time.perf_counter() - t0
     timings = record(work, "invocation", elapsed)
