@@ -5,7 +5,7 @@ STAMP := $(VENV)/.installed
 WS ?= $(or $(CURATE_WORKSPACE),workspace)
 SAMPLE ?= $(WS)/sample_data
 
-.PHONY: setup test test-fast lint format curate sample bench reproduce base-model competence clean
+.PHONY: setup test test-fast lint format curate sample bench reproduce base-model base-refer competence clean
 
 setup: $(STAMP)
 
@@ -57,6 +57,11 @@ base-model: $(STAMP)
 	$(PY) -u -m pipelines.build_base --steps 9000 --stop 8400 --work build/base-from-4000
 	$(PY) -u -m pipelines.build_base --steps 15000 --stop 14000 --work build/base-from-8400
 	$(PY) -u -m pipelines.build_base --steps 20000 --cooldown 0.25 --work build/base-from-14000
+
+# the RefCOCO-pretrained starting model of the reproduction (curate/models/base-refer/): the same
+# build on the grounding-only corpus (no road-camera frames, no corner-case classes, no fog)
+base-refer: $(STAMP)
+	$(PY) -u -m pipelines.build_base --corpus refer --out curate/models/base-refer --steps 6000 --seed 0 --from-seed --cooldown 0.3 --work build/base-refer
 
 # what the base model sees: competence per test split and latent tertile, G=8 coverage, an unseen world
 competence: $(STAMP)

@@ -120,9 +120,12 @@ def _share(col: str) -> pl.Expr:
     return pl.col(col).cast(pl.Float64).mean()
 
 
-def build_samples(dataset: str, objects: pl.DataFrame, exprs: pl.DataFrame, detection: bool) -> pl.DataFrame:
+def build_samples(
+    dataset: str, objects: pl.DataFrame, exprs: pl.DataFrame, detection: bool, templated: bool = True
+) -> pl.DataFrame:
     """All samples of a conversion. ``objects`` carry width/height/weather/timeofday of their image;
-    ``exprs`` hold human expressions (source_id, object_source_id, text, expr_split)."""
+    ``exprs`` hold human expressions (source_id, object_source_id, text, expr_split). ``detection``:
+    one ``ground`` sample per (image, category), and with ``templated`` the templated ``rec``."""
     parts: list[pl.DataFrame] = []
     common = ["image_id", "category", "width", "height", "weather", "timeofday"]
 
@@ -186,10 +189,11 @@ def build_samples(dataset: str, objects: pl.DataFrame, exprs: pl.DataFrame, dete
             )
         )
         parts.append(_finish(ground, dataset, "_key"))
-        templated = _templated_rec(eligible)
+    if detection and templated:
+        rows = _templated_rec(eligible)
         parts.append(
             _finish(
-                single(templated, pl.col("split"), pl.col("prompt_text"), "template", pl.col("prompt_text")),
+                single(rows, pl.col("split"), pl.col("prompt_text"), "template", pl.col("prompt_text")),
                 dataset,
                 "_key",
             )

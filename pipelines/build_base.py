@@ -69,6 +69,7 @@ from curate.models.backend import TransformersBackend
 from curate.models.sampling import completion_logits
 from curate.models.tinymodel import COORD_TOKENS, build_tiny
 from curate.samples import requests_for
+from curate.convert import ConvertOptions
 from curate.workspace import Workspace, write_file_atomic
 from pipelines import repro_data
 from pipelines.curate_sample import convert_entries
@@ -82,6 +83,11 @@ WORLD_SEED0 = 10_000  # training worlds: 10_000, 10_001, ...
 HELDOUT_SEED = 9_000  # the held-out world of the curve (never trained on)
 DATASETS = ("refcoco", "refcoco+", "refcocog", "coda", "bdd100k")
 SPLITS = ("train", "val", "test", "testA", "testB")
+# what each world of a corpus holds: ``benchmark`` (the base: every dataset of the benchmark's
+# layout) or ``refer`` (base-refer: the RefCOCO family and COCO detection on the same frames, no
+# road-camera frames, no corner-case classes, no fog; repro_data.write_refer_corpus)
+CORPORA = ("benchmark", "refer")
+REFER_SETS = [(d, s) for d in DATASETS[:3] for s in SPLITS] + [("coda", "all")]
 
 
 def cpu_bf16(cpuinfo: str | None = None) -> bool:
@@ -103,6 +109,8 @@ class BaseBuildConfig:
     out: str = str(REPO / "curate" / "models" / "base")
     work: str = str(REPO / "build" / "base")
     seed: int = 0
+    corpus: str = "benchmark"  # what the worlds hold (CORPORA): "refer" builds base-refer
+    refer_images: int = 200  # corpus "refer": frames per world (~6,000 samples, like a benchmark world)
     from_seed: bool = False  # start from the seed even where the committed folder could be resumed
     steps: int = 4000  # ~90 min on an idle 2-core CPU (fp32, two threads)
     stop: int = 0  # > 0: stop after this step, on the schedule of ``steps`` (a rebuild's segment)
@@ -177,10 +185,21 @@ def structured_init(model, tokenizer, std: float = 0.02) -> None:
 
 # ----------------------------------------------------------------------------------------------
 # data
-def world(work: Path, seed: int, quick: bool = False) -> list:
-    """Every converted sample of the clean benchmark-layout world ``seed`` (generated once)."""
+def world(work: Path, seed: int, quick: bool = False, corpus: str = "benchmark", refer_images: int = 200) -> list:
+    """Every converted sample of the clean world ``seed`` of ``corpus`` (generated once): the
+    benchmark's layout, or (``refer``) the grounding-only corpus of base-refer, whose COCO
+    detection file is read without templated expressions (only human ones, as RefCOCO has)."""
+    if corpus not in CORPORA:
+        raise ValueError(f"unknown corpus {corpus!r} (choose from {', '.join(CORPORA)})")
     root = work / "worlds" / str(seed)
     ws = Workspace(root / "ws")
+    if corpus == "refer":
+        if not ws.db_path.exists():
+            n = repro_data.QUICK["refer"] if quick else refer_images
+            entries = repro_data.write_refer_corpus(root / "data", seed, n)
+            for _ in convert_entries(ws, entries, ConvertOptions(templated=False)):
+                pass
+        return samples_of(ws, REFER_SETS)
     if not ws.db_path.exists():
         entries = repro_data.write_benchmark(
             root / "data", seed, noise=0.0, sizes=dict(repro_data.QUICK) if quick else None
@@ -503,11 +522,12 @@ def _with_cooldown(segments: list[dict], cooldown: float) -> list[dict]:
     return segments
 
 
-def segment_command(segment: dict, seed: int, until: int | None = None) -> str:
+def segment_command(segment: dict, seed: int, until: int | None = None, model: str = "") -> str:
     """The command that runs one segment (the first from the seed, a continuation in its own work).
     ``until``: the step the next segment starts from; a rebuild stops there (``--stop``), since the
-    steps after it never reach the kept weights."""
-    cmd = f"python -m pipelines.build_base --steps {segment['steps']} --seed {seed}"
+    steps after it never reach the kept weights. ``model``: the flags that name another model than
+    base (``model_flags``)."""
+    cmd = f"python -m pipelines.build_base{model} --steps {segment['steps']} --seed {seed}"
     if segment["from_step"] == 0:
         cmd += " --from-seed"
     if until is not None and until < segment["steps"]:
@@ -517,10 +537,29 @@ def segment_command(segment: dict, seed: int, until: int | None = None) -> str:
     return cmd if segment["work"] == "build/base" else f"{cmd} --work {segment['work']}"
 
 
-def rebuild_command(segments: list[dict], seed: int) -> str:
+def rebuild_command(segments: list[dict], seed: int, model: str = "") -> str:
     """The commands that rebuild the kept weights from the seed, one per segment, joined by ``&&``."""
     untils = [sg["from_step"] for sg in segments[1:]] + [None]
-    return " && ".join(segment_command(sg, seed, u) for sg, u in zip(segments, untils, strict=True))
+    return " && ".join(segment_command(sg, seed, u, model) for sg, u in zip(segments, untils, strict=True))
+
+
+def out_label(out: str | Path) -> str:
+    """The model folder as the record names it: relative to the repository (never a machine path)."""
+    try:
+        return Path(out).resolve().relative_to(REPO).as_posix()
+    except ValueError:
+        return Path(out).name
+
+
+def model_flags(cfg: BaseBuildConfig) -> str:
+    """The flags a rebuild command needs beyond the segment's own: none for base; the corpus and the
+    model folder for another model (base-refer: ``--corpus refer --out curate/models/base-refer``)."""
+    if cfg.corpus == "benchmark":
+        return ""
+    flags = f" --corpus {cfg.corpus} --out {out_label(cfg.out)}"
+    if cfg.refer_images != BaseBuildConfig.refer_images:
+        flags += f" --refer-images {cfg.refer_images}"
+    return flags
 
 
 def lr_at(step: int, cfg: BaseBuildConfig, warm_from: int) -> float:
@@ -608,7 +647,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
         segments = continued(state, start, cfg.steps, src != ckpt, work_label(work, start), cfg.cooldown)
         log(f"resuming from {src} at step {start}")
     model = backend.model
-    held_all = world(work, HELDOUT_SEED, cfg.quick_worlds)
+    held_all = world(work, HELDOUT_SEED, cfg.quick_worlds, cfg.corpus, cfg.refer_images)
     maps = head = None
     if cfg.aux_weight > 0:  # the category list is the held-out world's (every generator category)
         maps = SceneMaps(
@@ -632,9 +671,9 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
 
     def state(step: int) -> dict:
         return carried | {
-            "command": rebuild_command(segments, cfg.seed),
+            "command": rebuild_command(segments, cfg.seed, model_flags(cfg)),
             "segments": segments,
-            "config": asdict(cfg) | {"out": "curate/models/base", "work": segments[-1]["work"]},
+            "config": asdict(cfg) | {"out": out_label(cfg.out), "work": segments[-1]["work"]},
             "world_seeds": [WORLD_SEED0, WORLD_SEED0 + step // cfg.world_steps],
             "heldout_seed": HELDOUT_SEED,
             "parameters": sum(p.numel() for p in model.parameters()),
@@ -655,7 +694,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
         if any(k not in pools for k in wanted):  # the pool changes once per world_steps, not per step
             for k in wanted:
                 if k not in pools:
-                    pools[k] = world(work, WORLD_SEED0 + k, cfg.quick_worlds)
+                    pools[k] = world(work, WORLD_SEED0 + k, cfg.quick_worlds, cfg.corpus, cfg.refer_images)
                     if maps is not None:
                         maps.add_world(pools[k])
             pool = [e for k in sorted(pools) for e in pools[k]]
@@ -720,8 +759,12 @@ def main(argv: list[str] | None = None) -> int:
     for f, v in asdict(defaults).items():
         kind = type(v)
         if kind is bool:
-            p.add_argument(
-                f"--{f.replace('_', '-')}", type=lambda s: s.lower() in ("1", "true", "yes"), default=v
+            p.add_argument(  # ``--from-seed`` alone is true; ``--from-seed false`` is allowed too
+                f"--{f.replace('_', '-')}",
+                type=lambda s: s.lower() in ("1", "true", "yes"),
+                nargs="?",
+                const=True,
+                default=v,
             )
         else:
             p.add_argument(f"--{f.replace('_', '-')}", type=kind, default=v)

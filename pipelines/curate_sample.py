@@ -52,10 +52,10 @@ SCORE_SUBSET = (
 )
 
 
-def convert_entries(ws: Workspace, entries: dict[str, dict]):
+def convert_entries(ws: Workspace, entries: dict[str, dict], opts: ConvertOptions | None = None):
     """``curate convert`` of every ``{name: convert keyword arguments}`` entry into ``ws``; yields
     (name, ConvertResult) as each is written."""
-    opts = ConvertOptions()
+    opts = opts or ConvertOptions()
     for name, entry in entries.items():
         entry = dict(entry)
         dataset = entry.pop("dataset")

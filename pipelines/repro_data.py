@@ -127,6 +127,39 @@ def entries(out: Path) -> dict[str, dict[str, Any]]:
     return e
 
 
+# ----------------------------------------------------------------------------------------------
+# the grounding-only corpus of the ``base-refer`` model (README "The base-refer model")
+
+REFER_CORPUS_VERSION = 1
+# what a RefCOCO-pretrained model has seen: COCO photographs' referring expressions and COCO's
+# detection classes on the same images; what it has not: road-camera frames (CODA / BDD100K
+# layouts), their corner-case classes and vocabulary, and fog
+REFER_CORPUS_CONDITIONS = {"p_fog": 0.0}
+
+
+def write_refer_corpus(out: Path, seed: int, n_images: int) -> dict[str, dict[str, Any]]:
+    """One world of the ``base-refer`` corpus under ``out`` (atomic, like ``write_benchmark``):
+    RefCOCO / RefCOCO+ / RefCOCOg over ``n_images`` COCO-style frames without fog, clean labels,
+    and the same frames' ``instances.json`` read as COCO detection (``ground`` prompts of COCO's
+    own class names: ``person``, not the driving sets' ``pedestrian``). Returns its entries."""
+    out = Path(out)
+    p = {"refer_corpus": REFER_CORPUS_VERSION, "seed": int(seed), "n_images": int(n_images)}
+
+    def generate(root: Path, q: dict[str, Any]) -> None:
+        rows = refer.build_refer(root, q["seed"], q["n_images"], 0.0, conditions=REFER_CORPUS_CONDITIONS)
+        common.write_latent(root / "latent.parquet", rows)
+
+    materialise(out, p, generate)
+    e = {k: v for k, v in entries(out).items() if k in ("refcoco", "refcoco+", "refcocog")}
+    e["coco-detection"] = {
+        "dataset": "coda",
+        "ann": out / "refer" / "refcoco" / "instances.json",
+        "images": out / "coco" / "train2014",
+        "split": "all",
+    }
+    return e
+
+
 def write_benchmark(
     out: Path, seed: int = 1, *, noise: float = 0.10, sizes: dict[str, int] | None = None
 ) -> dict[str, dict[str, Any]]:

@@ -460,7 +460,7 @@ def build(col: Collector, opts: ConvertOptions, detection: bool) -> ConvertResul
         "source_id", "object_source_id", "text", pl.col("split").alias("expr_split")
     )
 
-    samples = features.build_samples(dataset, objects, exprs, detection=detection and opts.templated)
+    samples = features.build_samples(dataset, objects, exprs, detection=detection, templated=opts.templated)
     if detection and opts.templated:
         samples = _templates_over_visible_boxes(samples, objects, dataset)
 

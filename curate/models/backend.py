@@ -5,6 +5,9 @@
 | ``fake``, ``fake:internvl`` | ``FakeBackend`` (curate/models/fake.py): a noisy oracle for tests |
 | ``base``              | the embedded base model ``curate/models/base/`` (the default: sees    |
 |                       | unseen scenes; ``make base-model`` rebuilds it)                       |
+| ``base-refer``        | the embedded RefCOCO-pretrained model ``curate/models/base-refer/``   |
+|                       | (never saw driving frames: the reproduction's start; ``make``         |
+|                       | ``base-refer``)                                                       |
 | ``tiny``              | the embedded tiny model folder ``curate/models/tiny/`` (fast tests)   |
 | a folder              | ``TransformersBackend`` (curate/models/hf.py) over a saved checkpoint |
 | anything else         | a Hugging Face hub id (from the local cache: no network here)         |
@@ -24,12 +27,18 @@ from curate.models.protocol import Backend, BackendError
 
 EMBEDDED_TINY = Path(__file__).resolve().parent / "tiny"
 EMBEDDED_BASE = Path(__file__).resolve().parent / "base"
-EMBEDDED_HOW = {"tiny": "`python -m pipelines.build_tiny`", "base": "`make base-model`"}
+EMBEDDED_BASE_REFER = Path(__file__).resolve().parent / "base-refer"
+EMBEDDED_HOW = {
+    "tiny": "`python -m pipelines.build_tiny`",
+    "base": "`make base-model`",
+    "base-refer": "`make base-refer`",
+}
 
 
 def embedded_folder(spec: str) -> Path:
-    """The folder of an embedded model (``base`` or ``tiny``); read at call time, so tests can move it."""
-    return EMBEDDED_TINY if spec == "tiny" else EMBEDDED_BASE
+    """The folder of an embedded model (``base``, ``base-refer`` or ``tiny``); read at call time, so
+    tests can move it."""
+    return {"tiny": EMBEDDED_TINY, "base-refer": EMBEDDED_BASE_REFER}.get(spec, EMBEDDED_BASE)
 
 
 def is_fake(spec: str) -> bool:

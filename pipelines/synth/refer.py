@@ -27,7 +27,7 @@ from pipelines.synth.common import (
 )
 from pipelines.synth.exchange import write_exchange
 from pipelines.synth.refexp import Expression, accent, describe
-from pipelines.synth.scene import scene
+from pipelines.synth.scene import sample_conditions, scene
 
 COCO_CATS = [  # (id, name, supercategory): the COCO ids of the classes drawn, plus two never used
     (1, "person", "person"),
@@ -114,16 +114,20 @@ def _split_images(rng: np.random.Generator, n: int, person_score: list[int]) -> 
     return out
 
 
-def build_refer(out: Path, seed: int, n_images: int, noise: float) -> list[dict[str, Any]]:
+def build_refer(
+    out: Path, seed: int, n_images: int, noise: float, conditions: dict[str, float] | None = None
+) -> list[dict[str, Any]]:
+    """The refer layout under ``out``. ``conditions``: keyword arguments of ``sample_conditions``
+    (e.g. ``{"p_fog": 0.0}``: no fog), for a corpus that holds a condition out; None draws them as
+    every other layout does (the same bytes as before the option existed)."""
     w, h = 256, 192
-    scenes = render(
-        seed,
-        CODES["refer"],
-        n_images,
-        lambda rng, i: scene(
-            rng, w, h, mix=REFER_MIX, n_objects=(3, 8), require=("pedestrian",) if i % 3 == 0 else ()
-        ),
-    )
+
+    def make(rng, i):
+        cond = sample_conditions(rng, **conditions) if conditions is not None else None
+        need = ("pedestrian",) if i % 3 == 0 else ()
+        return scene(rng, w, h, mix=REFER_MIX, n_objects=(3, 8), require=need, conditions=cond)
+
+    scenes = render(seed, CODES["refer"], n_images, make)
     ids_rng = rng_for(seed, CODES["refer"], 1_000_000)
     image_ids = [int(v) + 1 for v in ids_rng.choice(581_929, size=n_images, replace=False)]
     ann_id = int(ids_rng.integers(100_000, 2_000_000))
