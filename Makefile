@@ -67,7 +67,7 @@ base-refer: $(STAMP)
 competence: $(STAMP)
 	$(PY) -m pipelines.competence
 
-# vLLM in its own environment (--engine vllm; README "vLLM engine"): it pins its own torch and an
+# vLLM in its own environment (--engine vllm; docs/vllm.md): it pins its own torch and an
 # older transformers than .venv. The CPU build by default; `make vllm-env VLLM_SPEC=vllm` on a CUDA
 # machine. PyPI's torchaudio and torchcodec are CUDA-linked and crash `from vllm import LLM` beside
 # the CPU torch, so they go; PyPI's torchvision needs two registrations guarded (patch-torchvision).

@@ -1,4 +1,4 @@
-"""Do the README's cookbook queries stay interactive on a 1M-sample workspace?
+"""Do the cookbook queries (docs/data-and-sql.md) stay interactive on a 1M-sample workspace?
 
     .venv/bin/python -m bench.bench_sql [--samples 1000000] [--repeats 5] [--quick]
 

@@ -21,7 +21,7 @@ Read these numbers for what they are: a 1.5M-parameter model on a 2-core CPU is 
 Each decoding step is a few milliseconds of arithmetic, so what is measured is each engine's fixed
 cost per step (vLLM's scheduler, input preparation and sampler; transformers' Python loop), not
 what vLLM is for (paged attention and continuous batching on a GPU, where a real model's prefill
-and decode dominate). The README's GPU recipe says what to run there.
+and decode dominate). The GPU recipe in docs/vllm.md says what to run there.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@
 The embedded ``tiny`` model (1.5M parameters, one 112 px tile, 16 image tokens) memorises its
 corpus; this one is trained to generalise, on a stream of freshly generated worlds that the
 reproduction benchmark, the sample data and every ``curate sample --seed S`` with S < 10,000 never
-use. What it is, and why (measured probes in the README's "The base model" section):
+use. What it is, and why (measured probes in docs/base-model.md):
 
 - InternVL architecture (``InternVLForConditionalGeneration``, a qwen2 text model), loaded like any
   checkpoint by ``AutoProcessor`` + ``AutoModelForImageTextToText``;
@@ -31,7 +31,7 @@ use. What it is, and why (measured probes in the README's "The base model" secti
   held-out world (``HELDOUT_SEED``) and of the current training world; the best held-out
   checkpoint is the one kept (stopping on the curve).
 
-The objective (README "The embedded base model", where each part was measured as a probe):
+The objective (docs/base-model.md, where each part was measured as a probe):
 soft coordinate targets (``--coord-sigma 15``: a Gaussian over the coordinate tokens), the dense
 "what is where" objective on the image tokens (``--aux-weight 1``, ``SceneMaps``, its head dropped
 at save time) and attention supervision (``--route-weight 1``, ``route_loss``: one head per text
@@ -65,11 +65,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from curate.convert import ConvertOptions
 from curate.models.backend import TransformersBackend
 from curate.models.sampling import completion_logits
 from curate.models.tinymodel import COORD_TOKENS, build_tiny
 from curate.samples import requests_for
-from curate.convert import ConvertOptions
 from curate.workspace import Workspace, write_file_atomic
 from pipelines import repro_data
 from pipelines.curate_sample import convert_entries
@@ -92,7 +92,7 @@ REFER_SETS = [(d, s) for d in DATASETS[:3] for s in SPLITS] + [("coda", "all")]
 
 def cpu_bf16(cpuinfo: str | None = None) -> bool:
     """Whether this CPU computes bf16 natively (AVX-512 BF16 or AMX): there bf16 autocast is faster
-    than fp32 (README: 0.80 against 0.87 s a step); without them (AVX2 only) torch emulates it and a
+    than fp32 (docs/base-model.md: 0.80 against 0.87 s a step); without them (AVX2 only) torch emulates it and a
     step is several times slower, so the build and the probes run fp32."""
     if cpuinfo is None:
         try:
@@ -185,7 +185,9 @@ def structured_init(model, tokenizer, std: float = 0.02) -> None:
 
 # ----------------------------------------------------------------------------------------------
 # data
-def world(work: Path, seed: int, quick: bool = False, corpus: str = "benchmark", refer_images: int = 200) -> list:
+def world(
+    work: Path, seed: int, quick: bool = False, corpus: str = "benchmark", refer_images: int = 200
+) -> list:
     """Every converted sample of the clean world ``seed`` of ``corpus`` (generated once): the
     benchmark's layout, or (``refer``) the grounding-only corpus of base-refer, whose COCO
     detection file is read without templated expressions (only human ones, as RefCOCO has)."""

@@ -32,7 +32,7 @@ import polars as pl
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-from curate.models.backend import EMBEDDED_BASE, load_backend
+from curate.models.backend import EMBEDDED_HOW, embedded_folder, load_backend
 from curate.models.budget import batch_budget
 from curate.models.protocol import GenConfig
 from curate.samples import requests_for
@@ -85,10 +85,11 @@ def _greedy(backend, examples: list, progress, label: str, max_new_tokens: int |
 
 
 def coverage(
-    backend, examples: list, g: int, max_new_tokens: int | None, seed: int, progress
+    backend, examples: list, g: int, max_new_tokens: int | None, seed: int, progress, temperature: float = 1.0
 ) -> dict[str, Any]:
-    """G answers per sample at temperature 1: shares with any IoU >= 0.5 and all IoU < 0.1.
-    ``max_new_tokens`` None: each batch's answer budget (curate/models/budget.py), as scoring does."""
+    """G answers per sample at ``temperature``: shares with any IoU >= 0.5 and all IoU < 0.1,
+    over every sample and per family (``by_family``: refer, driving). ``max_new_tokens`` None:
+    each batch's answer budget (curate/models/budget.py), as scoring does."""
     task = progress.add_task(f"G={g} on train", total=len(examples))
     best, worst_all = [], []
     for i in range(0, len(examples), 16):
@@ -96,7 +97,7 @@ def coverage(
         requests = requests_for(batch)
         gen = GenConfig(
             max_new_tokens=batch_budget(backend, requests, max_new_tokens),
-            temperature=1.0,
+            temperature=temperature,
             top_p=1.0,
             seed=seed,
         )
@@ -105,12 +106,52 @@ def coverage(
             best.append(max(ious) >= 0.5)
             worst_all.append(max(ious) < 0.1)
         progress.update(task, completed=min(len(examples), i + 16))
-    return {
-        "n": len(examples),
-        "g": g,
-        "share_any_iou_ge_0_5": float(np.mean(best)) if best else None,
-        "share_all_iou_lt_0_1": float(np.mean(worst_all)) if worst_all else None,
+
+    def shares(keep: list[bool]) -> dict[str, Any]:
+        b = [v for v, k in zip(best, keep, strict=True) if k]
+        w = [v for v, k in zip(worst_all, keep, strict=True) if k]
+        return {
+            "n": len(b),
+            "g": g,
+            "temperature": temperature,
+            "share_any_iou_ge_0_5": float(np.mean(b)) if b else None,
+            "share_all_iou_lt_0_1": float(np.mean(w)) if w else None,
+        }
+
+    fams = [("driving" if e.dataset in DRIVING else "refer") for e in examples]
+    out = shares([True] * len(examples))
+    out["by_family"] = {f: shares([x == f for x in fams]) for f in ("refer", "driving")}
+    return out
+
+
+# What the RefCOCO-pretrained ``base-refer`` never saw (repro_data.write_refer_corpus), as
+# predicates over a test sample and its latent truth: each row of the held-out table compares the
+# samples that have the factor with those that do not, within a family.
+HELD_OUT = {
+    "fog": lambda e, t: (t.get("fog") or 0.0) > 0,
+    "class name outside COCO's": lambda e, t: (e.category or "") not in repro_data.REFER_CORPUS_CATEGORIES,
+}
+
+
+def held_out_table(results: dict[str, list], examples: dict[str, Any], truth: dict[str, dict]) -> dict:
+    """{family: {factor: {"unseen": summary, "seen": summary}}} over the test results, plus the
+    road-camera frame itself (driving against refer) as ``frame``."""
+    rows = [(k.split("/")[0], r) for k, v in results.items() for r in v]
+    out: dict[str, Any] = {}
+    for fam, datasets in (("refer", REFER), ("driving", DRIVING)):
+        mine = [r for d, r in rows if d in datasets]
+        out[fam] = {}
+        for name, has in HELD_OUT.items():
+            flag = [has(examples[r.sample_id], truth.get(r.sample_id, {})) for r in mine]
+            out[fam][name] = {
+                "unseen": _summary([r for r, f in zip(mine, flag, strict=True) if f]),
+                "seen": _summary([r for r, f in zip(mine, flag, strict=True) if not f]),
+            }
+    out["frame"] = {
+        "unseen": _summary([r for d, r in rows if d in DRIVING]),
+        "seen": _summary([r for d, r in rows if d in REFER]),
     }
+    return out
 
 
 def run(
@@ -121,6 +162,7 @@ def run(
     quick: bool,
     console: Console,
     per_split: int = 0,
+    temperature: float = 1.0,
 ) -> dict:
     """The report's numbers; ``per_split`` > 0 evaluates a fixed draw of that many samples per split."""
     backend = load_backend(model, batch_size=32)
@@ -132,8 +174,10 @@ def run(
     entries = repro_data.write_benchmark(data, 1, sizes=dict(sizes))
     if not ws.db_path.exists():
         list(convert_entries(ws, entries))
-    truth = repro_data.sample_truth(ws, data / "latent.parquet").select("sample_id", "bucket")
-    bucket = dict(zip(truth["sample_id"], truth["bucket"], strict=True))
+    truth_df = repro_data.sample_truth(ws, data / "latent.parquet").select("sample_id", "bucket", "fog")
+    truth = {r["sample_id"]: r for r in truth_df.iter_rows(named=True)}
+    bucket = {k: r["bucket"] for k, r in truth.items()}
+    seen_examples: dict[str, Any] = {}
     out: dict[str, Any] = {
         "model": model,
         "fingerprint": backend.fingerprint,
@@ -146,6 +190,7 @@ def run(
         for d, splits in TEST_SPLITS.items():
             for s in splits:
                 ex = _examples(ws, d, s, per_split)
+                seen_examples.update((e.sample_id, e) for e in ex)
                 if ex:
                     results[f"{d}/{s}"] = _greedy(backend, ex, progress, f"{d}/{s}", max_new)
         out["test"] = {k: _summary(v) for k, v in results.items()}
@@ -163,9 +208,10 @@ def run(
         out["family"] = {f: _summary(pick(ds)) for f, ds in fam.items()}
         out["refer_val"] = _summary([r for d in REFER for r in results.get(f"{d}/val", [])])
         out["tertile"] = {f: {b: _summary(pick(ds, b)) for b in repro_data.BUCKETS} for f, ds in fam.items()}
+        out["held_out"] = held_out_table(results, seen_examples, truth)
         train = [e for d in (*REFER, *DRIVING) for e in _examples(ws, d, "train")]
         random.Random(0).shuffle(train)
-        out["train_g8"] = coverage(backend, train[:train_limit], 8, max_new, 0, progress)
+        out["train_g8"] = coverage(backend, train[:train_limit], 8, max_new, 0, progress, temperature)
         # a world the model never saw: the sample data of another seed, every split
         wdir = work / f"world-{world_seed}"
         wws = Workspace(wdir / "ws")
@@ -216,12 +262,33 @@ def markdown(res: dict) -> str:
         lines.append(
             f"| {b} | {_pct(r['acc50'])} | {_pct(r['miou'])} | {_pct(d['acc50'])} | {_pct(d['miou'])} |"
         )
+    if res.get("held_out"):
+        lines += [
+            "",
+            "| held-out factor | family | unseen n | unseen Acc@0.5 | unseen mIoU | seen n | seen Acc@0.5 | seen mIoU |",
+        ]
+        lines.append("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+        ho = res["held_out"]
+        cells = [(f, fam, ho[fam][f]) for fam in ("refer", "driving") for f in ho[fam]]
+        cells.append(("road-camera frame (driving vs refer)", "all", ho["frame"]))
+        for f, fam, m in cells:
+            u, s_ = m["unseen"], m["seen"]
+            lines.append(
+                f"| {f} | {fam} | {u['n']} | {_pct(u['acc50'])} | {_pct(u['miou'])} | {s_['n']} | "
+                f"{_pct(s_['acc50'])} | {_pct(s_['miou'])} |"
+            )
     g = res["train_g8"]
+    t = g.get("temperature", 1.0)
     lines += [
         "",
-        f"Train splits, G = {g['g']} at temperature 1, {g['n']} samples: "
+        f"Train splits, G = {g['g']} at temperature {t:g}, {g['n']} samples: "
         f"{_pct(g['share_any_iou_ge_0_5'])}% with an answer at IoU >= 0.5, "
-        f"{_pct(g['share_all_iou_lt_0_1'])}% with all answers below IoU 0.1.",
+        f"{_pct(g['share_all_iou_lt_0_1'])}% with all answers below IoU 0.1"
+        + "".join(
+            f"; {f} ({m['n']}): {_pct(m['share_any_iou_ge_0_5'])}% / {_pct(m['share_all_iou_lt_0_1'])}%"
+            for f, m in (g.get("by_family") or {}).items()
+        )
+        + ".",
         "",
     ]
     u = res["unseen_world"]
@@ -309,13 +376,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--world-seed", type=int, default=5)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument(
+        "--temperature", type=float, default=1.0, help="the G = 8 coverage's sampling temperature"
+    )
+    ap.add_argument(
         "--per-split", type=int, default=0, help="evaluate a fixed draw of N samples per split (0: all)"
     )
     a = ap.parse_args(argv)
     console = Console()
-    res = run(a.model, a.work, a.train_limit, a.world_seed, a.quick, console, a.per_split)
-    folder = EMBEDDED_BASE if a.model == "base" else Path(a.model)  # where a build.json may lie
-    out = a.out or (EMBEDDED_BASE if a.model == "base" else a.work)
+    res = run(a.model, a.work, a.train_limit, a.world_seed, a.quick, console, a.per_split, a.temperature)
+    embedded = a.model in EMBEDDED_HOW
+    folder = embedded_folder(a.model) if embedded else Path(a.model)  # where a build.json may lie
+    out = a.out or (folder if embedded else a.work)
     out.mkdir(parents=True, exist_ok=True)
     write_file_atomic(out / "competence.json", json.dumps(res, indent=1) + "\n")
     write_file_atomic(out / "competence.md", markdown(res))

@@ -128,13 +128,17 @@ def entries(out: Path) -> dict[str, dict[str, Any]]:
 
 
 # ----------------------------------------------------------------------------------------------
-# the grounding-only corpus of the ``base-refer`` model (README "The base-refer model")
+# the grounding-only corpus of the ``base-refer`` model (docs/base-model.md, "The base-refer model")
 
 REFER_CORPUS_VERSION = 1
 # what a RefCOCO-pretrained model has seen: COCO photographs' referring expressions and COCO's
 # detection classes on the same images; what it has not: road-camera frames (CODA / BDD100K
 # layouts), their corner-case classes and vocabulary, and fog
 REFER_CORPUS_CONDITIONS = {"p_fog": 0.0}
+# the class names its prompts use (COCO's, pipelines.synth.refer.COCO_CATS as drawn)
+REFER_CORPUS_CATEGORIES = frozenset(
+    name for cid, name, _ in refer.COCO_CATS if cid in set(refer.COCO_OF_KIND.values())
+)
 
 
 def write_refer_corpus(out: Path, seed: int, n_images: int) -> dict[str, dict[str, Any]]:
@@ -242,6 +246,7 @@ def sample_truth(ws: Workspace, latent_path: Path) -> pl.DataFrame:
         .max()
         .alias("weather"),
         pl.col("clutter").max(),
+        pl.col("fog").max(),
         pl.col("corrupted").any(),
         pl.col("noise").drop_nulls().unique().sort().str.join(",").alias("noise"),
     )

@@ -19,7 +19,7 @@ from curate.views import COOKBOOK, run_cookbook
 from curate.workspace import Workspace
 
 runner = CliRunner()
-README = Path(__file__).resolve().parents[1] / "README.md"
+SQL_DOC = Path(__file__).resolve().parents[1] / "docs" / "data-and-sql.md"
 
 
 @pytest.fixture(scope="module")
@@ -38,10 +38,10 @@ def test_each_cookbook_query_answers_on_the_sample_data(tiered, recipe):
     assert len(cols) >= 2
 
 
-def test_the_readme_shows_every_cookbook_query_verbatim():
-    text = README.read_text()
+def test_the_sql_docs_show_every_cookbook_query_verbatim():
+    text = SQL_DOC.read_text()
     for r in COOKBOOK:
-        assert f"```sql\n{r.sql}\n```" in text, f"README lacks the current SQL of {r.name}"
+        assert f"```sql\n{r.sql}\n```" in text, f"docs/data-and-sql.md lacks the current SQL of {r.name}"
 
 
 def test_difficulty_view_has_one_row_per_sample_with_the_latest_scores(tiered, tmp_path):

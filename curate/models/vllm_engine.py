@@ -49,7 +49,7 @@ PROTOCOL = 1
 REPO = Path(__file__).resolve().parents[2]
 VENV = REPO / ".venv-vllm"
 PYTHON_ENV = "CURATE_VLLM_PYTHON"  # another interpreter that has vllm (instead of .venv-vllm)
-INSTALL_HINT = "run `make vllm-env` (builds .venv-vllm, a few minutes; see the README's vLLM section)"
+INSTALL_HINT = "run `make vllm-env` (builds .venv-vllm, a few minutes; see docs/vllm.md)"
 SUPPRESS_BIAS = -100.0  # vLLM clamps logit_bias to [-100, 100]
 MAX_TEMPERATURE = 2.0  # vLLM refuses a higher one
 # A torchrun/accelerate rank's variables: vLLM would read them as its own distributed setup.

@@ -1,0 +1,349 @@
+"""`make gate`: does training teach? The gate of the reproduction, fixed before any schedule is compared.
+
+    python -m pipelines.gate [--work workspace/gate] [--out pipelines/results/gate] [--jobs N]
+                             [--quick] [--select-only]
+
+From the grounding-stage checkpoint of the RefCOCO-pretrained ``base-refer`` (the paper's order:
+grounding stage on the RefCOCO family, then the driving data), GRPO with random mixing and SFT on
+the same driving train prompts must each lift driving **val** mIoU (CODA + BDD100K val) by at
+least ``MIN_GAIN`` over that checkpoint, by more than ``Z`` standard errors. The rule
+(``verdict``) and its thresholds are written here and tested before the run they judge.
+
+Order of work (every step resumable, as ``pipelines.reproduce``, whose phases it reuses):
+
+1. data        the benchmark (seed 1), converted;
+2. grounding   GRPO from ``base-refer`` on the RefCOCO-family train splits: the start;
+3. start       greedy evaluation of the start on the val splits;
+4. selection   one seed (0) per candidate budget (``CANDIDATES``: lr, temperature, KL beta, and the
+               SFT lr), on val only; the best GRPO and the best SFT candidate by driving val mIoU;
+5. gate        the chosen budgets on fresh seeds (``GATE_SEEDS``: 1, 2, 3; never the selection's
+               seed 0), each evaluated on val; ``gate.json`` and ``gate.md``.
+
+Random mixing here is every driving train sample in one pool, drawn uniformly (no scoring, no
+tiers: the gate asks whether the trainer teaches, not whether the curriculum helps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+from rich.console import Console
+
+from curate.manifest import ManifestConfig, build, write
+from curate.models.backend import load_backend
+from curate.workspace import Workspace
+from pipelines import reproduce as rp
+from pipelines.repro_metrics import per_sample
+from train.data import samples_of
+
+MIN_GAIN = 0.05  # driving val mIoU, a fraction: 5 points
+Z = 3.0  # standard errors the gain must exceed
+N_BOOT = 2000
+GATE_SEEDS = (1, 2, 3)
+SELECTION_SEED = 0
+RANDOM_PLAN = "random-mixing"
+# the GRPO candidates, one knob at a time from the first (the reproduction's default budget was
+# 120 steps x 4 prompts at lr 2e-4: issue 27 found its step too large and its budget too small)
+GRPO_DEFAULT = {"lr": 5e-5, "temperature": 1.0, "beta": 0.04}
+CANDIDATES: tuple[dict[str, Any], ...] = (
+    GRPO_DEFAULT,
+    {**GRPO_DEFAULT, "lr": 2e-5},
+    {**GRPO_DEFAULT, "lr": 1.5e-4},
+    {**GRPO_DEFAULT, "temperature": 0.7},
+    {**GRPO_DEFAULT, "beta": 0.0},
+)
+SFT_CANDIDATES: tuple[float, ...] = (5e-5, 2e-4)
+
+GATE = rp.Settings(
+    base_model="base-refer",
+    seeds=GATE_SEEDS,
+    steps=600,
+    batch_size=64,  # 8 prompts x G = 8 a step: 4,800 prompt visits a run
+    micro_batch_size=32,
+    grad_var_every=0,
+)
+QUICK = replace(
+    rp.QUICK, base_model="tiny", seeds=(1,), steps=4, batch_size=16, micro_batch_size=16, grad_var_every=0
+)
+
+
+# ----------------------------------------------------------------------------------------------
+# the rule
+
+
+def paired_gain(
+    start: np.ndarray, runs: np.ndarray, n_boot: int = N_BOOT, seed: int = 0
+) -> tuple[float, float]:
+    """(gain, its standard error) of ``runs`` [S, n] (per-sample IoU of S seeds) over ``start`` [n]
+    (the same n samples): gain = mean over seeds and samples of (run - start). The standard error
+    is the spread of that mean under a paired bootstrap that resamples the samples (the same draw
+    for every seed and the start) and the seeds, so it counts both the test set's noise and the
+    seeds'."""
+    start, runs = np.asarray(start, dtype=float), np.asarray(runs, dtype=float)
+    if runs.ndim != 2 or runs.shape[1] != start.shape[0] or start.shape[0] == 0:
+        raise ValueError(f"runs must be [seeds, {start.shape[0]}] over the start's samples, got {runs.shape}")
+    diff = runs - start[None, :]  # [S, n]
+    gain = float(diff.mean())
+    rng = np.random.default_rng(seed)
+    s, n = diff.shape
+    boots = np.empty(n_boot)
+    for b in range(n_boot):
+        rows = rng.integers(0, s, s)
+        cols = rng.integers(0, n, n)
+        boots[b] = diff[np.ix_(rows, cols)].mean()
+    return gain, float(boots.std(ddof=1))
+
+
+def verdict(start: np.ndarray, runs: np.ndarray, min_gain: float = MIN_GAIN, z: float = Z) -> dict[str, Any]:
+    """One arm's gate: passes when its gain is at least ``min_gain`` and more than ``z`` standard
+    errors (``paired_gain``)."""
+    gain, se = paired_gain(start, runs)
+    return {
+        "gain": gain,
+        "se": se,
+        "seeds": int(np.asarray(runs).shape[0]),
+        "passed": bool(gain >= min_gain and gain > z * se),
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# the runs
+
+
+def random_manifest(work: Path, s: rp.Settings) -> dict[str, Any]:
+    """Every driving train sample in one pool per dataset, one stage: random mixing without tiers
+    (written with the manifest writer's own ``build``, like the grounding stage's)."""
+    ws = Workspace(work / "ws")
+    rows = pl.DataFrame([asdict(e) for e in samples_of(ws, [(d, "train") for d in rp.DRIVING])])
+    rows = rows.with_columns(
+        tier=pl.lit("medium"),
+        s_diff=pl.lit(0.5),
+        kept=pl.lit(True),
+        filter_reason=pl.lit(None, pl.String),
+        pool=pl.col("dataset"),
+        rank=(pl.int_range(pl.len()).over("dataset") + 1).cast(pl.Int64),
+    ).drop("stage", "weight")
+    cfg = ManifestConfig(
+        schedule="full",
+        stages=1,
+        datasets=rp.DRIVING,
+        grounding_datasets=(),
+        grounding_steps=0,
+        primary="coda",
+        total_steps=s.steps,
+        recompose_every=s.steps,
+    )
+    source = {"tiers": "none: random mixing over every driving train sample"}
+    return rp._keep(work, RANDOM_PLAN, write(ws, build(rows, cfg, source)))
+
+
+def driving_iou(path: str | Path) -> pl.DataFrame:
+    """sample_id, iou of the driving (CODA + BDD100K) samples of an evaluation file."""
+    return per_sample(path).filter(pl.col("dataset").is_in(list(rp.DRIVING))).select("sample_id", "iou")
+
+
+def _stack(start: pl.DataFrame, paths: list[str]) -> np.ndarray:
+    """[S, n] IoU of each evaluation, in the start's sample order."""
+    rows = []
+    for p in paths:
+        df = start.select("sample_id").join(driving_iou(p), on="sample_id", how="left")
+        if df["iou"].null_count():
+            raise ValueError(f"{p}: misses driving val samples the start was evaluated on")
+        rows.append(df["iou"].to_numpy())
+    return np.stack(rows)
+
+
+def candidate_name(kind: str, knobs: dict[str, Any], seed: int) -> str:
+    return f"gate-{kind}-" + "-".join(f"{k}{v:g}" for k, v in sorted(knobs.items())) + f"-s{seed}"
+
+
+def grpo_job(knobs: dict[str, Any], seed: int) -> rp.Job:
+    over = {k: v for k, v in knobs.items() if k in ("lr", "beta", "iou_weight")}
+    return rp.Job(candidate_name("grpo", knobs, seed), "grpo", RANDOM_PLAN, seed, over, evals=("val",))
+
+
+def settings_for(s: rp.Settings, knobs: dict[str, Any]) -> rp.Settings:
+    """The run's settings: the knobs ``rp.run_job`` reads from Settings (temperature, SFT lr)."""
+    extra = {k: v for k, v in knobs.items() if k in ("temperature", "sft_lr")}
+    return replace(s, **extra)
+
+
+def run_jobs(work: Path, s: rp.Settings, todo: list[tuple[rp.Job, rp.Settings]], n_jobs: int, console, phase):
+    """Each (job, settings) through ``rp.train_all`` grouped by settings (its pool takes one)."""
+    out: dict[str, Any] = {}
+    groups: dict[str, tuple[rp.Settings, list[rp.Job]]] = {}
+    for job, js in todo:
+        groups.setdefault(json.dumps(asdict(js), sort_keys=True, default=str), (js, []))[1].append(job)
+    for js, jobs in groups.values():
+        out |= rp.train_all(work, js, jobs, n_jobs, console, phase)
+    return out
+
+
+def start_eval(work: Path, s: rp.Settings) -> str:
+    """The grounding checkpoint's greedy evaluation on the val splits (the gate's start row)."""
+    path = work / "evals" / "start-val.json"
+    if not path.exists():
+        backend = load_backend(str(rp.grounding_model(work)), batch_size=s.eval_batch)
+        rp._evaluate(backend, Workspace(work / "ws"), s, "val", path)
+    return str(path)
+
+
+def sft_job(knobs: dict[str, Any], seed: int) -> rp.Job:
+    return rp.Job(candidate_name("sft", knobs, seed), "sft", RANDOM_PLAN, seed, evals=("val",))
+
+
+def gate(
+    s: rp.Settings,
+    work: Path,
+    out: Path,
+    n_jobs: int,
+    console: Console,
+    select_only: bool = False,
+    candidates: tuple[dict[str, Any], ...] = CANDIDATES,
+    sft_lrs: tuple[float, ...] = SFT_CANDIDATES,
+) -> int:
+    t0 = time.perf_counter()
+    work.mkdir(parents=True, exist_ok=True)
+    mine = json.loads(json.dumps({"settings": asdict(s), "candidates": candidates, "sft_lrs": sft_lrs}))
+    settings_file = work / "gate-settings.json"
+    if settings_file.exists() and json.loads(settings_file.read_text()) != mine:
+        console.print(f"[red]{work}: made with other settings; remove it or pass another --work")
+        return 2
+    rp._write_json(settings_file, mine)
+    rp.prepare(work, s, console)
+    rp.grounding_manifest(work, s)
+    ground = rp.train_all(work, s, rp.grounding_jobs(s)[:1], n_jobs, console, "grounding stage")
+    if "error" in ground[rp.GROUNDING_RUN]:
+        console.print(f"[red]the grounding stage failed: {ground[rp.GROUNDING_RUN]['error']}")
+        return 1
+    random_manifest(work, s)
+    start_path = start_eval(work, s)
+    start = driving_iou(start_path)
+    start_miou = float(start["iou"].mean())
+
+    # selection: seed 0 only, val only
+    sft_knobs = [{"sft_lr": lr} for lr in sft_lrs]
+    grpo_sel = [(grpo_job(k, SELECTION_SEED), settings_for(s, k)) for k in candidates]
+    sft_sel = [(sft_job(k, SELECTION_SEED), settings_for(s, k)) for k in sft_knobs]
+    res = run_jobs(work, s, grpo_sel + sft_sel, n_jobs, console, "selection (seed 0, val)")
+    failed = sorted(k for k, v in res.items() if "error" in v)
+    if failed:
+        console.print(f"[red]{len(failed)} selection run(s) failed: {', '.join(failed)}")
+        return 1
+
+    def miou(job: rp.Job) -> float:
+        return float(driving_iou(res[job.name]["evals"]["val"])["iou"].mean())
+
+    grpo_rows = [{**k, "val_driving_miou": miou(j)} for (j, _), k in zip(grpo_sel, candidates, strict=True)]
+    sft_rows = [{**k, "val_driving_miou": miou(j)} for (j, _), k in zip(sft_sel, sft_knobs, strict=True)]
+    # the best on val; a tie goes to the earlier candidate
+    chosen = candidates[max(range(len(grpo_rows)), key=lambda i: (grpo_rows[i]["val_driving_miou"], -i))]
+    chosen_sft = sft_knobs[max(range(len(sft_rows)), key=lambda i: (sft_rows[i]["val_driving_miou"], -i))]
+    record: dict[str, Any] = {
+        "model": load_backend(s.base_model).fingerprint,
+        "start_val_driving_miou": start_miou,
+        "n_val_driving": start.height,
+        "rule": {"min_gain": MIN_GAIN, "z": Z, "se": "paired bootstrap over val samples and seeds"},
+        "selection": {"seed": SELECTION_SEED, "grpo": grpo_rows, "sft": sft_rows},
+        "budget": {
+            "steps": s.steps,
+            "prompts_per_step": s.prompts_per_step,
+            "group_size": s.group_size,
+            **{k: chosen[k] for k in ("lr", "temperature", "beta")},
+            "sft_lr": chosen_sft["sft_lr"],
+        },
+    }
+    if not select_only:
+        todo = [(grpo_job(chosen, seed), settings_for(s, chosen)) for seed in s.seeds]
+        todo += [(sft_job(chosen_sft, seed), settings_for(s, chosen_sft)) for seed in s.seeds]
+        res = run_jobs(work, s, todo, n_jobs, console, "gate (fresh seeds, val)")
+        failed = sorted(k for k, v in res.items() if "error" in v)
+        if failed:
+            console.print(f"[red]{len(failed)} gate run(s) failed: {', '.join(failed)}")
+            return 1
+        arms = {}
+        for kind in ("grpo", "sft"):
+            paths = [res[j.name]["evals"]["val"] for j, _ in todo if j.kind == kind]
+            runs = _stack(start, paths)
+            arms[kind] = verdict(start["iou"].to_numpy(), runs) | {"miou": float(runs.mean())}
+        record |= {
+            "grpo_val_driving_miou": arms["grpo"]["miou"],
+            "sft_val_driving_miou": arms["sft"]["miou"],
+            "grpo_se": arms["grpo"]["se"],
+            "sft_se": arms["sft"]["se"],
+            "arms": arms,
+            "passed": all(a["passed"] for a in arms.values()),
+        }
+    record["seconds"] = time.perf_counter() - t0
+    out.mkdir(parents=True, exist_ok=True)
+    rp._write_json(out / "gate.json", record)
+    (out / "gate.md").write_text(markdown(record))
+    console.print(markdown(record), highlight=False)
+    return 0
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f}"
+
+
+def markdown(r: dict[str, Any]) -> str:
+    b = r["budget"]
+    lines = [
+        f"Gate on `base-refer` ({r['model'][:12]}): driving val mIoU ({r['n_val_driving']} samples), "
+        f"{b['steps']} steps x {b['prompts_per_step']} prompts (G = {b['group_size']}); passes at a gain of "
+        f">= {_pct(r['rule']['min_gain'])} points and > {r['rule']['z']:g} SE",
+        "",
+        "| run | lr | temperature | beta | driving val mIoU | gain | SE | passed |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+        f"| grounding checkpoint (start) | | | | {_pct(r['start_val_driving_miou'])} | | | |",
+    ]
+    for row in r["selection"]["grpo"]:
+        lines.append(
+            f"| selection: GRPO random, seed 0 | {row['lr']:g} | {row['temperature']:g} | {row['beta']:g} | "
+            f"{_pct(row['val_driving_miou'])} | {_pct(row['val_driving_miou'] - r['start_val_driving_miou'])} | | |"
+        )
+    for row in r["selection"]["sft"]:
+        lines.append(
+            f"| selection: SFT, seed 0 | {row['sft_lr']:g} | | | {_pct(row['val_driving_miou'])} | "
+            f"{_pct(row['val_driving_miou'] - r['start_val_driving_miou'])} | | |"
+        )
+    for kind, label in (("grpo", "GRPO random"), ("sft", "SFT")):
+        a = (r.get("arms") or {}).get(kind)
+        if a:
+            lr = b["lr"] if kind == "grpo" else b["sft_lr"]
+            lines.append(
+                f"| gate: {label}, {a['seeds']} fresh seeds | {lr:g} | | | {_pct(a['miou'])} | "
+                f"{_pct(a['gain'])} | {_pct(a['se'])} | {'yes' if a['passed'] else 'no'} |"
+            )
+    if "passed" in r:
+        lines += ["", f"Gate {'met' if r['passed'] else 'not met'}."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m pipelines.gate", description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="tiny benchmark and model, a few steps (tests)")
+    ap.add_argument("--work", type=Path, default=None, help="default workspace/gate[-quick]")
+    ap.add_argument(
+        "--out", type=Path, default=None, help="default pipelines/results/gate, or <work>/results"
+    )
+    ap.add_argument("--jobs", type=int, default=2, help="runs at a time")
+    ap.add_argument("--select-only", action="store_true", help="stop after the selection runs")
+    a = ap.parse_args(argv)
+    s = QUICK if a.quick else GATE
+    work = a.work or Path("workspace") / ("gate-quick" if a.quick else "gate")
+    out = a.out or (work / "results" if a.quick else Path("pipelines") / "results" / "gate")
+    cands = (CANDIDATES[:2], SFT_CANDIDATES[:1]) if a.quick else (CANDIDATES, SFT_CANDIDATES)
+    return gate(s, work, out, a.jobs, Console(stderr=True), a.select_only, *cands)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
