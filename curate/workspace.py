@@ -16,6 +16,7 @@ from pathlib import Path
 
 import duckdb
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 import data_schemas as ds
@@ -82,9 +83,9 @@ class Workspace:
         """Replace the rows of ``dataset`` x ``splits`` in its Parquet files and in DuckDB.
 
         Rows of other splits of the same dataset (converted by an earlier run) are kept, so
-        ``convert coda --root CODA/val`` then ``--root CODA/test`` accumulate. Parquet files are
-        written to temporary names and renamed only when all are complete; the DuckDB update is one
-        transaction.
+        ``convert coda --root CODA/val`` then ``--root CODA/test`` accumulate; ``convert_runs`` is a
+        history and only ever appended to. Parquet files are written to temporary names and renamed
+        only when all are complete; the DuckDB update is one transaction.
         """
         splits = sorted(set(splits))
         merged: dict[str, pa.Table] = {}
@@ -94,18 +95,7 @@ class Workspace:
             path = self.table_path(dataset, name)
             if path.exists():
                 old = read_parquet(path, schema)
-                keep = pa.compute.invert(
-                    pa.compute.fill_null(
-                        pa.compute.is_in(old.column("split"), pa.array(splits, pa.string())), False
-                    )
-                )
-                if name == "convert_runs":  # one row covers several splits: "train+val"
-                    keep = pa.array(
-                        [not set(v.split("+")) & set(splits) for v in old.column("split").to_pylist()]
-                    )
-                if name == "rejects":  # whole-file rejects (split null) of this dataset are replaced too
-                    keep = pa.compute.and_(keep, pa.compute.is_valid(old.column("split")))
-                new = pa.concat_tables([old.filter(keep), new])
+                new = pa.concat_tables([old.filter(_kept(name, old.column("split"), splits)), new])
             merged[name] = new
         staged: list[tuple[Path, str]] = []
         try:  # every file staged, then the database, then the renames: a failure on the way (disk
@@ -119,6 +109,32 @@ class Workspace:
         finally:
             for tmp, _ in staged:
                 tmp.unlink(missing_ok=True)
+
+    def replaced_rows(self, dataset: str, splits: Iterable[str]) -> dict[str, int]:
+        """The rows per table that ``replace_dataset(dataset, splits, ...)`` would replace now."""
+        splits = sorted(set(splits))
+        out = {}
+        for name in ds.PER_DATASET:
+            path = self.table_path(dataset, name)
+            if name != "convert_runs" and path.exists():
+                col = read_parquet(path, ds.TABLES[name], columns=["split"]).column("split")
+                out[name] = len(col) - (pc.sum(_kept(name, col, splits)).as_py() or 0)
+        return {n: k for n, k in out.items() if k}
+
+    def read_table(self, dataset: str, name: str) -> pa.Table | None:
+        """One of a dataset's tables, or None before its first conversion."""
+        path = self.table_path(dataset, name)
+        return read_parquet(path, ds.TABLES[name]) if path.exists() else None
+
+
+def _kept(name: str, split: pa.ChunkedArray, splits: list[str]) -> pa.Array:
+    """Which rows of a dataset's table a conversion of ``splits`` keeps."""
+    if name == "convert_runs":  # the history
+        return pa.array([True] * len(split))
+    keep = pc.invert(pc.fill_null(pc.is_in(split, pa.array(splits, pa.string())), False))
+    if name == "rejects":  # whole-file rejects (split null) of this dataset are replaced too
+        keep = pc.and_(keep, pc.is_valid(split))
+    return keep
 
 
 def _recreate_derived(con: duckdb.DuckDBPyConnection) -> None:
@@ -217,9 +233,17 @@ def _os_reason(e: OSError) -> str:
     return e.strerror or str(e).splitlines()[0] or type(e).__name__
 
 
-def read_parquet(path: Path, schema: pa.Schema) -> pa.Table:
+def read_parquet(path: Path, schema: pa.Schema, columns: list[str] | None = None) -> pa.Table:
+    """A table file conformed to ``schema`` (or only ``columns`` of it); nullable columns an older
+    version did not write yet read as null."""
     try:
-        return ds.conform(pq.read_table(path), schema)
+        if columns is not None:
+            return pq.read_table(path, columns=columns)
+        table = pq.read_table(path)
+        for field in schema:
+            if field.nullable and field.name not in table.column_names:
+                table = table.append_column(field.name, pa.nulls(table.num_rows, field.type))
+        return ds.conform(table, schema)
     except (pa.ArrowException, OSError, ValueError) as e:
         raise WorkspaceError(
             f"{path}: unreadable or not a {schema.metadata[b'table'].decode()} table: {e}"

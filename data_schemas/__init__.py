@@ -126,6 +126,9 @@ CONVERT_RUNS = _schema(
         _f("n_rejected", pa.int64(), False),
         _f("rejected_by_reason", S, False),  # JSON object reason -> count
         _f("options", S, False),  # JSON of the conversion options
+        # appended history (rows are never deleted): the latest run per (dataset, split) is current
+        _f("format", S),  # the reader (`curate convert FORMAT`); ``dataset`` is the name rows land under
+        _f("replaced", S),  # JSON: rows per table this run replaced, and the runs that wrote them
     ],
 )
 
@@ -273,7 +276,8 @@ TABLES: dict[str, pa.Schema] = {
     )
 }
 
-# Tables whose rows belong to one dataset: a conversion replaces exactly its dataset's rows.
+# Tables whose rows belong to one dataset: a conversion replaces exactly its dataset's rows
+# (of the splits it holds), except ``convert_runs``, the history it appends to.
 PER_DATASET = ("images", "objects", "samples", "rejects", "convert_runs")
 
 

@@ -180,11 +180,11 @@ def test_ignored_classes_crowd_and_ignored_attributes(tmp_path):
     assert ground["car"]["object_ids"] == ["bdd100k/val/a.jpg#a.jpg:5"]
 
 
-def test_unknown_category_is_rejected_by_the_core_and_named_in_notes(tmp_path):
+def test_unknown_category_is_rejected_by_the_core_and_named_with_its_count(tmp_path):
     labels = [label("traffic cone", (10, 10, 20, 20), id="0"), label("car", (30, 10, 60, 40), id="1")]
     res = bdd(write(tmp_path / "det_val.json", [frame("a.jpg", labels)]))
     assert reasons(res) == {"a.jpg:0": "unknown_category"}
-    assert res.notes == {"unknown_category:traffic cone": 1}
+    assert res.unknown_categories == {"traffic cone": 1}  # the core's count, for every reader
     balanced(res)
 
 

@@ -107,17 +107,25 @@ def frames_of(path: Path) -> tuple[list[dict], dict | None]:
     return data, None
 
 
-def det_class(name: str) -> str | None:
+def declared(path: Path) -> set[str]:
+    """The category names a Scalabel file declares in ``config.categories`` (flat here)."""
+    data = json.loads(path.read_text())
+    cats = (data.get("config") or {}).get("categories") or [] if isinstance(data, dict) else []
+    return {c["name"] for c in cats}
+
+
+def det_class(name: str, known: set[str] = frozenset()) -> str | None:
     n = " ".join(name.lower().split())
     if n in IGNORED:
         return IGNORED[n]
-    n = LEGACY.get(n, n)
-    return n if n in DET_CLASSES else None
+    d = LEGACY.get(n, n)
+    return d if d in DET_CLASSES else n if n in known else None
 
 
 def expected_bdd(path: Path) -> dict:
     """Records and rejects a BDD100K/Scalabel file must give, read from the file."""
     frames, _ = frames_of(path)
+    known = declared(path)
     image_names = [(f.get("videoName") or f.get("video_name"), f["name"], f.get("url")) for f in frames]
     repeated = {i for i, key in enumerate(image_names) if key in image_names[:i]}
     labels = [(i, lab) for i, f in enumerate(frames) for lab in (f.get("labels") or [])]
@@ -128,13 +136,13 @@ def expected_bdd(path: Path) -> dict:
             reasons[("object", "no_box2d")] += 1
         elif i in repeated:
             reasons[("object", "image_rejected")] += 1
-        elif det_class(lab["category"]) is None:
+        elif det_class(lab["category"], known) is None:
             reasons[("object", "unknown_category")] += 1
         elif box["x2"] <= box["x1"] or box["y2"] <= box["y1"]:
             reasons[("object", "degenerate_box")] += 1
     if repeated:
         reasons[("image", "duplicate_id")] = len(repeated)
-    return dict(images=len(frames), objects=len(labels), reasons=reasons, labels=labels)
+    return dict(images=len(frames), objects=len(labels), reasons=reasons, labels=labels, known=known)
 
 
 BDD_FILES = {
@@ -164,7 +172,11 @@ def test_bdd_and_scalabel_files(name):
     assert res.counts["object"]["in"] == want["objects"]
     assert by_reason(res) == want["reasons"]
     # boxes: the first and the last labelled box of the file, as they are (exclusive edges, no +1)
-    boxes = [(lab["box2d"], det_class(lab["category"])) for _, lab in want["labels"] if lab.get("box2d")]
+    boxes = [
+        (lab["box2d"], det_class(lab["category"], want["known"]))
+        for _, lab in want["labels"]
+        if lab.get("box2d")
+    ]
     kept = {(tuple(o["bbox"]), o["category"]) for o in res.objects.to_pylist()}
     for b, category in (boxes[0], boxes[-1]):
         if category is not None:
@@ -222,7 +234,10 @@ def test_scalabel_specifics():
     res = convert("bdd100k", ann=kitti, options=NO_CHECK)  # each frame has its own size
     sizes = {f["url"]: (f["size"]["width"], f["size"]["height"]) for f in frames}
     assert {i["file_name"]: (i["width"], i["height"]) for i in res.images.to_pylist()} == sizes
-    assert [d["source_category"] for d in details(res, "unknown_category")] == ["cyclist", "cyclist"]
+    # KITTI's cyclist is no det_20 class, but the file declares it in config.categories: known
+    assert "cyclist" in declared(kitti) and not details(res, "unknown_category")
+    n_cyclists = sum(lab["category"] == "cyclist" for f in frames for lab in f["labels"] or [])
+    assert res.objects.column("category").to_pylist().count("cyclist") == n_cyclists == 2
 
     urls = REAL / "scalabel/image_list_with_auto_labels.json"
     frames, _ = frames_of(urls)

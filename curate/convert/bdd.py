@@ -11,8 +11,9 @@ Decisions (formats.md):
   adds 1; the older BDD converter does not). A zero-width box (x1 == x2) is ``degenerate_box``.
 - Categories: the 10 det_20 classes; legacy names bike, motor, person, van, caravan are mapped;
   ``other person`` / ``other vehicle`` / ``trailer`` become pedestrian / car / truck with
-  ``ignored=True``. Any other category with a box becomes null (the core rejects it as
-  ``unknown_category``; the name is counted in ``notes``).
+  ``ignored=True``. The categories a Scalabel file declares in ``config.categories`` (KITTI's
+  ``cyclist``; nested ``subcategories`` included) are known under their own names. Any other
+  category with a box becomes null (the core rejects it as ``unknown_category``, the name kept).
 - Labels without ``box2d`` (lane, drivable area) are rejected ``no_box2d`` so they are counted;
   a frame without ``labels`` is an image with no objects.
 - Attribute keys (label ``occluded``/``truncated``/``crowd``/``ignored``, frame
@@ -118,6 +119,7 @@ class Frame(msgspec.Struct):
 
 class Config(msgspec.Struct):
     imageSize: Size | None = None
+    categories: Any = None  # [{name, subcategories}]: read leniently (declared_categories)
 
 
 class FrameSet(msgspec.Struct):  # Scalabel's dataset wrapper {"frames": [...], "config": ...}
@@ -132,15 +134,33 @@ _DECODER = msgspec.json.Decoder(list[Frame] | FrameSet)
 # categories and attributes
 
 
-def map_category(raw: Any) -> tuple[str | None, bool]:
-    """(det_20 class or None, ignored) for a BDD category name of either release."""
+def map_category(raw: Any, declared: frozenset[str] = frozenset()) -> tuple[str | None, bool]:
+    """(category or None, ignored) for a BDD category name of either release: a det_20 class, else
+    a category the file declares."""
     name = normalise_category(raw)
     if name is None:
         return None, False
     if name in IGNORED_CLASSES:
         return IGNORED_CLASSES[name], True
-    name = LEGACY_NAMES.get(name, name)
-    return (name, False) if name in DET_CLASSES else (None, False)
+    det = LEGACY_NAMES.get(name, name)
+    if det in DET_CLASSES:
+        return det, False
+    return (name, False) if name in declared else (None, False)
+
+
+def declared_categories(config: Config | None) -> frozenset[str]:
+    """Every category name of Scalabel's ``config.categories`` tree (anything else in it is skipped)."""
+    names: set[str] = set()
+    todo = [config.categories] if config is not None else []
+    while todo:
+        node = todo.pop()
+        if isinstance(node, list):
+            todo.extend(node)
+        elif isinstance(node, dict):
+            if (name := normalise_category(node.get("name"))) is not None:
+                names.add(name)
+            todo.append(node.get("subcategories"))
+    return frozenset(names)
 
 
 def _lower_keys(attrs: dict[str, Any], wanted: tuple[str, ...]) -> dict[str, Any]:
@@ -214,6 +234,7 @@ def _collect(
     split: str,
     image_size: tuple[float, float] | None,
     files: _Files,
+    declared: frozenset[str] = frozenset(),
 ) -> None:
     """Append every frame and box to ``col`` (one pass; columns that are constant or nearly so are
     filled in bulk afterwards)."""
@@ -286,10 +307,8 @@ def _collect(
             cat = lab.category
             m = cats.get(cat)
             if m is None:
-                m = cats[cat] = map_category(cat)
+                m = cats[cat] = map_category(cat, declared)
             category, ignored = m
-            if category is None:
-                col.notes[f"unknown_category:{cat}"] += 1
             if lab.score is not None:
                 scored += 1
             occ = trunc = None
@@ -339,21 +358,25 @@ def _collect(
 # the generic path: only when the typed decode met a record of the wrong shape
 
 
-def _config_size(data: dict) -> Size | None:
+def _config(data: dict) -> Config | None:
     config = data.get("config")
+    if not isinstance(config, dict):
+        return None
     try:
-        return msgspec.convert(config, Config).imageSize if isinstance(config, dict) else None
-    except msgspec.ValidationError:
-        return None  # a config.imageSize that is not {width, height}: frames need their own
+        return msgspec.convert(config, Config)
+    except msgspec.ValidationError:  # a config.imageSize that is not {width, height}: frames need their own
+        return Config(categories=config.get("categories"))
 
 
-def _validated_frames(col: Collector, data: Any, source: str, split: str) -> tuple[list[Frame], Size | None]:
+def _validated_frames(
+    col: Collector, data: Any, source: str, split: str
+) -> tuple[list[Frame], Config | None]:
     """Check each raw frame and label on its own; bad ones are rejected with the reason and the
     decoder's message, the rest become typed frames for ``_collect``. Also returns the file's
-    ``config.imageSize``."""
-    size = None
+    ``config``."""
+    config = None
     if isinstance(data, dict) and isinstance(data.get("frames"), list):
-        data, size = data["frames"], _config_size(data)
+        data, config = data["frames"], _config(data)
     if isinstance(data, dict) and "name" in data:
         raise ConvertError(
             f'{source}: expected a list of frames (or {{"frames": [...]}}), got one bare frame '
@@ -391,7 +414,7 @@ def _validated_frames(col: Collector, data: Any, source: str, split: str) -> tup
                     typed.append(_SKIP)
             fr.labels = typed
         frames.append(fr)
-    return frames, size
+    return frames, config
 
 
 # ----------------------------------------------------------------------------------------------
@@ -484,7 +507,7 @@ def _image_size(image_size: Any) -> tuple[float, float] | None:
     return vals[0], vals[1]  # type: ignore[return-value]
 
 
-def _frames(col: Collector, path: Path, source: str, split: str) -> tuple[list[Frame], Size | None]:
+def _frames(col: Collector, path: Path, source: str, split: str) -> tuple[list[Frame], Config | None]:
     """The frames of one labels file, typed (the fast path) or validated one by one."""
     data = read_file_bytes(path)
     try:
@@ -506,7 +529,7 @@ def _frames(col: Collector, path: Path, source: str, split: str) -> tuple[list[F
         del data
         return _validated_frames(col, generic, source, split)
     if isinstance(decoded, FrameSet):
-        return decoded.frames, decoded.config.imageSize if decoded.config else None
+        return decoded.frames, decoded.config
     return decoded, None
 
 
@@ -549,9 +572,10 @@ def read_bdd(
     try:
         for path in files:
             source = path.name if not ann.is_dir() else f"{ann.name}/{path.name}"
-            frames, config_size = _frames(col, path, source, split)
+            frames, config = _frames(col, path, source, split)
+            config_size = config.imageSize if config else None
             file_size = (config_size.width, config_size.height) if config_size else size
-            _collect(col, frames, source, split, file_size, shared)
+            _collect(col, frames, source, split, file_size, shared, declared_categories(config))
     finally:
         if enabled:
             gc.enable()

@@ -4,7 +4,7 @@ A reader (one module per source format) only translates the publisher's file int
 ``Collector``: images, objects (boxes already xyxy pixels of the original image, not yet checked)
 and human expressions. Every keep-or-reject decision is made here, once, vectorised with polars
 (a 1.2M-box BDD100K file validates in a second or two). The rules, in the order they are tried
-(the first failing one names the reject), are the README's table "Validation rules"; each
+(the first failing one names the reject), are the table "Validation rules" in docs/curation.md; each
 rejected row keeps its raw record. Before anything is written, every kind must balance:
 records in = records out + records rejected.
 """
@@ -38,10 +38,14 @@ class ConvertOptions:
     check_images: bool = True  # stat every image file (and read sizes the labels lack)
     templated: bool = True  # detection datasets: also emit templated ``rec`` samples
     image_size: tuple[float, float] | None = None  # (w, h) of every image whose labels lack a size
+    # --category-map: source name -> project category, or IGNORE (the class becomes ignored_category)
+    category_map: dict[str, str] | None = None
 
     def as_json(self) -> str:
         return json.dumps(self.__dict__, sort_keys=True)
 
+
+IGNORE = "ignore"  # a category-map value: drop that class as counted rejects
 
 IMAGE_COLS = ("source", "source_id", "split", "file_name", "width", "height", "weather", "timeofday", "scene")
 OBJECT_COLS = (
@@ -109,6 +113,12 @@ class Collector:
         self.notes: Counter[str] = Counter()  # informational counts (e.g. labels without box2d)
         self.messages: list[str] = []  # lines for the user: which file was read, fallbacks taken
 
+    def rename(self, name: str) -> None:
+        """Land the rows under another dataset name (``--name``), the rejects already made included."""
+        self.dataset = name
+        for r in self.rejects:
+            r["dataset"] = name
+
     def add_image(self, **row: Any) -> None:
         for c in IMAGE_COLS:
             self.images[c].append(row.get(c))
@@ -158,6 +168,9 @@ class ConvertResult:
     sources: list[str] = field(default_factory=list)  # the annotation files read
     messages: list[str] = field(default_factory=list)
     options: ConvertOptions | None = None  # what the conversion ran with (--image-size included)
+    # the source's name (or id) -> its boxes rejected unknown_category
+    unknown_categories: dict[str, int] = field(default_factory=dict)
+    format: str = ""  # the reader (``curate convert FORMAT``); ``dataset`` is the name rows land under
 
     @property
     def usable(self) -> bool:
@@ -304,6 +317,8 @@ def _validate_objects(raw: pl.DataFrame, images: pl.DataFrame, opts: ConvertOpti
         .then(pl.lit("image_rejected"))
         .when(dup_id)
         .then(pl.lit("duplicate_id"))
+        .when(pl.col("_ignored"))
+        .then(pl.lit("ignored_category"))
         .when(pl.col("category").is_null() | (pl.col("category") == ""))
         .then(pl.lit("unknown_category"))
         .when(~finite)
@@ -331,6 +346,29 @@ def _validate_objects(raw: pl.DataFrame, images: pl.DataFrame, opts: ConvertOpti
         .otherwise(pl.col("reason"))
         .alias("reason")
     )
+
+
+def map_categories(raw: pl.DataFrame, cmap: dict[str, str] | None) -> tuple[pl.DataFrame, list[str]]:
+    """``--category-map`` over the raw objects: the source's own name (else the reader's category)
+    looked up in ``cmap`` becomes the category, or marks the row ``_ignored``. Also returns the map's
+    keys that matched no object (a misspelt key should not pass unseen)."""
+    if not cmap:
+        return raw.with_columns(pl.lit(False).alias("_ignored")), []
+    src = pl.col("source_category").str.strip_chars().str.to_lowercase().str.replace_all(r"\s+", " ")
+    mapped = pl.coalesce(
+        *(e.replace_strict(cmap, default=None, return_dtype=pl.String) for e in (src, pl.col("category")))
+    )
+    df = raw.with_columns(mapped.alias("_mapped"))
+    seen = set(df.select(src).to_series().to_list()) | set(df["category"].to_list())
+    unmatched = sorted(set(cmap) - seen)
+    df = df.with_columns(
+        pl.when(pl.col("_mapped").is_not_null() & (pl.col("_mapped") != IGNORE))
+        .then(pl.col("_mapped"))
+        .otherwise(pl.col("category"))
+        .alias("category"),
+        (pl.col("_mapped") == IGNORE).fill_null(False).alias("_ignored"),
+    ).drop("_mapped")
+    return df, unmatched
 
 
 def _validate_exprs(raw: pl.DataFrame, objects: pl.DataFrame) -> pl.DataFrame:
@@ -398,6 +436,9 @@ def build(col: Collector, opts: ConvertOptions, detection: bool) -> ConvertResul
         for v in buf.values():
             v.clear()
 
+    raw_obj, unmatched = map_categories(raw_obj, opts.category_map)
+    if unmatched:
+        col.messages.append(f"--category-map: no box has the category {', '.join(unmatched)} (misspelt?)")
     img = _validate_images(raw_img, col.image_root, opts)
     obj = _validate_objects(raw_obj, img, opts)
     expr = _validate_exprs(raw_expr, obj)
@@ -504,7 +545,15 @@ def build(col: Collector, opts: ConvertOptions, detection: bool) -> ConvertResul
         sources=sources,
         messages=list(col.messages),
         options=opts,
+        unknown_categories=_unknown_categories(obj),
     )
+
+
+def _unknown_categories(obj: pl.DataFrame) -> dict[str, int]:
+    """How many boxes of each source category (its name or id) were rejected ``unknown_category``."""
+    unknown = obj.filter(pl.col("reason") == "unknown_category")
+    names = unknown["source_category"].fill_null("(none)").to_list()
+    return dict(Counter(names).most_common())
 
 
 def _templates_over_visible_boxes(samples: pl.DataFrame, objects: pl.DataFrame, dataset: str) -> pl.DataFrame:

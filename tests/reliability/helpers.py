@@ -73,7 +73,12 @@ def db(ws: Path, sql: str, params=None) -> list[tuple]:
 def convert_counts(ws: Path, dataset: str) -> dict[str, tuple[int, int, int]]:
     """kind -> (in, out, rejected) of the dataset's latest conversion, checked in = out + rejected
     and against the rows the tables really hold."""
-    rows = db(ws, "SELECT kind, n_in, n_out, n_rejected FROM convert_runs WHERE dataset = ?", [dataset])
+    rows = db(  # convert_runs is a history: the latest run of the dataset is the current one
+        ws,
+        "SELECT kind, n_in, n_out, n_rejected FROM convert_runs WHERE dataset = ? "
+        "AND started_at = (SELECT max(started_at) FROM convert_runs WHERE dataset = ?)",
+        [dataset, dataset],
+    )
     out = {}
     for kind, n_in, n_out, n_rej in rows:
         assert n_in == n_out + n_rej, (kind, n_in, n_out, n_rej)
