@@ -25,12 +25,14 @@ import html
 import io
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import pyarrow as pa
 
 from curate.errors import CurateError
+from curate.views import NoScoreRunError, Selection, select_runs
 from curate.workspace import Workspace, write_file_atomic
 
 CAP = 48  # cards per page (the random page: CAP // 3 per tier)
@@ -139,20 +141,16 @@ class Card:
 # selection: every pick is made in SQL, with a LIMIT
 
 
-def _tiered_sql(n_runs: int) -> str:
-    """The model tiers of the runs, one row per sample (its latest run when several scored it)."""
-    sql = """
+# the model tiers of the selected runs, one row per sample: each (dataset, split) reads the run the
+# run-selection rule gives it (``score_selection``, registered by ``select``)
+TIERED_SQL = """
 SELECT t.run_id, t.sample_id, t.tier, t.s_diff, t.kept, t.filter_reason, t.dataset
-FROM tiers t {join}
-WHERE t.run_id IN (SELECT unnest($runs)) AND t.scorer = 'model'"""
-    if n_runs == 1:  # nothing to deduplicate: skip the window over every row
-        return sql.format(join="")
-    return sql.format(join="JOIN score_runs r USING (run_id)") + (
-        "\nQUALIFY row_number() OVER (PARTITION BY t.sample_id ORDER BY r.finished_at DESC, t.run_id DESC) = 1"
-    )
+FROM tiers t JOIN samples s USING (sample_id)
+JOIN score_selection x ON x.run_id = t.run_id AND x.dataset = s.dataset AND x.split = s.split
+WHERE t.scorer = 'model'"""
 
 
-def picks_sql(n_runs: int) -> str:
+def picks_sql() -> str:
     """Each section's (section, run_id, sample_id) picks. Every pick is a top-N (``ORDER BY ... LIMIT``,
     which DuckDB keeps in a heap of N rows), never a sort or a window over all rows."""
     rnd = "md5($seed || sample_id)"
@@ -175,7 +173,7 @@ def picks_sql(n_runs: int) -> str:
     )
     tiers = interleaved([top(f"kept AND tier = '{t}'", rnd, "$per_tier", t) for t in TIERS])
     return f"""
-WITH t AS ({_tiered_sql(n_runs)})
+WITH t AS ({TIERED_SQL})
 SELECT 'hardest' AS section, run_id, sample_id FROM {top("kept", "-s_diff")}
 UNION ALL SELECT 'label_noise', run_id, sample_id FROM {top("filter_reason = 'label_noise'", rnd)}
 UNION ALL SELECT 'no_signal', * FROM {flat}
@@ -183,9 +181,9 @@ UNION ALL SELECT 'random', * FROM {tiers}
 """
 
 
-def totals_sql(n_runs: int) -> str:
+def totals_sql() -> str:
     return f"""
-WITH t AS ({_tiered_sql(n_runs)})
+WITH t AS ({TIERED_SQL})
 SELECT count(*) FILTER (kept) AS hardest, count(*) FILTER (filter_reason = 'label_noise') AS label_noise,
        count(*) FILTER (filter_reason IN ('no_signal_right', 'no_signal_wrong')) AS no_signal,
        count(*) FILTER (kept) AS random
@@ -209,13 +207,6 @@ ANSWERS_SQL = """
 SELECT r.run_id, r.sample_id, r.k, r.text, r.parsed_ok, r.boxes, r.iou, r.fail_reason
 FROM rollouts r JOIN _picked p ON r.run_id = p.run_id AND r.sample_id = p.sample_id
 ORDER BY r.run_id, r.sample_id, r.k
-"""
-
-# `curate show`: the sample, and the latest finished run that scored it (or the one asked for)
-SHOW_RUN_SQL = """
-SELECT s.run_id FROM scores s JOIN score_runs r USING (run_id)
-WHERE s.sample_id = $sid AND r.finished_at IS NOT NULL AND ($run IS NULL OR s.run_id = $run)
-ORDER BY r.finished_at DESC, s.run_id DESC LIMIT 1
 """
 
 
@@ -268,11 +259,12 @@ def _load_cards(con, picked: list[tuple[str | None, str]]) -> dict[tuple[str | N
     return cards
 
 
-def select(con, run_ids: list[str], cap: int = CAP) -> tuple[dict[str, list[Card]], dict[str, int]]:
+def select(con, selection: Selection, cap: int = CAP) -> tuple[dict[str, list[Card]], dict[str, int]]:
     """The cards of every section (each sorted by S_diff, hardest first) and each section's total."""
-    params = {"runs": list(run_ids), "cap": cap, "per_tier": max(1, cap // 3), "seed": SEED}
-    picks = con.execute(picks_sql(len(run_ids)), params).fetchall()
-    (total_row,) = con.execute(totals_sql(len(run_ids)), {"runs": list(run_ids)}).fetchall()
+    selection.register(con)
+    params = {"cap": cap, "per_tier": max(1, cap // 3), "seed": SEED}
+    picks = con.execute(picks_sql(), params).fetchall()
+    (total_row,) = con.execute(totals_sql()).fetchall()
     totals = dict(zip([s.key for s in SECTIONS], total_row, strict=True))
     cards = _load_cards(con, [(r, s) for _, r, s in picks])
     out: dict[str, list[Card]] = {s.key: [] for s in SECTIONS}
@@ -284,25 +276,34 @@ def select(con, run_ids: list[str], cap: int = CAP) -> tuple[dict[str, list[Card
     return out, totals
 
 
-def load_card(ws: Workspace, sample_id: str, run_id: str | None = None) -> Card:
-    """One sample's card, scored by ``run_id`` or by the latest finished run that scored it."""
+def load_card(
+    ws: Workspace, sample_id: str, run_ids: Sequence[str] = (), model: str | None = None
+) -> tuple[Card, Selection | None]:
+    """One sample's card, from the score run the run-selection rule gives the sample's (dataset,
+    split), and that selection (None: no finished run scored its split, so the card is the sample alone)."""
     import duckdb
 
     with ws.connect(read_only=True) as con:
         try:
-            if not con.execute("SELECT count(*) FROM samples WHERE sample_id = ?", [sample_id]).fetchall()[0][
-                0
-            ]:
+            found = con.execute(
+                "SELECT dataset, split FROM samples WHERE sample_id = ?", [sample_id]
+            ).fetchall()
+            if not found:
                 raise GalleryError(f"no sample {sample_id!r} in {ws.db_path} (find ids with `curate sql`)")
-            found = con.execute(SHOW_RUN_SQL, {"sid": sample_id, "run": run_id}).fetchall()
-            if run_id is not None and not found:
-                raise GalleryError(
-                    f"score run {run_id!r} did not score sample {sample_id} (or is not finished)"
-                )
-            run = found[0][0] if found else None
-            return _load_cards(con, [(run, sample_id)])[(run, sample_id)]
+            dataset, split = found[0]
+            try:
+                sel = select_runs(con, run_ids, model, datasets=[dataset], split=split)
+            except NoScoreRunError:
+                if run_ids or model:
+                    raise
+                sel = None  # never scored: the card shows the ground truth alone
+            run = sel.slices[0].run_id if sel else None
+            card = _load_cards(con, [(run, sample_id)])[(run, sample_id)]
         except duckdb.Error as e:
             raise GalleryError(f"{ws.db_path}: {str(e).splitlines()[0]}") from None
+    if run_ids and card.run_id is None:
+        raise GalleryError(f"score run {run} did not score sample {sample_id}")
+    return card, sel
 
 
 # ----------------------------------------------------------------------------------------------
@@ -670,10 +671,10 @@ def _write_if_changed(path: Path, data: bytes) -> bool:
     return True
 
 
-def write(ws: Workspace, run_ids: list[str], out: Path, cap: int = CAP) -> GalleryOutcome:
+def write(ws: Workspace, selection: Selection, out: Path, cap: int = CAP) -> GalleryOutcome:
     """Pick the cards in SQL, draw the ones not drawn yet, write the pages."""
     with ws.connect(read_only=True) as con:
-        sections, totals = select(con, run_ids, cap)
+        sections, totals = select(con, selection, cap)
     changed: list[str] = []
     images: dict[str, tuple[str, str, tuple[int, int]]] = {}
     for cards in sections.values():
@@ -700,7 +701,7 @@ def write(ws: Workspace, run_ids: list[str], out: Path, cap: int = CAP) -> Galle
             removed.append(p.name)
     pages = []
     for s in SECTIONS:
-        page = render_page(s, sections[s.key], totals[s.key], images, list(run_ids), cap)
+        page = render_page(s, sections[s.key], totals[s.key], images, selection.run_ids, cap)
         if _write_if_changed(out / s.file, page.encode()):
             changed.append(s.file)
         pages.append(out / s.file)

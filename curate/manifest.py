@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +32,7 @@ from curate.plan import (
     stage_ranges,
     stage_tiers,
 )
-from curate.tier import TierError, resolve_run
+from curate.views import select_runs
 from curate.workspace import Workspace, now, write_file_atomic, write_parquet_staged
 
 
@@ -161,19 +161,17 @@ SELECT t.sample_id, s.dataset, s.split, s.task, i.image_root || '/' || i.file_na
        i.width, i.height, s.prompt_text, s.category, s.boxes, t.tier, t.s_diff,
        t.kept, t.filter_reason, t.pool, t.rank
 FROM tiers t JOIN samples s USING (sample_id) JOIN images i USING (image_id)
-JOIN score_runs r ON r.run_id = t.run_id
-WHERE t.run_id IN (SELECT unnest($runs)) AND t.scorer = $by
--- a sample tiered in several of the runs: its latest run decides, as in the difficulty view
-QUALIFY row_number() OVER (PARTITION BY t.sample_id ORDER BY r.finished_at DESC, t.run_id DESC) = 1
+-- each (dataset, split) reads the tiers of the score run the run-selection rule gives it
+JOIN score_selection x ON x.run_id = t.run_id AND x.dataset = s.dataset AND x.split = s.split
+WHERE t.scorer = $by
 """
 
 
 def load_rows(con, cfg: ManifestConfig) -> tuple[pl.DataFrame, dict[str, Any]]:
-    """The tier rows to build from, and the plan's ``source`` record (score runs + tier runs)."""
+    """The tier rows to build from, and the plan's ``source`` record (the run selection, its score
+    runs and their tier runs)."""
     try:
         return _load_rows(con, cfg)
-    except TierError as e:
-        raise ManifestError(str(e)) from None
     except duckdb.CatalogException as e:  # a database from before tiers existed
         raise ManifestError(f"no tiers yet ({str(e).splitlines()[0]}): run `curate tier` first") from None
 
@@ -185,10 +183,9 @@ def _records(con, sql: str, params: list) -> list[dict]:
 
 
 def _load_rows(con, cfg: ManifestConfig) -> tuple[pl.DataFrame, dict[str, Any]]:
-    run_ids = [resolve_run(con, r) for r in cfg.run_ids] if cfg.run_ids else [resolve_run(con, None)]
-    run_ids = list(dict.fromkeys(run_ids))
+    sel = select_runs(con, cfg.run_ids, cfg.model, datasets=(*cfg.grounding_datasets, *cfg.datasets))
     score_runs, tier_runs = [], []
-    for run_id in run_ids:
+    for run_id in sel.run_ids:
         tr = _records(con, "SELECT * FROM tier_runs WHERE run_id = ? AND scorer = ?", [run_id, cfg.by])
         if not tr:
             raise ManifestError(
@@ -196,8 +193,10 @@ def _load_rows(con, cfg: ManifestConfig) -> tuple[pl.DataFrame, dict[str, Any]]:
             )
         tier_runs += tr
         score_runs += _records(con, "SELECT * FROM score_runs WHERE run_id = ?", [run_id])
-    rows = pl.from_arrow(con.sql(ROWS_SQL, params={"runs": run_ids, "by": cfg.by}).to_arrow_table())
-    return rows.sort("sample_id"), {"score_runs": score_runs, "tier_runs": tier_runs}
+    sel.register(con)
+    rows = pl.from_arrow(con.sql(ROWS_SQL, params={"by": cfg.by}).to_arrow_table())
+    selection = [asdict(s) for s in sel.slices]
+    return rows.sort("sample_id"), {"selection": selection, "score_runs": score_runs, "tier_runs": tier_runs}
 
 
 def _jsonable(d: dict) -> dict:

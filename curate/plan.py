@@ -2,7 +2,7 @@
 
 Both sides import this module: the stage step ranges, the recomposition blocks, m(t), the per-row
 mix weights of a block and the reading of plan.json are defined once, so the trainer's draws and
-the manifest's ``weight`` column cannot disagree. The README ("curate manifest") says what the
+the manifest's ``weight`` column cannot disagree. docs/curation.md ("curate manifest") says what the
 schedules are for; the numbers below are what the code needs.
 
 Steps: ``total_steps`` T holds the grounding stage 0 (``grounding_steps``; none without grounding
@@ -53,7 +53,8 @@ class ManifestConfig:
 
     schedule: str = "curriculum"
     stages: int = 3
-    run_ids: tuple[str, ...] = ()  # score runs whose tiers to use (default: the latest finished one)
+    run_ids: tuple[str, ...] = ()  # score runs whose tiers to use (default: curate.views.select_runs)
+    model: str | None = None  # only score runs of this model
     by: str = "model"
     total_steps: int = 5000
     recompose_every: int = 500

@@ -18,6 +18,7 @@ from __future__ import annotations
 import html
 import io
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,7 +29,8 @@ import polars as pl
 from curate import gallery
 from curate.errors import CurateError
 from curate.gallery import CAP, GalleryOutcome
-from curate.tier import TierError, resolve_run, spearman
+from curate.tier import spearman
+from curate.views import Selection, select_runs
 from curate.workspace import Workspace, write_file_atomic
 
 TIER_COLORS = {"easy": "#2a9d8f", "medium": "#e9c46a", "hard": "#e76f51"}
@@ -45,40 +47,41 @@ SELECT t.sample_id, t.run_id, s.dataset, s.split, s.task, coalesce(s.category, '
        sc.iou_mean, sc.iou_var, sc.s_diff, t.h_diff, t.tier, t.kept, t.filter_reason, h.tier AS heuristic_tier
 FROM tiers t
 JOIN samples s USING (sample_id)
+-- each (dataset, split) reads the tiers of the score run the run-selection rule gives it
+JOIN score_selection x ON x.run_id = t.run_id AND x.dataset = s.dataset AND x.split = s.split
 JOIN scores sc ON sc.run_id = t.run_id AND sc.sample_id = t.sample_id
 LEFT JOIN tiers h ON h.run_id = t.run_id AND h.sample_id = t.sample_id AND h.scorer = 'heuristic'
-JOIN score_runs r ON r.run_id = t.run_id
-WHERE t.run_id IN (SELECT unnest($runs)) AND t.scorer = 'model'
-QUALIFY row_number() OVER (PARTITION BY t.sample_id ORDER BY r.finished_at DESC, t.run_id DESC) = 1
+WHERE t.scorer = 'model'
 """
 
 
 @dataclass
 class ReportData:
-    run_ids: list[str]
+    selection: Selection
     rows: pl.DataFrame  # one row per tiered sample (ROWS_SQL)
     stages: pl.DataFrame | None  # manifest rows of every stage file, or None
     plan: dict[str, Any] | None
 
+    @property
+    def run_ids(self) -> list[str]:
+        return self.selection.run_ids
 
-def load(ws: Workspace, run_ids: list[str] | tuple[str, ...] = ()) -> ReportData:
-    """The tiered samples of ``run_ids`` (default: the latest finished score run) and the manifests."""
+
+def load(ws: Workspace, run_ids: Sequence[str] = (), model: str | None = None) -> ReportData:
+    """The tiered samples of the score runs the run-selection rule picks, and the manifests."""
     import duckdb
 
     with ws.connect(read_only=True) as con:
         try:
-            run_ids = list(dict.fromkeys(resolve_run(con, r) for r in (run_ids or [None])))
+            sel = select_runs(con, run_ids, model)
             tiered = {
                 r for (r,) in con.execute("SELECT run_id FROM tier_runs WHERE scorer = 'model'").fetchall()
             }
-            rows = pl.from_arrow(con.sql(ROWS_SQL, params={"runs": run_ids}).to_arrow_table()).sort(
-                "sample_id"
-            )
-        except TierError as e:
-            raise ReportError(str(e)) from None
+            sel.register(con)
+            rows = pl.from_arrow(con.sql(ROWS_SQL).to_arrow_table()).sort("sample_id")
         except duckdb.CatalogException as e:
             raise ReportError(f"no tiers yet ({str(e).splitlines()[0]}): run `curate tier` first") from None
-    untiered = [r for r in run_ids if r not in tiered]
+    untiered = [r for r in sel.run_ids if r not in tiered]
     if untiered:
         r = untiered[0]
         raise ReportError(f"score run {r} has no model tiers: run `curate tier --run-id {r}` first")
@@ -91,7 +94,7 @@ def load(ws: Workspace, run_ids: list[str] | tuple[str, ...] = ()) -> ReportData
             stages = pl.concat(
                 [pl.read_parquet(f, columns=["dataset", "tier", "stage", "weight"]) for f in files]
             )
-    return ReportData(run_ids, rows, stages, plan)
+    return ReportData(sel, rows, stages, plan)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -375,6 +378,7 @@ figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; }} figcaption {{ color: #5
 </style></head><body>
 <h1>Difficulty report</h1>
 <p>Score run(s) <code>{html.escape(", ".join(d.run_ids))}</code>: {d.rows.height} tiered samples. Flagged (kept = false): {html.escape(flagged)}.</p>
+<p>{html.escape(d.selection.line())}</p>
 {plan}
 <table><tr>{head}</tr>{body}</table>
 {gallery_html}{figs}
@@ -388,6 +392,7 @@ class ReportOutcome:
     files: list[Path]
     changed: list[str]
     gallery: GalleryOutcome | None = None
+    selection: Selection | None = None  # the score runs pictured
 
 
 def write(ws: Workspace, d: ReportData, cards: int = CAP) -> ReportOutcome:
@@ -402,14 +407,16 @@ def write(ws: Workspace, d: ReportData, cards: int = CAP) -> ReportOutcome:
             changed.append(name)
         files.append(path)
         shown.append((name, caption))
-    g = gallery.write(ws, d.run_ids, out, cards) if cards > 0 else None
+    g = gallery.write(ws, d.selection, out, cards) if cards > 0 else None
     index = out / "index.html"
     if _write_if_changed(index, render_html(d, shown, gallery.index_html(g, cards) if g else "").encode()):
         changed.append(index.name)
     files.append(index)
-    return ReportOutcome(out, files, changed, g)
+    return ReportOutcome(out, files, changed, g, d.selection)
 
 
-def run_report(ws: Workspace, run_ids: list[str] | tuple[str, ...] = (), cards: int = CAP) -> ReportOutcome:
+def run_report(
+    ws: Workspace, run_ids: Sequence[str] = (), cards: int = CAP, model: str | None = None
+) -> ReportOutcome:
     """The pictures, the gallery (``cards`` a page at most; 0: none) and index.html."""
-    return write(ws, load(ws, run_ids), cards)
+    return write(ws, load(ws, run_ids, model), cards)

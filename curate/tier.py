@@ -42,14 +42,16 @@ IoUs of 0.27-0.33, or all-IoU-0 answers of which some fail the format, move the 
 confidently "wrong" group that contradicts a bad label teaches the label's mistake. Without
 log-probs confidence is unknown and nothing is flagged as label noise.
 
-The core (``answer_evidence``, ``tier``) is pure: frames in, frames out. ``run_tier`` reads the
-run from DuckDB and writes ``tiers`` / ``tier_runs`` (a rerun with the same result is a no-op).
+The core (``answer_evidence``, ``tier``) is pure: frames in, frames out. ``run_tiers`` tiers each
+score run the run-selection rule picks (``curate.views.select_runs``, the rule every command
+prints), each run whole, and writes ``tiers`` / ``tier_runs`` (a rerun with the same result is a no-op).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -61,7 +63,8 @@ import data_schemas as ds
 from curate.config import config_dict
 from curate.errors import CurateError
 from curate.rewards import match_iou, no_spread, total_reward
-from curate.workspace import Workspace, finished_score_run, now, replace_rows
+from curate.views import Selection, select_runs
+from curate.workspace import Workspace, now, replace_rows
 
 BY = ("model", "heuristic")
 H_DIFF_FORMULA = (
@@ -366,20 +369,6 @@ def digest(table: pl.DataFrame, cfg: TierConfig, run_id: str) -> str:
 # the workspace side
 
 
-def resolve_run(con, run_id: str | None) -> str:
-    """``run_id`` if it names a finished score run, else the latest finished one; a TierError naming
-    the known runs otherwise."""
-    found = finished_score_run(con, run_id)
-    if found is not None:
-        return found
-    if run_id is None:
-        raise TierError("no finished score run in this workspace: run `curate score` first")
-    known = [r[0] for r in con.execute("SELECT run_id FROM score_runs ORDER BY run_id").fetchall()]
-    raise TierError(
-        f"--run-id {run_id}: no finished score run of that id (known: {', '.join(known) or 'none'})"
-    )
-
-
 @dataclass
 class TierOutcome:
     run_id: str
@@ -387,61 +376,78 @@ class TierOutcome:
     summary: dict[str, Any]
 
 
-def run_tier(ws: Workspace, cfg: TierConfig, run_id: str | None = None) -> TierOutcome:
-    """Read one score run, tier it, replace its ``(run_id, scorer)`` rows in ``tiers`` / ``tier_runs``."""
+def run_tiers(
+    ws: Workspace, cfg: TierConfig, run_ids: Sequence[str] = (), model: str | None = None
+) -> tuple[Selection, list[TierOutcome]]:
+    """Tier every score run the run-selection rule picks (``curate.views.select_runs``), each run
+    whole; returns the selection and one outcome per run."""
     # one writable connection for read and write: it also brings an older database's tables up to date
     with ws.connect() as con:
-        run_id = resolve_run(con, run_id)
-        p = {"run": run_id}
-        scores = pl.from_arrow(con.sql("SELECT * FROM scores WHERE run_id = $run", params=p).to_arrow_table())
-        if scores.height == 0:
-            raise TierError(f"score run {run_id} has no scored samples")
-        samples = pl.from_arrow(
-            con.sql(
-                "SELECT * EXCLUDE (boxes, object_ids) FROM samples WHERE sample_id IN "
-                "(SELECT sample_id FROM scores WHERE run_id = $run)",
-                params=p,
-            ).to_arrow_table()
-        )
-        rollouts = pl.from_arrow(
-            con.sql(
-                "SELECT sample_id, k, parsed_ok, boxes, iou, mean_logprob FROM rollouts WHERE run_id = $run",
-                params=p,
-            ).to_arrow_table()
-        )
-        old = con.execute(
-            "SELECT digest FROM tier_runs WHERE run_id = ? AND scorer = ?", [run_id, cfg.by]
-        ).fetchall()
-        difficulty, formulas = con.execute(
-            "SELECT difficulty, formulas FROM score_runs WHERE run_id = ?", [run_id]
-        ).fetchone()
-        s_diff_formula = json.loads(formulas).get("s_diff") if formulas else None
-        evidence = answer_evidence(rollouts, cfg.iou_weight, cfg.format_weight)
-        result = tier(scores, samples, evidence, cfg, run_id)
-        dig = digest(result.table, cfg, run_id)
-        if old and old[0][0] == dig:
-            return TierOutcome(run_id, False, result.summary)
-        s = result.summary
-        run_row = dict(
-            run_id=run_id,
-            scorer=cfg.by,
-            created_at=now(),
-            easy=cfg.easy,
-            hard=cfg.hard,
-            per_dataset=cfg.per_dataset,
-            n_in=s["n_in"],
-            n_kept=s["n_kept"],
-            n_flagged=s["n_flagged"],
-            flagged_by_reason=json.dumps(s["flagged_by_reason"], sort_keys=True),
-            spearman=s["spearman"],
-            params=json.dumps(cfg.as_dict(), sort_keys=True),
-            digest=dig,
-            difficulty=difficulty,
-            formula=s_diff_formula if cfg.by == "model" else H_DIFF_FORMULA,
-        )
-        tables = {
-            "tiers": ds.conform(result.table.to_arrow(), ds.TIERS),
-            "tier_runs": pa.Table.from_pylist([run_row], schema=ds.TIER_RUNS),
-        }
-        replace_rows(con, {"run_id": run_id, "scorer": cfg.by}, tables)
+        sel = select_runs(con, run_ids, model)
+        return sel, [_tier_run(con, cfg, r) for r in sel.run_ids]
+
+
+def run_tier(ws: Workspace, cfg: TierConfig, run_id: str | None = None) -> TierOutcome:
+    """Tier the finished score run ``run_id`` (every sample it scored); None: the one run the
+    default selection picks (a TierError when it picks several: use ``run_tiers``)."""
+    sel, outs = run_tiers(ws, cfg, () if run_id is None else (run_id,))
+    if len(outs) != 1:
+        raise TierError(f"the default selection holds {len(outs)} score runs ({sel.line()}): name one")
+    return outs[0]
+
+
+def _tier_run(con, cfg: TierConfig, run_id: str) -> TierOutcome:
+    """Read one score run, tier it, replace its ``(run_id, scorer)`` rows in ``tiers`` / ``tier_runs``."""
+    p = {"run": run_id}
+    scores = pl.from_arrow(con.sql("SELECT * FROM scores WHERE run_id = $run", params=p).to_arrow_table())
+    if scores.height == 0:
+        raise TierError(f"score run {run_id} has no scored samples")
+    samples = pl.from_arrow(
+        con.sql(
+            "SELECT * EXCLUDE (boxes, object_ids) FROM samples WHERE sample_id IN "
+            "(SELECT sample_id FROM scores WHERE run_id = $run)",
+            params=p,
+        ).to_arrow_table()
+    )
+    rollouts = pl.from_arrow(
+        con.sql(
+            "SELECT sample_id, k, parsed_ok, boxes, iou, mean_logprob FROM rollouts WHERE run_id = $run",
+            params=p,
+        ).to_arrow_table()
+    )
+    old = con.execute(
+        "SELECT digest FROM tier_runs WHERE run_id = ? AND scorer = ?", [run_id, cfg.by]
+    ).fetchall()
+    ((difficulty, formulas),) = con.execute(
+        "SELECT difficulty, formulas FROM score_runs WHERE run_id = ?", [run_id]
+    ).fetchall()
+    s_diff_formula = json.loads(formulas).get("s_diff") if formulas else None
+    evidence = answer_evidence(rollouts, cfg.iou_weight, cfg.format_weight)
+    result = tier(scores, samples, evidence, cfg, run_id)
+    dig = digest(result.table, cfg, run_id)
+    if old and old[0][0] == dig:
+        return TierOutcome(run_id, False, result.summary)
+    s = result.summary
+    run_row = dict(
+        run_id=run_id,
+        scorer=cfg.by,
+        created_at=now(),
+        easy=cfg.easy,
+        hard=cfg.hard,
+        per_dataset=cfg.per_dataset,
+        n_in=s["n_in"],
+        n_kept=s["n_kept"],
+        n_flagged=s["n_flagged"],
+        flagged_by_reason=json.dumps(s["flagged_by_reason"], sort_keys=True),
+        spearman=s["spearman"],
+        params=json.dumps(cfg.as_dict(), sort_keys=True),
+        digest=dig,
+        difficulty=difficulty,
+        formula=s_diff_formula if cfg.by == "model" else H_DIFF_FORMULA,
+    )
+    tables = {
+        "tiers": ds.conform(result.table.to_arrow(), ds.TIERS),
+        "tier_runs": pa.Table.from_pylist([run_row], schema=ds.TIER_RUNS),
+    }
+    replace_rows(con, {"run_id": run_id, "scorer": cfg.by}, tables)
     return TierOutcome(run_id, True, result.summary)

@@ -48,11 +48,9 @@ def build(out: Path, seed: int = 0, steps: int = 2500, batch_size: int = 16, lr:
         build_tiny("internvl", init, seed=seed, init_std=0.02)
         stage = Path(tmp) / "sft"
         cfg = SFTConfig(model=str(init), out=str(stage), steps=steps, batch_size=batch_size, lr=lr, seed=seed)
-        train_sft(examples, cfg, log=console.print)
+        model_dir = train_sft(examples, cfg, log=console.print)
         last = [json.loads(x) for x in (stage / "metrics.jsonl").read_text().splitlines()][-1]
-        (stage / "metrics.jsonl").unlink()
-        (stage / "sft_config.json").unlink()
-        (stage / "build.json").write_text(
+        (model_dir / "build.json").write_text(
             json.dumps(
                 {
                     "command": f"python -m pipelines.build_tiny --seed {seed} --steps {steps}",
@@ -70,7 +68,7 @@ def build(out: Path, seed: int = 0, steps: int = 2500, batch_size: int = 16, lr:
         )
         if out.exists():
             shutil.rmtree(out)
-        shutil.copytree(stage, out)
+        shutil.copytree(model_dir, out)
     return out
 
 

@@ -459,7 +459,7 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
                 lr=s.sft_lr,
                 seed=job.seed,
             )
-            model_dir = train_sft(schedule, cfg, log=log)
+            model_dir = train_sft(schedule, cfg, log=log, overwrite=True)  # a rerun trains the job again
         else:
             knobs = {"lr": s.lr, "iou_weight": s.iou_weight, "beta": s.beta, **job.overrides}
             cfg = load_config(

@@ -17,6 +17,7 @@ from curate import gallery
 from curate.cli import app
 from curate.gallery import ANSWER_COLORS, CAP, GT_COLOR, SECTIONS, Answer, Card
 from curate.report import run_report
+from curate.views import select_runs
 from curate.workspace import Workspace
 
 runner = CliRunner()
@@ -172,7 +173,7 @@ def test_the_cards_are_picked_in_sql_with_a_limit(reported):
 
     con = duckdb.connect(str(ws.db_path), read_only=True)
     try:
-        sections, totals = gallery.select(Counting(con), ["t"], cap=5)
+        sections, totals = gallery.select(Counting(con), select_runs(con, ["t"]), cap=5)
     finally:
         con.close()
     (n_samples,) = sql(ws, "SELECT count(*) FROM tiers WHERE run_id = 't' AND scorer = 'model'")[0]
@@ -272,7 +273,7 @@ def test_show_writes_the_card_and_prints_its_numbers(reported, tmp_path):
     with Image.open(out) as im:
         assert im.format == "PNG"
         im = im.convert("RGB")
-        scale = gallery.full_width(gallery.load_card(ws, sid)) / width
+        scale = gallery.full_width(gallery.load_card(ws, sid)[0]) / width
         # the image sits at the left; the panel's legend swatch is the only other green
         green = colour_bbox(im.crop((0, 0, round(width * scale), im.height)), GT_COLOR)
         assert green == pytest.approx((x1 * scale, y1 * scale, x2 * scale - 1, y2 * scale - 1), abs=1.5)
@@ -283,7 +284,7 @@ def test_show_writes_the_card_and_prints_its_numbers(reported, tmp_path):
 
 @pytest.mark.parametrize(
     "args, message",
-    [(["nope"], "no sample 'nope'"), (["--run-id", "zzz"], "score run 'zzz' did not score sample")],
+    [(["nope"], "no sample 'nope'"), (["--run-id", "zzz"], "--run-id zzz: no finished score run")],
 )
 def test_show_errors_are_one_line(reported, args, message):
     ws, _ = reported

@@ -353,7 +353,7 @@ def test_files_plan_and_idempotent_rerun(tiered):
 def test_manifest_cli_summary_and_errors(tiered, tmp_path):
     res = runner.invoke(app, ["manifest", "-w", str(tiered.root), "--run-id", "t", "--schedule", "easy-only"])
     assert res.exit_code == 0, res.output
-    assert "stage1.parquet" in res.output and "source: score run t" in res.output
+    assert "stage1.parquet" in res.output and "score runs: t (" in res.output
     for args, msg in (
         (["--schedule", "sideways"], "--schedule"),
         (["--primary-share", "lots"], "--primary-share"),

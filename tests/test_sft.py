@@ -10,6 +10,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
+from typer.testing import CliRunner
 
 import data_schemas as ds
 from curate.manifest import ManifestConfig, build, write
@@ -105,8 +106,6 @@ def test_sft_draws_the_prompts_grpo_draws_from_the_same_plan(sample_workspace, t
 
 
 def test_sft_cli_wants_one_source_and_fails_in_one_line(sample_workspace, tmp_path):
-    from typer.testing import CliRunner
-
     runner = CliRunner()
     ws = ["-w", str(sample_workspace.root)]
     for args, msg in (
@@ -161,10 +160,38 @@ def test_sft_learns_the_answer_format_on_a_fixed_batch(sample_workspace, tiny_in
     with torch.no_grad():
         after = sft_loss(trained, rows)[0].item()
     assert after < 0.5 * before, (before, after)
-    assert (out / "metrics.jsonl").read_text().count("\n") == 25
+    assert out == tmp_path / "sft" / "model" and (out.parent / "metrics.jsonl").read_text().count("\n") == 25
 
 
 def test_sft_refuses_the_fake_backend(sample_workspace, tmp_path):
     rows = from_workspace(sample_workspace, "coda", None)[:2]
     with pytest.raises(ValueError, match="transformers model"):
         train_sft(rows, SFTConfig(out=str(tmp_path)), backend=FakeBackend())
+
+
+def test_each_sft_run_has_its_own_folder_and_a_finished_one_is_kept(fresh_workspace):
+    root = fresh_workspace.root / "runs" / "sft"
+    args = ["sft", "--model", "tiny", "--dataset", "cctsdb", "--steps", "1", "--batch-size", "1"]
+    args += ["-w", str(fresh_workspace.root)]
+    for _ in range(2):
+        res = CliRunner().invoke(app, args)
+        assert res.exit_code == 0, res.output
+    runs = sorted(root.iterdir())
+    assert len(runs) == 2 and all(p.name.startswith("sft-") for p in runs)
+    for p in runs:
+        assert (p / "model" / "config.json").is_file() and json.loads((p / "sft_config.json").read_text())[
+            "out"
+        ] == str(p)
+        assert (p / "metrics.jsonl").read_text().count("\n") == 1
+    res = CliRunner().invoke(app, [*args, "--run-id", "demo"])
+    assert res.exit_code == 0 and f"saved {root / 'demo' / 'model'}" in res.output.replace("\n", "")
+    weights = root / "demo" / "model" / "model.safetensors"
+    before = weights.stat().st_mtime_ns
+    res = CliRunner().invoke(app, [*args, "--run-id", "demo"])
+    assert res.exit_code == 1 and "SFT run demo is finished" in res.output and "--overwrite" in res.output
+    assert len(res.output.strip().splitlines()) == 1 and weights.stat().st_mtime_ns == before
+    assert CliRunner().invoke(app, [*args, "--run-id", "demo", "--overwrite"]).exit_code == 0
+    assert weights.stat().st_mtime_ns != before and not (root / "demo" / "model.tmp").exists()
+    # a run that fails before writing anything leaves no folder behind
+    assert CliRunner().invoke(app, [*args[:2], "fake", *args[3:]]).exit_code == 1
+    assert len(list(root.iterdir())) == 3

@@ -5,6 +5,7 @@ The recipes (torch, transformers) are imported in their command, so that `train 
 
 from __future__ import annotations
 
+from datetime import datetime
 from pathlib import Path
 from typing import Annotated
 
@@ -12,7 +13,7 @@ import typer
 
 from curate.cli_options import EngineOpt, TensorParallelOpt, WorkspaceOpt, console, fail, os_error
 from curate.errors import CurateError
-from curate.workspace import Workspace, WorkspaceError
+from curate.workspace import Workspace, WorkspaceError, write_file_atomic
 from train.curriculum import from_examples, load_curriculum
 from train.data import from_workspace, load_manifest
 
@@ -21,6 +22,36 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
 )
+
+
+RunIdOpt = Annotated[
+    str | None,
+    typer.Option(help="Run folder name (default: a new <kind>-YYYYmmdd-HHMMSS, as train run names runs)."),
+]
+OverwriteOpt = Annotated[bool, typer.Option(help="Replace the finished output of this --run-id / --out.")]
+
+
+def run_folder(root: Path, kind: str, run_id: str | None, out: Path | None = None) -> Path:
+    """``out``, ``root/run_id``, or a new ``root/<kind>-<timestamp>`` (``-2``, ``-3`` ... when that
+    second is taken), created here so that no other invocation takes it."""
+    if out is not None and run_id is not None:
+        fail("give --run-id or --out (not both)")
+    if out is not None:
+        return out
+    if run_id is not None:
+        if Path(run_id).name != run_id or run_id in ("", ".", ".."):
+            fail(f"--run-id {run_id!r}: give a plain folder name")
+        return root / run_id
+    stamp = datetime.now().strftime(f"{kind}-%Y%m%d-%H%M%S")
+    root.mkdir(parents=True, exist_ok=True)
+    n = 1
+    while True:
+        path = root / (stamp if n == 1 else f"{stamp}-{n}")
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            n += 1
 
 
 def load_examples(manifest: list[Path] | None, dataset: str | None, split: str | None, ws: Workspace):
@@ -48,7 +79,11 @@ def sft(
     model: Annotated[
         str, typer.Option(help="'base' (default), 'tiny', a local folder or a hub id.")
     ] = "base",
-    out: Annotated[Path | None, typer.Option(help="Output folder (default <workspace>/runs/sft).")] = None,
+    run_id: RunIdOpt = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Run folder (default <workspace>/runs/sft/<run-id>).")
+    ] = None,
+    overwrite: OverwriteOpt = False,
     steps: Annotated[
         int, typer.Option(help="Optimizer steps (a plan is scaled to them, as by train run).")
     ] = 500,
@@ -64,32 +99,35 @@ def sft(
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Supervised fine-tuning on GRPO's schedule (the paper's SFT baseline): with the same --plan or
-    --manifest, steps, seed and prompts per step it draws the prompts `train run` draws."""
+    --manifest, steps, seed and prompts per step it draws the prompts `train run` draws. Writes
+    <workspace>/runs/sft/<run-id>/ (sft_config.json, curriculum.json, metrics.jsonl, model/)."""
     from train.sft import SFTConfig, train_sft
 
     ws = Workspace(workspace)
     if sum(x is not None and x != [] for x in (manifest, plan, dataset)) != 1:
         fail("give --plan plan.json, --manifest FILE (repeatable) or --dataset D [--split S] (one of them)")
+    folder = None
     try:
         if dataset is not None:
             data = from_examples(from_workspace(ws, dataset, split), steps, f"dataset {dataset}")
         else:
             data = load_curriculum(plan, manifest or (), steps)
+        folder = run_folder(ws.root / "runs" / "sft", "sft", run_id, out)
         cfg = SFTConfig(
             model=model,
-            out=str(out or ws.root / "runs" / "sft"),
+            out=str(folder),
             steps=steps,
             batch_size=batch_size,
             lr=lr,
             seed=seed,
             trust_remote_code=trust_remote_code,
         )
-        path = train_sft(data, cfg, log=console.print)
-    except (CurateError, ValueError, FloatingPointError) as e:
-        fail(str(e))
-    except OSError as e:
-        fail(os_error(e))
-    console.print(f"saved {path}")
+        path = train_sft(data, cfg, log=console.print, overwrite=overwrite)
+    except (CurateError, ValueError, FloatingPointError, OSError) as e:
+        if out is None and run_id is None and folder is not None and not any(folder.iterdir()):
+            folder.rmdir()  # the new run failed before writing anything: leave no empty folder
+        fail(os_error(e) if isinstance(e, OSError) else str(e))
+    console.print(f"run {folder.name}: saved {path}")
 
 
 @app.command()
@@ -230,9 +268,11 @@ def eval_(
         str | None, typer.Option(help="Or: every sample of this dataset in the workspace.")
     ] = None,
     split: Annotated[str | None, typer.Option(help="With --dataset: only this split.")] = None,
+    run_id: RunIdOpt = None,
     out: Annotated[
-        Path | None, typer.Option(help="Output folder (default <workspace>/runs/eval/<model>).")
+        Path | None, typer.Option(help="Output folder (default <workspace>/runs/eval/<run-id>).")
     ] = None,
+    overwrite: OverwriteOpt = False,
     batch_size: Annotated[int, typer.Option(help="Prompts per model call.")] = 8,
     max_new_tokens: Annotated[
         int | None, typer.Option(help="Longest answer in tokens (default: a budget from the targets).")
@@ -243,11 +283,32 @@ def eval_(
     tensor_parallel_size: TensorParallelOpt = 1,
     workspace: WorkspaceOpt = Path("workspace"),
 ):
-    """Acc@0.5 and mean IoU (rec), COCO AP and mean IoU (ground), per dataset/category/condition/size."""
+    """Acc@0.5 and mean IoU (rec), COCO AP and mean IoU (ground), per dataset/category/condition/size.
+    Writes <workspace>/runs/eval/<run-id>/ (eval_config.json, eval.md, eval.json last)."""
+    from curate.config import config_json
     from curate.models.vllm_engine import load_engine
-    from train.evaluate import conditions_from_workspace, evaluate
+    from train.evaluate import EvalConfig, conditions_from_workspace, evaluate
 
     ws = Workspace(workspace)
+    root = ws.root / "runs" / "eval"
+    folder = run_folder(root, "eval", run_id, out) if out or run_id is not None else None
+    if folder is not None and (folder / "eval.json").exists() and not overwrite:
+        fail(
+            f"eval run {folder.name} is finished ({folder / 'eval.json'}): "
+            "pass another --run-id, or --overwrite to evaluate again"
+        )
+    cfg = EvalConfig(
+        model=model,
+        manifests=tuple(str(m) for m in manifest or ()),
+        dataset=dataset,
+        split=split,
+        batch_size=batch_size,
+        max_new_tokens=max_new_tokens,
+        seed=seed,
+        engine=engine,
+        tensor_parallel_size=tensor_parallel_size,
+        trust_remote_code=trust_remote_code,
+    )
     try:
         examples = load_examples(manifest, dataset, split, ws)
         backend = load_engine(
@@ -274,15 +335,16 @@ def eval_(
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
-    folder = out or ws.root / "runs" / "eval" / (Path(model.rstrip("/")).name or "model")
     try:
+        folder = folder or run_folder(root, "eval", None)  # named once there is something to write
         folder.mkdir(parents=True, exist_ok=True)
-        res.to_json(folder / "eval.json")
-        (folder / "eval.md").write_text(res.to_markdown() + "\n")
+        write_file_atomic(folder / "eval_config.json", config_json(cfg) + "\n")
+        write_file_atomic(folder / "eval.md", res.to_markdown() + "\n")
+        res.to_json(folder / "eval.json")  # last: a folder with eval.json is a finished evaluation
     except OSError as e:
         fail(os_error(e))
     console.print(res.to_markdown())
-    console.print(f"wrote {folder / 'eval.json'} and eval.md")
+    console.print(f"run {folder.name}: wrote {folder / 'eval.json'} and eval.md")
 
 
 @app.callback()

@@ -58,6 +58,22 @@ JSON_VERSION = 1
 MAX_DETS = 100  # COCO's per-image detection cap for AP
 
 
+@dataclass(frozen=True)
+class EvalConfig:
+    """What `train eval` was asked, written beside its results (``eval_config.json``)."""
+
+    model: str = "base"
+    manifests: tuple[str, ...] = ()
+    dataset: str | None = None
+    split: str | None = None
+    batch_size: int = 8
+    max_new_tokens: int | None = None
+    seed: int = 0
+    engine: str = "transformers"
+    tensor_parallel_size: int = 1
+    trust_remote_code: bool = False
+
+
 # ----------------------------------------------------------------------------------------------
 # results
 @dataclass(frozen=True)

@@ -11,13 +11,19 @@ plan or manifests, ``CurriculumSampler``), so with the same plan, steps, seed an
 prompts per step, rollouts used once) SFT draws exactly the prompts a GRPO run draws, with their
 labels: the same stages, dataset mix and easy weight m(t) at every step.
 
-Deliberately left out: packing, gradient checkpointing, mixed precision on CPU.
-Run: ``train sft --plan workspace/manifests/plan.json --out runs/sft`` (or ``--manifest F``).
+Writes the run folder (``train sft``: ``<workspace>/runs/sft/<run_id>/``): sft_config.json (the
+resolved config), curriculum.json, metrics.jsonl, and last ``model/`` (renamed into place when
+complete: a run with ``model/`` is finished, and is not trained over unless asked).
+
+Deliberately left out: packing, gradient checkpointing, mixed precision on CPU, resuming.
+Run: ``train sft --plan workspace/manifests/plan.json --run-id demo`` (or ``--manifest F``).
 """
 
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -30,6 +36,7 @@ from curate.models.backend import load_backend
 from curate.models.hf import TransformersBackend
 from curate.models.sampling import completion_logprobs
 from curate.samples import requests_for
+from curate.workspace import write_file_atomic
 from train.checkpoint import seed_everything
 from train.curriculum import Curriculum, CurriculumSampler, from_examples
 from train.data import Example
@@ -39,7 +46,7 @@ from train.losses import lr_at
 @dataclass(frozen=True)
 class SFTConfig:
     model: str = "base"
-    out: str = "workspace/runs/sft"
+    out: str = "workspace/runs/sft/run"  # the run folder (config, metrics, model/)
     steps: int = 500
     batch_size: int = 16
     lr: float = 1e-5
@@ -82,12 +89,20 @@ def sft_loss(backend, batch: list[Example]) -> tuple[torch.Tensor, int]:
     return -(lp * mask).sum() / max(1, n), n
 
 
-def train_sft(data: Curriculum | Sequence[Example], cfg: SFTConfig, backend=None, log=print) -> Path:
+def train_sft(
+    data: Curriculum | Sequence[Example], cfg: SFTConfig, backend=None, log=print, overwrite: bool = False
+) -> Path:
     """Fine-tune ``cfg.model`` on a schedule over ``cfg.steps`` (``train.curriculum.load_curriculum``)
-    or on rows in hand (one stage, by ``weight``); saves model + processor + metrics to ``cfg.out``."""
+    or on rows in hand (one stage, by ``weight``) into the run folder ``cfg.out``; returns its
+    ``model/``. A finished run (one with ``model/``) is refused unless ``overwrite``."""
     curriculum = data if isinstance(data, Curriculum) else from_examples(list(data), cfg.steps)
     if curriculum.total_steps != cfg.steps:
         raise ValueError(f"the schedule covers {curriculum.total_steps} steps, SFT runs {cfg.steps}")
+    out = Path(cfg.out)
+    if (out / "model").is_dir() and not overwrite:
+        raise ValueError(
+            f"SFT run {out.name} is finished ({out / 'model'}): pass another --run-id, or --overwrite to train it again"
+        )
     seed_everything(cfg.seed)
     if backend is None:
         backend = load_backend(cfg.model, trust_remote_code=cfg.trust_remote_code)
@@ -98,10 +113,9 @@ def train_sft(data: Curriculum | Sequence[Example], cfg: SFTConfig, backend=None
     opt = torch.optim.AdamW(
         [p for p in model.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
     )
-    out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "sft_config.json").write_text(config_json(cfg))
-    (out / "curriculum.json").write_text(json.dumps(curriculum.describe(), indent=2, default=str))
+    write_file_atomic(out / "sft_config.json", config_json(cfg))
+    write_file_atomic(out / "curriculum.json", json.dumps(curriculum.describe(), indent=2, default=str))
     sampler = CurriculumSampler(curriculum, cfg.seed)  # GRPO's: the same seed draws the same rows
     metrics = open(out / "metrics.jsonl", "w")
     t0, ema = time.perf_counter(), None
@@ -133,8 +147,12 @@ def train_sft(data: Curriculum | Sequence[Example], cfg: SFTConfig, backend=None
             log(f"step {step + 1}/{cfg.steps} loss {ema:.4f} lr {lr:.2e} {rate:.2f} steps/s")
     metrics.close()
     model.eval()
-    model.save_pretrained(out, safe_serialization=True)
-    backend.processor.save_pretrained(out)
+    tmp, final = out / "model.tmp", out / "model"
+    shutil.rmtree(tmp, ignore_errors=True)
+    model.save_pretrained(tmp, safe_serialization=True)
+    backend.processor.save_pretrained(tmp)
     if model.generation_config is not None:
-        model.generation_config.save_pretrained(out)
-    return out
+        model.generation_config.save_pretrained(tmp)
+    shutil.rmtree(final, ignore_errors=True)  # only with overwrite: a finished run was refused above
+    os.replace(tmp, final)  # last: a run with model/ is finished
+    return final
