@@ -5,7 +5,7 @@ STAMP := $(VENV)/.installed
 WS ?= $(or $(CURATE_WORKSPACE),workspace)
 SAMPLE ?= $(WS)/sample_data
 
-.PHONY: setup test test-fast lint format curate sample bench reproduce base-model base-refer competence clean
+.PHONY: setup test test-fast lint format curate sample bench reproduce gate base-model base-refer competence clean
 
 setup: $(STAMP)
 
@@ -47,6 +47,11 @@ bench: $(STAMP)
 # the paper's claims on the synthetic benchmark (pipelines/reproduce.py); QUICK=1 for the CI-sized run
 reproduce: $(STAMP)
 	$(PY) -m pipelines.reproduce $(if $(QUICK),--quick,)
+
+# issue 27's gate: from base-refer's grounding checkpoint, GRPO (random mixing) and SFT must each
+# lift driving val mIoU by >= 5 points and > 3 SE (pipelines/gate.py; QUICK=1 for the tiny run)
+gate: $(STAMP)
+	$(PY) -m pipelines.gate $(if $(QUICK),--quick,)
 
 # the embedded base model (curate/models/base/): rebuilt from its seed, resumes where it stopped;
 # 4,000 steps, then continued to 9,000, to 15,000 and to 20,000 (the last with a 25% cool-down),

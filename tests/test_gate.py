@@ -68,7 +68,13 @@ def test_quick_gate_writes_the_record_the_issue_names(tmp_path):
     rc = gate.main(["--quick", "--work", str(tmp_path / "w"), "--out", str(tmp_path / "out"), "--jobs", "1"])
     assert rc == 0
     rec = json.loads((tmp_path / "out" / "gate.json").read_text())
-    for key in ("start_val_driving_miou", "grpo_val_driving_miou", "sft_val_driving_miou", "grpo_se", "sft_se"):
+    for key in (
+        "start_val_driving_miou",
+        "grpo_val_driving_miou",
+        "sft_val_driving_miou",
+        "grpo_se",
+        "sft_se",
+    ):
         assert 0.0 <= rec[key] <= 1.0
     assert len(rec["model"]) == 64
     assert {"steps", "prompts_per_step", "lr", "temperature", "beta"} <= set(rec["budget"])
