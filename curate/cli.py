@@ -40,7 +40,7 @@ def convert(
         typer.Argument(help="refcoco, refcoco+, refcocog, coda, bdd100k, cctsdb, vlmr1-jsonl, lmms-parquet"),
     ],
     root: Annotated[
-        Path | None, typer.Option(help="Dataset root folder (layout per dataset: see README).")
+        Path | None, typer.Option(help="Dataset root folder (layout per dataset: see docs/curation.md).")
     ] = None,
     ann: Annotated[
         Path | None,
@@ -78,13 +78,35 @@ def convert(
     templated: Annotated[
         bool, typer.Option(help="Detection datasets: also emit templated rec samples.")
     ] = True,
+    name: Annotated[
+        str | None,
+        typer.Option(
+            help="Dataset name the rows land under (default: DATASET; a foreign COCO/Scalabel --ann file: its name)."
+        ),
+    ] = None,
+    category_map: Annotated[
+        Path | None,
+        typer.Option(
+            help="A JSON object or CSV of source,category: renames classes; the category ignore drops one."
+        ),
+    ] = None,
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Convert one dataset's annotation files to validated Parquet + DuckDB tables."""
+    named = name is not None
+    name = name or conversion.default_name(dataset, ann)
+    try:
+        cmap = conversion.load_category_map(category_map) if category_map is not None else None
+    except CurateError as e:
+        fail(str(e))
     opts = conversion.ConvertOptions(
-        min_overlap=min_overlap, min_side=min_side, check_images=check_images, templated=templated
+        min_overlap=min_overlap,
+        min_side=min_side,
+        check_images=check_images,
+        templated=templated,
+        category_map=cmap,
     )
-    extra: dict = {"workspace_images": Workspace(workspace).root / "images" / dataset}
+    extra: dict = {"workspace_images": Workspace(workspace).root / "images" / name}
     if label_format is not None:
         if dataset != "bdd100k":
             fail(f"--format picks BDD100K's label release; {dataset} has one format")
@@ -107,15 +129,22 @@ def convert(
                 split_by=split_by,
                 options=opts,
                 extra=extra,
+                name=name,
             )
+            if not named and name != dataset:
+                console.print(
+                    f"dataset name: {name}, the file's own (--name NAME picks another)", highlight=False
+                )
             for line in result.messages:
                 console.print(line, highlight=False, soft_wrap=True)
-            conversion.write(Workspace(workspace), result, opts, started)
+            replaced = conversion.write(Workspace(workspace), result, opts, started)
     except CurateError as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
     print_counts(result)
+    for line in replaced:
+        console.print(line, highlight=False, soft_wrap=True)
 
 
 def print_counts(result) -> None:
@@ -135,6 +164,9 @@ def print_counts(result) -> None:
         console.print(rt)
     for note, n in result.notes.items():
         console.print(f"note: {note}: {n}")
+    if result.unknown_categories:
+        names = ", ".join(f"{c} ({n})" for c, n in result.unknown_categories.items())
+        console.print(f"unknown categories (rejected): {names}", highlight=False, soft_wrap=True)
     by_task: dict[str, int] = {}
     for task in result.samples.column("task").to_pylist():
         by_task[task] = by_task.get(task, 0) + 1
@@ -142,6 +174,9 @@ def print_counts(result) -> None:
         f"samples: {result.samples.num_rows} ({', '.join(f'{k} {v}' for k, v in sorted(by_task.items()))}) "
         f"over splits {', '.join(result.splits)}"
     )
+    hint = conversion.empty_hint(result)
+    if hint:
+        console.print(hint, highlight=False, soft_wrap=True)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -174,7 +209,7 @@ def score(
     difficulty: Annotated[
         str,
         typer.Option(
-            help="S_diff function: paper (default), pass-rate or mean-iou (formulas in the README)."
+            help="S_diff function: paper (default), pass-rate or mean-iou (formulas in docs/curation.md)."
         ),
     ] = "paper",
     trust_remote_code: Annotated[bool, typer.Option(help="Allow the model repo's own code to run.")] = False,
@@ -183,7 +218,7 @@ def score(
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Sample G answers per sample, score each (IoU, format), store difficulty (resumable)."""
-    from curate.score import ScoreConfig, dist_env, run_score  # torch
+    from curate.score import ScoreConfig, ScoreInterrupted, dist_env, run_score, skip_line  # torch
 
     try:
         cfg = ScoreConfig(
@@ -209,7 +244,7 @@ def score(
     except ValueError as e:
         fail(str(e))
     progress = Progress(
-        TextColumn("[bold]scoring"),
+        TextColumn("[bold]{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
         TextColumn("{task.fields[rate]}"),
@@ -217,39 +252,56 @@ def score(
         console=console,
         transient=True,
     )
-    state: dict = {}
+    state: dict = {"task": progress.add_task(f"loading {model}", total=None, rate="")}
 
     def on_start(rid, n_total, n_mine, n_todo):
         rank, world = dist_env()
         share = f" (rank {rank} of {world}: {n_mine} of them)" if world > 1 else ""
         console.print(f"run {rid}: {n_total} samples{share}, {n_mine - n_todo} already scored")
-        state["task"] = progress.add_task("score", total=n_todo, rate="")
+        progress.update(state["task"], description="scoring", total=n_todo, completed=0)
         state["t0"] = time.perf_counter()
 
     def on_progress(done, total):
         rate = done / max(1e-9, time.perf_counter() - state["t0"])
         progress.update(state["task"], completed=done, rate=f"{rate:.1f} samples/s")
 
+    def note(line):
+        console.print(line, highlight=False, soft_wrap=True)
+
     try:
         with progress:
-            out = run_score(Workspace(workspace), cfg, progress=on_progress, on_start=on_start)
+            out = run_score(Workspace(workspace), cfg, progress=on_progress, on_start=on_start, note=note)
     except (CurateError, ValueError) as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
+    except ScoreInterrupted as e:  # Ctrl-C: the finished parts are kept
+        typer.echo(f"interrupted: {e}", err=True)
+        raise typer.Exit(130) from None
+    except KeyboardInterrupt:
+        typer.echo("interrupted before scoring started: nothing scored", err=True)
+        raise typer.Exit(130) from None
     if out.already_finished:
-        console.print(f"run {out.run_id} already finished: nothing to do")
+        console.print(f"run {out.run_id} already finished: nothing to do", highlight=False)
+        for g in out.summary.get("skips", []):
+            console.print(skip_line(g), highlight=False, soft_wrap=True)
         return
     if out.summary:
         print_score_summary(out)
 
 
 def print_score_summary(out) -> None:
+    from curate.score import skip_line
+
     s = out.summary
+    answers = f" ({s['rollouts']} answers)" if s["samples"] else ""
     console.print(
-        f"run {out.run_id}: {s['samples']} samples scored ({s['rollouts']} answers), {s['skipped']} skipped "
-        f"{s.get('skip_reasons') or ''}"
+        f"run {out.run_id}: {s['samples']} samples scored{answers}, {s['skipped']} skipped", highlight=False
     )
+    for g in s.get("skips", []):
+        console.print(skip_line(g), highlight=False, soft_wrap=True)
+    if not s["samples"]:
+        return
     cut = s.get("truncated_share")
     console.print(
         f"format rate {s['format_rate']:.3f}   IoU mean {s['iou_mean']:.3f}   mean IoU variance {s['iou_var_mean']:.4f}"
@@ -270,6 +322,12 @@ def sql(
         bool,
         typer.Option(help="Print the SQL cookbook (markdown): each question, its SQL, its output here."),
     ] = False,
+    run_id: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Score run the difficulty view reads (repeatable; default: the rule every command prints)."
+        ),
+    ] = None,
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Run a read-only SQL query on workspace/curate.duckdb (or the cookbook's queries)."""
@@ -279,6 +337,7 @@ def sql(
         fail(f"--format {format!r}: choose table, csv or json")
     try:
         with Workspace(workspace).connect(read_only=True) as con:
+            runs_line = views.point_difficulty(con, run_id or ())
             if cookbook:
                 sys.stdout.write(views.cookbook_markdown(con) + "\n")
                 return
@@ -288,7 +347,7 @@ def sql(
                     fail("query returned no result set")
                 cols, rows = rel.columns, rel.fetchall()
             except duckdb.Error as e:
-                fail(f"SQL: {str(e).splitlines()[0]}")
+                fail(f"SQL: {sql_error(e)}")
     except CurateError as e:
         fail(str(e))
     if format == "json":
@@ -305,18 +364,40 @@ def sql(
             t.add_row(*("" if v is None else str(v) for v in r))
         console.print(t)
         console.print(f"{len(rows)} rows")
+    if runs_line and (run_id or "difficulty" in query.lower()):  # on stderr: csv / json stay parseable
+        typer.echo(runs_line, err=True)
+
+
+def sql_error(e: duckdb.Error) -> str:
+    """DuckDB's message on one line with its hints (`Did you mean "samples"?`, `Candidate
+    bindings: ...`); the `LINE 1: ...` echo of the query and its caret are left out."""
+    lines = str(e).splitlines()
+    cut = next((i for i, line in enumerate(lines) if line.startswith("LINE ")), len(lines))
+    return " ".join(line.strip() for line in lines[:cut] if line.strip())
 
 
 # ----------------------------------------------------------------------------------------------
 # difficulty tiers, curriculum manifests, reports
 
 
+# which score run each sample's row comes from: one rule (curate.views.select_runs), these options
+RunIdsOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--run-id",
+        help="Score run to read (repeatable; default: per dataset/split the latest finished run of each model).",
+    ),
+]
+ModelOpt = Annotated[
+    str | None,
+    typer.Option("--model", help="Only score runs of this model (when several models scored a split)."),
+]
+
+
 @app.command()
 def tier(
-    run_id: Annotated[
-        list[str] | None,
-        typer.Option(help="Score run to tier (repeatable; default: the latest finished one)."),
-    ] = None,
+    run_id: RunIdsOpt = None,
+    model: ModelOpt = None,
     easy: Annotated[float, typer.Option(help="Share of the easiest kept samples tiered easy.")] = 0.4,
     hard: Annotated[float, typer.Option(help="Share of the hardest kept samples tiered hard.")] = 0.3,
     by: Annotated[
@@ -357,8 +438,8 @@ def tier(
     w_expression: Annotated[float, typer.Option(help="Heuristic weight of expression complexity.")] = 1.0,
     workspace: WorkspaceOpt = Path("workspace"),
 ):
-    """Tier a score run easy/medium/hard and flag samples without signal or with suspect labels."""
-    from curate.tier import HeuristicWeights, TierConfig, run_tier  # scipy
+    """Tier score runs easy/medium/hard and flag samples without signal or with suspect labels."""
+    from curate.tier import HeuristicWeights, TierConfig, run_tiers  # scipy
 
     try:
         cfg = TierConfig(
@@ -377,11 +458,12 @@ def tier(
             noise_min_parsed=noise_min_parsed,
             heuristic=HeuristicWeights(w_size, w_occlusion, w_expression),
         )
-        outs = [run_tier(Workspace(workspace), cfg, r) for r in (run_id or [None])]
+        sel, outs = run_tiers(Workspace(workspace), cfg, run_id or (), model)
     except CurateError as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
+    console.print(sel.line(), highlight=False, soft_wrap=True)
     for out in outs:
         print_tier_summary(out)
 
@@ -422,10 +504,8 @@ def manifest(
     schedule: Annotated[
         str, typer.Option(help="curriculum, full, random, easy-only or hard-only (the paper's ablations).")
     ] = "curriculum",
-    run_id: Annotated[
-        list[str] | None,
-        typer.Option(help="Score run whose tiers to use (repeatable; default: the latest finished one)."),
-    ] = None,
+    run_id: RunIdsOpt = None,
+    model: ModelOpt = None,
     by: Annotated[str, typer.Option(help="Tiers by model or heuristic.")] = "model",
     total_steps: Annotated[int, typer.Option(help="Training steps the plan covers (T).")] = 5000,
     recompose_every: Annotated[int, typer.Option(help="Recompose the mix every K steps.")] = 500,
@@ -466,6 +546,7 @@ def manifest(
             schedule=schedule,
             stages=stages,
             run_ids=tuple(run_id or ()),
+            model=model,
             by=by,
             total_steps=total_steps,
             recompose_every=recompose_every,
@@ -506,8 +587,8 @@ def print_plan(out) -> None:
             ", ".join(f"{k} {v}" for k, v in s["rows_by_dataset"].items()),
         )
     console.print(t)
-    runs = ", ".join(f"{r['run_id']} ({r['model']})" for r in p["source"].get("score_runs", []))
-    console.print(f"source: score run {runs}, tiers by {p['params']['by']}", highlight=False)
+    runs = views.describe(views.Slice(**x) for x in p["source"].get("selection", []))
+    console.print(f"score runs: {runs}; tiers by {p['params']['by']}", highlight=False, soft_wrap=True)
     if p["filtered_out"]:
         console.print("left out (flagged): " + ", ".join(f"{r} {n}" for r, n in p["filtered_out"].items()))
     for n in p["notes"]:
@@ -517,10 +598,8 @@ def print_plan(out) -> None:
 
 @app.command()
 def report(
-    run_id: Annotated[
-        list[str] | None,
-        typer.Option(help="Score run to picture (repeatable; default: the latest finished one)."),
-    ] = None,
+    run_id: RunIdsOpt = None,
+    model: ModelOpt = None,
     cards: Annotated[
         int,
         typer.Option(help="Gallery: at most this many sample cards a page, picked in SQL (0: no gallery)."),
@@ -533,11 +612,12 @@ def report(
     if cards < 0:
         fail(f"--cards {cards}: expected 0 or more")
     try:
-        out = run_report(Workspace(workspace), tuple(run_id or ()), cards=cards)
+        out = run_report(Workspace(workspace), tuple(run_id or ()), cards=cards, model=model)
     except CurateError as e:
         fail(str(e))
     except OSError as e:
         fail(os_error(e))
+    console.print(out.selection.line(), highlight=False, soft_wrap=True)
     for f in out.files:
         console.print(f"{'written ' if f.name in out.changed else 'unchanged'} {f}", highlight=False)
     if out.gallery:
@@ -555,9 +635,8 @@ def report(
 @app.command()
 def show(
     sample_id: Annotated[str, typer.Argument(help="The sample's id (as `curate sql` shows it).")],
-    run_id: Annotated[
-        str | None, typer.Option(help="Score run whose answers to draw (default: the latest that scored it).")
-    ] = None,
+    run_id: RunIdsOpt = None,
+    model: ModelOpt = None,
     out: Annotated[
         Path | None,
         typer.Option("--out", "-o", help="PNG to write (default: workspace/reports/sample-ID.png)."),
@@ -567,7 +646,7 @@ def show(
     """Draw one sample's card (image, ground truth, the G answers) as a PNG and print its numbers."""
     ws = Workspace(workspace)
     try:
-        card = gallery.load_card(ws, sample_id, run_id)
+        card, sel = gallery.load_card(ws, sample_id, run_id or (), model)
         path = out or ws.root / "reports" / f"sample-{sample_id.replace('/', '_').replace(':', '_')}.png"
         write_file_atomic(path, gallery.card_png(card))
     except CurateError as e:
@@ -579,6 +658,7 @@ def show(
         t.add_row(label, value)
     for a in card.answers:
         t.add_row(f"answer {a.k}", gallery.answer_line(a))
+    console.print(sel.line() if sel else "score runs: none scored its split", highlight=False, soft_wrap=True)
     console.print(t)
     console.print(f"written {path}", highlight=False)
 

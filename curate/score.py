@@ -12,7 +12,9 @@ number of processes: a run resumed with another world size still finishes every 
 exists only complete (temp file + rename); killing the job loses at most the chunks in flight.
 When every part exists, one process (rank 0) folds them into the DuckDB tables ``rollouts``,
 ``scores``, ``score_skips`` and ``score_runs`` in one transaction (DuckDB has one writer).
-Re-running a finished run does nothing.
+Re-running a finished run does nothing, except for its skipped samples whose reason is gone (the
+missing image now exists, the unreadable one now opens): those are scored, their parts rewritten
+(atomically) and the run folded again, as a rerun of `make` rebuilds what failed.
 
 The core, ``score_chunk``, is pure: rows + backend + config -> rollout rows.
 """
@@ -33,6 +35,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 import data_schemas as ds
@@ -40,6 +43,7 @@ from curate.config import config_dict
 from curate.difficulty import DEFAULT as DEFAULT_DIFFICULTY
 from curate.difficulty import DifficultyWeights, formulas, get_difficulty, s_diff_frame
 from curate.errors import CurateError
+from curate.models.backend import synthetic_world_note
 from curate.models.budget import RULE as BUDGET_RULE
 from curate.models.budget import batch_budget
 from curate.models.protocol import GenConfig
@@ -60,6 +64,14 @@ from curate.workspace import (
 
 class ScoreError(CurateError):
     """A scoring run that cannot start or finish (one line)."""
+
+
+class ScoreInterrupted(KeyboardInterrupt):
+    """Ctrl-C during scoring: ``kept`` of ``total`` samples are in durable parts (a rerun resumes)."""
+
+    def __init__(self, run_id: str, kept: int, total: int):
+        super().__init__(f"{kept}/{total} scored; rerun the same command to resume")
+        self.run_id, self.kept, self.total = run_id, kept, total
 
 
 @dataclass(frozen=True)
@@ -127,14 +139,20 @@ def default_run_id(cfg: ScoreConfig, fingerprint: str, prompt_version: str) -> s
 
 
 def score_chunk(
-    rows: Sequence[dict], backend, cfg: ScoreConfig, run_id: str, image_loader=load_image
+    rows: Sequence[dict],
+    backend,
+    cfg: ScoreConfig,
+    run_id: str,
+    image_loader=load_image,
+    on_batch: Callable[[int], None] | None = None,
 ) -> pa.Table:
     """Rollout rows (``ROLLOUTS`` schema) for a list of samples; skipped samples get one row with
-    ``k = -1`` and the reason in ``skip_reason``."""
+    ``k = -1`` and the reason in ``skip_reason``. ``on_batch(n)``: after each batch of n samples."""
     out: list[dict] = []
     for start in range(0, len(rows), cfg.batch_size):
         batch, requests = [], []
-        for r in rows[start : start + cfg.batch_size]:
+        todo = rows[start : start + cfg.batch_size]
+        for r in todo:
             reason = None
             if not (r["prompt_text"] or "").strip():
                 reason = "empty_prompt"
@@ -147,6 +165,8 @@ def score_chunk(
             batch.append(r)
             requests.append(request_for(r, image))
         if not requests:
+            if on_batch:
+                on_batch(len(todo))
             continue
         gen = GenConfig(
             max_new_tokens=batch_budget(backend, requests, cfg.max_new_tokens),
@@ -184,6 +204,8 @@ def score_chunk(
                         skip_reason=None,
                     )
                 )
+        if on_batch:
+            on_batch(len(todo))
     return pa.Table.from_pylist(out, schema=ds.ROLLOUT_PARTS)
 
 
@@ -320,10 +342,13 @@ def run_score(
     backend=None,
     progress: Callable[[int, int], None] | None = None,
     on_start: Callable[[str, int, int, int], None] | None = None,
+    note: Callable[[str], None] | None = None,
 ) -> Outcome:
     """Score (or resume) a run; fold it into DuckDB when complete. ``backend`` defaults to
-    ``load_engine(cfg.engine, cfg.model)``; ``progress(n_done, n_total)`` is called after each chunk and
-    ``on_start(run_id, n_selected, n_this_rank, n_to_do)`` once the selection is known."""
+    ``load_engine(cfg.engine, cfg.model)``; ``progress(n_done, n_to_do)`` is called after each
+    generation batch, ``on_start(run_id, n_selected, n_this_rank, n_to_do)`` once the selection is
+    known and ``note(line)`` for what the user should know before the scores (once a run). Ctrl-C
+    raises ``ScoreInterrupted``, which says how many samples are kept."""
     if backend is None:
         backend = load_engine(
             cfg.engine,
@@ -336,8 +361,9 @@ def run_score(
     wait = _barrier(world)
     run_id = cfg.run_id or default_run_id(cfg, backend.fingerprint, backend.prompt_version)
     run = Run(ws, run_id)
-    if _finished(ws, run_id):
-        return Outcome(run_id, 0, 0, 0, True, {})
+    finished = _finished_run(ws, run, cfg)
+    if finished is not None:
+        return finished
     started = now()
     with RankLock(run.dir / f".lock-rank{rank}"):
         meta = _write_meta(run, cfg, backend, started) if rank == 0 else None
@@ -348,18 +374,36 @@ def run_score(
             )
         sel = _selection(run, ws, cfg, rank, wait)
         rows = sel.to_pylist()
-        chunks = [rows[i : i + cfg.part_size] for i in range(0, len(rows), cfg.part_size)]
+        chunks = _chunks(rows, cfg.part_size)
         mine = [c for c in range(len(chunks)) if c % world == rank]
-        todo = [c for c in mine if c not in run.done_chunks()]
+        have = run.done_chunks()
+        todo = {c: chunks[c] for c in mine if c not in have}
+        todo |= _retryable(run, chunks, [c for c in mine if c in have])  # skips whose reason is gone
+        n_mine, n_todo = sum(len(chunks[c]) for c in mine), sum(len(r) for r in todo.values())
         if on_start:
-            on_start(run_id, len(rows), sum(len(chunks[c]) for c in mine), sum(len(chunks[c]) for c in todo))
-        done = 0
-        for c in todo:
-            part = score_chunk(chunks[c], backend, cfg, run_id)
-            write_parquet(part, run.part(c), ds.ROLLOUT_PARTS)
-            done += len(chunks[c])
+            on_start(run_id, len(rows), n_mine, n_todo)
+        line = synthetic_world_note(
+            cfg.model, zip(sel["width"].to_pylist(), sel["height"].to_pylist(), strict=True)
+        )
+        if note and line and n_todo:
+            note(line)
+        done = left = 0
+
+        def batch_done(n: int) -> None:
+            nonlocal done
+            done += n
             if progress:
-                progress(done, sum(len(chunks[c]) for c in todo))
+                progress(done, n_todo)
+
+        try:
+            for c, todo_rows in todo.items():
+                part = score_chunk(todo_rows, backend, cfg, run_id, on_batch=batch_done)
+                if c in have:  # a retry: the part keeps its other samples' rows
+                    part = _merge_part(_read_part(run.part(c)), part)
+                write_parquet(part, run.part(c), ds.ROLLOUT_PARTS)
+                left += len(todo_rows)
+        except KeyboardInterrupt:
+            raise ScoreInterrupted(run_id, n_mine - n_todo + left, n_mine) from None
     wait()
     if rank != 0:
         return Outcome(run_id, len(rows), done, 0, False, {})
@@ -367,6 +411,66 @@ def run_score(
     if missing:
         raise ScoreError(f"run {run_id}: chunks {missing[:5]} missing after scoring (another rank failed?)")
     return fold(ws, run, meta or _read_meta(run), sel, cfg.weights, started, cfg.difficulty)
+
+
+def _chunks(rows: list[dict], part_size: int) -> list[list[dict]]:
+    return [rows[i : i + part_size] for i in range(0, len(rows), part_size)]
+
+
+def _finished_run(ws: Workspace, run: Run, cfg: ScoreConfig) -> Outcome | None:
+    """The outcome of a finished run with nothing left to retry, else None (score, or retry). Every
+    rank looks at every chunk, so that all of them decide alike."""
+    if not _finished(ws, run.run_id):
+        return None
+    with ws.connect(read_only=True) as con:
+        n_scored = con.execute("SELECT n_scored FROM score_runs WHERE run_id = ?", [run.run_id]).fetchone()[0]
+        skipped = dict(
+            con.execute("SELECT sample_id, reason FROM score_skips WHERE run_id = ?", [run.run_id]).fetchall()
+        )
+    groups = []
+    path = run.dir / "selection.parquet"
+    if skipped and path.exists():
+        rows = read_parquet(path, _SELECTION_SCHEMA).to_pylist()
+        chunks = _chunks(rows, cfg.part_size)
+        where = {r["sample_id"]: i // cfg.part_size for i, r in enumerate(rows)}
+        retry = {where[s] for s, reason in skipped.items() if _image_reason(reason) and s in where}
+        if _retryable(run, chunks, sorted(retry)):
+            return None
+        groups = skip_groups(
+            [
+                (r["sample_id"], skipped[r["sample_id"]], r["image_path"])
+                for r in rows
+                if r["sample_id"] in skipped
+            ]
+        )
+    summary = {"samples": n_scored, "skipped": len(skipped), "skips": groups}
+    return Outcome(run.run_id, n_scored + len(skipped), n_scored, len(skipped), True, summary)
+
+
+def _image_reason(reason: str | None) -> bool:
+    return bool(reason) and (reason == "missing_image" or reason.startswith("corrupt_image"))
+
+
+def _retryable(run: Run, chunks: list[list[dict]], candidates: Sequence[int]) -> dict[int, list[dict]]:
+    """Per written chunk of ``candidates``: its samples skipped for an image that now opens."""
+    out = {}
+    for c in candidates:
+        try:
+            part = pq.read_table(run.part(c), columns=["sample_id", "k", "skip_reason"]).to_pylist()
+        except (pa.ArrowException, OSError):
+            continue  # an unreadable part: the fold names it
+        gone = {r["sample_id"] for r in part if r["k"] < 0 and _image_reason(r["skip_reason"])}
+        rows = [r for r in chunks[c] if r["sample_id"] in gone and load_image(r["image_path"])[1] is None]
+        if rows:
+            out[c] = rows
+    return out
+
+
+def _merge_part(old: pa.Table, new: pa.Table) -> pa.Table:
+    """``old`` with the rows of ``new``'s samples replaced by ``new``'s."""
+    redone = pa.array(sorted(set(new.column("sample_id").to_pylist())))
+    kept = old.filter(pc.invert(pc.is_in(old.column("sample_id"), value_set=redone)))
+    return pa.concat_tables([kept, new])
 
 
 def _write_meta(run: Run, cfg: ScoreConfig, backend, started) -> dict:
@@ -463,8 +567,12 @@ def fold(
     }
     with ws.connect() as con:
         replace_rows(con, {"run_id": run.run_id}, tables)
+    paths = dict(zip(sel.column("sample_id").to_pylist(), sel.column("image_path").to_pylist(), strict=True))
+    groups = skip_groups(
+        [(sid, why, paths[sid]) for sid, why in skips.select("sample_id", "skip_reason").iter_rows()]
+    )
     return Outcome(
-        run.run_id, len(selected), scores.height, skips.height, False, _summary(rollouts, scores, skips)
+        run.run_id, len(selected), scores.height, skips.height, False, _summary(rollouts, scores, groups)
     )
 
 
@@ -484,18 +592,57 @@ def _parse_ts(s):
     return datetime.fromisoformat(s) if s else None
 
 
-def _summary(rollouts: pl.DataFrame, scores: pl.DataFrame, skips: pl.DataFrame) -> dict[str, Any]:
+def _summary(rollouts: pl.DataFrame, scores: pl.DataFrame, skips: list[dict]) -> dict[str, Any]:
+    out = {"samples": scores.height, "skipped": sum(g["n"] for g in skips), "skips": skips}
     if scores.height == 0:
-        return {"samples": 0, "skipped": skips.height}
+        return out
     hist, edges = np.histogram(scores["s_diff"].to_numpy(), bins=10, range=(0.0, 1.0))
     return {
-        "samples": scores.height,
-        "skipped": skips.height,
+        **out,
         "rollouts": rollouts.height,
         "format_rate": float(rollouts["parsed_ok"].mean()),
         "iou_mean": float(scores["iou_mean"].mean()),
         "iou_var_mean": float(scores["iou_var"].mean()),
         "truncated_share": rollouts["truncated"].cast(pl.Float64).mean(),
         "s_diff_hist": [(float(edges[i]), int(hist[i])) for i in range(len(hist))],
-        "skip_reasons": dict(skips.group_by("skip_reason").len().iter_rows()) if skips.height else {},
     }
+
+
+# ----------------------------------------------------------------------------------------------
+# what was skipped, and what to do about it
+
+
+def skip_groups(skips: Sequence[tuple[str, str, str]]) -> list[dict]:
+    """(sample_id, reason, image_path) of skipped samples -> per reason: the count, a first example
+    (the image for an image reason, else the sample) and the number of distinct ones, most first."""
+    seen: dict[str, list[str]] = {}
+    for sid, reason, path in sorted(skips):
+        seen.setdefault(reason, []).append(path if _image_reason(reason) else sid)
+    groups = [
+        {"reason": r, "n": len(ex), "example": ex[0], "n_examples": len(set(ex))} for r, ex in seen.items()
+    ]
+    return sorted(groups, key=lambda g: (-g["n"], g["reason"]))
+
+
+def skip_line(g: dict) -> str:
+    """One line: how many samples were skipped, why (with an example) and the fix."""
+    n, reason, example = g["n"], g["reason"], g["example"]
+    more = f", and {g['n_examples'] - 1} more" if g["n_examples"] > 1 else ""
+    head = f"{n} sample{'s' if n != 1 else ''} skipped"
+    if reason == "missing_image":
+        return (
+            f"{head}: image file missing ({example}{more}); add the images there and rerun "
+            "the same command to score them"
+        )
+    if reason.startswith("corrupt_image"):
+        why = reason.partition(":")[2].strip() or "unreadable"
+        return (
+            f"{head}: image file unreadable ({example}{more}: {why}); replace the files and "
+            "rerun the same command to score them"
+        )
+    if reason == "empty_prompt":
+        return (
+            f"{head}: empty prompt ({example}{more}); fix the expressions in the source, "
+            "convert again and score under a new --run-id"
+        )
+    return f"{head}: {reason} ({example}{more})"

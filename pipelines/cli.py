@@ -22,12 +22,17 @@ app.registered_commands.extend(curate_cli.app.registered_commands)
 
 @app.command()
 def sample(
-    out: Annotated[Path, typer.Option(help="Folder to write the embedded sample datasets to.")] = Path(
-        "workspace/sample_data"
-    ),
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            help="Folder to write the embedded sample datasets to (default: <workspace>/sample_data)."
+        ),
+    ] = None,
     seed: Annotated[int, typer.Option(help="Generator seed (the default reproduces the shipped bytes).")] = 0,
+    workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Generate the embedded synthetic driving datasets in every source format."""
+    out = out or Workspace(workspace).root / "sample_data"  # where `make sample` and the pipeline put them
     try:
         entries = synth.write_all(out, seed=seed)
     except CurateError as e:

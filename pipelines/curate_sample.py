@@ -27,7 +27,7 @@ from curate.convert import ConvertOptions, convert, write
 from curate.manifest import ManifestConfig, run_manifest
 from curate.models.backend import embedded_folder, load_backend
 from curate.report import run_report
-from curate.score import ScoreConfig, run_score
+from curate.score import ScoreConfig, run_score, skip_line
 from curate.tier import TierConfig, run_tier
 from curate.workspace import Workspace, now
 from pipelines import synth
@@ -161,6 +161,8 @@ def score_stage(ws: Workspace, console: Console, model: str) -> list[str]:
                 f"format rate {s.get('format_rate', 0):.3f}, mean IoU {s.get('iou_mean', 0):.3f}",
                 highlight=False,
             )
+        for g in out.summary.get("skips", []):
+            console.print(skip_line(g), highlight=False, soft_wrap=True)
     return runs
 
 

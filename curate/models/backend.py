@@ -18,11 +18,14 @@
 
 from __future__ import annotations
 
+import difflib
 import os
+from collections import Counter
+from collections.abc import Iterable
 from pathlib import Path
 
 from curate.models.fake import FakeBackend
-from curate.models.hf import TransformersBackend
+from curate.models.hf import TransformersBackend, cached_snapshot
 from curate.models.protocol import Backend, BackendError
 
 EMBEDDED_TINY = Path(__file__).resolve().parent / "tiny"
@@ -33,6 +36,31 @@ EMBEDDED_HOW = {
     "base": "`make base-model`",
     "base-refer": "`make base-refer`",
 }
+
+
+NAMES = ("tiny", "base", "base-refer", "fake")  # what --model takes besides a folder or a hub id
+# Every frame size the embedded models were trained on: the synthetic worlds of pipelines/synth
+# draw 320x180 driving frames (CODA's 321, 339 and 240 x 180), and 256x192 for the refer family
+# (tests/test_score_ux.py holds the sample data to these).
+SYNTHETIC_SIZES = frozenset({(320, 180), (321, 180), (339, 180), (240, 180), (256, 192)})
+
+
+def synthetic_world_note(spec: str, sizes: Iterable[tuple[int, int]]) -> str | None:
+    """One line when an embedded model is to score images of sizes its synthetic worlds never
+    drew (real photographs: 640x480 COCO, 1280x720 BDD100K, 1920x1080 CODA), else None."""
+    if str(spec).strip() not in EMBEDDED_HOW:
+        return None
+    sizes = Counter((int(w), int(h)) for w, h in sizes)
+    other = {s: n for s, n in sizes.items() if s not in SYNTHETIC_SIZES}
+    if not other:
+        return None
+    (w, h), _ = max(other.items(), key=lambda kv: (kv[1], kv[0]))
+    return (
+        f"note: --model {spec} is a demonstration model, trained on small synthetic scenes (320x180 "
+        f"frames); {sum(other.values())} of {sum(sizes.values())} images here are of other sizes (e.g. "
+        f"{w}x{h}), so its S_diff says little about them: pass a real checkpoint, e.g. "
+        "--model /path/to/InternVL3-1B-hf"
+    )
 
 
 def embedded_folder(spec: str) -> Path:
@@ -69,6 +97,11 @@ def model_source(spec: str) -> Path | str:
         or os.sep in spec.replace("/", "")
     ):
         raise BackendError(f"model folder not found: {spec}")
+    close = difflib.get_close_matches(spec.lower(), NAMES, n=1, cutoff=0.7)
+    if close and "/" not in spec and cached_snapshot(spec) is None:
+        raise BackendError(
+            f"unknown model {spec!r}: did you mean --model {close[0]}? (or a checkpoint folder, or a hub id)"
+        )
     return spec
 
 

@@ -8,6 +8,7 @@ transformers are imported inside the functions that use them, and so is ``curate
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -73,6 +74,8 @@ class TransformersBackend:
             torch_dtype = getattr(torch, dtype, None)
             if not isinstance(torch_dtype, torch.dtype):
                 raise BackendError(f"unknown dtype {dtype!r} (use auto, float32, bfloat16, float16)")
+        if str(dev) == "cpu":
+            cpu_threads()
         src = str(path_or_hub_id)
         processor, model = _load_pretrained(src, trust_remote_code, torch_dtype)
         model = model.to(dev)
@@ -191,6 +194,27 @@ class TransformersBackend:
         return result
 
 
+def cpu_threads() -> int:
+    """Run torch's CPU ops on at most as many threads as there are idle cores, and return that.
+
+    torch starts one thread per core; on a machine where other jobs hold cores, every op then waits
+    for a thread that has no core (scoring 16 samples with the embedded base model on a 2-core CPU
+    running one other job: 36-40 s on 2 threads, 5-7 s on 1). Idle cores = cores - the load average
+    of the last minute, as `make -l` reads it. ``OMP_NUM_THREADS`` set by the user is kept."""
+    import torch
+
+    if os.environ.get("OMP_NUM_THREADS"):
+        return torch.get_num_threads()
+    try:
+        idle = len(os.sched_getaffinity(0)) - os.getloadavg()[0]
+    except (AttributeError, OSError):  # not Linux: leave torch's choice
+        return torch.get_num_threads()
+    n = max(1, min(torch.get_num_threads(), round(idle)))
+    if n < torch.get_num_threads():
+        torch.set_num_threads(n)
+    return n
+
+
 def first_line(e: BaseException) -> str:
     text = str(e).strip()
     return text.splitlines()[0] if text else type(e).__name__
@@ -219,6 +243,9 @@ def _hub_reachable(timeout: float = 3.0) -> bool:
 def _load_pretrained(src: str, trust_remote_code: bool, torch_dtype):
     """(processor, model) from a folder or the local hub cache, else the hub if it is reachable."""
     from transformers import AutoModelForImageTextToText, AutoProcessor
+    from transformers.utils import logging as hf_logging
+
+    hf_logging.disable_progress_bar()  # "Loading weights" bars: the commands say what loads
 
     def attempt(local_only: bool):
         kw = {"trust_remote_code": trust_remote_code, "local_files_only": local_only}

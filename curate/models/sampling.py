@@ -238,6 +238,11 @@ def sample(
     done = torch.zeros(rows, dtype=torch.bool, device=device)
     toks, lps, valid = [], [], []
     ones = torch.ones(rows, 1, dtype=mask.dtype, device=device)
+    # The rows the model still runs: an ended row leaves the batch (and the cache), so a batch costs
+    # the tokens its answers take, not its longest answer times its rows (about half of it in the
+    # make curate runs). Sampling still sees every row (an ended row keeps its last logits), so each
+    # generator draws as many numbers as before and the answers do not change.
+    active = torch.arange(rows, device=device)
     for t in range(max_new_tokens):
         raw = logits.log_softmax(-1)  # [B*G, V] raw policy
         proc = logits.index_fill(-1, suppress, float("-inf")) if suppress.numel() else logits
@@ -268,17 +273,21 @@ def sample(
             done = done | (live & torch.isin(tok, eos))
         if t == max_new_tokens - 1 or bool(done.all()):
             break
-        mask = torch.cat([mask, ones], -1)
+        keep = (~done[active]).nonzero().squeeze(-1)
+        if keep.numel() < active.numel():
+            active, mask, nxt = active[keep], mask[keep], nxt[keep]
+            cache.batch_select_indices(keep)
+        mask = torch.cat([mask, ones[: active.numel()]], -1)
         step = torch.full((1,), t, dtype=torch.long, device=device)
         out = model(
-            input_ids=tok[:, None],
+            input_ids=tok[active, None],
             attention_mask=mask,
             position_ids=_step_positions(nxt, step, mrope),
             cache=cache,
             use_cache=True,
         )
         cache = out.cache
-        logits = out.logits[:, -1].float()
+        logits = logits.index_copy(0, active, out.logits[:, -1].float())  # [B*G, V]
 
     if toks:
         tokens, logprobs, valid_m = torch.stack(toks, 1), torch.stack(lps, 1), torch.stack(valid, 1)
