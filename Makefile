@@ -42,6 +42,7 @@ bench: $(STAMP)
 	$(PY) -m bench.bench_sampling
 	$(PY) -m bench.bench_sql
 	$(PY) -m bench.bench_grpo
+	$(PY) -m bench.bench_grpo_step
 	$(PY) -m bench.bench_vllm
 
 # the paper's claims on the synthetic benchmark (pipelines/reproduce.py); QUICK=1 for the CI-sized run

@@ -68,6 +68,7 @@ GATE = rp.Settings(
     steps=600,
     batch_size=64,  # 8 prompts x G = 8 a step: 4,800 prompt visits a run
     micro_batch_size=32,
+    rollout_batch_size=64,  # one generation call and one reference pass a step (bench_grpo_step)
     grad_var_every=0,
 )
 QUICK = replace(

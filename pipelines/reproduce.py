@@ -111,6 +111,7 @@ class Settings:
     batch_size: int = 32  # completions per step (4 prompts x G = 8)
     group_size: int = 8
     micro_batch_size: int = 16
+    rollout_batch_size: int | None = None  # completions per generation call (None: a micro-batch)
     max_new_tokens: int | None = None  # None: the token budget of the targets (curate.models.budget)
     temperature: float = 1.0
     lr: float = 2e-4  # the embedded models' scale (the paper's 5e-7 is for a 1B-parameter model)
@@ -471,6 +472,7 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
                 max_steps=steps,
                 batch_size=s.batch_size,
                 micro_batch_size=s.micro_batch_size,
+                rollout_batch_size=s.rollout_batch_size,
                 group_size=s.group_size,
                 max_new_tokens=s.max_new_tokens,
                 temperature=s.temperature,

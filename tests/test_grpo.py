@@ -638,3 +638,31 @@ def test_the_policy_gradient_variance_is_that_of_the_micro_batch_gradients(refco
     assert len(outs) == 3
     _, _, none = accumulate(acc, model, model, buffer, 0, cfg, _nullcontext)
     assert none is None
+
+
+@pytest.mark.slow
+def test_one_rollout_over_the_step_trains_like_one_per_micro_batch(refcoco_rows, tmp_path):
+    # rollout_batch_size = batch_size: the step's 4 prompts decode in one call and the reference
+    # pass runs once, then the loss runs in the same two micro-batches. Answers depend on the seed
+    # and the prompt only, so the two runs see the same answers, rewards and losses.
+    m = write_manifest(refcoco_rows[:8], tmp_path / "m.parquet")
+    per_micro = small(tmp_path / "a", m, max_steps=3)
+    one_call = small(tmp_path / "b", m, max_steps=3, rollout_batch_size=16)
+    a = read_metrics(train_grpo(per_micro, progress=False, log=lambda *_: None).run_dir)
+    b = read_metrics(train_grpo(one_call, progress=False, log=lambda *_: None).run_dir)
+    for ra, rb in zip(without_time(a), without_time(b), strict=True):
+        assert ra.keys() == rb.keys()
+        for k in ra:
+            want = rb[k] if rb[k] is None else pytest.approx(rb[k], rel=1e-4, abs=1e-6)
+            assert ra[k] == want, (ra["step"], k, ra[k], rb[k])
+
+
+def test_rollout_batch_size_must_fit_the_micro_batches():
+    with pytest.raises(ValueError, match="rollout_batch_size"):
+        GRPOConfig(manifests=("m",), batch_size=32, micro_batch_size=16, rollout_batch_size=24)
+    assert (
+        GRPOConfig(
+            manifests=("m",), batch_size=32, micro_batch_size=16, rollout_batch_size=32
+        ).prompts_per_rollout
+        == 4
+    )

@@ -158,6 +158,12 @@ def run(
     micro_batch_size: Annotated[
         int | None, typer.Option(help="Completions per forward; below batch-size accumulates (default 8).")
     ] = None,
+    rollout_batch_size: Annotated[
+        int | None,
+        typer.Option(
+            help="Completions per generation call, a multiple of micro-batch-size (default: one micro-batch)."
+        ),
+    ] = None,
     group_size: Annotated[
         int | None, typer.Option("--group-size", "-G", help="Answers per prompt (default 8).")
     ] = None,
@@ -216,6 +222,7 @@ def run(
         lr=lr,
         batch_size=batch_size,
         micro_batch_size=micro_batch_size,
+        rollout_batch_size=rollout_batch_size,
         group_size=group_size,
         max_new_tokens=max_new_tokens,
         temperature=temperature,

@@ -33,6 +33,10 @@ class GRPOConfig:
     max_grad_norm: float = 1.0
     batch_size: int = 32  # completions per optimizer step, all processes together
     micro_batch_size: int = 8  # completions per forward; fewer than batch_size = gradient accumulation
+    # completions per generation call (a multiple of micro_batch_size); None: micro_batch_size. One
+    # call over the step's prompts decodes them together and the reference pass batches alike (TRL's
+    # generation_batch_size); the loss then runs micro-batch by micro-batch as before
+    rollout_batch_size: int | None = None
     # rollouts
     group_size: int = 8
     max_new_tokens: int | None = None  # None: each micro-batch's answer budget (curate/models/budget.py)
@@ -61,7 +65,14 @@ class GRPOConfig:
         p = []
         if bool(self.manifests) == bool(self.plan):
             p.append("give --manifest FILE (repeatable) or --plan plan.json (not both)")
-        for name in ("max_steps", "batch_size", "micro_batch_size", "group_size", "max_new_tokens"):
+        for name in (
+            "max_steps",
+            "batch_size",
+            "micro_batch_size",
+            "group_size",
+            "max_new_tokens",
+            "rollout_batch_size",
+        ):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 p.append(f"{name} must be >= 1")
         for name in ("num_iterations", "checkpoint_every", "keep_checkpoints", "log_every"):
@@ -75,6 +86,10 @@ class GRPOConfig:
             p.append(f"batch_size and micro_batch_size must be multiples of group_size {self.group_size}")
         if self.micro_batch_size > self.batch_size:
             p.append("micro_batch_size cannot exceed batch_size")
+        if self.rollout_batch_size is not None and (
+            self.rollout_batch_size % self.micro_batch_size or self.rollout_batch_size > self.batch_size
+        ):
+            p.append("rollout_batch_size must be a multiple of micro_batch_size and at most batch_size")
         if not self.lr > 0 or not 0 <= self.warmup < 1:
             p.append("lr must be > 0 and warmup in [0, 1)")
         if self.beta < 0 or self.epsilon <= 0 or (self.epsilon_high is not None and self.epsilon_high <= 0):
@@ -100,6 +115,10 @@ class GRPOConfig:
     @property
     def prompts_per_micro(self) -> int:
         return self.micro_batch_size // self.group_size
+
+    @property
+    def prompts_per_rollout(self) -> int:
+        return (self.rollout_batch_size or self.micro_batch_size) // self.group_size
 
 
 def load_config(path: str | Path | None = None, base: GRPOConfig | None = None, **overrides) -> GRPOConfig:

@@ -123,6 +123,42 @@ class RolloutBatch:
         d = {k: (v.cpu() if v is not None else None) for k, v in d.items()}
         return {"examples": [asdict(e) for e in self.examples], **d}
 
+    def split(self, prompts: int, group_size: int, prepare) -> list[RolloutBatch]:
+        """Micro-batches of ``prompts`` prompts each (rows stay prompt-major), every tensor cut to
+        its own rows and to the longest answer among them; ``prepare(examples)`` rebuilds each one's
+        processor batch. A batch of at most ``prompts`` prompts is returned as it is."""
+        if len(self.examples) <= prompts:
+            return [self]
+        out = []
+        for i in range(0, len(self.examples), prompts):
+            rows = slice(i * group_size, (i + prompts) * group_size)
+            width = (
+                max(1, int(self.mask[rows].any(0).nonzero().max()) + 1) if bool(self.mask[rows].any()) else 1
+            )
+
+            def cut(t, per_prompt=False, rows=rows, width=width, i=i):
+                if t is None:
+                    return None
+                if per_prompt:
+                    return t[i : i + prompts]
+                return t[rows, :width] if t.dim() == 2 else t[rows]
+
+            examples = self.examples[i : i + prompts]
+            out.append(
+                RolloutBatch(
+                    examples=examples,
+                    tokens=cut(self.tokens),
+                    mask=cut(self.mask),
+                    finished=cut(self.finished),
+                    rewards=cut(self.rewards, True),
+                    iou=cut(self.iou, True),
+                    fmt=cut(self.fmt, True),
+                    ref_logp=cut(self.ref_logp),
+                    inputs=prepare(examples),
+                )
+            )
+        return out
+
     @classmethod
     def from_state(cls, d: dict, device) -> RolloutBatch:
         t = {k: (d[k].to(device) if d.get(k) is not None else None) for k in cls._TENSORS}
@@ -217,18 +253,24 @@ def set_advantages(batch: RolloutBatch, cfg: GRPOConfig) -> None:
 
 
 def collect(acc, backend, ref_model, prompts: list[Example], step: int, cfg, autocast) -> list[RolloutBatch]:
-    """This process's share of the step's prompts, rolled out one micro-batch at a time."""
+    """This process's share of the step's prompts, rolled out ``prompts_per_rollout`` at a time
+    (one generation call and one reference pass each) and cut into micro-batches for the loss."""
     per_rank = len(prompts) // acc.num_processes
     first = acc.process_index * per_rank
     mine = prompts[first : first + per_rank]
-    per_micro = cfg.prompts_per_micro
+    per_roll = cfg.prompts_per_rollout
+
+    def prepare(examples):
+        return backend.prepare(requests_for(examples))[0]
+
     out, failure = [], None
-    for i in range(0, per_rank, per_micro):
+    for i in range(0, per_rank, per_roll):
         try:
-            out.append(rollout(backend, ref_model, mine[i : i + per_micro], step, first + i, cfg, autocast))
+            batch = rollout(backend, ref_model, mine[i : i + per_roll], step, first + i, cfg, autocast)
         except (RuntimeError, ValueError) as e:  # e.g. NaN probabilities in torch.multinomial
-            failure = f"step {step + 1} batch {i // per_micro + 1}: rollout failed: {_line(e)}"
+            failure = f"step {step + 1} batch {i // per_roll + 1}: rollout failed: {_line(e)}"
             break
+        out.extend(batch.split(cfg.prompts_per_micro, cfg.group_size, prepare))
     if _agree(acc, failure is not None):
         raise TrainingError(failure or f"step {step + 1}: a rollout failed on another process")
     return out
