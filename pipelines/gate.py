@@ -37,12 +37,10 @@ import numpy as np
 import polars as pl
 from rich.console import Console
 
-from curate.manifest import ManifestConfig, build, write
 from curate.models.backend import load_backend
 from curate.workspace import Workspace
 from pipelines import reproduce as rp
 from pipelines.repro_metrics import per_sample
-from train.data import samples_of
 
 MIN_GAIN = 0.05  # driving val mIoU, a fraction: 5 points
 Z = 3.0  # standard errors the gain must exceed
@@ -120,30 +118,9 @@ def verdict(start: np.ndarray, runs: np.ndarray, min_gain: float = MIN_GAIN, z: 
 
 
 def random_manifest(work: Path, s: rp.Settings) -> dict[str, Any]:
-    """Every driving train sample in one pool per dataset, one stage: random mixing without tiers
-    (written with the manifest writer's own ``build``, like the grounding stage's)."""
-    ws = Workspace(work / "ws")
-    rows = pl.DataFrame([asdict(e) for e in samples_of(ws, [(d, "train") for d in rp.DRIVING])])
-    rows = rows.with_columns(
-        tier=pl.lit("medium"),
-        s_diff=pl.lit(0.5),
-        kept=pl.lit(True),
-        filter_reason=pl.lit(None, pl.String),
-        pool=pl.col("dataset"),
-        rank=(pl.int_range(pl.len()).over("dataset") + 1).cast(pl.Int64),
-    ).drop("stage", "weight")
-    cfg = ManifestConfig(
-        schedule="full",
-        stages=1,
-        datasets=rp.DRIVING,
-        grounding_datasets=(),
-        grounding_steps=0,
-        primary="coda",
-        total_steps=s.steps,
-        recompose_every=s.steps,
-    )
-    source = {"tiers": "none: random mixing over every driving train sample"}
-    return rp._keep(work, RANDOM_PLAN, write(ws, build(rows, cfg, source)))
+    """Every driving train sample in one pool per dataset, one stage: random mixing without tiers."""
+    note = "none: random mixing over every driving train sample"
+    return rp.untiered_manifest(work, RANDOM_PLAN, rp.DRIVING, "coda", s.steps, note)
 
 
 def driving_iou(path: str | Path) -> pl.DataFrame:

@@ -207,12 +207,14 @@ def prepare(work: Path, s: Settings, console: Console) -> tuple[dict[str, Any], 
 # 2. the grounding stage
 
 
-def grounding_manifest(work: Path, s: Settings) -> dict[str, Any]:
-    """Every RefCOCO-family train sample, one stage of ``grounding_steps``, through the manifest
-    writer's own ``build`` (nothing is scored before the grounding stage, so nothing is tiered:
-    every row is kept, in one pool per dataset; RefCOCO takes the primary share of the draws)."""
+def untiered_manifest(
+    work: Path, name: str, datasets: tuple[str, ...], primary: str, steps: int, note: str
+) -> dict[str, Any]:
+    """Every train sample of ``datasets``, one stage of ``steps``, through the manifest writer's own
+    ``build``, with nothing tiered (every row kept, in one pool per dataset; ``primary`` takes the
+    primary share of the draws); kept under ``<work>/manifests/<name>``."""
     ws = Workspace(work / "ws")
-    rows = pl.DataFrame([asdict(e) for e in samples_of(ws, [(d, "train") for d in GROUNDING])])
+    rows = pl.DataFrame([asdict(e) for e in samples_of(ws, [(d, "train") for d in datasets])])
     rows = rows.with_columns(
         tier=pl.lit("medium"),
         s_diff=pl.lit(0.5),
@@ -224,15 +226,21 @@ def grounding_manifest(work: Path, s: Settings) -> dict[str, Any]:
     cfg = ManifestConfig(
         schedule="full",
         stages=1,
-        datasets=GROUNDING,
+        datasets=datasets,
         grounding_datasets=(),
         grounding_steps=0,
-        primary="refcoco",
-        total_steps=s.grounding_steps,
-        recompose_every=s.grounding_steps,
+        primary=primary,
+        total_steps=steps,
+        recompose_every=steps,
     )
-    source = {"tiers": "none: the grounding stage comes before any scoring (every train sample kept)"}
-    return _keep(work, GROUNDING_RUN, write(ws, build(rows, cfg, source)))
+    return _keep(work, name, write(ws, build(rows, cfg, {"tiers": note})))
+
+
+def grounding_manifest(work: Path, s: Settings) -> dict[str, Any]:
+    """The grounding stage's manifest: every RefCOCO-family train sample (nothing is scored before
+    the grounding stage, so nothing is tiered), RefCOCO taking the primary share."""
+    note = "none: the grounding stage comes before any scoring (every train sample kept)"
+    return untiered_manifest(work, GROUNDING_RUN, GROUNDING, "refcoco", s.grounding_steps, note)
 
 
 def grounding_model(work: Path) -> Path:
