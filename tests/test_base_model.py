@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import polars as pl
 import pytest
 import torch
 from transformers import AutoModelForImageTextToText, AutoProcessor
@@ -31,7 +32,7 @@ from pipelines.build_base import (
     work_label,
 )
 from pipelines.curate_sample import convert_entries
-from train.data import Example, from_workspace
+from train.data import Example, from_workspace, samples_of
 from train.evaluate import evaluate
 
 SMALL = dict(
@@ -344,3 +345,58 @@ def test_embedded_base_model_loads_through_auto_classes_and_sees(tmp_path):
     assert res.overall.miou >= 0.1
     blind = evaluate(backend, shuffled_images(draw), batch_size=12)
     assert res.overall.miou - blind.overall.miou >= 0.05
+
+
+def test_make_base_refer_runs_the_committed_builds_command():
+    """`make base-refer` is the command its build.json records (the corpus and the folder included)."""
+    folder = REPO / "curate" / "models" / "base-refer"
+    record = json.loads((folder / "build.json").read_text())
+    recipe = (REPO / "Makefile").read_text().split("\nbase-refer:")[1].split("\n\n")[0]
+    lines = [
+        ln.split("-m pipelines.build_base")[1].split() for ln in recipe.splitlines() if "build_base" in ln
+    ]
+    assert record["config"]["corpus"] == "refer" and record["config"]["out"] == "curate/models/base-refer"
+    assert lines == [c.split("-m pipelines.build_base")[1].split() for c in record["command"].split(" && ")]
+
+
+def test_the_refer_corpus_holds_no_driving_frame_class_or_fog(tmp_path):
+    """base-refer's corpus (repro_data.write_refer_corpus): RefCOCO-family rec and COCO detection
+    ground on the same 256x192 frames, COCO's class names only, no fog in any frame."""
+    from pipelines.build_base import world
+
+    examples = world(tmp_path, 9_001, quick=True, corpus="refer")
+    assert {e.dataset for e in examples} == {"refcoco", "refcoco+", "refcocog", "coda"}
+    assert {(e.width, e.height) for e in examples} == {(256, 192)}
+    ground = [e for e in examples if e.task == "ground"]
+    assert ground and {e.category for e in ground} <= repro_data.REFER_CORPUS_CATEGORIES
+    with Workspace(tmp_path / "worlds" / "9001" / "ws").connect(read_only=True) as con:
+        q = "SELECT task, expr_source, count(*) FROM samples GROUP BY ALL ORDER BY ALL"
+        kinds = [(t, src) for t, src, _ in con.sql(q).fetchall()]
+    assert kinds == [("ground", "template"), ("rec", "human")]  # no templated expression
+    latent = pl.read_parquet(tmp_path / "worlds" / "9001" / "data" / "latent.parquet")
+    assert latent.height and float(latent["fog"].max()) == 0.0
+
+
+@pytest.mark.slow
+def test_base_refer_loads_and_what_it_never_saw_scores_below_what_it_saw(tmp_path):
+    """The committed base-refer, loaded as any checkpoint: on fixed scenes of the quick benchmark
+    (seed 1) its greedy answers on the RefCOCO family (what it saw) parse and land near their
+    targets; on the driving splits' road-camera frames, the samples of classes whose names are not
+    COCO's (corner cases it never saw) score clearly below those of COCO's classes in the same frames.
+    (Step 3,600 of its build: refer 25.9 mIoU; driving, COCO class 21.6, other class 10.0.)"""
+    folder = REPO / "curate" / "models" / "base-refer"
+    processor = AutoProcessor.from_pretrained(folder)
+    model = AutoModelForImageTextToText.from_pretrained(folder, dtype=torch.float32)
+    assert model.config.model_type == "internvl"
+    backend = TransformersBackend(model, processor, name="base-refer")
+    entries = repro_data.write_benchmark(tmp_path / "data", 1, sizes=dict(repro_data.QUICK))
+    ws = Workspace(tmp_path / "ws")
+    list(convert_entries(ws, entries))
+    refer = samples_of(ws, [(d, s) for d in ("refcoco", "refcoco+", "refcocog") for s in ("val", "test")])
+    driving = samples_of(ws, [(d, s) for d in ("coda", "bdd100k") for s in ("val", "test")])
+    known = [e for e in driving if e.category in repro_data.REFER_CORPUS_CATEGORIES]
+    other = [e for e in driving if e.category not in repro_data.REFER_CORPUS_CATEGORIES]
+    r = evaluate(backend, refer, batch_size=16).overall
+    assert r.format_rate >= 0.9 and r.miou >= 0.15, r
+    k, o = (evaluate(backend, ex, batch_size=16).overall for ex in (known, other))
+    assert len(other) >= 10 and k.miou - o.miou >= 0.05, (k.miou, o.miou)
