@@ -40,7 +40,7 @@ from rich.console import Console
 from curate.models.backend import load_backend
 from curate.workspace import Workspace
 from pipelines import reproduce as rp
-from pipelines.repro_metrics import per_sample
+from pipelines.repro_metrics import bootstrap_diff, per_sample
 
 MIN_GAIN = 0.05  # driving val mIoU, a fraction: 5 points
 Z = 3.0  # standard errors the gain must exceed
@@ -83,22 +83,14 @@ def paired_gain(
 ) -> tuple[float, float]:
     """(gain, its standard error) of ``runs`` [S, n] (per-sample IoU of S seeds) over ``start`` [n]
     (the same n samples): gain = mean over seeds and samples of (run - start). The standard error
-    is the spread of that mean under a paired bootstrap that resamples the samples (the same draw
-    for every seed and the start) and the seeds, so it counts both the test set's noise and the
-    seeds'."""
+    is the spread of that mean under the reproduction's paired bootstrap
+    (``repro_metrics.bootstrap_diff``: the samples resampled once for the runs and the start, the
+    seeds on their own), so it counts both the val set's noise and the seeds'."""
     start, runs = np.asarray(start, dtype=float), np.asarray(runs, dtype=float)
     if runs.ndim != 2 or runs.shape[1] != start.shape[0] or start.shape[0] == 0:
         raise ValueError(f"runs must be [seeds, {start.shape[0]}] over the start's samples, got {runs.shape}")
-    diff = runs - start[None, :]  # [S, n]
-    gain = float(diff.mean())
-    rng = np.random.default_rng(seed)
-    s, n = diff.shape
-    boots = np.empty(n_boot)
-    for b in range(n_boot):
-        rows = rng.integers(0, s, s)
-        cols = rng.integers(0, n, n)
-        boots[b] = diff[np.ix_(rows, cols)].mean()
-    return gain, float(boots.std(ddof=1))
+    draws = bootstrap_diff(runs, start, n_boot, seed)
+    return float((runs - start[None, :]).mean()), float(draws.std(ddof=1))
 
 
 def verdict(start: np.ndarray, runs: np.ndarray, min_gain: float = MIN_GAIN, z: float = Z) -> dict[str, Any]:

@@ -12,6 +12,10 @@ between the two sides counts only beyond the seed spread (the pooled standard de
 of claim (b)'s methods on driving test mIoU, ``seed_spread``): "agrees" when the paper's side leads
 by more than it, "does not reproduce" when it trails by more, else "within noise". The sweeps run one
 seed, so they are judged against the same spread.
+
+The rule of the next edition (issue 33), committed with its tests before the run it will judge and
+not yet used by the report: ``interval_verdicts``, a paired bootstrap over test samples and seeds
+(``bootstrap_diff``), its 95% interval and Holm's correction across a claim's comparisons.
 """
 
 from __future__ import annotations
@@ -69,6 +73,75 @@ def verdict(
     if -gap > noise:
         return words[1]
     return "within noise"
+
+
+# ----------------------------------------------------------------------------------------------
+# the interval rule (issue 33), fixed before the run it judges: a paired bootstrap over test
+# samples and seeds, Holm across a claim's comparisons
+
+N_BOOT = 2000
+LEVEL = 0.95
+
+
+def bootstrap_diff(a, b, n_boot: int = N_BOOT, seed: int = 0) -> np.ndarray:
+    """[n_boot] draws of mean(a) - mean(b), ``a`` [Sa, n] and ``b`` [Sb, n] (or [n]: one run) the
+    per-sample scores of two arms' seeds on the same n samples. Each draw resamples the samples
+    once for both arms (paired: a sample's difficulty cancels) and each arm's seeds on their own
+    (the seeds of two arms are not paired), so the draws spread by both noises."""
+    a, b = np.atleast_2d(np.asarray(a, dtype=float)), np.atleast_2d(np.asarray(b, dtype=float))
+    if a.shape[1] != b.shape[1] or a.shape[1] == 0:
+        raise ValueError(f"both arms need scores on the same samples, got {a.shape} and {b.shape}")
+    rng = np.random.default_rng(seed)
+    n = a.shape[1]
+    out = np.empty(n_boot)
+    for i in range(n_boot):
+        cols = rng.integers(0, n, n)
+        ra = rng.integers(0, a.shape[0], a.shape[0])
+        rb = rng.integers(0, b.shape[0], b.shape[0])
+        out[i] = a[np.ix_(ra, cols)].mean() - b[np.ix_(rb, cols)].mean()
+    return out
+
+
+def two_sided_p(draws: np.ndarray) -> float:
+    """The bootstrap's two-sided p-value for a difference of 0: twice the smaller tail, at most 1
+    (with the draws' +1 correction, never exactly 0)."""
+    n = len(draws)
+    below = (np.sum(draws <= 0) + 1) / (n + 1)
+    above = (np.sum(draws >= 0) + 1) / (n + 1)
+    return float(min(1.0, 2 * min(below, above)))
+
+
+def holm(pvalues: Sequence[float]) -> list[float]:
+    """Holm's step-down adjusted p-values (the family-wise error rate over the comparisons)."""
+    m = len(pvalues)
+    order = sorted(range(m), key=lambda i: pvalues[i])
+    out, running = [0.0] * m, 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * pvalues[i]))
+        out[i] = running
+    return out
+
+
+def interval_verdicts(
+    pairs: dict[str, tuple[Any, Any]], level: float = LEVEL, words=("agrees", "does not reproduce")
+) -> dict[str, dict[str, Any]]:
+    """For each comparison {name: (paper's side, other side)} of one claim: the difference, its
+    ``level`` percentile interval, the Holm-adjusted p-value over the claim's comparisons, and the
+    verdict: ``words[0]`` when the adjusted test rejects 0 on the paper's side, ``words[1]`` when
+    on the other side, else "within noise"."""
+    draws = {k: bootstrap_diff(a, b) for k, (a, b) in pairs.items()}
+    names = list(draws)
+    adjusted = holm([two_sided_p(draws[k]) for k in names])
+    alpha = 1 - level
+    out = {}
+    for k, p_adj in zip(names, adjusted, strict=True):
+        d = draws[k]
+        a, b = pairs[k]
+        diff = float(np.mean(a) - np.mean(b))
+        lo, hi = (float(x) for x in np.quantile(d, [alpha / 2, 1 - alpha / 2]))
+        word = "within noise" if p_adj >= alpha else (words[0] if diff > 0 else words[1])
+        out[k] = {"diff": diff, "ci": [lo, hi], "p_holm": p_adj, "verdict": word}
+    return out
 
 
 # ----------------------------------------------------------------------------------------------

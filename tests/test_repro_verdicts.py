@@ -1,0 +1,79 @@
+"""The reproduction's interval rule (issue 33), tested before the run it judges: paired bootstrap
+over test samples and seeds, Holm across a claim's comparisons, three verdicts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipelines.repro_metrics import bootstrap_diff, holm, interval_verdicts, two_sided_p
+
+
+def test_holm_matches_the_hand_computed_step_down():
+    # sorted p: 0.01 (x3 = 0.03), 0.02 (x2 = 0.04), 0.04 (x1 = 0.04, kept monotone)
+    assert holm([0.04, 0.01, 0.02]) == pytest.approx([0.04, 0.03, 0.04])
+    assert holm([0.5, 0.6]) == pytest.approx([1.0, 1.0])  # capped at 1
+
+
+def test_the_bootstrap_pairs_the_samples_across_arms():
+    # the samples vary a lot, the arms differ by a constant 0.02 on every sample: paired, the
+    # difference is exact; unpaired resampling would spread it by the samples' variance
+    rng = np.random.default_rng(0)
+    base = rng.uniform(0, 1, 400)
+    a, b = np.stack([base + 0.02] * 3), np.stack([base] * 3)
+    d = bootstrap_diff(a, b, n_boot=300)
+    assert d.mean() == pytest.approx(0.02) and d.std() < 1e-9
+
+
+def test_seeds_of_each_arm_are_resampled_on_their_own():
+    b = np.zeros((3, 50))
+    a = np.stack([np.full(50, 0.3), np.zeros(50), np.zeros(50)])  # one lucky seed of three
+    d = bootstrap_diff(a, b, n_boot=500)
+    assert d.mean() == pytest.approx(0.1, abs=0.02) and d.std() > 0.05
+    assert two_sided_p(d) > 0.05  # one seed is not evidence
+
+
+def test_three_verdicts_and_holm_over_the_comparisons():
+    rng = np.random.default_rng(1)
+    base = rng.uniform(0.2, 0.6, 300)
+
+    def arm(shift, noise=0.01):
+        return np.stack([base + shift + rng.normal(0, noise, 300) for _ in range(5)])
+
+    cur = arm(0.05)
+    out = interval_verdicts(
+        {
+            "vs random": (cur, arm(0.0)),  # clearly ahead
+            "vs hard-only": (cur, arm(0.10)),  # clearly behind
+            "vs full": (cur, arm(0.05)),  # the same
+        }
+    )
+    assert out["vs random"]["verdict"] == "agrees" and out["vs random"]["ci"][0] > 0
+    assert out["vs hard-only"]["verdict"] == "does not reproduce" and out["vs hard-only"]["ci"][1] < 0
+    assert out["vs full"]["verdict"] == "within noise"
+    assert out["vs full"]["ci"][0] < 0 < out["vs full"]["ci"][1]
+    for v in out.values():
+        assert v["ci"][0] <= v["diff"] <= v["ci"][1] and 0 < v["p_holm"] <= 1
+
+
+def test_holm_can_turn_a_lone_significant_comparison_into_noise():
+    # the smallest shift that is significant alone (p just under 0.05) is within noise among six
+    # comparisons: Holm multiplies the smallest p by 6
+    rng = np.random.default_rng(2)
+    base = rng.uniform(0.2, 0.6, 200)
+    noise = [rng.normal(0, 0.05, 200) for _ in range(10)]
+    cur = np.stack([base + e for e in noise[:5]])
+    other = np.stack([base + e for e in noise[5:]])
+    shift = next(
+        x for x in np.arange(0.0, 0.05, 0.0005) if two_sided_p(bootstrap_diff(cur + x, other)) < 0.05
+    )
+    pairs = {"edge": (cur + shift, other)} | {f"null{i}": (cur, other) for i in range(5)}
+    out = interval_verdicts(pairs)
+    raw = [two_sided_p(bootstrap_diff(a, b)) for a, b in pairs.values()]
+    assert [v["p_holm"] for v in out.values()] == pytest.approx(holm(raw))
+    assert raw[0] < 0.05 and out["edge"]["verdict"] == "within noise"
+
+
+def test_arms_must_share_their_samples():
+    with pytest.raises(ValueError, match="same samples"):
+        bootstrap_diff(np.zeros((2, 5)), np.zeros((2, 6)))
