@@ -132,9 +132,8 @@ class RolloutBatch:
         out = []
         for i in range(0, len(self.examples), prompts):
             rows = slice(i * group_size, (i + prompts) * group_size)
-            width = (
-                max(1, int(self.mask[rows].any(0).nonzero().max()) + 1) if bool(self.mask[rows].any()) else 1
-            )
+            used = self.mask[rows].any(0).nonzero()  # the answer positions any of these rows fills
+            width = int(used.max()) + 1 if used.numel() else 1
 
             def cut(t, per_prompt=False, rows=rows, width=width, i=i):
                 if t is None:
