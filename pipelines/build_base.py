@@ -475,13 +475,18 @@ RECORD_KEYS = frozenset(
 )
 
 
+def _in_repo(path: str | Path) -> str | None:
+    """``path`` relative to the repository, None outside it (a machine path never goes into build.json)."""
+    try:
+        return Path(path).resolve().relative_to(REPO).as_posix()
+    except ValueError:
+        return None
+
+
 def work_label(work: str | Path, start: int) -> str:
     """How the record names a segment's work folder: as given when it lies in the repository,
-    else the default's name (a machine path never goes into build.json)."""
-    try:
-        return Path(work).resolve().relative_to(REPO).as_posix()
-    except ValueError:
-        return "build/base" if start == 0 else f"build/base-from-{start}"
+    else the default's name."""
+    return _in_repo(work) or ("build/base" if start == 0 else f"build/base-from-{start}")
 
 
 def continued(
@@ -546,11 +551,8 @@ def rebuild_command(segments: list[dict], seed: int, model: str = "") -> str:
 
 
 def out_label(out: str | Path) -> str:
-    """The model folder as the record names it: relative to the repository (never a machine path)."""
-    try:
-        return Path(out).resolve().relative_to(REPO).as_posix()
-    except ValueError:
-        return Path(out).name
+    """The model folder as the record names it: relative to the repository, else its name."""
+    return _in_repo(out) or Path(out).name
 
 
 def model_flags(cfg: BaseBuildConfig) -> str:

@@ -38,7 +38,7 @@ EMBEDDED_HOW = {
 }
 
 
-NAMES = ("tiny", "base", "base-refer", "fake")  # what --model takes besides a folder or a hub id
+NAMES = (*EMBEDDED_HOW, "fake")  # what --model takes besides a folder or a hub id
 # Every frame size the embedded models were trained on: the synthetic worlds of pipelines/synth
 # draw 320x180 driving frames (CODA's 321, 339 and 240 x 180), and 256x192 for the refer family
 # (tests/test_score_ux.py holds the sample data to these).
