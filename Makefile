@@ -54,7 +54,7 @@ reproduce: $(STAMP)
 gate: $(STAMP)
 	$(PY) -m pipelines.gate $(if $(QUICK),--quick,)
 
-# the embedded base model (curate/models/base/): rebuilt from its seed, resumes where it stopped;
+# the embedded base model (core/models/base/): rebuilt from its seed, resumes where it stopped;
 # 4,000 steps, then continued to 9,000, to 15,000 and to 20,000 (the last with a 25% cool-down),
 # each from the kept weights with a fresh optimizer (build.json segments), each stopped where the
 # next starts (--stop); a segment the committed build has run past is a no-op
@@ -64,10 +64,10 @@ base-model: $(STAMP)
 	$(PY) -u -m pipelines.build_base --steps 15000 --stop 14000 --work build/base-from-8400
 	$(PY) -u -m pipelines.build_base --steps 20000 --cooldown 0.25 --work build/base-from-14000
 
-# the RefCOCO-pretrained starting model of the reproduction (curate/models/base-refer/): the same
+# the RefCOCO-pretrained starting model of the reproduction (core/models/base-refer/): the same
 # build on the grounding-only corpus (no road-camera frames, no corner-case classes, no fog)
 base-refer: $(STAMP)
-	$(PY) -u -m pipelines.build_base --corpus refer --out curate/models/base-refer --steps 6000 --seed 0 --from-seed --cooldown 0.3 --work build/base-refer
+	$(PY) -u -m pipelines.build_base --corpus refer --out core/models/base-refer --steps 6000 --seed 0 --from-seed --cooldown 0.3 --work build/base-refer
 
 # what the base model sees: competence per test split and latent tertile, G=8 coverage, an unseen world
 competence: $(STAMP)
@@ -89,8 +89,8 @@ $(VLLM_STAMP):
 	python3 -m venv $(VLLM_VENV)
 	$(VLLM_VENV)/bin/python -m pip install --quiet --no-compile "$(VLLM_SPEC)"
 	$(VLLM_VENV)/bin/python -m pip uninstall --quiet --yes torchaudio torchcodec
-	$(VLLM_VENV)/bin/python curate/models/vllm_engine.py patch-torchvision
-	$(VLLM_VENV)/bin/python curate/models/vllm_engine.py check
+	$(VLLM_VENV)/bin/python core/models/vllm_engine.py patch-torchvision
+	$(VLLM_VENV)/bin/python core/models/vllm_engine.py check
 	touch $(VLLM_STAMP)
 
 clean:

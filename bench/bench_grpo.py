@@ -2,11 +2,11 @@
 
     .venv/bin/python -m bench.bench_grpo [--steps 6] [--rounds 2] [--quick]
 
-Both trainers take full GRPO steps on the embedded tiny InternVL (``curate/models/tiny``; a random
+Both trainers take full GRPO steps on the embedded tiny InternVL (``core/models/tiny``; a random
 one is built if it is absent) with the same settings: 4 prompts x 8 completions = 32 a step in
 one forward (no accumulation), 24 new tokens, temperature 1, KL beta 0.04 with a reference model,
 epsilon 0.2, sequence-level averaging (TRL ``loss_type="grpo"``), AdamW, reward alpha IoU + beta
-format from ``curate.rewards.score_answer``. The prompts are 4 RefCOCO-style rows of the embedded
+format from ``core.rewards.score_answer``. The prompts are 4 RefCOCO-style rows of the embedded
 sample data with the same expression ("the bus"), so no prompt is padded and both sides do the same
 work; the mean completion lengths of both are recorded.
 
@@ -42,11 +42,11 @@ from pathlib import Path
 import torch
 
 import data_schemas as ds
-from curate.models.adapters import get_adapter, vision_token_ids
-from curate.models.backend import EMBEDDED_TINY, load_backend
-from curate.models.tinymodel import build_tiny
-from curate.rewards import score_answer
-from curate.workspace import Workspace
+from core.models.adapters import get_adapter, vision_token_ids
+from core.models.backend import EMBEDDED_TINY, load_backend
+from core.models.tinymodel import build_tiny
+from core.rewards import score_answer
+from core.workspace import Workspace
 from pipelines import curate_sample
 from train.config import GRPOConfig
 from train.data import from_workspace
@@ -78,7 +78,7 @@ def make_data(tmp: Path):
 
 def model_dir(tmp: Path) -> tuple[str, str]:
     if (EMBEDDED_TINY / "config.json").is_file():
-        return str(EMBEDDED_TINY), "embedded tiny InternVL (curate/models/tiny)"
+        return str(EMBEDDED_TINY), "embedded tiny InternVL (core/models/tiny)"
 
     return str(build_tiny("internvl", tmp / "tiny", seed=0)), "random tiny InternVL (build_tiny seed 0)"
 

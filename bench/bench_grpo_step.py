@@ -36,7 +36,7 @@ from pathlib import Path
 
 import torch
 
-from curate.workspace import Workspace
+from core.workspace import Workspace
 from pipelines import gate, repro_data
 from pipelines import reproduce as rp
 from pipelines.curate_sample import convert_entries

@@ -10,7 +10,7 @@ disabled so every method does the same decoding work) with three methods:
                and decode G times
     nrs        one ``model.generate(num_return_sequences=G)``: vision once, but the prompt is
                copied G times before the prefill
-    shared     ``curate.models.sampling.sample``: vision and prefill once per prompt, the KV cache
+    shared     ``core.models.sampling.sample``: vision and prefill once per prompt, the KV cache
                repeated to B*G rows
 
 Inputs are processed once beforehand (the processor's cost is the same for all three). Timing is
@@ -34,9 +34,9 @@ import numpy as np
 import torch
 from PIL import Image
 
-from curate.models.adapters import get_adapter, vision_token_ids
-from curate.models.sampling import sample
-from curate.models.tinymodel import build_tiny
+from core.models.adapters import get_adapter, vision_token_ids
+from core.models.sampling import sample
+from core.models.tinymodel import build_tiny
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "bench" / "results"

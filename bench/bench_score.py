@@ -25,13 +25,13 @@ from pathlib import Path
 
 import torch
 
-from curate.models.backend import EMBEDDED_TINY
-from curate.models.hf import TransformersBackend
-from curate.models.protocol import Completion, request_seed
-from curate.models.tinymodel import build_tiny
-from curate.samples import select_samples
+from core.models.backend import EMBEDDED_TINY
+from core.models.hf import TransformersBackend
+from core.models.protocol import Completion, request_seed
+from core.models.tinymodel import build_tiny
+from core.samples import select_samples
+from core.workspace import Workspace
 from curate.score import ScoreConfig, score_chunk
-from curate.workspace import Workspace
 from pipelines import curate_sample
 
 REPO = Path(__file__).resolve().parent.parent

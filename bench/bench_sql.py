@@ -8,9 +8,9 @@
    run with 1M ``scores`` rows, and its tiers by model and by heuristic (2M ``tiers`` rows), written
    by the real ``curate.tier.tier`` core from generated filter evidence. Values come from hashes of
    the row number, so the data is the same on every run.
-   The ``difficulty`` view reads a materialised cache (see ``curate/views.py``); its rebuild time
+   The ``difficulty`` view reads a materialised cache (see ``core/views.py``); its rebuild time
    is recorded too.
-2. Times each query of ``curate.views.COOKBOOK`` on a read-only connection (as ``curate sql`` and the
+2. Times each query of ``core.views.COOKBOOK`` on a read-only connection (as ``curate sql`` and the
    stock client open it): one warm-up, then the best and the median of N runs of execute + fetch.
 3. Writes bench/results/sql.json (sql_quick.json with --quick: 100k samples) and prints a table.
    Target: every query under 200 ms.
@@ -139,8 +139,8 @@ def build(path: Path, n: int) -> dict:
     import pyarrow as pa
 
     import data_schemas as ds
+    from core.workspace import Workspace, now
     from curate.tier import TierConfig, tier
-    from curate.workspace import Workspace, now
 
     path.mkdir(parents=True, exist_ok=True)
     ws = Workspace(path)
@@ -180,7 +180,7 @@ def build(path: Path, n: int) -> dict:
         con.execute("CHECKPOINT")
     info["build_seconds"] = time.perf_counter() - t0
     # what every curate writer pays after changing the inputs at this size: rebuilding the cache
-    from curate.views import refresh
+    from core.views import refresh
 
     with ws.connect() as con:
         con.execute("DELETE FROM difficulty_state")
@@ -194,7 +194,7 @@ def build(path: Path, n: int) -> dict:
 def time_queries(db: Path, repeats: int) -> dict:
     import duckdb
 
-    from curate.views import COOKBOOK
+    from core.views import COOKBOOK
 
     out = {}
     con = duckdb.connect(str(db), read_only=True)

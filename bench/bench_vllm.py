@@ -39,8 +39,8 @@ REPO = Path(__file__).resolve().parent.parent
 
 def run_case(name: str, path: Path, rows, args) -> list[dict]:
     """Both engines loaded side by side, timed in alternation (a shared machine's load hits both)."""
-    from curate.models.hf import TransformersBackend
-    from curate.models.vllm_engine import VLLMBackend
+    from core.models.hf import TransformersBackend
+    from core.models.vllm_engine import VLLMBackend
     from curate.score import ScoreConfig, score_chunk
 
     cfg = ScoreConfig(n_samples=args.g, max_new_tokens=args.new_tokens, batch_size=args.batch_size, seed=0)
@@ -95,10 +95,10 @@ def main(argv=None) -> None:
     args.g = 8
     if args.quick:
         args.samples, args.repeats = 8, 1
-    from curate.models.backend import EMBEDDED_TINY
-    from curate.models.protocol import BackendError
-    from curate.models.tinymodel import build_tiny
-    from curate.models.vllm_engine import worker_python
+    from core.models.backend import EMBEDDED_TINY
+    from core.models.protocol import BackendError
+    from core.models.tinymodel import build_tiny
+    from core.models.vllm_engine import worker_python
 
     try:
         worker_python()

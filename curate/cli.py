@@ -18,12 +18,13 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
+from core import views
+from core.cli_options import EngineOpt, TensorParallelOpt, WorkspaceOpt, console, fail, os_error
+from core.errors import CurateError
+from core.workspace import Workspace, now, write_file_atomic
 from curate import convert as conversion
-from curate import gallery, views
-from curate.cli_options import EngineOpt, TensorParallelOpt, WorkspaceOpt, console, fail, os_error
+from curate import gallery
 from curate.difficulty import DifficultyWeights
-from curate.errors import CurateError
-from curate.workspace import Workspace, now, write_file_atomic
 
 app = typer.Typer(
     help="Curate driving-perception grounding data: convert, score, tier, manifest, query.",
@@ -380,7 +381,7 @@ def sql_error(e: duckdb.Error) -> str:
 # difficulty tiers, curriculum manifests, reports
 
 
-# which score run each sample's row comes from: one rule (curate.views.select_runs), these options
+# which score run each sample's row comes from: one rule (core.views.select_runs), these options
 RunIdsOpt = Annotated[
     list[str] | None,
     typer.Option(

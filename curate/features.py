@@ -19,18 +19,8 @@ from __future__ import annotations
 
 import polars as pl
 
+from core.vocabulary import ATTRIBUTE_WORDS, SPATIAL_WORDS
 from data_schemas import SAMPLES
-
-SPATIAL_WORDS = sorted(
-    "left right middle center centre far top bottom front behind back near nearest closest next beside "
-    "above below under between leftmost rightmost side corner upper lower first second third farthest "
-    "furthest across along".split()
-)
-ATTRIBUTE_WORDS = sorted(
-    "red blue white black green yellow gray grey brown orange pink purple silver dark bright light small "
-    "big large largest smallest biggest tall short long occluded truncated partially hidden striped "
-    "parked moving standing sitting walking wooden metal old young empty open closed".split()
-)
 
 GAP = 0.10  # min centre gap (share of image width) for "far left"/"far right"
 LARGEST_RATIO = 2.0  # min area ratio to the runner-up for "largest"

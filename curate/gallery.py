@@ -31,9 +31,9 @@ from pathlib import Path
 
 import pyarrow as pa
 
-from curate.errors import CurateError
-from curate.views import NoScoreRunError, Selection, select_runs
-from curate.workspace import Workspace, write_file_atomic
+from core.errors import CurateError
+from core.views import NoScoreRunError, Selection, select_runs
+from core.workspace import Workspace, write_file_atomic
 
 CAP = 48  # cards per page (the random page: CAP // 3 per tier)
 SEED = "gallery-v1"  # the "random" picks: md5(seed || sample_id) order, the same on every run

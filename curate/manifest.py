@@ -2,7 +2,7 @@
 
 ``build`` (pure) puts each kept row of one split per dataset into the stage its tier unlocks and
 gives it its stage-start ``weight``; the schedule itself (ranges, blocks, m(t), mix weights) is
-``curate.plan``'s. ``write`` replaces only files whose bytes change and writes plan.json last, as
+``core.plan``'s. ``write`` replaces only files whose bytes change and writes plan.json last, as
 the completion record.
 """
 
@@ -19,7 +19,7 @@ import numpy as np
 import polars as pl
 
 import data_schemas as ds
-from curate.plan import (
+from core.plan import (
     FORMULAS,
     PLAN_VERSION,
     ManifestConfig,
@@ -32,8 +32,8 @@ from curate.plan import (
     stage_ranges,
     stage_tiers,
 )
-from curate.views import select_runs
-from curate.workspace import Workspace, now, write_file_atomic, write_parquet_staged
+from core.views import select_runs
+from core.workspace import Workspace, now, write_file_atomic, write_parquet_staged
 
 
 def choose_splits(rows: pl.DataFrame, cfg: ManifestConfig) -> tuple[dict[str, str], list[str]]:

@@ -26,12 +26,12 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from core.errors import CurateError
+from core.views import Selection, select_runs
+from core.workspace import Workspace, write_file_atomic
 from curate import gallery
-from curate.errors import CurateError
 from curate.gallery import CAP, GalleryOutcome
 from curate.tier import spearman
-from curate.views import Selection, select_runs
-from curate.workspace import Workspace, write_file_atomic
 
 TIER_COLORS = {"easy": "#2a9d8f", "medium": "#e9c46a", "hard": "#e76f51"}
 FLAGGED = "#8d99ae"

@@ -39,18 +39,16 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 import data_schemas as ds
-from curate.config import config_dict
-from curate.difficulty import DEFAULT as DEFAULT_DIFFICULTY
-from curate.difficulty import DifficultyWeights, formulas, get_difficulty, s_diff_frame
-from curate.errors import CurateError
-from curate.models.backend import synthetic_world_note
-from curate.models.budget import RULE as BUDGET_RULE
-from curate.models.budget import batch_budget
-from curate.models.protocol import GenConfig
-from curate.models.vllm_engine import ENGINES, load_engine
-from curate.rewards import score_answer
-from curate.samples import load_image, request_for, select_samples
-from curate.workspace import (
+from core.config import config_dict
+from core.errors import CurateError
+from core.models.backend import synthetic_world_note
+from core.models.budget import RULE as BUDGET_RULE
+from core.models.budget import batch_budget
+from core.models.protocol import GenConfig
+from core.models.vllm_engine import ENGINES, load_engine
+from core.rewards import score_answer
+from core.samples import load_image, request_for, select_samples
+from core.workspace import (
     Workspace,
     WorkspaceError,
     finished_score_run,
@@ -60,6 +58,8 @@ from curate.workspace import (
     write_file_atomic,
     write_parquet,
 )
+from curate.difficulty import DEFAULT as DEFAULT_DIFFICULTY
+from curate.difficulty import DifficultyWeights, formulas, get_difficulty, s_diff_frame
 
 
 class ScoreError(CurateError):
@@ -82,7 +82,7 @@ class ScoreConfig:
     top_p: float = 1.0
     seed: int = 0
     batch_size: int = 8
-    max_new_tokens: int | None = None  # None: each batch's answer budget (curate/models/budget.py)
+    max_new_tokens: int | None = None  # None: each batch's answer budget (core/models/budget.py)
     dataset: str | None = None
     split: str | None = None
     task: str | None = None
@@ -92,7 +92,7 @@ class ScoreConfig:
     weights: DifficultyWeights = field(default_factory=DifficultyWeights)
     difficulty: str = DEFAULT_DIFFICULTY  # the S_diff function (curate.difficulty.DIFFICULTIES)
     trust_remote_code: bool = False
-    engine: str = "transformers"  # or "vllm" (curate/models/vllm_engine.py)
+    engine: str = "transformers"  # or "vllm" (core/models/vllm_engine.py)
     tensor_parallel_size: int = 1  # vllm: GPUs per model copy
 
     def __post_init__(self):

@@ -36,14 +36,14 @@ nearly every sample of the pool is all-wrong).
 
 "No signal" is what the trainer sees: the answers' GRPO rewards alpha * IoU + beta * format
 (``iou_weight``, ``format_weight``: give ``train run``'s) do not spread by the trainer's own rule,
-``curate.rewards.no_spread`` (sample std below ``ZERO_SPREAD`` = 1e-6), under which every
+``core.rewards.no_spread`` (sample std below ``ZERO_SPREAD`` = 1e-6), under which every
 advantage is 0. Advantages are divided by the group's std, so any spread above that is a signal:
 IoUs of 0.27-0.33, or all-IoU-0 answers of which some fail the format, move the policy. A
 confidently "wrong" group that contradicts a bad label teaches the label's mistake. Without
 log-probs confidence is unknown and nothing is flagged as label noise.
 
 The core (``answer_evidence``, ``tier``) is pure: frames in, frames out. ``run_tiers`` tiers each
-score run the run-selection rule picks (``curate.views.select_runs``, the rule every command
+score run the run-selection rule picks (``core.views.select_runs``, the rule every command
 prints), each run whole, and writes ``tiers`` / ``tier_runs`` (a rerun with the same result is a no-op).
 """
 
@@ -60,11 +60,11 @@ import polars as pl
 import pyarrow as pa
 
 import data_schemas as ds
-from curate.config import config_dict
-from curate.errors import CurateError
-from curate.rewards import match_iou, no_spread, total_reward
-from curate.views import Selection, select_runs
-from curate.workspace import Workspace, now, replace_rows
+from core.config import config_dict
+from core.errors import CurateError
+from core.rewards import match_iou, no_spread, total_reward
+from core.views import Selection, select_runs
+from core.workspace import Workspace, now, replace_rows
 
 BY = ("model", "heuristic")
 H_DIFF_FORMULA = (
@@ -379,7 +379,7 @@ class TierOutcome:
 def run_tiers(
     ws: Workspace, cfg: TierConfig, run_ids: Sequence[str] = (), model: str | None = None
 ) -> tuple[Selection, list[TierOutcome]]:
-    """Tier every score run the run-selection rule picks (``curate.views.select_runs``), each run
+    """Tier every score run the run-selection rule picks (``core.views.select_runs``), each run
     whole; returns the selection and one outcome per run."""
     # one writable connection for read and write: it also brings an older database's tables up to date
     with ws.connect() as con:

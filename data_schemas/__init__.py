@@ -157,7 +157,7 @@ _ROLLOUT_FIELDS = [
     _f("sample_id", S, False),
     _f("k", I32, False),  # answer index 0..G-1
     _f("text", S, False),
-    _f("parsed_ok", B, False),  # parsed and passed the sanitiser (see curate/rewards.py)
+    _f("parsed_ok", B, False),  # parsed and passed the sanitiser (see core/rewards.py)
     _f("boxes", BOXES, False),  # original-image pixels, clipped; empty when not parsed_ok
     _f("iou", F64, False),  # one-to-one matched IoU / max(#pred, #gt); 0 when not parsed_ok
     _f("mean_logprob", F64),

@@ -1,4 +1,4 @@
-"""Build the embedded base model (``curate/models/base/``): an InternVL that sees unseen scenes.
+"""Build the embedded base model (``core/models/base/``): an InternVL that sees unseen scenes.
 
     make base-model                      # the four segments below (each resumes where it stopped)
     python -m pipelines.build_base --steps 4000 --seed 0 --from-seed
@@ -41,7 +41,7 @@ is the previous one-hot recipe, which learned to answer from the text alone; ``-
 image.
 
 Resumable: ``<work>/ckpt`` holds the model, optimizer and build state (atomic folder swap); a
-killed build restarts from it. Across sessions the committed ``curate/models/base/`` folder
+killed build restarts from it. Across sessions the committed ``core/models/base/`` folder
 (weights + ``build.json`` with the step and the curve) is a resume point too: the optimizer's
 moments restart from zero with a short warm-up (``resume_warmup``), and ``build.json`` records
 the continuation as a new segment (the committed base: 4,000 steps, then on to 9,000 from the
@@ -65,12 +65,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from core.models.backend import TransformersBackend
+from core.models.sampling import completion_logits
+from core.models.tinymodel import COORD_TOKENS, build_tiny
+from core.samples import requests_for
+from core.workspace import Workspace, write_file_atomic
 from curate.convert import ConvertOptions
-from curate.models.backend import TransformersBackend
-from curate.models.sampling import completion_logits
-from curate.models.tinymodel import COORD_TOKENS, build_tiny
-from curate.samples import requests_for
-from curate.workspace import Workspace, write_file_atomic
 from pipelines import repro_data
 from pipelines.curate_sample import convert_entries
 from train.data import samples_of
@@ -106,7 +106,7 @@ def cpu_bf16(cpuinfo: str | None = None) -> bool:
 
 @dataclass(frozen=True)
 class BaseBuildConfig:
-    out: str = str(REPO / "curate" / "models" / "base")
+    out: str = str(REPO / "core" / "models" / "base")
     work: str = str(REPO / "build" / "base")
     seed: int = 0
     corpus: str = "benchmark"  # what the worlds hold (CORPORA): "refer" builds base-refer
@@ -557,7 +557,7 @@ def out_label(out: str | Path) -> str:
 
 def model_flags(cfg: BaseBuildConfig) -> str:
     """The flags a rebuild command needs beyond the segment's own: none for base; the corpus and the
-    model folder for another model (base-refer: ``--corpus refer --out curate/models/base-refer``)."""
+    model folder for another model (base-refer: ``--corpus refer --out core/models/base-refer``)."""
     if cfg.corpus == "benchmark":
         return ""
     flags = f" --corpus {cfg.corpus} --out {out_label(cfg.out)}"

@@ -1,6 +1,6 @@
-"""Regenerate the embedded tiny model (``curate/models/tiny/``) from a seed, on CPU, offline.
+"""Regenerate the embedded tiny model (``core/models/tiny/``) from a seed, on CPU, offline.
 
-    .venv/bin/python -m pipelines.build_tiny [--seed 0] [--steps 2500] [--out curate/models/tiny]
+    .venv/bin/python -m pipelines.build_tiny [--seed 0] [--steps 2500] [--out core/models/tiny]
 
 1. generates and converts the embedded sample data into a scratch workspace;
 2. builds a random-init tiny InternVL (byte-level BPE tokenizer, 112 px tiles, 16 image tokens);
@@ -22,8 +22,8 @@ from pathlib import Path
 
 from rich.console import Console
 
-from curate.models.tinymodel import build_tiny
-from curate.workspace import Workspace
+from core.models.tinymodel import build_tiny
+from core.workspace import Workspace
 from pipelines import curate_sample
 from train.data import from_workspace
 from train.sft import SFTConfig, train_sft
@@ -75,7 +75,7 @@ def build(out: Path, seed: int = 0, steps: int = 2500, batch_size: int = 16, lr:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument(
-        "--out", type=Path, default=Path(__file__).resolve().parents[1] / "curate" / "models" / "tiny"
+        "--out", type=Path, default=Path(__file__).resolve().parents[1] / "core" / "models" / "tiny"
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=2500)

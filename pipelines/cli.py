@@ -10,10 +10,10 @@ from typing import Annotated
 
 import typer
 
+from core.cli_options import WorkspaceOpt, console, fail
+from core.errors import CurateError
+from core.workspace import Workspace
 from curate import cli as curate_cli
-from curate.cli_options import WorkspaceOpt, console, fail
-from curate.errors import CurateError
-from curate.workspace import Workspace
 from pipelines import synth
 
 app = typer.Typer(help=curate_cli.app.info.help, no_args_is_help=True, pretty_exceptions_enable=False)

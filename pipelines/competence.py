@@ -32,11 +32,11 @@ import polars as pl
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-from curate.models.backend import EMBEDDED_HOW, embedded_folder, load_backend
-from curate.models.budget import batch_budget
-from curate.models.protocol import GenConfig
-from curate.samples import requests_for
-from curate.workspace import Workspace, write_file_atomic
+from core.models.backend import EMBEDDED_HOW, embedded_folder, load_backend
+from core.models.budget import batch_budget
+from core.models.protocol import GenConfig
+from core.samples import requests_for
+from core.workspace import Workspace, write_file_atomic
 from pipelines import repro_data
 from pipelines.curate_sample import convert_entries
 from pipelines.synth import entries as sample_entries
@@ -89,7 +89,7 @@ def coverage(
 ) -> dict[str, Any]:
     """G answers per sample at ``temperature``: shares with any IoU >= 0.5 and all IoU < 0.1,
     over every sample and per family (``by_family``: refer, driving). ``max_new_tokens`` None:
-    each batch's answer budget (curate/models/budget.py), as scoring does."""
+    each batch's answer budget (core/models/budget.py), as scoring does."""
     task = progress.add_task(f"G={g} on train", total=len(examples))
     best, worst_all = [], []
     for i in range(0, len(examples), 16):

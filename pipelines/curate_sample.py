@@ -3,7 +3,7 @@
 generate the synthetic datasets -> convert every dataset (each format's own files) -> score
 (G = 8) -> tier (by model and by heuristic) -> manifest (the paper's curriculum) -> report.
 
-The model is the embedded base one when it is built (``curate/models/base/config.json``), else the
+The model is the embedded base one when it is built (``core/models/base/config.json``), else the
 embedded tiny one, else the deterministic fake backend; the output says which. Both embedded
 models are real transformers models on the CPU: they score ``SCORE_SUBSET``, the first rows by
 sample id of each dataset the manifests use, one score run per dataset, to keep `make curate`
@@ -23,13 +23,13 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from core.models.backend import embedded_folder, load_backend
+from core.workspace import Workspace, now
 from curate.convert import ConvertOptions, convert, write
 from curate.manifest import ManifestConfig, run_manifest
-from curate.models.backend import embedded_folder, load_backend
 from curate.report import run_report
 from curate.score import ScoreConfig, run_score, skip_line
 from curate.tier import TierConfig, run_tier
-from curate.workspace import Workspace, now
 from pipelines import synth
 
 CONVERT_SQL = (

@@ -37,8 +37,8 @@ import numpy as np
 import polars as pl
 from rich.console import Console
 
-from curate.models.backend import load_backend
-from curate.workspace import Workspace
+from core.models.backend import load_backend
+from core.workspace import Workspace
 from pipelines import reproduce as rp
 from pipelines.repro_metrics import bootstrap_diff, per_sample
 

@@ -29,10 +29,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from curate.models.backend import EMBEDDED_BASE, TransformersBackend
-from curate.models.tinymodel import COORD_TOKENS
-from curate.samples import requests_for
-from curate.workspace import write_file_atomic
+from core.models.backend import EMBEDDED_BASE, TransformersBackend
+from core.models.tinymodel import COORD_TOKENS
+from core.samples import requests_for
+from core.workspace import write_file_atomic
 from pipelines.build_base import (
     HELDOUT_SEED,
     build_loss,

@@ -41,8 +41,8 @@ from typing import Any
 
 import polars as pl
 
-from curate.errors import CurateError
-from curate.workspace import Workspace
+from core.errors import CurateError
+from core.workspace import Workspace
 from pipelines.synth import bdd, coda, common, materialise, refer
 
 BENCH_VERSION = 1

@@ -29,8 +29,8 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from core.workspace import Workspace
 from curate.tier import spearman
-from curate.workspace import Workspace
 from pipelines.repro_data import BUCKETS, FACTORS, LOST, NOISE_KINDS
 
 SPLITS = ("refcoco/val", "refcoco/testA", "refcoco/testB", "coda/test", "bdd100k/test")

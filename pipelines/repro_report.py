@@ -21,7 +21,7 @@ import matplotlib
 import numpy as np
 import polars as pl
 
-from curate.workspace import Workspace, now, write_file_atomic
+from core.workspace import Workspace, now, write_file_atomic
 from pipelines.repro_metrics import (
     CLAIM_B,
     SPLITS,

@@ -61,11 +61,11 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
+from core.models.backend import load_backend
+from core.plan import GROUNDING
+from core.workspace import Workspace, finished_score_run, now, write_file_atomic
 from curate.manifest import ManifestConfig, build, load_rows, run_manifest, write
-from curate.models.backend import load_backend
-from curate.plan import GROUNDING
 from curate.tier import TierConfig, assign_tiers, filter_reason, run_tier
-from curate.workspace import Workspace, finished_score_run, now, write_file_atomic
 from pipelines import repro_data, repro_report
 from pipelines.curate_sample import convert_entries
 from train.checkpoint import checkpoints
@@ -112,7 +112,7 @@ class Settings:
     group_size: int = 8
     micro_batch_size: int = 16
     rollout_batch_size: int | None = None  # completions per generation call (None: a micro-batch)
-    max_new_tokens: int | None = None  # None: the token budget of the targets (curate.models.budget)
+    max_new_tokens: int | None = None  # None: the token budget of the targets (core.models.budget)
     temperature: float = 1.0
     lr: float = 2e-4  # the embedded models' scale (the paper's 5e-7 is for a 1B-parameter model)
     beta: float = 0.04

@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 from rich.console import Console
 
-from curate.workspace import Workspace
+from core.workspace import Workspace
 from pipelines import curate_sample
 
 

@@ -12,7 +12,7 @@ from PIL import Image
 from transformers import Qwen2VLImageProcessor
 from transformers.models.qwen2_vl.image_processing_qwen2_vl import smart_resize
 
-from curate.models.adapters import (
+from core.models.adapters import (
     ADAPTERS,
     PROMPT_VERSION,
     TASKS,
@@ -20,7 +20,7 @@ from curate.models.adapters import (
     get_adapter,
     vision_token_ids,
 )
-from curate.rewards import parse_answer, score_answer
+from core.rewards import parse_answer, score_answer
 
 FAMILIES = sorted(ADAPTERS)
 EPS = 1e-9

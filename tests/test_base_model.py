@@ -9,10 +9,10 @@ import pytest
 import torch
 from transformers import AutoModelForImageTextToText, AutoProcessor
 
-from curate.models.adapters import get_adapter
-from curate.models.backend import EMBEDDED_BASE, TransformersBackend
-from curate.models.tinymodel import COORD_TOKENS, build_tokenizer
-from curate.workspace import Workspace
+from core.models.adapters import get_adapter
+from core.models.backend import EMBEDDED_BASE, TransformersBackend
+from core.models.tinymodel import COORD_TOKENS, build_tokenizer
+from core.workspace import Workspace
 from pipelines import repro_data
 from pipelines.build_base import (
     HELDOUT_SEED,
@@ -349,13 +349,13 @@ def test_embedded_base_model_loads_through_auto_classes_and_sees(tmp_path):
 
 def test_make_base_refer_runs_the_committed_builds_command():
     """`make base-refer` is the command its build.json records (the corpus and the folder included)."""
-    folder = REPO / "curate" / "models" / "base-refer"
+    folder = REPO / "core" / "models" / "base-refer"
     record = json.loads((folder / "build.json").read_text())
     recipe = (REPO / "Makefile").read_text().split("\nbase-refer:")[1].split("\n\n")[0]
     lines = [
         ln.split("-m pipelines.build_base")[1].split() for ln in recipe.splitlines() if "build_base" in ln
     ]
-    assert record["config"]["corpus"] == "refer" and record["config"]["out"] == "curate/models/base-refer"
+    assert record["config"]["corpus"] == "refer" and record["config"]["out"] == "core/models/base-refer"
     assert lines == [c.split("-m pipelines.build_base")[1].split() for c in record["command"].split(" && ")]
 
 
@@ -384,7 +384,7 @@ def test_base_refer_loads_and_what_it_never_saw_scores_below_what_it_saw(tmp_pat
     targets; on the driving splits' road-camera frames, the samples of classes whose names are not
     COCO's (corner cases it never saw) score clearly below those of COCO's classes in the same frames.
     (Step 3,600 of its build: refer 25.9 mIoU; driving, COCO class 21.6, other class 10.0.)"""
-    folder = REPO / "curate" / "models" / "base-refer"
+    folder = REPO / "core" / "models" / "base-refer"
     processor = AutoProcessor.from_pretrained(folder)
     model = AutoModelForImageTextToText.from_pretrained(folder, dtype=torch.float32)
     assert model.config.model_type == "internvl"

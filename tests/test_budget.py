@@ -1,4 +1,4 @@
-"""Answer token budgets (curate/models/budget.py) in score, train and eval, and the truncated share."""
+"""Answer token budgets (core/models/budget.py) in score, train and eval, and the truncated share."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import json
 import numpy as np
 import pytest
 
-from curate.models.backend import load_backend
-from curate.models.budget import SLACK, answer_budget, batch_budget, count_tokens
-from curate.models.fake import FakeBackend
-from curate.models.protocol import Completion, Request
+from core.models.backend import load_backend
+from core.models.budget import SLACK, answer_budget, batch_budget, count_tokens
+from core.models.fake import FakeBackend
+from core.models.protocol import Completion, Request
 from train.data import from_workspace
 
 
@@ -70,7 +70,7 @@ def test_the_fake_models_answers_fit_their_budget_in_every_family(family):
 
 
 def _gen():
-    from curate.models.protocol import GenConfig
+    from core.models.protocol import GenConfig
 
     return GenConfig()
 
@@ -89,7 +89,7 @@ def test_grpo_rollouts_decode_to_the_budget_unless_a_limit_is_given(tiny, sample
     import contextlib
 
     import train.grpo as grpo
-    from curate.samples import requests_for
+    from core.samples import requests_for
     from train.config import GRPOConfig
     from train.grpo import rollout
 
@@ -116,7 +116,7 @@ class Cut:
     name, fingerprint, prompt_version = "cut", "f" * 64, "test"
 
     def __init__(self, cut: set[str]):
-        from curate.models.adapters import get_adapter
+        from core.models.adapters import get_adapter
 
         self.adapter = get_adapter("generic")
         self.cut = cut
@@ -155,6 +155,6 @@ def test_eval_budgets_its_answers_and_reports_the_truncated_share(sample_workspa
 
 
 def _req(e):
-    from curate.samples import requests_for
+    from core.samples import requests_for
 
     return requests_for([e], lambda p: None)[0]

@@ -15,7 +15,9 @@ from pipelines.cli import app  # the installed `curate`: the library's commands,
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
-LAYERS = ("data_schemas", "curate", "train", "pipelines", "bench")  # each imports only those before it
+# each layer imports only its own package and the layers before it; curate and train are siblings
+LAYERS = (("data_schemas",), ("core",), ("curate", "train"), ("pipelines",), ("bench",))
+PACKAGES = [pkg for layer in LAYERS for pkg in layer]
 
 
 def command_names(typer_app):
@@ -98,16 +100,25 @@ def test_the_library_layers_only_import_down():
     """No module of a layer imports a later layer, at the top or inside a function."""
     bad = []
     for i, layer in enumerate(LAYERS):
-        for path in sorted((ROOT / layer).rglob("*.py")):
-            for node in ast.walk(ast.parse(path.read_text())):
-                if isinstance(node, ast.Import):
-                    names = [a.name for a in node.names]
-                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                    names = [node.module]
-                else:
-                    continue
-                bad += [f"{path.relative_to(ROOT)}: {n}" for n in names if n.split(".")[0] in LAYERS[i + 1 :]]
+        below = {pkg for lower in LAYERS[:i] for pkg in lower}
+        for package in layer:
+            bad += _imports_outside(package, below | {package})
     assert not bad, bad
+
+
+def _imports_outside(package: str, allowed: set[str]) -> list[str]:
+    bad = []
+    for path in sorted((ROOT / package).rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            else:
+                continue
+            outside = [n for n in names if n.split(".")[0] in set(PACKAGES) - allowed]
+            bad += [f"{path.relative_to(ROOT)}: {n}" for n in outside]
+    return bad
 
 
 def test_the_library_commands_need_no_pipelines():

@@ -8,8 +8,8 @@ import pytest
 from PIL import Image
 from rich.console import Console
 
-from curate.models.backend import load_backend
-from curate.workspace import Workspace
+from core.models.backend import load_backend
+from core.workspace import Workspace
 from pipelines import competence, repro_data
 from pipelines.curate_sample import convert_entries
 from train.data import from_workspace

@@ -19,9 +19,9 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
+from core.samples import select_samples
 from curate.cli import app
 from curate.convert import default_name
-from curate.samples import select_samples
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 pytestmark = pytest.mark.skipif(

@@ -12,11 +12,11 @@ import pytest
 from test_tier import scored_workspace
 from typer.testing import CliRunner
 
+from core.models.backend import FakeBackend
+from core.views import COOKBOOK, run_cookbook
+from core.workspace import Workspace
 from curate.cli import app
-from curate.models.backend import FakeBackend
 from curate.score import ScoreConfig, run_score
-from curate.views import COOKBOOK, run_cookbook
-from curate.workspace import Workspace
 
 runner = CliRunner()
 SQL_DOC = Path(__file__).resolve().parents[1] / "docs" / "data-and-sql.md"

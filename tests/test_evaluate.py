@@ -11,9 +11,9 @@ import math
 import numpy as np
 import pytest
 
-from curate.models.adapters import get_adapter
-from curate.models.fake import FakeBackend
-from curate.models.protocol import Completion
+from core.models.adapters import get_adapter
+from core.models.fake import FakeBackend
+from core.models.protocol import Completion
 from train.data import DataError, Example, from_workspace
 from train.evaluate import EvalResult, conditions_from_workspace, evaluate, size_bucket
 

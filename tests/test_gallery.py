@@ -13,12 +13,12 @@ from PIL import Image
 from test_tier import scored_workspace
 from typer.testing import CliRunner
 
+from core.views import select_runs
+from core.workspace import Workspace
 from curate import gallery
 from curate.cli import app
 from curate.gallery import ANSWER_COLORS, CAP, GT_COLOR, SECTIONS, Answer, Card
 from curate.report import run_report
-from curate.views import select_runs
-from curate.workspace import Workspace
 
 runner = CliRunner()
 NOISE = 3  # samples the fixture flags label_noise by hand (the fake backend has no log-probs)

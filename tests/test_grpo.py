@@ -19,12 +19,12 @@ import torch
 from typer.testing import CliRunner
 
 import data_schemas as ds
+from core.models.backend import load_backend
+from core.models.sampling import completion_logprobs, prefix_logprobs
+from core.models.tinymodel import build_tiny
+from core.plan import weights_at
+from core.workspace import Workspace
 from curate.manifest import ManifestConfig, build, write
-from curate.models.backend import load_backend
-from curate.models.sampling import completion_logprobs, prefix_logprobs
-from curate.models.tinymodel import build_tiny
-from curate.plan import weights_at
-from curate.workspace import Workspace
 from train import losses
 from train.cli import app
 from train.config import GRPOConfig, config_toml, load_config

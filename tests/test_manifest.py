@@ -14,9 +14,9 @@ from test_tier import scored_workspace
 from typer.testing import CliRunner
 
 import data_schemas as ds
+from core.plan import ManifestConfig, ManifestError, easy_weight, stage_ranges, weights_at
 from curate.cli import app
 from curate.manifest import build, run_manifest
-from curate.plan import ManifestConfig, ManifestError, easy_weight, stage_ranges, weights_at
 
 runner = CliRunner()
 TIERS = ("easy", "medium", "hard")
@@ -370,10 +370,10 @@ def test_several_score_runs_build_one_plan_and_the_latest_run_wins(tiered, tmp_p
 
     import duckdb
 
-    from curate.models.fake import FakeBackend
+    from core.models.fake import FakeBackend
+    from core.workspace import Workspace
     from curate.score import ScoreConfig, run_score
     from curate.tier import TierConfig, run_tier
-    from curate.workspace import Workspace
 
     ws = Workspace(tmp_path)
     shutil.copy2(tiered.db_path, tmp_path / "curate.duckdb")

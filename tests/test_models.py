@@ -1,6 +1,6 @@
 """Tiny real architectures built offline, shared-prefix sampling and the backends.
 
-Every model here is built by curate.models.tinymodel (no hub): InternVL and Qwen2.5-VL at ~1.5M
+Every model here is built by core.models.tinymodel (no hub): InternVL and Qwen2.5-VL at ~1.5M
 parameters, float32 on the CPU, so log-prob identities hold to 1e-4.
 """
 
@@ -14,18 +14,18 @@ import torch
 from PIL import Image
 from transformers import AutoModelForImageTextToText, AutoProcessor
 
-from curate.models import backend as backend_mod
-from curate.models import fingerprint as fingerprint_mod
-from curate.models import hf as hf_mod
-from curate.models.adapters import get_adapter, vision_token_ids
-from curate.models.backend import load_backend
-from curate.models.fake import FakeBackend
-from curate.models.fingerprint import fingerprint_dir
-from curate.models.hf import TransformersBackend
-from curate.models.protocol import Backend, BackendError, GenConfig, Request
-from curate.models.sampling import _top_p_filter, completion_logprobs, sample
-from curate.models.tinymodel import build_tiny
-from curate.rewards import score_answer
+from core.models import backend as backend_mod
+from core.models import fingerprint as fingerprint_mod
+from core.models import hf as hf_mod
+from core.models.adapters import get_adapter, vision_token_ids
+from core.models.backend import load_backend
+from core.models.fake import FakeBackend
+from core.models.fingerprint import fingerprint_dir
+from core.models.hf import TransformersBackend
+from core.models.protocol import Backend, BackendError, GenConfig, Request
+from core.models.sampling import _top_p_filter, completion_logprobs, sample
+from core.models.tinymodel import build_tiny
+from core.rewards import score_answer
 
 FAMILIES = ["internvl", "qwen2_5_vl"]
 
@@ -420,7 +420,7 @@ def test_load_backend_resolution(tmp_path, monkeypatch):
 
 def test_embedded_tiny_path_is_inside_the_package():
     assert backend_mod.EMBEDDED_TINY.parent.name == "models"
-    assert backend_mod.EMBEDDED_TINY.parent.parent.name == "curate"
+    assert backend_mod.EMBEDDED_TINY.parent.parent.name == "core"
 
 
 @pytest.mark.parametrize("flag", [False, True])

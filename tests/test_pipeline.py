@@ -8,7 +8,7 @@ import duckdb
 import pytest
 from rich.console import Console
 
-from curate.workspace import Workspace
+from core.workspace import Workspace
 from pipelines import curate_sample
 
 pytestmark = pytest.mark.slow  # the whole pipeline, twice: make test runs it, make test-fast does not

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from curate.models.backend import EMBEDDED_BASE
+from core.models.backend import EMBEDDED_BASE
 from pipelines import probe_base
 from train.data import Example
 

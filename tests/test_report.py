@@ -9,12 +9,12 @@ from PIL import Image
 from test_tier import scored_workspace
 from typer.testing import CliRunner
 
+from core.models.fake import FakeBackend
+from core.workspace import Workspace
 from curate.cli import app
 from curate.manifest import ManifestConfig, run_manifest
-from curate.models.fake import FakeBackend
 from curate.report import FIGURES, ReportError, run_report
 from curate.score import ScoreConfig, run_score
-from curate.workspace import Workspace
 
 runner = CliRunner()
 

@@ -9,7 +9,7 @@ import numpy as np
 import polars as pl
 import pytest
 
-from curate.workspace import Workspace
+from core.workspace import Workspace
 from pipelines import repro_data
 from pipelines.repro_metrics import (
     auroc,

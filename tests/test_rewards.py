@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from pycocotools import mask as mask_utils
 
-from curate.rewards import (
+from core.rewards import (
     MAX_ANSWER_CHARS,
     Parsed,
     format_reward,

@@ -1,4 +1,4 @@
-"""Which score run each command reads: one rule (`curate.views.select_runs`) for tier, manifest,
+"""Which score run each command reads: one rule (`core.views.select_runs`) for tier, manifest,
 report, show, sql and the `difficulty` view, printed by each. Per (dataset, split): the latest
 finished run of each model; two models on the same split are refused until --model / --run-id."""
 
@@ -12,11 +12,11 @@ import duckdb
 import pytest
 from typer.testing import CliRunner
 
+from core.models.fake import FakeBackend
+from core.workspace import Workspace
 from curate.cli import app
-from curate.models.fake import FakeBackend
 from curate.score import ScoreConfig, run_score
 from curate.tier import TierConfig, run_tier
-from curate.workspace import Workspace
 
 runner = CliRunner()
 BOTH = "score runs: A (coda/val, fake), B (bdd100k/train+val, fake)"

@@ -13,11 +13,11 @@ import torch
 from PIL import Image
 from typer.testing import CliRunner
 
-from curate.models import hf as hf_mod
-from curate.models.backend import SYNTHETIC_SIZES, load_backend, model_source, synthetic_world_note
-from curate.models.fake import FakeBackend
-from curate.models.protocol import BackendError, Request
-from curate.models.sampling import sample
+from core.models import hf as hf_mod
+from core.models.backend import SYNTHETIC_SIZES, load_backend, model_source, synthetic_world_note
+from core.models.fake import FakeBackend
+from core.models.protocol import BackendError, Request
+from core.models.sampling import sample
 from curate.score import ScoreConfig, run_score
 from pipelines.cli import app
 

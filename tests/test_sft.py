@@ -13,11 +13,11 @@ import torch
 from typer.testing import CliRunner
 
 import data_schemas as ds
+from core.models.backend import load_backend
+from core.models.fake import FakeBackend
+from core.models.tinymodel import build_tiny
+from core.workspace import Workspace
 from curate.manifest import ManifestConfig, build, write
-from curate.models.backend import load_backend
-from curate.models.fake import FakeBackend
-from curate.models.tinymodel import build_tiny
-from curate.workspace import Workspace
 from train.cli import app
 from train.curriculum import CurriculumSampler, from_examples, load_curriculum
 from train.data import DataError, from_workspace, load_manifest

@@ -13,9 +13,10 @@ import pytest
 from typer.testing import CliRunner
 
 import data_schemas as ds
+from core.models.fake import FakeBackend
+from core.rewards import match_iou
+from core.workspace import Workspace
 from curate.cli import app
-from curate.models.fake import FakeBackend
-from curate.rewards import match_iou
 from curate.score import ScoreConfig, run_score
 from curate.tier import (
     HeuristicWeights,
@@ -27,7 +28,6 @@ from curate.tier import (
     spearman,
     tier,
 )
-from curate.workspace import Workspace
 from train.losses import group_advantages
 
 runner = CliRunner()

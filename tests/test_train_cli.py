@@ -61,7 +61,7 @@ def test_eval_of_two_trained_models_keeps_both_outputs(fresh_workspace, tmp_path
     import pyarrow.parquet as pq
 
     import data_schemas as ds
-    from curate.models.backend import EMBEDDED_TINY
+    from core.models.backend import EMBEDDED_TINY
     from train.data import from_workspace
 
     rows = from_workspace(fresh_workspace, "coda", None)[:3]

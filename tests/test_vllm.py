@@ -1,4 +1,4 @@
-"""The vLLM engine (curate/models/vllm_engine.py), run for real with the CPU build of vLLM.
+"""The vLLM engine (core/models/vllm_engine.py), run for real with the CPU build of vLLM.
 
 The engine tests need ``.venv-vllm`` (``make vllm-env``); without it they skip, saying so, except
 under CI=true, where they fail (.ci/run builds it). The plumbing tests at the end need no vLLM.
@@ -20,11 +20,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from curate.models.backend import load_backend
-from curate.models.protocol import BackendError, Completion, GenConfig, Request
-from curate.models.vllm_engine import PYTHON_ENV, VLLMBackend, _worker_devices, load_engine, worker_python
-from curate.rewards import parse_answer
-from curate.samples import SAMPLES_SQL, load_image
+from core.models.backend import load_backend
+from core.models.protocol import BackendError, Completion, GenConfig, Request
+from core.models.vllm_engine import PYTHON_ENV, VLLMBackend, _worker_devices, load_engine, worker_python
+from core.rewards import parse_answer
+from core.samples import SAMPLES_SQL, load_image
 from curate.score import Run, ScoreConfig, ScoreError, default_run_id, run_score
 
 REPO = Path(__file__).resolve().parents[1]
@@ -216,7 +216,7 @@ def test_a_killed_vllm_score_resumes_to_the_same_tables(engines, fresh_workspace
     dst = tmp_path / "reference"
     dst.mkdir()
     shutil.copy2(sample_workspace.db_path, dst / "curate.duckdb")
-    from curate.workspace import Workspace
+    from core.workspace import Workspace
 
     ref = Workspace(dst)
     assert run_score(ref, cfg, backend=engines[0]).run_id == run_id
@@ -268,8 +268,8 @@ def test_a_bad_model_path_is_one_line(tmp_path, sample_workspace):
 @pytest.mark.slow
 def test_weights_vllm_cannot_load_are_one_line_from_the_worker(tmp_path):
     _engine_or_skip()
+    from core.models.backend import EMBEDDED_TINY
     from curate.cli import app
-    from curate.models.backend import EMBEDDED_TINY
 
     bad = tmp_path / "bad"
     shutil.copytree(EMBEDDED_TINY, bad)
@@ -287,7 +287,7 @@ def test_without_the_vllm_environment_it_says_how_to_install(tmp_path, monkeypat
         "make vllm-env",
     )
     with pytest.raises(BackendError, match="make vllm-env"):
-        VLLMBackend(REPO / "curate" / "models" / "tiny")
+        VLLMBackend(REPO / "core" / "models" / "tiny")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -306,9 +306,9 @@ def test_run_ids_keep_the_transformers_engine_and_separate_vllm():
 
 
 def test_a_run_resumes_only_with_the_engine_it_started_with(fresh_workspace):
-    from curate.models.fake import FakeBackend
+    from core.models.fake import FakeBackend
+    from core.workspace import now
     from curate.score import _write_meta
-    from curate.workspace import now
 
     started = ScoreConfig(model="fake", engine="vllm", run_id="mixed", limit=4)
     _write_meta(Run(fresh_workspace, "mixed"), started, FakeBackend(), now())  # a run killed early

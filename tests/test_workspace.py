@@ -12,8 +12,8 @@ import pytest
 from conftest import coda_ann, coda_image
 
 import data_schemas as ds
+from core.workspace import Workspace, WorkspaceError, now, write_parquet
 from curate.convert import ConvertOptions, convert, write
-from curate.workspace import Workspace, WorkspaceError, now, write_parquet
 
 
 def run(ws, root, **kw):

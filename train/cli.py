@@ -11,9 +11,9 @@ from typing import Annotated
 
 import typer
 
-from curate.cli_options import EngineOpt, TensorParallelOpt, WorkspaceOpt, console, fail, os_error
-from curate.errors import CurateError
-from curate.workspace import Workspace, WorkspaceError, write_file_atomic
+from core.cli_options import EngineOpt, TensorParallelOpt, WorkspaceOpt, console, fail, os_error
+from core.errors import CurateError
+from core.workspace import Workspace, WorkspaceError, write_file_atomic
 from train.curriculum import from_examples, load_curriculum
 from train.data import from_workspace, load_manifest
 
@@ -292,8 +292,8 @@ def eval_(
 ):
     """Acc@0.5 and mean IoU (rec), COCO AP and mean IoU (ground), per dataset/category/condition/size.
     Writes <workspace>/runs/eval/<run-id>/ (eval_config.json, eval.md, eval.json last)."""
-    from curate.config import config_json
-    from curate.models.vllm_engine import load_engine
+    from core.config import config_json
+    from core.models.vllm_engine import load_engine
     from train.evaluate import EvalConfig, conditions_from_workspace, evaluate
 
     ws = Workspace(workspace)

@@ -1,11 +1,11 @@
-"""`train run`'s settings: ``GRPOConfig``, read from TOML and the CLI's flags (curate/config.py)."""
+"""`train run`'s settings: ``GRPOConfig``, read from TOML and the CLI's flags (core/config.py)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
 
-from curate import config
+from core import config
 from train.losses import LEVELS
 
 
@@ -39,7 +39,7 @@ class GRPOConfig:
     rollout_batch_size: int | None = None
     # rollouts
     group_size: int = 8
-    max_new_tokens: int | None = None  # None: each micro-batch's answer budget (curate/models/budget.py)
+    max_new_tokens: int | None = None  # None: each micro-batch's answer budget (core/models/budget.py)
     temperature: float = 1.0  # the policy, old policy and reference log-probs are taken at it too
     top_p: float = 1.0  # only 1: the log-probs of a truncated distribution are not modelled
     # reward = iou_weight * IoU + format_weight * format (the paper's alpha and beta)

@@ -13,7 +13,7 @@ and a list of blocks, and each block fixes the rows' sampling probabilities for 
 
 A plan (written by ``curate manifest``) holds the stage files, their step ranges, and a block every
 K steps with that block's dataset shares and easy share m(t). Reading and checking it and the
-weights of a block are ``curate.plan``'s, the contract the manifest is written by, so the trainer
+weights of a block are ``core.plan``'s, the contract the manifest is written by, so the trainer
 and the manifest cannot disagree; a plan of another ``plan_version`` is refused. When the run's ``max_steps`` differs from the plan's ``total_steps`` every range is scaled
 to the run (plan step p -> round(p * max_steps / total_steps)): a 60-step smoke run walks the same
 curriculum as the 5,000-step one, faster.
@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from curate.plan import ManifestError, file_sha256, mix_weights, read_plan
+from core.plan import ManifestError, file_sha256, mix_weights, read_plan
 from train.data import DataError, Example, load_manifest
 
 

@@ -15,8 +15,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import data_schemas as ds
-from curate.errors import CurateError
-from curate.samples import select_samples
+from core.errors import CurateError
+from core.samples import select_samples
 
 
 class DataError(CurateError):

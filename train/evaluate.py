@@ -1,7 +1,7 @@
 """`train eval`: greedy answers on a manifest or a dataset split, scored with the reward code.
 
 One pass: batch the examples -> one greedy answer each (temperature 0, k = 1) -> ``score_answer``
-(curate.rewards, the same function that scores curation rollouts and GRPO rewards) -> metrics over the whole set and per task, dataset, category, condition and object size.
+(core.rewards, the same function that scores curation rollouts and GRPO rewards) -> metrics over the whole set and per task, dataset, category, condition and object size.
 
 Metrics (every one in [0, 1]; the Markdown table prints them in %):
 - ``format_rate``: share of samples whose answer parsed and survived ``sanitize``.
@@ -40,12 +40,12 @@ import duckdb
 import numpy as np
 import pyarrow as pa
 
-from curate.models.adapters import Adapter
-from curate.models.budget import RULE, batch_budget
-from curate.models.protocol import Completion, GenConfig
-from curate.rewards import score_answer
-from curate.samples import IMAGE_ERRORS, gt_boxes, load_rgb, requests_for
-from curate.workspace import WorkspaceError, write_file_atomic
+from core.models.adapters import Adapter
+from core.models.budget import RULE, batch_budget
+from core.models.protocol import Completion, GenConfig
+from core.rewards import score_answer
+from core.samples import IMAGE_ERRORS, gt_boxes, load_rgb, requests_for
+from core.workspace import WorkspaceError, write_file_atomic
 from train.data import DataError, Example
 
 SIZE_SMALL = 32**2  # COCO's area thresholds (pixels^2)
@@ -408,7 +408,7 @@ def evaluate(
     ``conditions``: sample_id -> condition (missing ids are ``unknown``). ``image_loader``: path ->
     PIL image (default: the trainer's cached RGB loader; an unreadable image raises ``DataError``).
     ``progress(done, total)`` is called after each batch. ``max_new_tokens`` None: each batch's
-    answer budget from its targets (curate/models/budget.py); a number: that many for every answer.
+    answer budget from its targets (core/models/budget.py); a number: that many for every answer.
     """
     if not examples:
         raise ValueError("nothing to evaluate: no examples")

@@ -3,7 +3,7 @@
 Each step draws ``batch_size / group_size`` prompts from the curriculum (train/curriculum.py),
 samples ``group_size`` answers per prompt from the current policy (shared prefix: the image is
 encoded and the prompt prefilled once per prompt), scores every answer with the reward scoring
-uses (``curate.rewards.score_answer``: alpha * IoU + beta * format, through the model adapter's
+uses (``core.rewards.score_answer``: alpha * IoU + beta * format, through the model adapter's
 coordinate map), standardises rewards within each group, and takes one AdamW step on the clipped
 importance-ratio objective with a k3 KL penalty to the frozen starting model (train/losses.py).
 The settings are train/config.py's ``GRPOConfig``; checkpoints and RNG state train/checkpoint.py's.
@@ -55,14 +55,14 @@ from accelerate import Accelerator
 from accelerate.utils import broadcast_object_list
 from transformers.utils import logging as hf_logging
 
-from curate.errors import CurateError
-from curate.models.backend import load_backend
-from curate.models.budget import batch_budget
-from curate.models.hf import TransformersBackend
-from curate.models.protocol import BackendError
-from curate.models.sampling import prefix_logprobs, sample
-from curate.rewards import score_answer
-from curate.samples import gt_boxes, requests_for
+from core.errors import CurateError
+from core.models.backend import load_backend
+from core.models.budget import batch_budget
+from core.models.hf import TransformersBackend
+from core.models.protocol import BackendError
+from core.models.sampling import prefix_logprobs, sample
+from core.rewards import score_answer
+from core.samples import gt_boxes, requests_for
 from train import losses
 from train.checkpoint import checkpoints, load_checkpoint, save_checkpoint, save_final, start_run_files
 from train.config import GRPOConfig, config_toml

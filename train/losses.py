@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
-from curate.rewards import no_spread  # the zero-spread rule, shared with `curate tier`'s no-signal filter
+from core.rewards import no_spread  # the zero-spread rule, shared with `curate tier`'s no-signal filter
 
 LEVELS = ("sequence", "token")
 ADV_EPS = 1e-4  # TRL's epsilon in (r - mean) / (std + eps)

@@ -31,12 +31,12 @@ from pathlib import Path
 
 import torch
 
-from curate.config import config_json
-from curate.models.backend import load_backend
-from curate.models.hf import TransformersBackend
-from curate.models.sampling import completion_logprobs
-from curate.samples import requests_for
-from curate.workspace import write_file_atomic
+from core.config import config_json
+from core.models.backend import load_backend
+from core.models.hf import TransformersBackend
+from core.models.sampling import completion_logprobs
+from core.samples import requests_for
+from core.workspace import write_file_atomic
 from train.checkpoint import seed_everything
 from train.curriculum import Curriculum, CurriculumSampler, from_examples
 from train.data import Example

@@ -32,9 +32,9 @@ from typing import Any
 import pyarrow as pa
 
 import data_schemas as ds
+from core.workspace import Workspace, now, to_json
 from curate.convert.coco import normalise_category, read_file_bytes
 from curate.convert.core import IGNORE, Collector, ConvertError, ConvertOptions, ConvertResult, build
-from curate.workspace import Workspace, now, to_json
 
 Reader = Callable[..., Collector]
 

@@ -23,8 +23,8 @@ import polars as pl
 import pyarrow as pa
 
 import data_schemas as ds
+from core.errors import CurateError
 from curate import features
-from curate.errors import CurateError
 
 
 class ConvertError(CurateError):

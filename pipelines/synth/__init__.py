@@ -43,7 +43,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from curate.errors import CurateError
+from core.errors import CurateError
 from pipelines.synth import bdd, cctsdb, coda, common, refer
 from pipelines.synth.common import LATENT, corrupt, pick_noisy, rng_for
 from pipelines.synth.refexp import Expression, describe

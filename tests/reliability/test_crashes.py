@@ -21,9 +21,9 @@ import pyarrow.parquet as pq
 import pytest
 
 import data_schemas as ds
-from curate.models.fake import FakeBackend
+from core.models.fake import FakeBackend
+from core.workspace import Workspace
 from curate.score import RankLock, Run, ScoreConfig, ScoreError, run_score
-from curate.workspace import Workspace
 from train.checkpoint import STATE, checkpoints
 from train.data import from_workspace
 

@@ -18,12 +18,12 @@ import polars as pl
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from core.models.adapters import get_adapter
+from core.rewards import iou_matrix, match_iou, parse_answer, sanitize, score_answer
 from curate.convert.cctsdb import ImageIndex, read_voc_file
 from curate.convert.core import Collector
 from curate.convert.vlmr1 import extract_expression, parse_box
 from curate.difficulty import s_diff_frame
-from curate.models.adapters import get_adapter
-from curate.rewards import iou_matrix, match_iou, parse_answer, sanitize, score_answer
 from curate.safe_pickle import BadPickleError, UnsafePickleError, safe_loads
 from train.grpo import score_group
 

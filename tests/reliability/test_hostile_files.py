@@ -22,8 +22,8 @@ import pyarrow.parquet as pq
 import pytest
 
 import data_schemas as ds
-from curate.models.backend import load_backend
-from curate.models.protocol import BackendError
+from core.models.backend import load_backend
+from core.models.protocol import BackendError
 from curate.safe_pickle import safe_load
 
 from .helpers import assert_one_line_error, convert_counts, curate, db, entries, entry_args, train

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-import curate.workspace as workspace_mod
-from curate.models.fake import FakeBackend
+import core.workspace as workspace_mod
+from core.models.fake import FakeBackend
 from curate.score import Run, ScoreConfig, run_score
 
 from .helpers import BIN, REPO, assert_one_line_error, curate, db, entries, entry_args, python_env, train

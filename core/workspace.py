@@ -20,8 +20,8 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 import data_schemas as ds
-from curate import views
-from curate.errors import CurateError
+from core import views
+from core.errors import CurateError
 
 ENV = "CURATE_WORKSPACE"
 _UMASK = os.umask(0)

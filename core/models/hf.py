@@ -2,7 +2,7 @@
 protocol, loaded from a folder or the local Hugging Face cache.
 
 Remote code is never run unless the user passes ``trust_remote_code=True`` themselves. torch and
-transformers are imported inside the functions that use them, and so is ``curate.models.sampling``
+transformers are imported inside the functions that use them, and so is ``core.models.sampling``
 (it imports torch): loading the package for the fake backend stays cheap.
 """
 
@@ -12,9 +12,9 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from curate.models.adapters import PROMPT_VERSION, family_of, get_adapter, vision_token_ids
-from curate.models.fingerprint import fingerprint_dir, fingerprint_model
-from curate.models.protocol import BackendError, Completion, GenConfig, Request, request_seed
+from core.models.adapters import PROMPT_VERSION, family_of, get_adapter, vision_token_ids
+from core.models.fingerprint import fingerprint_dir, fingerprint_model
+from core.models.protocol import BackendError, Completion, GenConfig, Request, request_seed
 
 
 class TransformersBackend:
@@ -119,7 +119,7 @@ class TransformersBackend:
     def sample(self, requests: Sequence[Request], n_samples: int, gen: GenConfig) -> list[list[Completion]]:
         import torch
 
-        from curate.models.sampling import sample  # imports torch: not at the module's top
+        from core.models.sampling import sample  # imports torch: not at the module's top
 
         out: list[list[Completion]] = []
         for sl in self._chunks(len(requests)):
@@ -165,7 +165,7 @@ class TransformersBackend:
     def logprobs(self, requests: Sequence[Request], answers: Sequence[Sequence[str]]) -> list[list[float]]:
         import torch
 
-        from curate.models.sampling import completion_logprobs  # imports torch: not at the top
+        from core.models.sampling import completion_logprobs  # imports torch: not at the top
 
         if len(answers) != len(requests):
             raise ValueError(f"{len(answers)} answer lists for {len(requests)} requests")

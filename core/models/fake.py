@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from curate.models.adapters import PROMPT_VERSION, Adapter, as_boxes, get_adapter
-from curate.models.protocol import Completion, GenConfig, Request
-from curate.rewards import score_answer
+from core.models.adapters import PROMPT_VERSION, Adapter, as_boxes, get_adapter
+from core.models.protocol import Completion, GenConfig, Request
+from core.rewards import score_answer
 
 
 def _uniform(*parts: Any) -> float:

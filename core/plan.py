@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from curate.errors import CurateError
+from core.errors import CurateError
 
 SCHEDULES = ("curriculum", "full", "random", "easy-only", "hard-only")
 GROUNDING = ("refcoco", "refcoco+", "refcocog")
@@ -53,7 +53,7 @@ class ManifestConfig:
 
     schedule: str = "curriculum"
     stages: int = 3
-    run_ids: tuple[str, ...] = ()  # score runs whose tiers to use (default: curate.views.select_runs)
+    run_ids: tuple[str, ...] = ()  # score runs whose tiers to use (default: core.views.select_runs)
     model: str | None = None  # only score runs of this model
     by: str = "model"
     total_steps: int = 5000

@@ -5,7 +5,7 @@ use is built by this module: the real transformers architectures (InternVL, Qwen
 million parameters, saved so that ``AutoProcessor`` + ``AutoModelForImageTextToText`` load them back
 like any checkpoint.
 
-    python -m curate.models.tinymodel OUT_DIR --family internvl [--seed 0] [--long-prompt]
+    python -m core.models.tinymodel OUT_DIR --family internvl [--seed 0] [--long-prompt]
 
 ``long_prompt=True`` builds a variant whose image alone takes >= 256 prompt tokens (InternVL:
 224 px tiles, up to 6 tiles + thumbnail; Qwen2.5-VL: a larger pixel budget), for the sampling
@@ -22,8 +22,8 @@ from typing import Any
 
 import torch
 
-from curate.features import ATTRIBUTE_WORDS, SPATIAL_WORDS
-from curate.models.adapters import ADAPTERS, as_boxes, vision_token_ids
+from core.models.adapters import ADAPTERS, as_boxes, vision_token_ids
+from core.vocabulary import ATTRIBUTE_WORDS, SPATIAL_WORDS
 
 # Registered first so their ids are small and identical across families.
 COMMON_SPECIAL = ["<|endoftext|>", "<|im_start|>", "<|im_end|>"]

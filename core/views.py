@@ -38,7 +38,7 @@ from typing import NamedTuple
 import duckdb
 import pyarrow as pa
 
-from curate.errors import CurateError
+from core.errors import CurateError
 
 CACHE_VERSION = 3  # bump when LIVE_SQL changes: the fingerprint includes it, so caches rebuild
 

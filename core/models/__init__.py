@@ -6,17 +6,17 @@ sampling and tiny real models built offline.
 - ``hf`` (``TransformersBackend``), ``fake`` (``FakeBackend``), ``fingerprint``; ``backend``:
   ``load_backend`` (what ``--model`` names).
 - ``sampling``: G samples per prompt from one prefill; teacher-forced log-probs.
-- ``tiny``: ``build_tiny`` (``python -m curate.models.tinymodel OUT --family internvl``).
+- ``tiny``: ``build_tiny`` (``python -m core.models.tinymodel OUT --family internvl``).
 
 Heavy imports (torch, transformers) happen inside the functions that need them, so importing the
 package for the fake backend or the adapters stays cheap.
 """
 
-from curate.models.adapters import ADAPTERS, PROMPT_VERSION, Adapter, family_of, get_adapter
-from curate.models.backend import EMBEDDED_BASE, EMBEDDED_TINY, load_backend
-from curate.models.fake import FakeBackend
-from curate.models.hf import TransformersBackend
-from curate.models.protocol import Backend, BackendError, Completion, GenConfig, Request
+from core.models.adapters import ADAPTERS, PROMPT_VERSION, Adapter, family_of, get_adapter
+from core.models.backend import EMBEDDED_BASE, EMBEDDED_TINY, load_backend
+from core.models.fake import FakeBackend
+from core.models.hf import TransformersBackend
+from core.models.protocol import Backend, BackendError, Completion, GenConfig, Request
 
 __all__ = [
     "ADAPTERS",

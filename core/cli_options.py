@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
-from curate.workspace import ENV
+from core.workspace import ENV
 
 console = Console()
 err = Console(stderr=True)

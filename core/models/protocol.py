@@ -2,7 +2,7 @@
 
 ``Backend.sample(requests, k, gen)`` returns k raw completions per request (text, token ids,
 log-probs, the size of the image the model saw); parsing, the map to original pixels and the reward
-are ``curate.rewards.score_answer``'s, the one path scoring, evaluation and GRPO share.
+are ``core.rewards.score_answer``'s, the one path scoring, evaluation and GRPO share.
 ``Backend.logprobs(requests, answers)`` scores given answers (mean token log-prob).
 """
 
@@ -14,8 +14,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
-from curate.errors import CurateError
-from curate.models.adapters import Adapter
+from core.errors import CurateError
+from core.models.adapters import Adapter
 
 
 class BackendError(CurateError):

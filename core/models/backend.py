@@ -2,18 +2,18 @@
 
 | spec                  | backend                                                               |
 | --------------------- | --------------------------------------------------------------------- |
-| ``fake``, ``fake:internvl`` | ``FakeBackend`` (curate/models/fake.py): a noisy oracle for tests |
-| ``base``              | the embedded base model ``curate/models/base/`` (the default: sees    |
+| ``fake``, ``fake:internvl`` | ``FakeBackend`` (core/models/fake.py): a noisy oracle for tests |
+| ``base``              | the embedded base model ``core/models/base/`` (the default: sees    |
 |                       | unseen scenes; ``make base-model`` rebuilds it)                       |
-| ``base-refer``        | the embedded RefCOCO-pretrained model ``curate/models/base-refer/``   |
+| ``base-refer``        | the embedded RefCOCO-pretrained model ``core/models/base-refer/``   |
 |                       | (never saw driving frames: the reproduction's start; ``make``         |
 |                       | ``base-refer``)                                                       |
-| ``tiny``              | the embedded tiny model folder ``curate/models/tiny/`` (fast tests)   |
-| a folder              | ``TransformersBackend`` (curate/models/hf.py) over a saved checkpoint |
+| ``tiny``              | the embedded tiny model folder ``core/models/tiny/`` (fast tests)   |
+| a folder              | ``TransformersBackend`` (core/models/hf.py) over a saved checkpoint |
 | anything else         | a Hugging Face hub id (from the local cache: no network here)         |
 
 ``model_source`` is the folder-or-hub-id half of it, shared with the vLLM engine. The protocol
-(``Request``, ``GenConfig``, ``Completion``, ``Backend``) is curate/models/protocol.py.
+(``Request``, ``GenConfig``, ``Completion``, ``Backend``) is core/models/protocol.py.
 """
 
 from __future__ import annotations
@@ -24,9 +24,9 @@ from collections import Counter
 from collections.abc import Iterable
 from pathlib import Path
 
-from curate.models.fake import FakeBackend
-from curate.models.hf import TransformersBackend, cached_snapshot
-from curate.models.protocol import Backend, BackendError
+from core.models.fake import FakeBackend
+from core.models.hf import TransformersBackend, cached_snapshot
+from core.models.protocol import Backend, BackendError
 
 EMBEDDED_TINY = Path(__file__).resolve().parent / "tiny"
 EMBEDDED_BASE = Path(__file__).resolve().parent / "base"

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from curate.models.protocol import Request
+from core.models.protocol import Request
 
 # Every sample of the workspace with its image's path and size, optionally one dataset/split/task.
 SAMPLES_SQL = """

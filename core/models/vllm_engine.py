@@ -8,9 +8,9 @@ both sides of a pipe.
   ``TransformersBackend`` does: the checkpoint's own processor builds each prompt with the family
   adapter's messages and the chat template, and tokenizes it; answers come back as token ids and
   raw-policy log-probs, are decoded with the same tokenizer and returned as the same raw
-  ``Completion`` (scored by ``curate.rewards.score_answer``), so score/eval code, tables, parts,
+  ``Completion`` (scored by ``core.rewards.score_answer``), so score/eval code, tables, parts,
   resume and rank sharding are unchanged.
-- The worker (``.venv-vllm/bin/python curate/models/vllm_engine.py serve``) holds one in-process
+- The worker (``.venv-vllm/bin/python core/models/vllm_engine.py serve``) holds one in-process
   ``vllm.LLM`` and only generates: token ids in, token ids and log-probs out. Its half of this file
   imports nothing but the standard library, PIL and vllm (it never imports ``curate``), so the two
   transformers versions never meet in one interpreter. That is why the project's own modules are
@@ -83,8 +83,8 @@ def load_engine(
     tensor_parallel_size: int = 1,
 ):
     """The backend for ``--engine`` (``transformers``: ``load_backend``; ``vllm``: ``VLLMBackend``)."""
-    from curate.models.backend import load_backend
-    from curate.models.protocol import BackendError
+    from core.models.backend import load_backend
+    from core.models.protocol import BackendError
 
     if engine == "transformers":
         if tensor_parallel_size != 1:
@@ -105,9 +105,9 @@ def load_engine(
 def resolve_model(spec: str) -> tuple[Path, str]:
     """(checkpoint folder, name) for a ``--model`` value, resolved as ``load_backend`` resolves it;
     vLLM loads folders (hub ids from the cache)."""
-    from curate.models.backend import is_fake, model_source
-    from curate.models.hf import cached_snapshot
-    from curate.models.protocol import BackendError
+    from core.models.backend import is_fake, model_source
+    from core.models.hf import cached_snapshot
+    from core.models.protocol import BackendError
 
     spec = str(spec).strip()
     if is_fake(spec):
@@ -123,7 +123,7 @@ def resolve_model(spec: str) -> tuple[Path, str]:
 
 def worker_python() -> Path:
     """The interpreter of the vLLM environment, or a one-line BackendError saying how to build it."""
-    from curate.models.protocol import BackendError
+    from core.models.protocol import BackendError
 
     given = os.environ.get(PYTHON_ENV)
     py = Path(given) if given else VENV / "bin" / "python"
@@ -135,7 +135,7 @@ def worker_python() -> Path:
 
 def _worker_devices(tensor_parallel_size: int) -> str | None:
     """CUDA_VISIBLE_DEVICES for this rank's worker under torchrun: GPUs [r*tp, (r+1)*tp)."""
-    from curate.models.protocol import BackendError
+    from core.models.protocol import BackendError
 
     local, per_node = int(os.environ.get("LOCAL_RANK", "0")), int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
     if per_node <= 1:
@@ -184,7 +184,7 @@ class _Worker:
         return lines[-1][:300] if lines else ""
 
     def _read(self) -> dict:
-        from curate.models.protocol import BackendError
+        from core.models.protocol import BackendError
 
         line = self.proc.stdout.readline()
         if not line:
@@ -200,7 +200,7 @@ class _Worker:
         return msg
 
     def call(self, msg: dict, payload: bytes = b"") -> dict:
-        from curate.models.protocol import BackendError
+        from core.models.protocol import BackendError
 
         try:
             self.proc.stdin.write(json.dumps({**msg, "payload": len(payload)}).encode() + b"\n")
@@ -258,10 +258,10 @@ class VLLMBackend:
     ):
         import weakref
 
-        from curate.models.adapters import PROMPT_VERSION, Adapter, family_of, get_adapter, vision_token_ids
-        from curate.models.fingerprint import fingerprint_dir
-        from curate.models.hf import first_line
-        from curate.models.protocol import BackendError
+        from core.models.adapters import PROMPT_VERSION, Adapter, family_of, get_adapter, vision_token_ids
+        from core.models.fingerprint import fingerprint_dir
+        from core.models.hf import first_line
+        from core.models.protocol import BackendError
 
         if tensor_parallel_size < 1:
             raise BackendError(f"--tensor-parallel-size must be >= 1, got {tensor_parallel_size}")
@@ -324,7 +324,7 @@ class VLLMBackend:
     # ---- inputs ---------------------------------------------------------------------------------
     def prepare(self, requests):
         """(prompt token ids, RGB images at the request's size, input size) per request."""
-        from curate.models.protocol import BackendError
+        from core.models.protocol import BackendError
 
         ids, images = [], []
         for r in requests:
@@ -359,7 +359,7 @@ class VLLMBackend:
 
     # ---- protocol -------------------------------------------------------------------------------
     def sample(self, requests, n_samples: int, gen):
-        from curate.models.protocol import BackendError, Completion, request_seed
+        from core.models.protocol import BackendError, Completion, request_seed
 
         if n_samples < 1:
             raise ValueError(f"n_samples must be >= 1, got {n_samples}")
