@@ -45,33 +45,33 @@ bench: $(STAMP)
 	$(PY) -m bench.bench_grpo_step
 	$(PY) -m bench.bench_vllm
 
-# the paper's claims on the synthetic benchmark (pipelines/reproduce.py); QUICK=1 for the CI-sized run
+# the paper's claims on the synthetic benchmark (pipelines/reproduce/run.py); QUICK=1 for the CI-sized run
 reproduce: $(STAMP)
 	$(PY) -m pipelines.reproduce $(if $(QUICK),--quick,)
 
 # issue 27's gate: from base-refer's grounding checkpoint, GRPO (random mixing) and SFT must each
-# lift driving val mIoU by >= 5 points and > 3 SE (pipelines/gate.py; QUICK=1 for the tiny run)
+# lift driving val mIoU by >= 5 points and > 3 SE (pipelines/reproduce/gate.py; QUICK=1 for the tiny run)
 gate: $(STAMP)
-	$(PY) -m pipelines.gate $(if $(QUICK),--quick,)
+	$(PY) -m pipelines.reproduce.gate $(if $(QUICK),--quick,)
 
 # the embedded base model (core/models/base/): rebuilt from its seed, resumes where it stopped;
 # 4,000 steps, then continued to 9,000, to 15,000 and to 20,000 (the last with a 25% cool-down),
 # each from the kept weights with a fresh optimizer (build.json segments), each stopped where the
 # next starts (--stop); a segment the committed build has run past is a no-op
 base-model: $(STAMP)
-	$(PY) -u -m pipelines.build_base --steps 4000 --from-seed
-	$(PY) -u -m pipelines.build_base --steps 9000 --stop 8400 --work build/base-from-4000
-	$(PY) -u -m pipelines.build_base --steps 15000 --stop 14000 --work build/base-from-8400
-	$(PY) -u -m pipelines.build_base --steps 20000 --cooldown 0.25 --work build/base-from-14000
+	$(PY) -u -m pipelines.base_model.build --steps 4000 --from-seed
+	$(PY) -u -m pipelines.base_model.build --steps 9000 --stop 8400 --work build/base-from-4000
+	$(PY) -u -m pipelines.base_model.build --steps 15000 --stop 14000 --work build/base-from-8400
+	$(PY) -u -m pipelines.base_model.build --steps 20000 --cooldown 0.25 --work build/base-from-14000
 
 # the RefCOCO-pretrained starting model of the reproduction (core/models/base-refer/): the same
 # build on the grounding-only corpus (no road-camera frames, no corner-case classes, no fog)
 base-refer: $(STAMP)
-	$(PY) -u -m pipelines.build_base --corpus refer --out core/models/base-refer --steps 6000 --seed 0 --from-seed --cooldown 0.3 --work build/base-refer
+	$(PY) -u -m pipelines.base_model.build --corpus refer --out core/models/base-refer --steps 6000 --seed 0 --from-seed --cooldown 0.3 --work build/base-refer
 
 # what the base model sees: competence per test split and latent tertile, G=8 coverage, an unseen world
 competence: $(STAMP)
-	$(PY) -m pipelines.competence
+	$(PY) -m pipelines.base_model.competence
 
 # vLLM in its own environment (--engine vllm; docs/vllm.md): it pins its own torch and an
 # older transformers than .venv. The CPU build by default; `make vllm-env VLLM_SPEC=vllm` on a CUDA

@@ -47,7 +47,7 @@ from core.models.backend import EMBEDDED_TINY, load_backend
 from core.models.tinymodel import build_tiny
 from core.rewards import score_answer
 from core.workspace import Workspace
-from pipelines import curate_sample
+from pipelines import curation
 from train.config import GRPOConfig
 from train.data import from_workspace
 from train.grpo import batch_loss, rollout, train_grpo
@@ -65,7 +65,7 @@ def make_data(tmp: Path):
     from rich.console import Console
 
     ws = Workspace(tmp / "ws")
-    curate_sample.run(ws, None, Console(file=open(os.devnull, "w")), through="convert")
+    curation.run(ws, None, Console(file=open(os.devnull, "w")), through="convert")
     rows = [r for r in from_workspace(ws, "refcoco", "train") if r.prompt_text == EXPRESSION][:PROMPTS]
     if len(rows) < PROMPTS:
         raise RuntimeError(

@@ -37,9 +37,10 @@ from pathlib import Path
 import torch
 
 from core.workspace import Workspace
-from pipelines import gate, repro_data
-from pipelines import reproduce as rp
-from pipelines.curate_sample import convert_entries
+from pipelines.curation import convert_entries
+from pipelines.reproduce import data as repro_data
+from pipelines.reproduce import gate
+from pipelines.reproduce import run as rp
 from train import grpo
 from train.config import GRPOConfig
 
@@ -87,7 +88,7 @@ def instrumented(clock: Clock):
 
 
 def data(tmp: Path) -> Path:
-    """The quick benchmark's driving train prompts as one random-mixing manifest (pipelines.gate's)."""
+    """The quick benchmark's driving train prompts as one random-mixing manifest (pipelines.reproduce.gate's)."""
     work = tmp / "bench"
     ws = Workspace(work / "ws")
     entries = repro_data.write_benchmark(work / "data", 1, sizes=dict(repro_data.QUICK))

@@ -32,7 +32,7 @@ from core.models.tinymodel import build_tiny
 from core.samples import select_samples
 from core.workspace import Workspace
 from curate.score import ScoreConfig, score_chunk
-from pipelines import curate_sample
+from pipelines import curation
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -97,7 +97,7 @@ def coda_rows(n: int, prefix: str = "bench-score-") -> list[dict]:
 
     tmp = Path(tempfile.mkdtemp(prefix=prefix))
     ws = Workspace(tmp / "ws")
-    curate_sample.convert_all(ws, ws.root / "sample_data", Console(quiet=True))
+    curation.convert_all(ws, ws.root / "sample_data", Console(quiet=True))
     with ws.connect(read_only=True) as con:
         rows = select_samples(con, "coda")
     return rows.slice(0, n).to_pylist()

@@ -30,3 +30,19 @@ def os_error(e: OSError) -> str:
     """One line for a failed file operation (permission denied, disk full, ...): file and reason."""
     where = f"{e.filename}: " if e.filename else ""
     return f"{where}{e.strerror or str(e).splitlines()[0] or type(e).__name__}"
+
+
+def job_main(app: typer.Typer, argv: list[str] | None = None) -> int:
+    """Run a ``python -m`` job's typer app on ``argv`` (the process's arguments when None) and return
+    its exit code instead of exiting, so that tests and other jobs can call it."""
+    import click
+
+    try:
+        rc = app(args=argv, standalone_mode=False)
+    except click.ClickException as e:  # a bad option or argument: click's one-line usage error
+        e.show()
+        return e.exit_code
+    except click.exceptions.Abort:
+        err.print("interrupted")
+        return 130
+    return rc if isinstance(rc, int) else 0

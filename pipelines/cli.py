@@ -1,6 +1,6 @@
 """`curate`, the installed command: the library's commands (``curate.cli``) and the two that need
 the embedded demo data, ``sample`` and ``pipeline``. They live here, one layer up, because their
-generator (``pipelines.synth``) and the sample run (``pipelines.curate_sample``) are demos built on
+generator (``pipelines.synth``) and the sample run (``pipelines.curation``) are demos built on
 the library, and the library imports nothing above itself."""
 
 from __future__ import annotations
@@ -50,10 +50,10 @@ def pipeline(
     ] = None,
 ):
     """The whole curation pipeline on the embedded sample data (what `make curate` runs)."""
-    from pipelines import curate_sample  # every stage: torch, scipy, matplotlib
+    from pipelines import curation  # every stage: torch, scipy, matplotlib
 
     try:
-        curate_sample.run(Workspace(workspace), data, console)
+        curation.run(Workspace(workspace), data, console)
     except CurateError as e:
         fail(str(e))
 

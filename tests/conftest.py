@@ -10,7 +10,7 @@ from PIL import Image
 from rich.console import Console
 
 from core.workspace import Workspace
-from pipelines import curate_sample
+from pipelines import curation
 
 
 def write_images(folder: Path, names: list[str], size=(320, 180)) -> None:
@@ -68,7 +68,7 @@ def coda_root(tmp_path: Path):
 def sample_workspace(tmp_path_factory):
     """A workspace holding every embedded sample dataset, converted (once per test worker)."""
     ws = Workspace(tmp_path_factory.mktemp("sample_ws"))
-    curate_sample.run(ws, None, Console(file=open(os.devnull, "w")), through="convert")
+    curation.run(ws, None, Console(file=open(os.devnull, "w")), through="convert")
     return ws
 
 

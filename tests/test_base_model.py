@@ -1,4 +1,4 @@
-"""The base model's build (pipelines.build_base): coordinate tokens, structured init, resume, the curve."""
+"""The base model's build (pipelines.base_model.build): coordinate tokens, structured init, resume, the curve."""
 
 from __future__ import annotations
 
@@ -13,8 +13,7 @@ from core.models.adapters import get_adapter
 from core.models.backend import EMBEDDED_BASE, TransformersBackend
 from core.models.tinymodel import COORD_TOKENS, build_tokenizer
 from core.workspace import Workspace
-from pipelines import repro_data
-from pipelines.build_base import (
+from pipelines.base_model.build import (
     HELDOUT_SEED,
     REPO,
     BaseBuildConfig,
@@ -31,7 +30,8 @@ from pipelines.build_base import (
     target_cells,
     work_label,
 )
-from pipelines.curate_sample import convert_entries
+from pipelines.curation import convert_entries
+from pipelines.reproduce import data as repro_data
 from train.data import Example, from_workspace, samples_of
 from train.evaluate import evaluate
 
@@ -268,7 +268,7 @@ def test_build_runs_keeps_best_and_resumes(tmp_path):
     assert rec4["step"] == 2 and [(sg["from_step"], sg["optimizer"]) for sg in rec4["segments"]] == [
         (0, "fresh")
     ]
-    assert rec4["command"] == "python -m pipelines.build_base --steps 2 --seed 0 --from-seed"
+    assert rec4["command"] == "python -m pipelines.base_model.build --steps 2 --seed 0 --from-seed"
     # --stop: a continuation runs its --steps schedule only up to --stop, and a line whose --stop
     # the committed build has reached does nothing
     cfg5 = BaseBuildConfig(**{**cfg.__dict__, "steps": 8, "stop": 4, "work": str(tmp_path / "work5")})
@@ -294,9 +294,9 @@ def test_the_rebuild_stops_each_segment_where_the_next_one_starts():
         },
     ]
     assert rebuild_command(segments, 0).split(" && ") == [
-        "python -m pipelines.build_base --steps 4000 --seed 0 --from-seed",
-        "python -m pipelines.build_base --steps 9000 --seed 0 --stop 8400 --work build/b4",
-        "python -m pipelines.build_base --steps 15000 --seed 0 --cooldown 0.25 --work build/b8",
+        "python -m pipelines.base_model.build --steps 4000 --seed 0 --from-seed",
+        "python -m pipelines.base_model.build --steps 9000 --seed 0 --stop 8400 --work build/b4",
+        "python -m pipelines.base_model.build --steps 15000 --seed 0 --cooldown 0.25 --work build/b8",
     ]
 
 
@@ -314,10 +314,12 @@ def test_make_base_model_runs_the_committed_builds_segments():
     record = json.loads((EMBEDDED_BASE / "build.json").read_text())
     recipe = (REPO / "Makefile").read_text().split("\nbase-model:")[1].split("\n\n")[0]
     lines = [
-        ln.split("-m pipelines.build_base")[1].split() for ln in recipe.splitlines() if "build_base" in ln
+        ln.split("-m pipelines.base_model.build")[1].split()
+        for ln in recipe.splitlines()
+        if "pipelines.base_model.build" in ln
     ]
     wanted = rebuild_command(record["segments"], 0).replace(" --seed 0", "").split(" && ")
-    assert lines == [w.split("-m pipelines.build_base")[1].split() for w in wanted]
+    assert lines == [w.split("-m pipelines.base_model.build")[1].split() for w in wanted]
     assert record["command"] == rebuild_command(record["segments"], 0)
     assert record["step"] > record["segments"][-1]["from_step"]
 
@@ -353,16 +355,20 @@ def test_make_base_refer_runs_the_committed_builds_command():
     record = json.loads((folder / "build.json").read_text())
     recipe = (REPO / "Makefile").read_text().split("\nbase-refer:")[1].split("\n\n")[0]
     lines = [
-        ln.split("-m pipelines.build_base")[1].split() for ln in recipe.splitlines() if "build_base" in ln
+        ln.split("-m pipelines.base_model.build")[1].split()
+        for ln in recipe.splitlines()
+        if "pipelines.base_model.build" in ln
     ]
     assert record["config"]["corpus"] == "refer" and record["config"]["out"] == "core/models/base-refer"
-    assert lines == [c.split("-m pipelines.build_base")[1].split() for c in record["command"].split(" && ")]
+    assert lines == [
+        c.split("-m pipelines.base_model.build")[1].split() for c in record["command"].split(" && ")
+    ]
 
 
 def test_the_refer_corpus_holds_no_driving_frame_class_or_fog(tmp_path):
     """base-refer's corpus (repro_data.write_refer_corpus): RefCOCO-family rec and COCO detection
     ground on the same 256x192 frames, COCO's class names only, no fog in any frame."""
-    from pipelines.build_base import world
+    from pipelines.base_model.build import world
 
     examples = world(tmp_path, 9_001, quick=True, corpus="refer")
     assert {e.dataset for e in examples} == {"refcoco", "refcoco+", "refcocog", "coda"}

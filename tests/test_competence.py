@@ -1,4 +1,4 @@
-"""pipelines.competence: the starting model's competence report (test splits, tertiles, G=8, unseen world)."""
+"""pipelines.base_model.competence: the starting model's competence report (test splits, tertiles, G=8, unseen world)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,9 @@ from rich.console import Console
 
 from core.models.backend import load_backend
 from core.workspace import Workspace
-from pipelines import competence, repro_data
-from pipelines.curate_sample import convert_entries
+from pipelines.base_model import competence
+from pipelines.curation import convert_entries
+from pipelines.reproduce import data as repro_data
 from train.data import from_workspace
 
 

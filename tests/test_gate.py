@@ -1,4 +1,4 @@
-"""The gate of "training that teaches" (pipelines/gate.py): its rule, tested before the run it judges."""
+"""The gate of "training that teaches" (pipelines/reproduce/gate.py): its rule, tested before the run it judges."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from pipelines import gate
+from pipelines.reproduce import gate
 
 
 def test_gain_is_the_mean_paired_difference():

@@ -406,7 +406,7 @@ def test_load_backend_resolution(tmp_path, monkeypatch):
     with pytest.raises(BackendError, match="unknown model family"):
         load_backend("fake:gpt")
     monkeypatch.setattr(backend_mod, "EMBEDDED_TINY", tmp_path / "tiny")
-    with pytest.raises(BackendError, match="python -m pipelines.build_tiny"):
+    with pytest.raises(BackendError, match="python -m pipelines.base_model.tiny"):
         load_backend("tiny")
     monkeypatch.setattr(backend_mod, "EMBEDDED_BASE", tmp_path / "base")
     with pytest.raises(BackendError, match="make base-model"):

@@ -9,7 +9,7 @@ import pytest
 from rich.console import Console
 
 from core.workspace import Workspace
-from pipelines import curate_sample
+from pipelines import curation
 
 pytestmark = pytest.mark.slow  # the whole pipeline, twice: make test runs it, make test-fast does not
 
@@ -32,7 +32,7 @@ def snapshot(ws: Workspace) -> dict:
 @pytest.fixture(scope="module")
 def sample_ws(tmp_path_factory):
     ws = Workspace(tmp_path_factory.mktemp("ws"))
-    curate_sample.run(ws, None, Console(file=open(os.devnull, "w")), model="fake")
+    curation.run(ws, None, Console(file=open(os.devnull, "w")), model="fake")
     return ws
 
 
@@ -58,5 +58,5 @@ def test_every_dataset_lands_with_balanced_counts(sample_ws):
 
 def test_rerun_changes_nothing(sample_ws):
     before = snapshot(sample_ws)
-    curate_sample.run(sample_ws, None, Console(file=open(os.devnull, "w")), model="fake")
+    curation.run(sample_ws, None, Console(file=open(os.devnull, "w")), model="fake")
     assert snapshot(sample_ws) == before

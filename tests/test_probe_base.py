@@ -1,4 +1,4 @@
-"""pipelines.probe_base: the probes that tell a model reading the scene from one reading the text."""
+"""pipelines.base_model.probe: the probes that tell a model reading the scene from one reading the text."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import pytest
 
 from core.models.backend import EMBEDDED_BASE
-from pipelines import probe_base
+from pipelines.base_model import probe as probe_base
 from train.data import Example
 
 

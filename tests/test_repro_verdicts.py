@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipelines.repro_metrics import bootstrap_diff, holm, interval_verdicts, two_sided_p
+from pipelines.reproduce.metrics import bootstrap_diff, holm, interval_verdicts, two_sided_p
 
 
 def test_holm_matches_the_hand_computed_step_down():

@@ -1,4 +1,4 @@
-"""The reproduction benchmark (pipelines/repro_data.py), its statistics and the quick end-to-end run."""
+"""The reproduction benchmark (pipelines/reproduce/data.py), its statistics and the quick end-to-end run."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import polars as pl
 import pytest
 
 from core.workspace import Workspace
-from pipelines import repro_data
-from pipelines.repro_metrics import (
+from pipelines.reproduce import data as repro_data
+from pipelines.reproduce.metrics import (
     auroc,
     mean_std,
     method_of,
@@ -22,7 +22,7 @@ from pipelines.repro_metrics import (
     sweep_verdict,
     verdict,
 )
-from pipelines.reproduce import FULL, GROUNDING_RUN, METHODS, QUICK, Job, _convert, grounding_jobs, jobs
+from pipelines.reproduce.run import FULL, GROUNDING_RUN, METHODS, QUICK, Job, _convert, grounding_jobs, jobs
 from train.data import DataError, from_workspace, samples_of
 
 # every method of the comparison, seed 0 (the quick run's one seed)
@@ -321,7 +321,7 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
     """`python -m pipelines.reproduce --quick` end to end (what CI runs): every table filled."""
     from rich.console import Console
 
-    from pipelines.reproduce import reproduce
+    from pipelines.reproduce.run import reproduce
 
     work, out = tmp_path / "work", tmp_path / "results"
     rc = reproduce(QUICK, work, out, 2, Console(file=open(tmp_path / "log.txt", "w")))

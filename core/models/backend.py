@@ -32,7 +32,7 @@ EMBEDDED_TINY = Path(__file__).resolve().parent / "tiny"
 EMBEDDED_BASE = Path(__file__).resolve().parent / "base"
 EMBEDDED_BASE_REFER = Path(__file__).resolve().parent / "base-refer"
 EMBEDDED_HOW = {
-    "tiny": "`python -m pipelines.build_tiny`",
+    "tiny": "`python -m pipelines.base_model.tiny`",
     "base": "`make base-model`",
     "base-refer": "`make base-refer`",
 }

@@ -14,14 +14,15 @@ benchmark where prefill cost matters.
 
 from __future__ import annotations
 
-import argparse
 import json
 import random
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import torch
+import typer
 
+from core.cli_options import job_main
 from core.models.adapters import ADAPTERS, as_boxes, vision_token_ids
 from core.vocabulary import ATTRIBUTE_WORDS, SPATIAL_WORDS
 
@@ -399,17 +400,27 @@ def build_tiny(
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description="Build a tiny random VLM of a real architecture, offline.")
-    p.add_argument("out_dir", type=Path)
-    p.add_argument("--family", default="internvl", choices=sorted(BUILDERS))
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--image-size", type=int, default=112)
-    p.add_argument("--long-prompt", action="store_true")
-    a = p.parse_args(argv)
-    path = build_tiny(a.family, a.out_dir, seed=a.seed, image_size=a.image_size, long_prompt=a.long_prompt)
-    print(path)
+app = typer.Typer(add_completion=False, help="Build a tiny random VLM of a real architecture, offline.")
+
+
+@app.command()
+def command(
+    out_dir: Path,
+    family: Annotated[str, typer.Option(help=f"one of {', '.join(sorted(BUILDERS))}")] = "internvl",
+    seed: int = 0,
+    image_size: int = 112,
+    long_prompt: bool = False,
+) -> int:
+    if family not in BUILDERS:
+        raise typer.BadParameter(
+            f"{family!r}: not one of {', '.join(sorted(BUILDERS))}", param_hint="--family"
+        )
+    print(build_tiny(family, out_dir, seed=seed, image_size=image_size, long_prompt=long_prompt))
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return job_main(app, argv)
 
 
 if __name__ == "__main__":

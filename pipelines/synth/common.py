@@ -38,7 +38,7 @@ from pipelines.synth.scene import Scene, SceneObject
 Box = tuple[float, float, float, float]
 
 CODES = {"refer": 1, "coda": 2, "bdd_train": 3, "bdd_val": 4, "cctsdb": 5}
-# the reproduction benchmark's extra splits (pipelines/repro_data.py): their own image generators
+# the reproduction benchmark's extra splits (pipelines/reproduce/data.py): their own image generators
 BENCH_CODES = {"coda_train": 6, "coda_test": 7, "bdd_test": 8}
 NOISE_KINDS = ("shift", "rescale", "swap")
 

@@ -1,6 +1,6 @@
 """The reproduction's numbers and verdicts: pure functions over what the runs left (evaluation
 files, metrics, the workspace's score and tier tables, the benchmark's truth). Rendering is
-``pipelines.repro_report``.
+``pipelines.reproduce.report``.
 
 Definitions: a per-sample IoU is ``match_iou`` of the greedy answer (``train.evaluate``); Acc@0.5
 is the share of ``rec`` samples with IoU >= 0.5; mIoU is the mean over every sample of the split
@@ -31,7 +31,7 @@ import polars as pl
 
 from core.workspace import Workspace
 from curate.tier import spearman
-from pipelines.repro_data import BUCKETS, FACTORS, LOST, NOISE_KINDS
+from pipelines.reproduce.data import BUCKETS, FACTORS, LOST, NOISE_KINDS
 
 SPLITS = ("refcoco/val", "refcoco/testA", "refcoco/testB", "coda/test", "bdd100k/test")
 # claim (b): the schedules of the paper's Table 4-3 and the other tierings a user would choose from

@@ -1,6 +1,6 @@
 """`make gate`: does training teach? The gate of the reproduction, fixed before any schedule is compared.
 
-    python -m pipelines.gate [--work workspace/gate] [--out pipelines/results/gate] [--jobs N]
+    python -m pipelines.reproduce.gate [--work workspace/gate] [--out pipelines/results/gate] [--jobs N]
                              [--quick] [--select-only]
 
 From the grounding-stage checkpoint of the RefCOCO-pretrained ``base-refer`` (the paper's order:
@@ -25,22 +25,23 @@ tiers: the gate asks whether the trainer teaches, not whether the curriculum hel
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import polars as pl
+import typer
 from rich.console import Console
 
+from core.cli_options import job_main
 from core.models.backend import load_backend
 from core.workspace import Workspace
-from pipelines import reproduce as rp
-from pipelines.repro_metrics import bootstrap_diff, per_sample
+from pipelines.reproduce import run as rp
+from pipelines.reproduce.metrics import bootstrap_diff, per_sample
 
 MIN_GAIN = 0.05  # driving val mIoU, a fraction: 5 points
 Z = 3.0  # standard errors the gain must exceed
@@ -298,21 +299,28 @@ def markdown(r: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+app = typer.Typer(add_completion=False, help=__doc__.splitlines()[0])
+
+
+@app.command()
+def command(
+    quick: Annotated[bool, typer.Option(help="tiny benchmark and model, a few steps (tests)")] = False,
+    work: Annotated[Path | None, typer.Option(help="default workspace/gate[-quick]")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="default pipelines/results/gate, or <work>/results")
+    ] = None,
+    jobs: Annotated[int, typer.Option(help="runs at a time")] = 2,
+    select_only: Annotated[bool, typer.Option(help="stop after the selection runs")] = False,
+) -> int:
+    s = QUICK if quick else GATE
+    work = work or Path("workspace") / ("gate-quick" if quick else "gate")
+    out = out or (work / "results" if quick else Path("pipelines") / "results" / "gate")
+    cands = (CANDIDATES[:2], SFT_CANDIDATES[:1]) if quick else (CANDIDATES, SFT_CANDIDATES)
+    return gate(s, work, out, jobs, Console(stderr=True), select_only, *cands)
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m pipelines.gate", description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="tiny benchmark and model, a few steps (tests)")
-    ap.add_argument("--work", type=Path, default=None, help="default workspace/gate[-quick]")
-    ap.add_argument(
-        "--out", type=Path, default=None, help="default pipelines/results/gate, or <work>/results"
-    )
-    ap.add_argument("--jobs", type=int, default=2, help="runs at a time")
-    ap.add_argument("--select-only", action="store_true", help="stop after the selection runs")
-    a = ap.parse_args(argv)
-    s = QUICK if a.quick else GATE
-    work = a.work or Path("workspace") / ("gate-quick" if a.quick else "gate")
-    out = a.out or (work / "results" if a.quick else Path("pipelines") / "results" / "gate")
-    cands = (CANDIDATES[:2], SFT_CANDIDATES[:1]) if a.quick else (CANDIDATES, SFT_CANDIDATES)
-    return gate(s, work, out, a.jobs, Console(stderr=True), a.select_only, *cands)
+    return job_main(app, argv)
 
 
 if __name__ == "__main__":

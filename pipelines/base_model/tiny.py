@@ -1,6 +1,6 @@
 """Regenerate the embedded tiny model (``core/models/tiny/``) from a seed, on CPU, offline.
 
-    .venv/bin/python -m pipelines.build_tiny [--seed 0] [--steps 2500] [--out core/models/tiny]
+    .venv/bin/python -m pipelines.base_model.tiny [--seed 0] [--steps 2500] [--out core/models/tiny]
 
 1. generates and converts the embedded sample data into a scratch workspace;
 2. builds a random-init tiny InternVL (byte-level BPE tokenizer, 112 px tiles, 16 image tokens);
@@ -14,17 +14,20 @@ as the paper's RefCOCO-trained base model meets CODA.
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 import tempfile
 from pathlib import Path
+from typing import Annotated
 
+import typer
 from rich.console import Console
 
+from core.cli_options import job_main
+from core.models.backend import EMBEDDED_TINY
 from core.models.tinymodel import build_tiny
 from core.workspace import Workspace
-from pipelines import curate_sample
+from pipelines import curation
 from train.data import from_workspace
 from train.sft import SFTConfig, train_sft
 
@@ -41,7 +44,7 @@ def build(out: Path, seed: int = 0, steps: int = 2500, batch_size: int = 16, lr:
     console = Console()
     with tempfile.TemporaryDirectory(prefix="tiny-build-") as tmp:
         ws = Workspace(Path(tmp) / "ws")
-        curate_sample.convert_all(ws, ws.root / "sample_data", console)
+        curation.convert_all(ws, ws.root / "sample_data", console)
         examples = [e for d, s in TRAIN_SPLITS for e in from_workspace(ws, d, s)]
         console.print(f"SFT on {len(examples)} samples from {', '.join(f'{d}/{s}' for d, s in TRAIN_SPLITS)}")
         init = Path(tmp) / "init"
@@ -53,7 +56,7 @@ def build(out: Path, seed: int = 0, steps: int = 2500, batch_size: int = 16, lr:
         (model_dir / "build.json").write_text(
             json.dumps(
                 {
-                    "command": f"python -m pipelines.build_tiny --seed {seed} --steps {steps}",
+                    "command": f"python -m pipelines.base_model.tiny --seed {seed} --steps {steps}",
                     "family": "internvl",
                     "seed": seed,
                     "steps": steps,
@@ -72,18 +75,23 @@ def build(out: Path, seed: int = 0, steps: int = 2500, batch_size: int = 16, lr:
     return out
 
 
-def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument(
-        "--out", type=Path, default=Path(__file__).resolve().parents[1] / "core" / "models" / "tiny"
-    )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=2500)
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--lr", type=float, default=2e-3)
-    a = p.parse_args(argv)
-    print(build(a.out, a.seed, a.steps, a.batch_size, a.lr))
+app = typer.Typer(add_completion=False, help=__doc__.splitlines()[0])
+
+
+@app.command()
+def command(
+    out: Annotated[Path, typer.Option(help="model folder")] = EMBEDDED_TINY,
+    seed: int = 0,
+    steps: int = 2500,
+    batch_size: int = 16,
+    lr: float = 2e-3,
+) -> None:
+    print(build(out, seed, steps, batch_size, lr))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return job_main(app, argv)
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

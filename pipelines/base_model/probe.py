@@ -1,7 +1,7 @@
 """Does a starting model look at the image? Four probes on held-out samples of the build's world.
 
-    python -m pipelines.probe_base [MODEL ...]          # default: the embedded base model
-    python -m pipelines.probe_base build/base/ckpt --n 128 --json probe.json
+    python -m pipelines.base_model.probe [MODEL ...]          # default: the embedded base model
+    python -m pipelines.base_model.probe build/base/ckpt --n 128 --json probe.json
 
 Greedy IoU says how good the answers are, not why. These say where the answers come from:
 
@@ -22,18 +22,20 @@ Greedy IoU says how good the answers are, not why. These say where the answers c
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import torch
+import typer
 
+from core.cli_options import job_main
 from core.models.backend import EMBEDDED_BASE, TransformersBackend
 from core.models.tinymodel import COORD_TOKENS
 from core.samples import requests_for
 from core.workspace import write_file_atomic
-from pipelines.build_base import (
+from pipelines.base_model.build import (
     HELDOUT_SEED,
     build_loss,
     coordinate_positions,
@@ -131,16 +133,21 @@ def probe(folder: Path, n: int = 128, work: Path = Path("build") / "base", quick
     return res
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("models", nargs="*", type=Path, default=[EMBEDDED_BASE])
-    ap.add_argument("--n", type=int, default=128, help="held-out samples per family")
-    ap.add_argument("--work", type=Path, default=Path("build") / "base", help="where the held-out world lies")
-    ap.add_argument("--json", type=Path, default=None)
-    a = ap.parse_args(argv)
+app = typer.Typer(add_completion=False, help=__doc__.splitlines()[0])
+
+
+@app.command()
+def command(
+    models: Annotated[
+        list[Path] | None, typer.Argument(help="model folders (default the embedded base)")
+    ] = None,
+    n: Annotated[int, typer.Option(help="held-out samples per family")] = 128,
+    work: Annotated[Path, typer.Option(help="where the held-out world lies")] = Path("build") / "base",
+    json_out: Annotated[Path | None, typer.Option("--json", help="write the results here")] = None,
+) -> int:
     results = []
-    for folder in a.models:
-        r = probe(folder, a.n, a.work)
+    for folder in models or [EMBEDDED_BASE]:
+        r = probe(folder, n, work)
         results.append(r)
         g, at = r["gradient_norm"], r["attention_on_target"]
         print(f"{folder}:")
@@ -154,9 +161,13 @@ def main(argv: list[str] | None = None) -> int:
             f"  gradient norm: vision {g['vision']:.3g}, projector {g['projector']:.3g}, text {g['text']:.3g}"
         )
         print(f"  image attention on the target: best head {at['best']:.2f}, chance {at['chance']:.2f}")
-    if a.json:
-        write_file_atomic(a.json, json.dumps(results, indent=1) + "\n")
+    if json_out:
+        write_file_atomic(json_out, json.dumps(results, indent=1) + "\n")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return job_main(app, argv)
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 """The reproduction's report: tables, curves and the claim-by-claim text (``pipelines.reproduce``),
-rendered from the numbers of ``pipelines.repro_metrics``. ``write(out, ...)`` leaves:
+rendered from the numbers of ``pipelines.reproduce.metrics``. ``write(out, ...)`` leaves:
 
     report.md         claim by claim: what the paper says, what the miniature measured, a verdict
     results.json      every number of the report, and the settings and the command that made it
@@ -22,7 +22,7 @@ import numpy as np
 import polars as pl
 
 from core.workspace import Workspace, now, write_file_atomic
-from pipelines.repro_metrics import (
+from pipelines.reproduce.metrics import (
     CLAIM_B,
     SPLITS,
     collect,
@@ -223,7 +223,7 @@ def write(
         )
     md.append(
         f"Produced by `{command}`: {elapsed_s / 60:.1f} min of work on this machine over {n_calls} "
-        f"invocation(s) (see Cost). Benchmark: `pipelines.repro_data` seed {settings['bench_seed']}, "
+        f"invocation(s) (see Cost). Benchmark: `pipelines.reproduce.data` seed {settings['bench_seed']}, "
         f"{100 * settings['noise']:.0f}% corrupted train boxes; {truth.height} samples "
         f"({truth.filter(pl.col('split') == 'train').height} train). The paper's order of work (Fig. 2-1): "
         f"the starting model `{settings['base_model']}` is trained {settings['grounding_steps']} GRPO steps "
@@ -387,7 +387,7 @@ def write(
     md.append(
         f"{val['n']} scored train samples, {val['n_corrupted']} corrupted (a target box shifted, rescaled or "
         "relabelled, or a `ground` sample whose target was relabelled away). Three ground truths: (i) the latent "
-        "composite (the mean percentile rank of the generator's six factors, `pipelines/repro_data.py`); "
+        "composite (the mean percentile rank of the generator's six factors, `pipelines/reproduce/data.py`); "
         "(ii) only the factors the heuristic does not read (truncation, light and weather, clutter), since the "
         "composite includes the heuristic's own inputs (size, occlusion, expression); (iii) predictive "
         "validity, below. Spearman rho of each score with (i) and (ii), and its AUROC for corrupted vs clean.\n"

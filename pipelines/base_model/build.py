@@ -1,10 +1,10 @@
 """Build the embedded base model (``core/models/base/``): an InternVL that sees unseen scenes.
 
     make base-model                      # the four segments below (each resumes where it stopped)
-    python -m pipelines.build_base --steps 4000 --seed 0 --from-seed
-    python -m pipelines.build_base --steps 9000 --seed 0 --stop 8400 --work build/base-from-4000
-    python -m pipelines.build_base --steps 15000 --seed 0 --stop 14000 --work build/base-from-8400
-    python -m pipelines.build_base --steps 20000 --seed 0 --cooldown 0.25 --work build/base-from-14000
+    python -m pipelines.base_model.build --steps 4000 --seed 0 --from-seed
+    python -m pipelines.base_model.build --steps 9000 --seed 0 --stop 8400 --work build/base-from-4000
+    python -m pipelines.base_model.build --steps 15000 --seed 0 --stop 14000 --work build/base-from-8400
+    python -m pipelines.base_model.build --steps 20000 --seed 0 --cooldown 0.25 --work build/base-from-14000
 
 (``--stop``: a segment runs its ``--steps`` schedule only up to the step the next one starts from.)
 
@@ -37,7 +37,7 @@ soft coordinate targets (``--coord-sigma 15``: a Gaussian over the coordinate to
 at save time) and attention supervision (``--route-weight 1``, ``route_loss``: one head per text
 layer taught to look at the target's cells). ``--coord-sigma 0 --aux-weight 0 --route-weight 0``
 is the previous one-hot recipe, which learned to answer from the text alone; ``--sorted-boxes`` and
-``--aux-boxes`` stay probes, off. ``pipelines.probe_base`` tells whether a checkpoint reads the
+``--aux-boxes`` stay probes, off. ``pipelines.base_model.probe`` tells whether a checkpoint reads the
 image.
 
 Resumable: ``<work>/ckpt`` holds the model, optimizer and build state (atomic folder swap); a
@@ -52,33 +52,35 @@ committed build has already run past is a no-op; ``--from-seed`` ignores the com
 
 from __future__ import annotations
 
-import argparse
+import inspect
 import json
 import math
 import random
 import re
 import shutil
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
 import torch
+import typer
 
+from core.cli_options import job_main
 from core.models.backend import TransformersBackend
 from core.models.sampling import completion_logits
 from core.models.tinymodel import COORD_TOKENS, build_tiny
 from core.samples import requests_for
 from core.workspace import Workspace, write_file_atomic
 from curate.convert import ConvertOptions
-from pipelines import repro_data
-from pipelines.curate_sample import convert_entries
+from pipelines.curation import convert_entries
+from pipelines.reproduce import data as repro_data
 from train.data import samples_of
 from train.evaluate import evaluate
 from train.losses import coordinate_values, soft_coordinate_nll
 from train.sft import answer_tokens, pad_right
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 WORLD_SEED0 = 10_000  # training worlds: 10_000, 10_001, ...
 HELDOUT_SEED = 9_000  # the held-out world of the curve (never trained on)
 DATASETS = ("refcoco", "refcoco+", "refcocog", "coda", "bdd100k")
@@ -534,7 +536,7 @@ def segment_command(segment: dict, seed: int, until: int | None = None, model: s
     ``until``: the step the next segment starts from; a rebuild stops there (``--stop``), since the
     steps after it never reach the kept weights. ``model``: the flags that name another model than
     base (``model_flags``)."""
-    cmd = f"python -m pipelines.build_base{model} --steps {segment['steps']} --seed {seed}"
+    cmd = f"python -m pipelines.base_model.build{model} --steps {segment['steps']} --seed {seed}"
     if segment["from_step"] == 0:
         cmd += " --from-seed"
     if until is not None and until < segment["steps"]:
@@ -757,25 +759,25 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    defaults = BaseBuildConfig()
-    for f, v in asdict(defaults).items():
-        kind = type(v)
-        if kind is bool:
-            p.add_argument(  # ``--from-seed`` alone is true; ``--from-seed false`` is allowed too
-                f"--{f.replace('_', '-')}",
-                type=lambda s: s.lower() in ("1", "true", "yes"),
-                nargs="?",
-                const=True,
-                default=v,
-            )
-        else:
-            p.add_argument(f"--{f.replace('_', '-')}", type=kind, default=v)
-    a = vars(p.parse_args(argv))
-    cfg = replace(defaults, **a)
-    print(build(cfg))
+def build_command(**options) -> int:
+    print(build(replace(BaseBuildConfig(), **options)))
     return 0
+
+
+# one option per BaseBuildConfig field, its default the field's (``--from-seed`` / ``--no-from-seed``
+# for a flag): the signature is the dataclass's, so a new field is an option without a second list
+build_command.__signature__ = inspect.Signature(
+    [
+        inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=v, annotation=type(v))
+        for f, v in ((f, getattr(BaseBuildConfig(), f.name)) for f in fields(BaseBuildConfig))
+    ]
+)
+app = typer.Typer(add_completion=False, help=__doc__.splitlines()[0])
+app.command()(build_command)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return job_main(app, argv)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """How well a starting model sees: greedy competence on the reproduction benchmark's test splits,
 per latent-difficulty tertile, G-answer coverage on its train splits, and an unseen sample world.
 
-    python -m pipelines.competence [--model base] [--work build/competence] [--out DIR]
+    python -m pipelines.base_model.competence [--model base] [--work build/competence] [--out DIR]
                                    [--train-limit 600] [--world-seed 5] [--quick]
 
 Writes ``competence.json`` and ``competence.md`` (and, when the model has a ``build.json`` with a
@@ -10,7 +10,7 @@ are the ones issue targets are stated in:
 
 - per test split (RefCOCO family val / testA / testB / test, CODA test, BDD100K test): Acc@0.5,
   mean IoU, format rate, greedy decoding;
-- per latent tertile (``pipelines.repro_data.sample_truth``) of the test splits: Acc@0.5 and mIoU,
+- per latent tertile (``pipelines.reproduce.data.sample_truth``) of the test splits: Acc@0.5 and mIoU,
   for the RefCOCO family and for driving (CODA + BDD100K) apart;
 - on the train splits, G = 8 answers at temperature 1: the share of samples with at least one
   answer at IoU >= 0.5 and the share with all answers below IoU 0.1 (what the difficulty score
@@ -20,25 +20,26 @@ are the ones issue targets are stated in:
 
 from __future__ import annotations
 
-import argparse
 import io
 import json
 import random
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import polars as pl
+import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
+from core.cli_options import job_main
 from core.models.backend import EMBEDDED_HOW, embedded_folder, load_backend
 from core.models.budget import batch_budget
 from core.models.protocol import GenConfig
 from core.samples import requests_for
 from core.workspace import Workspace, write_file_atomic
-from pipelines import repro_data
-from pipelines.curate_sample import convert_entries
+from pipelines.curation import convert_entries
+from pipelines.reproduce import data as repro_data
 from pipelines.synth import entries as sample_entries
 from pipelines.synth import write_all
 from train.data import samples_of
@@ -367,26 +368,25 @@ def plot_curve(build_json: Path, png: Path) -> Path | None:
     return write_file_atomic(png, data.getvalue())
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default="base")
-    ap.add_argument("--work", type=Path, default=Path("build") / "competence")
-    ap.add_argument("--out", type=Path, default=None)
-    ap.add_argument("--train-limit", type=int, default=600)
-    ap.add_argument("--world-seed", type=int, default=5)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument(
-        "--temperature", type=float, default=1.0, help="the G = 8 coverage's sampling temperature"
-    )
-    ap.add_argument(
-        "--per-split", type=int, default=0, help="evaluate a fixed draw of N samples per split (0: all)"
-    )
-    a = ap.parse_args(argv)
+app = typer.Typer(add_completion=False, help=__doc__.splitlines()[0])
+
+
+@app.command()
+def command(
+    model: Annotated[str, typer.Option(help="an embedded model name or a model folder")] = "base",
+    work: Annotated[Path, typer.Option(help="where the generated worlds lie")] = Path("build") / "competence",
+    out: Annotated[Path | None, typer.Option(help="default the embedded model's folder, else --work")] = None,
+    train_limit: Annotated[int, typer.Option(help="driving train samples in the G = 8 coverage")] = 600,
+    world_seed: Annotated[int, typer.Option(help="the unseen world's generator seed")] = 5,
+    quick: Annotated[bool, typer.Option(help="small worlds (tests)")] = False,
+    temperature: Annotated[float, typer.Option(help="the G = 8 coverage's sampling temperature")] = 1.0,
+    per_split: Annotated[int, typer.Option(help="evaluate a fixed draw of N samples per split (0: all)")] = 0,
+) -> int:
     console = Console()
-    res = run(a.model, a.work, a.train_limit, a.world_seed, a.quick, console, a.per_split, a.temperature)
-    embedded = a.model in EMBEDDED_HOW
-    folder = embedded_folder(a.model) if embedded else Path(a.model)  # where a build.json may lie
-    out = a.out or (folder if embedded else a.work)
+    res = run(model, work, train_limit, world_seed, quick, console, per_split, temperature)
+    embedded = model in EMBEDDED_HOW
+    folder = embedded_folder(model) if embedded else Path(model)  # where a build.json may lie
+    out = out or (folder if embedded else work)
     out.mkdir(parents=True, exist_ok=True)
     write_file_atomic(out / "competence.json", json.dumps(res, indent=1) + "\n")
     write_file_atomic(out / "competence.md", markdown(res))
@@ -394,6 +394,10 @@ def main(argv: list[str] | None = None) -> int:
         plot_curve(folder / "build.json", out / "curve.png")
     console.print(markdown(res))
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return job_main(app, argv)
 
 
 if __name__ == "__main__":

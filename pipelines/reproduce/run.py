@@ -6,7 +6,7 @@
 Claims (shared docs/paper.txt): (a) GRPO beats SFT on grounding; (b) curriculum ordering beats
 random mixing, easy-only, hard-only and the full set from the start; (c) the multi-sample IoU
 difficulty tracks real difficulty and filters noisy samples. The benchmark
-(``pipelines.repro_data``) knows every sample's latent difficulty and which train labels were
+(``pipelines.reproduce.data``) knows every sample's latent difficulty and which train labels were
 corrupted, so each claim is checked against the truth.
 
 The order of work is the paper's (Fig. 2-1); every step is resumable (a rerun skips what is done;
@@ -26,7 +26,7 @@ The order of work is the paper's (Fig. 2-1); every step is resumable (a rerun sk
               sweeps of the paper's ablation (seed 0, curriculum). Every model is evaluated
               greedily on the test splits (methods) or the val splits (sweeps).
 5. report     ``<out>/report.md``, ``results.json``, ``summary.json``, tables and curves
-              (``pipelines.repro_report`` over ``pipelines.repro_metrics``).
+              (``pipelines.reproduce.report`` over ``pipelines.reproduce.metrics``).
 
 ``--quick`` runs the same steps on a tiny benchmark with a few optimizer steps and one seed: it
 shows that the pipeline runs and the report is complete (the tests run it), not that any claim
@@ -35,7 +35,6 @@ holds; its summary.json goes to its work folder.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import multiprocessing as mp
@@ -47,10 +46,11 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import polars as pl
 import torch
+import typer
 from rich.console import Console
 from rich.progress import (
     BarColumn,
@@ -61,13 +61,15 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
+from core.cli_options import job_main
 from core.models.backend import load_backend
 from core.plan import GROUNDING
 from core.workspace import Workspace, finished_score_run, now, write_file_atomic
 from curate.manifest import ManifestConfig, build, load_rows, run_manifest, write
 from curate.tier import TierConfig, assign_tiers, filter_reason, run_tier
-from pipelines import repro_data, repro_report
-from pipelines.curate_sample import convert_entries
+from pipelines.curation import convert_entries
+from pipelines.reproduce import data as repro_data
+from pipelines.reproduce import report as repro_report
 from train.checkpoint import checkpoints
 from train.config import load_config
 from train.curriculum import load_curriculum
@@ -582,49 +584,6 @@ def train_all(
 # the command
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m pipelines.reproduce", description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="tiny benchmark, few steps, one seed (CI)")
-    ap.add_argument(
-        "--out",
-        type=Path,
-        default=None,
-        help="report folder (default pipelines/results, or <work>/results with --quick)",
-    )
-    ap.add_argument(
-        "--work",
-        type=Path,
-        default=None,
-        help="data, workspace and runs (default workspace/reproduce[-quick])",
-    )
-    ap.add_argument("--jobs", type=int, default=max(1, min(4, os.cpu_count() or 1)), help="runs at a time")
-    ap.add_argument("--seeds", type=int, default=None, help="number of seeds (default 3, quick 1)")
-    ap.add_argument("--steps", type=int, default=None, help="optimizer steps per compared run")
-    ap.add_argument(
-        "--grounding-steps", type=int, default=None, help="optimizer steps of the grounding stage"
-    )
-    ap.add_argument(
-        "--base-model",
-        default=None,
-        help="the starting model: a model folder or hub id instead of the embedded base (e.g. a real "
-        "InternVL checkpoint on GPUs)",
-    )
-    a = ap.parse_args(argv)
-    s = QUICK if a.quick else FULL
-    if a.seeds is not None:
-        s = replace(s, seeds=tuple(range(a.seeds)))
-    if a.steps is not None:
-        s = replace(s, steps=a.steps)
-    if a.grounding_steps is not None:
-        s = replace(s, grounding_steps=a.grounding_steps)
-    if a.base_model is not None:
-        s = replace(s, base_model=a.base_model)
-    work = a.work or Path("workspace") / ("reproduce-quick" if s.quick else "reproduce")
-    out = a.out or (work / "results" if s.quick else Path("pipelines") / "results")
-    console = Console(stderr=True)
-    return reproduce(s, work, out, a.jobs, console)
-
-
 def reproduce(s: Settings, work: Path, out: Path, n_jobs: int, console: Console) -> int:
     t0 = time.perf_counter()
     work.mkdir(parents=True, exist_ok=True)
@@ -669,6 +628,51 @@ def reproduce(s: Settings, work: Path, out: Path, n_jobs: int, console: Console)
         console.print(f"[red]{len(failed)} run(s) failed: {', '.join(failed)}")
         return 1
     return 0
+
+
+app = typer.Typer(add_completion=False, help=__doc__.splitlines()[0])
+
+
+@app.command()
+def command(
+    quick: Annotated[bool, typer.Option(help="tiny benchmark, few steps, one seed (CI)")] = False,
+    out: Annotated[
+        Path | None,
+        typer.Option(help="report folder (default pipelines/results, or <work>/results with --quick)"),
+    ] = None,
+    work: Annotated[
+        Path | None, typer.Option(help="data, workspace and runs (default workspace/reproduce[-quick])")
+    ] = None,
+    jobs: Annotated[int, typer.Option(help="runs at a time")] = max(1, min(4, os.cpu_count() or 1)),
+    seeds: Annotated[int | None, typer.Option(help="number of seeds (default 3, quick 1)")] = None,
+    steps: Annotated[int | None, typer.Option(help="optimizer steps per compared run")] = None,
+    grounding_steps: Annotated[
+        int | None, typer.Option(help="optimizer steps of the grounding stage")
+    ] = None,
+    base_model: Annotated[
+        str | None,
+        typer.Option(
+            help="the starting model: a model folder or hub id instead of the embedded base (e.g. a real "
+            "InternVL checkpoint on GPUs)"
+        ),
+    ] = None,
+) -> int:
+    s = QUICK if quick else FULL
+    if seeds is not None:
+        s = replace(s, seeds=tuple(range(seeds)))
+    if steps is not None:
+        s = replace(s, steps=steps)
+    if grounding_steps is not None:
+        s = replace(s, grounding_steps=grounding_steps)
+    if base_model is not None:
+        s = replace(s, base_model=base_model)
+    work = work or Path("workspace") / ("reproduce-quick" if s.quick else "reproduce")
+    out = out or (work / "results" if s.quick else Path("pipelines") / "results")
+    return reproduce(s, work, out, jobs, Console(stderr=True))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return job_main(app, argv)
 
 
 if __name__ == "__main__":
