@@ -18,17 +18,22 @@ manifests and reports are rewritten only when their content would change.
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+import tempfile
 from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
 
 from core.models.backend import embedded_folder, load_backend
-from core.workspace import Workspace, now
+from core.workspace import Workspace, now, write_file_atomic
 from curate.convert import ConvertOptions, convert, write
 from curate.manifest import ManifestConfig, run_manifest
 from curate.report import run_report
-from curate.score import ScoreConfig, run_score, skip_line
+from curate.score import ScoreConfig, ScoreError, run_score, skip_line
 from curate.tier import TierConfig, run_tier
 from pipelines import synth
 
@@ -131,20 +136,65 @@ def run(
         console.print(f'  curate sql -w {ws.root} "{q}"', highlight=False, soft_wrap=True)
 
 
-def score_stage(ws: Workspace, console: Console, model: str) -> list[str]:
-    """Score runs for the pipeline; returns their ids."""
+def score_configs(model: str) -> tuple[list[ScoreConfig], str]:
+    """The pipeline's score runs for ``model`` and a line saying what scores them."""
     if model in ("base", "tiny"):
         n = sum(k for *_, k in SCORE_SUBSET)
         note = f"the embedded {model} model, on {n} samples ({', '.join(f'{d} {k}' for d, _, k in SCORE_SUBSET)})"
-        configs = [
+        return [
             ScoreConfig(model=model, n_samples=8, dataset=d, split=sp, limit=k) for d, sp, k in SCORE_SUBSET
+        ], note
+    note = model
+    if model == "fake":
+        note = "the deterministic fake backend (no embedded model is built: `make base-model`)"
+    return [ScoreConfig(model=model, n_samples=8)], note
+
+
+def score_processes(model: str) -> int:
+    """Scorer processes for ``model``: one per idle core for an embedded model on a CPU-only machine
+    (one thread each: two 1-thread processes score the base model's small matrices faster than one
+    2-thread process, bench/bench_curate_score.py), else one. ``CURATE_SCORE_PROCS`` overrides."""
+    if os.environ.get("CURATE_SCORE_PROCS"):
+        return max(1, int(os.environ["CURATE_SCORE_PROCS"]))
+    if model not in ("base", "tiny") or os.environ.get("WORLD_SIZE"):
+        return 1
+    import torch
+
+    if torch.cuda.is_available():
+        return 1
+    return max(
+        1, min(len(os.sched_getaffinity(0)), 4, round(len(os.sched_getaffinity(0)) - os.getloadavg()[0]))
+    )
+
+
+def score_stage(ws: Workspace, console: Console, model: str) -> list[str]:
+    """Score runs for the pipeline; returns their ids. With more than one scorer process (see
+    ``score_processes``) the runs are scored under torchrun, each run's parts dealt out by rank."""
+    configs, note = score_configs(model)
+    n_procs = score_processes(model)
+    procs = f", {n_procs} processes" if n_procs > 1 else ""
+    console.print(f"scoring with {note}{procs}", highlight=False, soft_wrap=True)
+    if n_procs == 1:
+        return score_runs(ws, console, model, configs)
+    with tempfile.TemporaryDirectory() as tmp:
+        ids = Path(tmp) / "runs.json"
+        cmd = [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc_per_node",
+            str(n_procs),
         ]
-    else:
-        note = model
-        if model == "fake":
-            note = "the deterministic fake backend (no embedded model is built: `make base-model`)"
-        configs = [ScoreConfig(model=model, n_samples=8)]
-    console.print(f"scoring with {note}", highlight=False, soft_wrap=True)
+        cmd += ["-m", "pipelines.curation", str(ws.root), model, str(ids)]
+        done = subprocess.run(cmd, env={**os.environ, "OMP_NUM_THREADS": "1"}, check=False)
+        if done.returncode != 0 or not ids.is_file():
+            raise ScoreError(f"the scorer processes exited with {done.returncode}: {' '.join(cmd[1:])}")
+        return json.loads(ids.read_text())
+
+
+def score_runs(ws: Workspace, console: Console, model: str, configs: list[ScoreConfig]) -> list[str]:
+    """``configs``' score runs in this process (one rank of several under torchrun); their ids."""
     runs = []
     with console.status(f"loading {model} ..."):
         backend = load_backend(model)
@@ -164,6 +214,16 @@ def score_stage(ws: Workspace, console: Console, model: str) -> list[str]:
         for g in out.summary.get("skips", []):
             console.print(skip_line(g), highlight=False, soft_wrap=True)
     return runs
+
+
+def _score_rank(root: str, model: str, ids_file: str) -> int:
+    """One scorer process of ``score_stage`` under torchrun: rank 0 prints and writes the run ids."""
+    rank = int(os.environ.get("RANK", "0"))
+    console = Console(quiet=rank != 0)
+    runs = score_runs(Workspace(Path(root)), console, model, score_configs(model)[0])
+    if rank == 0:
+        write_file_atomic(Path(ids_file), json.dumps(runs))
+    return 0
 
 
 def tier_stage(ws: Workspace, console: Console, runs: list[str]) -> None:
@@ -203,3 +263,7 @@ def report_stage(ws: Workspace, console: Console, runs: list[str]) -> None:
     with console.status("drawing the report ..."):
         out = run_report(ws, tuple(runs))
     console.print(f"report: {len(out.files)} files, {len(out.changed)} changed", highlight=False)
+
+
+if __name__ == "__main__":  # one scorer process of ``score_stage`` (started by it under torchrun)
+    raise SystemExit(_score_rank(*sys.argv[1:4]))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 
 import duckdb
 import pytest
@@ -60,3 +61,26 @@ def test_rerun_changes_nothing(sample_ws):
     before = snapshot(sample_ws)
     curation.run(sample_ws, None, Console(file=open(os.devnull, "w")), model="fake")
     assert snapshot(sample_ws) == before
+
+
+def test_score_stage_under_torchrun_scores_as_one_process(sample_workspace, tmp_path, monkeypatch):
+    """`make curate`'s score stage with two scorer processes (what an idle 2-core CPU gets): the same
+    run ids and the same scores, answer for answer, as the one-process stage."""
+    quiet = Console(file=open(os.devnull, "w"))
+    got = {}
+    for procs in ("2", "1"):
+        ws = Workspace(tmp_path / procs)
+        ws.root.mkdir()
+        shutil.copy2(sample_workspace.db_path, ws.db_path)  # converted, never scored
+        monkeypatch.setenv("CURATE_SCORE_PROCS", procs)
+        assert curation.score_processes("fake") == int(procs)
+        (run_id,) = curation.score_stage(ws, quiet, "fake")
+        with duckdb.connect(str(ws.db_path), read_only=True) as con:
+            got[procs] = (
+                run_id,
+                con.execute(
+                    "SELECT sample_id, iou_mean, iou_var, p_sem, s_diff FROM scores WHERE run_id = ? ORDER BY 1",
+                    [run_id],
+                ).fetchall(),
+            )
+    assert got["2"] == got["1"] and len(got["2"][1]) > 1000

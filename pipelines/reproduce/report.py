@@ -214,8 +214,59 @@ def write(
     vd = verdicts(runs, val, pred)
     spread = vd["seed_spread_driving_miou"]
     sweeps = sweep_table(runs, settings)
+    md: list[str] = []
+    _intro(md, settings, truth, command, elapsed_s, n_calls, spread)
+    _scorer(md, settings, val)
+    _claim_a(md, out, runs, vd)
+    _claim_b(md, out, runs, vd)
+    _claim_c(md, out, settings, val, pred, vd)
+    sweep_verdicts = _sweeps(md, out, sweeps, spread)
+    plot_curves(results, out / "curves.png")
+    plot_sweeps(sweeps, out / "sweeps.png")
+    failed = {k: v["error"] for k, v in results.items() if "error" in v}
+    if failed:
+        md.append("## Failed runs\n")
+        md.append("\n".join(f"- {k}: {v}" for k, v in sorted(failed.items())) + "\n")
+    _cost(md, results, spent, used, elapsed_s, n_calls, jobs)
+    summ = summary(
+        generated_at=now().isoformat(timespec="seconds"),
+        quick=settings["quick"],
+        val=val,
+        pred=pred,
+        runs=runs,
+        verdict_=vd,
+        cost_minutes=elapsed_s / 60,
+    )
+    payload = {
+        "command": command,
+        "elapsed_s": elapsed_s,
+        "timings": timings,
+        "settings": settings,
+        "curation": curation,
+        "validity": val,
+        "predictive": pred,
+        "verdicts": vd,
+        "sweep_verdicts": sweep_verdicts,
+        "runs": runs,
+        "sweeps": sweeps,
+        "failed": failed,
+    }
+    write_file_atomic(
+        out / "results.json", json.dumps(_finite(payload), indent=1, default=str, allow_nan=False) + "\n"
+    )
+    dest = Path(summary_dir) if summary_dir is not None else out
+    dest.mkdir(parents=True, exist_ok=True)
+    write_file_atomic(dest / "summary.json", json.dumps(summ, indent=1, allow_nan=False) + "\n")
+    report = out / "report.md"
+    write_file_atomic(report, "\n".join(md))
+    return report
+
+
+def _intro(
+    md: list[str], settings: dict, truth: pl.DataFrame, command: str, elapsed_s: float, n_calls: int, spread
+) -> None:
     seeds = len(settings["seeds"])
-    md: list[str] = ["# Miniature reproduction of the paper's claims\n"]
+    md.append("# Miniature reproduction of the paper's claims\n")
     if settings["quick"]:
         md.append(
             "**QUICK MODE**: a tiny benchmark and a few optimizer steps, one seed. These numbers show "
@@ -246,7 +297,9 @@ def write(
         + (" (one seed: no spread could be measured, so every gap counts)" if seeds == 1 else "")
         + ".\n"
     )
-    # ---- the scorer
+
+
+def _scorer(md: list[str], settings: dict, val: dict) -> None:
     md.append("## The scorer: the grounding-stage checkpoint on the driving train splits\n")
     md.append(
         f"Its G = {settings['score_samples']} answers (temperature {settings['temperature']:g}) on the "
@@ -256,7 +309,9 @@ def write(
         + (", ".join(f"{n} as {r}" for r, n in sorted(val["filtered"].items())) or "nothing")
         + ". Where every answer misses, IoU mean and variance cannot rank samples.\n"
     )
-    # ---- claim (a)
+
+
+def _claim_a(md: list[str], out: Path, runs: dict, vd: dict) -> None:
     md.append("## Claim (a): GRPO beats SFT on grounding\n")
     meths = ("base", "grounding", "grounding-sft", "sft", "curriculum")
     acc = method_table(runs, meths, "test", SPLITS + ("driving",), "acc50")
@@ -289,7 +344,9 @@ def write(
         f"**{a['grounding_refcoco_val_acc']['verdict']}** (judged against the RefCOCO val seed spread, "
         f"{_f(vd['seed_spread_refcoco_val_acc'], True)}).\n"
     )
-    # ---- claim (b)
+
+
+def _claim_b(md: list[str], out: Path, runs: dict, vd: dict) -> None:
     md.append("## Claim (b): the curriculum beats random mixing, easy-only, hard-only and the full set\n")
     methods = (
         "sft",
@@ -382,7 +439,9 @@ def write(
         keys = ("reward_last", "iou_last", "grad_var", "grad_var_rel", "reward_std", "zero_spread")
         rows.append([METHOD_NAMES[m], *(fmt_ms(*mean_std([c.get(k) for c in cs]), pct=False) for k in keys)])
     _table(md, out, "training", head, rows)
-    # ---- claim (c)
+
+
+def _claim_c(md: list[str], out: Path, settings: dict, val: dict, pred: dict, vd: dict) -> None:
     md.append("## Claim (c): the multi-sample IoU difficulty tracks real difficulty and finds noisy labels\n")
     md.append(
         f"{val['n']} scored train samples, {val['n_corrupted']} corrupted (a target box shifted, rescaled or "
@@ -429,38 +488,7 @@ def write(
         ["score", *facs],
         [[r["scorer"], *(_f(r.get(f"spearman_r_{f}")) for f in facs)] for r in val["rows"][:2]],
     )
-    md.append(
-        "Label noise by kind: each kind's samples against the clean ones. `1 - mean IoU` is what IoU alone sees, "
-        "`1 - P_sem` what the answers' label agreement and confidence see; the `label_noise` filter's recall on "
-        "the kind and its precision against the clean samples. `lost`: a `ground` sample whose target was "
-        "relabelled into another category's sample.\n"
-    )
-    head = [
-        "kind",
-        "n",
-        "AUROC S_diff",
-        "AUROC h_diff",
-        "AUROC 1 - mean IoU",
-        "AUROC 1 - P_sem",
-        "mean IoU",
-        "filter recall",
-        "filter precision",
-    ]
-    rows = [
-        [
-            k["kind"],
-            k["n"],
-            _f(k["auroc_s_diff"]),
-            _f(k["auroc_h_diff"]),
-            _f(k["auroc_iou"]),
-            _f(k["auroc_p_sem"]),
-            _f(k["iou_mean"]),
-            _f(k["recall"]),
-            _f(k["precision"]),
-        ]
-        for k in val["by_noise_kind"]
-    ]
-    _table(md, out, "claim_c_noise_kinds", head, rows)
+    _noise_kinds(md, out, val)
     fl = val["flag"]
     md.append(
         f"The `label_noise` filter flagged {fl['flagged']} samples, {fl['true_positives']} of them corrupted "
@@ -487,7 +515,9 @@ def write(
         f"{_f(c['auroc_test_failure'])} vs heuristic {_f(c['auroc_test_failure_heuristic'])}: S_diff "
         f"**{c['test_failure_verdict']}**.\n"
     )
-    # ---- sweeps
+
+
+def _sweeps(md: list[str], out: Path, sweeps: dict, spread) -> dict:
     md.append("## Ablations: the four hyper-parameter sweeps (val splits, seed 0, curriculum)\n")
     md.append(
         "Paper Tables 4-4 to 4-7; the paper finds the moderate value best in each. One seed per value: each "
@@ -534,12 +564,12 @@ def write(
                 f"other value {sv['best_other']:g}: {_f(sv['best_other_miou'], True)}: **{sv['verdict']}**.\n"
             )
     md.append("![sweeps](sweeps.png)\n")
-    plot_curves(results, out / "curves.png")
-    plot_sweeps(sweeps, out / "sweeps.png")
-    failed = {k: v["error"] for k, v in results.items() if "error" in v}
-    if failed:
-        md.append("## Failed runs\n")
-        md.append("\n".join(f"- {k}: {v}" for k, v in sorted(failed.items())) + "\n")
+    return sweep_verdicts
+
+
+def _cost(
+    md: list[str], results: dict, spent: dict, used: tuple, elapsed_s: float, n_calls: int, jobs: int
+) -> None:
     md.append("## Cost\n")
     train_s = [r.get("train_s", 0.0) for r in results.values() if "train_s" in r]
     md.append(
@@ -551,35 +581,38 @@ def write(
         f"{sum(train_s) / 60:.1f} min of training summed over runs (each run one "
         f"process with one thread, {jobs} at a time).\n"
     )
-    summ = summary(
-        generated_at=now().isoformat(timespec="seconds"),
-        quick=settings["quick"],
-        val=val,
-        pred=pred,
-        runs=runs,
-        verdict_=vd,
-        cost_minutes=elapsed_s / 60,
+
+
+def _noise_kinds(md: list[str], out: Path, val: dict) -> None:
+    md.append(
+        "Label noise by kind: each kind's samples against the clean ones. `1 - mean IoU` is what IoU alone sees, "
+        "`1 - P_sem` what the answers' label agreement and confidence see; the `label_noise` filter's recall on "
+        "the kind and its precision against the clean samples. `lost`: a `ground` sample whose target was "
+        "relabelled into another category's sample.\n"
     )
-    payload = {
-        "command": command,
-        "elapsed_s": elapsed_s,
-        "timings": timings,
-        "settings": settings,
-        "curation": curation,
-        "validity": val,
-        "predictive": pred,
-        "verdicts": vd,
-        "sweep_verdicts": sweep_verdicts,
-        "runs": runs,
-        "sweeps": sweeps,
-        "failed": failed,
-    }
-    write_file_atomic(
-        out / "results.json", json.dumps(_finite(payload), indent=1, default=str, allow_nan=False) + "\n"
-    )
-    dest = Path(summary_dir) if summary_dir is not None else out
-    dest.mkdir(parents=True, exist_ok=True)
-    write_file_atomic(dest / "summary.json", json.dumps(summ, indent=1, allow_nan=False) + "\n")
-    report = out / "report.md"
-    write_file_atomic(report, "\n".join(md))
-    return report
+    head = [
+        "kind",
+        "n",
+        "AUROC S_diff",
+        "AUROC h_diff",
+        "AUROC 1 - mean IoU",
+        "AUROC 1 - P_sem",
+        "mean IoU",
+        "filter recall",
+        "filter precision",
+    ]
+    rows = [
+        [
+            k["kind"],
+            k["n"],
+            _f(k["auroc_s_diff"]),
+            _f(k["auroc_h_diff"]),
+            _f(k["auroc_iou"]),
+            _f(k["auroc_p_sem"]),
+            _f(k["iou_mean"]),
+            _f(k["recall"]),
+            _f(k["precision"]),
+        ]
+        for k in val["by_noise_kind"]
+    ]
+    _table(md, out, "claim_c_noise_kinds", head, rows)
