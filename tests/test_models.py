@@ -311,7 +311,7 @@ def test_top_p_keeps_the_smallest_set_reaching_p():
 def test_sample_argument_errors(loaded):
     model, proc = loaded["internvl"]
     inp = batch("internvl", proc)
-    with pytest.raises(ValueError, match="k must be"):
+    with pytest.raises(ValueError, match="group_size must be"):
         sample(model, inp, 0)
     with pytest.raises(ValueError, match="generators for 2 prompts"):
         sample(model, inp, 2, generator=[torch.Generator()])

@@ -95,14 +95,16 @@ def encode_images(model, inputs: dict[str, Any]) -> dict[str, Any] | None:
     return {"image": fn(**kwargs, return_dict=True)}
 
 
-def expand_image_outputs(mm: dict[str, Any] | None, input_ids: torch.Tensor, image_token_id: int, k: int):
-    """Repeat each prompt's image features k times, to match ``input_ids.repeat_interleave(k)``.
+def expand_image_outputs(
+    mm: dict[str, Any] | None, input_ids: torch.Tensor, image_token_id: int, group_size: int
+):
+    """Repeat each prompt's image features group_size times, to match ``input_ids.repeat_interleave(group_size)``.
 
     ``pooler_output`` is either a tensor [n_entries, seq, d] (InternVL: one entry per tile) or a list
     of [len_i, d] (Qwen2.5-VL: one per image); entries are grouped into prompts by matching their
     cumulative lengths to each row's placeholder count.
     """
-    if mm is None or k == 1:
+    if mm is None or group_size == 1:
         return mm
     out = mm["image"]
     feats = out.pooler_output
@@ -119,7 +121,7 @@ def expand_image_outputs(mm: dict[str, Any] | None, input_ids: torch.Tensor, ima
         if got != n:
             raise ValueError(f"image features ({got}) do not line up with placeholder tokens ({n})")
         groups.append(group)
-    expanded = [e for g in groups for _ in range(k) for e in g]
+    expanded = [e for g in groups for _ in range(group_size) for e in g]
     new = type(out)(**{key: out[key] for key in out.keys()})
     new.pooler_output = torch.stack(expanded, 0) if is_tensor else expanded
     return {**mm, "image": new}
@@ -157,14 +159,14 @@ def _forward(model, mm, **kwargs):
     return model(**kwargs)
 
 
-def _pixel_kwargs(model, inputs: dict[str, Any], k: int) -> dict[str, Any]:
+def _pixel_kwargs(model, inputs: dict[str, Any], group_size: int) -> dict[str, Any]:
     """For models without ``mm_encoder_outputs``: pixel inputs repeated per row (one image each)."""
     extra = {key: v for key, v in inputs.items() if key not in _TEXT_KEYS}
-    if k > 1:
+    if group_size > 1:
         b = inputs["input_ids"].shape[0]
         for key, v in extra.items():
             if isinstance(v, torch.Tensor) and v.shape[0] == b:
-                extra[key] = v.repeat_interleave(k, 0)
+                extra[key] = v.repeat_interleave(group_size, 0)
             elif isinstance(v, torch.Tensor):
                 raise ValueError(f"cannot repeat input {key!r} of shape {tuple(v.shape)} per completion")
     return extra
@@ -186,7 +188,7 @@ def _top_p_filter(logits: torch.Tensor, top_p: float) -> torch.Tensor:
 def sample(
     model,
     inputs: dict[str, Any],
-    k: int,
+    group_size: int,
     *,
     max_new_tokens: int = 48,
     temperature: float = 1.0,
@@ -196,22 +198,22 @@ def sample(
     suppress_token_ids: Sequence[int] = (),
     pad_token_id: int = 0,
 ) -> Rollout:
-    """Sample ``k`` completions for every prompt of a processor batch, sharing each prompt's prefill.
+    """Sample ``group_size`` completions for every prompt of a processor batch, sharing each prompt's prefill.
 
     ``inputs``: the processor's output for B prompts, left-padded, on the model's device.
     ``generator``: one for the batch, or one per prompt (B of them). ``temperature <= 0`` is greedy
     (argmax of the suppressed logits). Rows that emit an EOS id stop
     (their later tokens are ``pad_token_id`` with mask False); the loop ends when all rows have.
     """
-    if k < 1:
-        raise ValueError(f"k must be >= 1, got {k}")
+    if group_size < 1:
+        raise ValueError(f"group_size must be >= 1, got {group_size}")
     ids, mask = inputs["input_ids"], inputs["attention_mask"]
     if not bool(mask[:, -1].all()):
         raise ValueError("prompts must be left-padded (the last position of every row must be a real token)")
     if isinstance(generator, Sequence) and len(generator) != ids.shape[0]:
         raise ValueError(f"{len(generator)} generators for {ids.shape[0]} prompts")
     b, device = ids.shape[0], ids.device
-    rows = b * k
+    rows = b * group_size
     mrope = _uses_mrope(model)
 
     pos, nxt = prompt_positions(model, inputs)
@@ -228,10 +230,10 @@ def sample(
         **extra,
     )
     cache = out.cache
-    cache.batch_repeat_interleave(k)  # [B, ...] -> [B*G, ...]: the G samples share the prefix
-    logits = out.logits[:, -1].float().repeat_interleave(k, 0)  # [B*G, V]
-    mask = mask.repeat_interleave(k, 0)
-    nxt = nxt.repeat_interleave(k, 0)
+    cache.batch_repeat_interleave(group_size)  # [B, ...] -> [B*G, ...]: the G samples share the prefix
+    logits = out.logits[:, -1].float().repeat_interleave(group_size, 0)  # [B*G, V]
+    mask = mask.repeat_interleave(group_size, 0)
+    nxt = nxt.repeat_interleave(group_size, 0)
 
     eos = torch.tensor(sorted(set(eos_token_ids)), dtype=torch.long, device=device)
     suppress = torch.tensor(sorted(set(suppress_token_ids)), dtype=torch.long, device=device)
@@ -257,7 +259,7 @@ def sample(
                 # One generator per prompt: a prompt's samples do not depend on its batch-mates.
                 tok = torch.cat(
                     [
-                        torch.multinomial(probs[i * k : (i + 1) * k], 1, generator=gi)
+                        torch.multinomial(probs[i * group_size : (i + 1) * group_size], 1, generator=gi)
                         for i, gi in enumerate(generator)
                     ]
                 ).squeeze(-1)
@@ -295,15 +297,15 @@ def sample(
         tokens = torch.zeros(rows, 0, dtype=torch.long, device=device)
         logprobs = torch.zeros(rows, 0, dtype=torch.float32, device=device)
         valid_m = torch.zeros(rows, 0, dtype=torch.bool, device=device)
-    return Rollout(tokens, logprobs, valid_m, done, k, tuple(int(e) for e in eos.tolist()))
+    return Rollout(tokens, logprobs, valid_m, done, group_size, tuple(int(e) for e in eos.tolist()))
 
 
 # ----------------------------------------------------------------------------------------------
 # teacher forcing
-def _check_completions(ids: torch.Tensor, completions: torch.Tensor, k: int) -> int:
-    """The completions' length T, once their rows are checked to be k per prompt."""
-    if completions.shape[0] != ids.shape[0] * k:
-        raise ValueError(f"{completions.shape[0]} completions for {ids.shape[0]} prompts x {k}")
+def _check_completions(ids: torch.Tensor, completions: torch.Tensor, group_size: int) -> int:
+    """The completions' length T, once their rows are checked to be group_size per prompt."""
+    if completions.shape[0] != ids.shape[0] * group_size:
+        raise ValueError(f"{completions.shape[0]} completions for {ids.shape[0]} prompts x {group_size}")
     return completions.shape[1]
 
 
@@ -312,48 +314,52 @@ def completion_logprobs(
     inputs: dict[str, Any],
     completions: torch.Tensor,
     completion_mask: torch.Tensor,
-    k: int,
+    group_size: int,
     temperature: float = 1.0,
 ) -> torch.Tensor:
-    """[B*k, T] log-prob of each completion token given its prompt at ``temperature`` (1: the raw
+    """[B*G, T] log-prob of each completion token given its prompt at ``temperature`` (1: the raw
     policy), 0 where masked.
 
-    ``completions`` [B*k, T] are right-padded, rows prompt-major like ``Rollout``; the vision tower
+    ``completions`` [B*G, T] are right-padded, rows prompt-major like ``Rollout``; the vision tower
     runs once per prompt and its features are repeated. Gradients flow when enabled (the trainer's
     policy forward); wrap in ``torch.no_grad()`` for scoring.
     """
     if completions.shape[1] == 0:
-        _check_completions(inputs["input_ids"], completions, k)
+        _check_completions(inputs["input_ids"], completions, group_size)
         return torch.zeros(completions.shape, dtype=torch.float32, device=completions.device)
-    logits = completion_logits(model, inputs, completions, completion_mask, k)
+    logits = completion_logits(model, inputs, completions, completion_mask, group_size)
     lp = (logits / temperature).log_softmax(-1).gather(-1, completions[..., None]).squeeze(-1)
     return lp * completion_mask.to(lp.dtype)
 
 
 def completion_logits(
-    model, inputs: dict[str, Any], completions: torch.Tensor, completion_mask: torch.Tensor, k: int
+    model, inputs: dict[str, Any], completions: torch.Tensor, completion_mask: torch.Tensor, group_size: int
 ) -> torch.Tensor:
-    """[B*k, T, V] fp32 next-token logits at each completion position (teacher forcing, T >= 1):
+    """[B*G, T, V] fp32 next-token logits at each completion position (teacher forcing, T >= 1):
     what ``completion_logprobs`` gathers from, and what a loss over the whole vocabulary reads."""
     ids, pmask = inputs["input_ids"], inputs["attention_mask"]
-    t = _check_completions(ids, completions, k)
+    t = _check_completions(ids, completions, group_size)
     mrope = _uses_mrope(model)
     pos, nxt = prompt_positions(model, inputs)
     mm = encode_images(model, inputs)
-    extra = {} if mm is not None else _pixel_kwargs(model, inputs, k)
-    mm = expand_image_outputs(mm, ids, model.config.image_token_id, k) if mm is not None else None
+    extra = {} if mm is not None else _pixel_kwargs(model, inputs, group_size)
+    mm = expand_image_outputs(mm, ids, model.config.image_token_id, group_size) if mm is not None else None
 
     bdim = 1 if pos.ndim == 3 else 0
     steps = torch.arange(t, device=ids.device)
     full_pos = torch.cat(
-        [pos.repeat_interleave(k, bdim), _step_positions(nxt.repeat_interleave(k, 0), steps, mrope)], -1
+        [
+            pos.repeat_interleave(group_size, bdim),
+            _step_positions(nxt.repeat_interleave(group_size, 0), steps, mrope),
+        ],
+        -1,
     )
     cmask = completion_mask.to(pmask.dtype)
     out = _forward(
         model,
         mm,
-        input_ids=torch.cat([ids.repeat_interleave(k, 0), completions], -1),
-        attention_mask=torch.cat([pmask.repeat_interleave(k, 0), cmask], -1),
+        input_ids=torch.cat([ids.repeat_interleave(group_size, 0), completions], -1),
+        attention_mask=torch.cat([pmask.repeat_interleave(group_size, 0), cmask], -1),
         position_ids=full_pos,
         use_cache=False,
         logits_to_keep=t + 1,
@@ -363,19 +369,25 @@ def completion_logits(
 
 
 def prefix_logprobs(
-    model, inputs, completions: torch.Tensor, mask: torch.Tensor, k: int, call=None, temperature: float = 1.0
+    model,
+    inputs,
+    completions: torch.Tensor,
+    mask: torch.Tensor,
+    group_size: int,
+    call=None,
+    temperature: float = 1.0,
 ) -> torch.Tensor:
-    """[B*k, T] log-prob of each completion token at ``temperature``, the prompt run once per prompt.
+    """[B*G, T] log-prob of each completion token at ``temperature``, the prompt run once per prompt.
 
     The same numbers as ``completion_logprobs`` (tests hold them equal), with the work of
     the rollout's shared prefix: the vision tower and the prompt's layers run on B rows with the
-    KV cache kept, the cache is repeated to B*k rows, and only the completion tokens run on B*k
+    KV cache kept, the cache is repeated to B*G rows, and only the completion tokens run on B*G
     rows. Gradients flow through the repeated cache back into the prompt and the image. ``call``:
     the module to run the completion forward through (the DDP wrapper, so that gradients are
     synchronised; a second forward through it before one backward would upset DDP's bookkeeping).
     """
     ids, pmask = inputs["input_ids"], inputs["attention_mask"]
-    t = _check_completions(ids, completions, k)
+    t = _check_completions(ids, completions, group_size)
     if t == 0:
         return torch.zeros(completions.shape, dtype=torch.float32, device=completions.device)
     pos, nxt = prompt_positions(model, inputs)  # [B, L] or [3, B, L]; [B]
@@ -391,18 +403,20 @@ def prefix_logprobs(
         logits_to_keep=1,
         **extra,
     )
-    first = out.logits[:, -1].float().repeat_interleave(k, 0)  # [B*k, V]: predicts completion token 0
+    first = (
+        out.logits[:, -1].float().repeat_interleave(group_size, 0)
+    )  # [B*G, V]: predicts completion token 0
     cache = out.cache
-    cache.batch_repeat_interleave(k)  # [B, ...] -> [B*k, ...], differentiable
+    cache.batch_repeat_interleave(group_size)  # [B, ...] -> [B*G, ...], differentiable
     steps = torch.arange(t, device=ids.device)
     rest = (call or model)(
         input_ids=completions,
-        attention_mask=torch.cat([pmask.repeat_interleave(k, 0), mask.to(pmask.dtype)], -1),
-        position_ids=_step_positions(nxt.repeat_interleave(k, 0), steps, _uses_mrope(model)),
+        attention_mask=torch.cat([pmask.repeat_interleave(group_size, 0), mask.to(pmask.dtype)], -1),
+        position_ids=_step_positions(nxt.repeat_interleave(group_size, 0), steps, _uses_mrope(model)),
         cache=cache,
         use_cache=True,
         logits_to_keep=t,
     )
-    logits = torch.cat([first[:, None], rest.logits[:, :-1].float()], 1)  # [B*k, T, V]
-    lp = (logits / temperature).log_softmax(-1).gather(-1, completions[..., None]).squeeze(-1)  # [B*k, T]
+    logits = torch.cat([first[:, None], rest.logits[:, :-1].float()], 1)  # [B*G, T, V]
+    lp = (logits / temperature).log_softmax(-1).gather(-1, completions[..., None]).squeeze(-1)  # [B*G, T]
     return lp * mask.to(lp.dtype)
