@@ -23,6 +23,7 @@ import os
 import subprocess
 import sys
 import tempfile
+from dataclasses import asdict
 from pathlib import Path
 
 from rich.console import Console
@@ -33,7 +34,7 @@ from core.workspace import Workspace, now, write_file_atomic
 from curate.convert import ConvertOptions, convert, write
 from curate.manifest import ManifestConfig, run_manifest
 from curate.report import run_report
-from curate.score import ScoreConfig, ScoreError, run_score, skip_line
+from curate.score import DifficultyWeights, ScoreConfig, ScoreError, run_score, skip_line
 from curate.tier import TierConfig, run_tier
 from pipelines import synth
 
@@ -168,16 +169,27 @@ def score_processes(model: str) -> int:
 
 
 def score_stage(ws: Workspace, console: Console, model: str) -> list[str]:
-    """Score runs for the pipeline; returns their ids. With more than one scorer process (see
-    ``score_processes``) the runs are scored under torchrun, each run's parts dealt out by rank."""
+    """Score runs for the pipeline; returns their ids."""
     configs, note = score_configs(model)
     n_procs = score_processes(model)
     procs = f", {n_procs} processes" if n_procs > 1 else ""
     console.print(f"scoring with {note}{procs}", highlight=False, soft_wrap=True)
+    return score_all(ws, console, model, configs, n_procs)
+
+
+def score_all(
+    ws: Workspace, console: Console, model: str, configs: list[ScoreConfig], n_procs: int
+) -> list[str]:
+    """``configs``' score runs with ``model``, in this process or, with ``n_procs`` > 1, under
+    torchrun (one thread each, every run's parts dealt out by rank); returns their ids. What `make
+    curate` and the reproduction both score with."""
     if n_procs == 1:
         return score_runs(ws, console, model, configs)
     with tempfile.TemporaryDirectory() as tmp:
-        ids = Path(tmp) / "runs.json"
+        spec, ids = Path(tmp) / "configs.json", Path(tmp) / "runs.json"
+        spec.write_text(
+            json.dumps({"workspace": str(ws.root), "model": model, "configs": [asdict(c) for c in configs]})
+        )
         cmd = [
             sys.executable,
             "-m",
@@ -186,7 +198,7 @@ def score_stage(ws: Workspace, console: Console, model: str) -> list[str]:
             "--nproc_per_node",
             str(n_procs),
         ]
-        cmd += ["-m", "pipelines.curation", str(ws.root), model, str(ids)]
+        cmd += ["-m", "pipelines.curation", str(spec), str(ids)]
         done = subprocess.run(cmd, env={**os.environ, "OMP_NUM_THREADS": "1"}, check=False)
         if done.returncode != 0 or not ids.is_file():
             raise ScoreError(f"the scorer processes exited with {done.returncode}: {' '.join(cmd[1:])}")
@@ -216,11 +228,12 @@ def score_runs(ws: Workspace, console: Console, model: str, configs: list[ScoreC
     return runs
 
 
-def _score_rank(root: str, model: str, ids_file: str) -> int:
-    """One scorer process of ``score_stage`` under torchrun: rank 0 prints and writes the run ids."""
+def _score_rank(spec: str, ids_file: str) -> int:
+    """One scorer process of ``score_all`` under torchrun: rank 0 prints and writes the run ids."""
+    job = json.loads(Path(spec).read_text())
+    configs = [ScoreConfig(**{**c, "weights": DifficultyWeights(**c["weights"])}) for c in job["configs"]]
     rank = int(os.environ.get("RANK", "0"))
-    console = Console(quiet=rank != 0)
-    runs = score_runs(Workspace(Path(root)), console, model, score_configs(model)[0])
+    runs = score_runs(Workspace(Path(job["workspace"])), Console(quiet=rank != 0), job["model"], configs)
     if rank == 0:
         write_file_atomic(Path(ids_file), json.dumps(runs))
     return 0
@@ -266,4 +279,4 @@ def report_stage(ws: Workspace, console: Console, runs: list[str]) -> None:
 
 
 if __name__ == "__main__":  # one scorer process of ``score_stage`` (started by it under torchrun)
-    raise SystemExit(_score_rank(*sys.argv[1:4]))
+    raise SystemExit(_score_rank(*sys.argv[1:3]))

@@ -40,7 +40,6 @@ import json
 import multiprocessing as mp
 import os
 import shutil
-import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -66,7 +65,9 @@ from core.models.backend import load_backend
 from core.plan import GROUNDING
 from core.workspace import Workspace, finished_score_run, now, write_file_atomic
 from curate.manifest import ManifestConfig, build, load_rows, run_manifest, write
+from curate.score import ScoreConfig
 from curate.tier import TierConfig, assign_tiers, filter_reason, run_tier
+from pipelines import curation
 from pipelines.curation import convert_entries
 from pipelines.reproduce import data as repro_data
 from pipelines.reproduce import report as repro_report
@@ -264,31 +265,9 @@ def score_split(
     with ws.connect(read_only=True) as con:
         if finished_score_run(con, run_id) is not None:
             return run_id  # a rerun: the split is scored already (no scorer processes started)
-    args = [
-        "-m",
-        "curate.cli",
-        "score",
-        "-w",
-        str(work / "ws"),
-        "--samples",
-        str(s.score_samples),
-        "--dataset",
-        dataset,
-        "--split",
-        split,
-        "--model",
-        model,
-        "--run-id",
-        run_id,
-    ]
-    launcher = [sys.executable]
-    if n_procs > 1:
-        launcher += ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(n_procs)]
-    cmd = launcher + args
-    console.print(f"scoring {dataset}/{split}: {' '.join(cmd[1:])}", highlight=False, soft_wrap=True)
-    done = subprocess.run(cmd, env={**os.environ, "OMP_NUM_THREADS": "1"}, check=False)
-    if done.returncode != 0:
-        raise RuntimeError(f"curate score of {dataset}/{split} exited with {done.returncode}")
+    cfg = ScoreConfig(model=model, n_samples=s.score_samples, dataset=dataset, split=split, run_id=run_id)
+    console.print(f"scoring {dataset}/{split} ({n_procs} processes)", highlight=False)
+    curation.score_all(ws, console, model, [cfg], n_procs)
     return run_id
 
 
