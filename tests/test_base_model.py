@@ -15,21 +15,21 @@ from core.models.tinymodel import COORD_TOKENS, build_tokenizer
 from core.workspace import Workspace
 from pipelines.base_model.build import (
     HELDOUT_SEED,
-    REPO,
     BaseBuildConfig,
-    SceneMaps,
     build,
-    build_loss,
     cpu_bf16,
     eval_draw,
     lr_at,
-    rebuild_command,
+)
+from pipelines.base_model.objectives import (
+    SceneMaps,
+    build_loss,
     route_loss,
     shuffled_images,
     sincos,
     target_cells,
-    work_label,
 )
+from pipelines.base_model.record import REPO, rebuild_command, work_label
 from pipelines.curation import convert_entries
 from pipelines.reproduce import data as repro_data
 from train.data import Example, from_workspace, samples_of

@@ -54,7 +54,6 @@ from __future__ import annotations
 
 import inspect
 import json
-import math
 import random
 import re
 import shutil
@@ -68,19 +67,33 @@ import typer
 
 from core.cli_options import job_main
 from core.models.backend import TransformersBackend
-from core.models.sampling import completion_logits
 from core.models.tinymodel import COORD_TOKENS, build_tiny
-from core.samples import requests_for
 from core.workspace import Workspace, write_file_atomic
 from curate.convert import ConvertOptions
+from pipelines.base_model.objectives import (
+    SceneMaps,
+    build_loss,
+    shuffled_images,
+    structured_init,
+    teacher_forced,
+    token_grid,
+)
+from pipelines.base_model.record import (
+    DEFAULT_COOLDOWN,
+    RECORD_KEYS,
+    REPO,
+    continued,
+    out_label,
+    rebuild_command,
+    save,
+    with_cooldown,
+    work_label,
+)
 from pipelines.curation import convert_entries
 from pipelines.reproduce import data as repro_data
 from train.data import samples_of
 from train.evaluate import evaluate
-from train.losses import coordinate_values, soft_coordinate_nll
-from train.sft import answer_tokens, pad_right
 
-REPO = Path(__file__).resolve().parents[2]
 WORLD_SEED0 = 10_000  # training worlds: 10_000, 10_001, ...
 HELDOUT_SEED = 9_000  # the held-out world of the curve (never trained on)
 DATASETS = ("refcoco", "refcoco+", "refcocog", "coda", "bdd100k")
@@ -120,7 +133,7 @@ class BaseBuildConfig:
     lr: float = 1e-3
     warmup: int = 300
     resume_warmup: int = 100
-    cooldown: float = 0.15
+    cooldown: float = DEFAULT_COOLDOWN
     weight_decay: float = 0.05
     max_grad_norm: float = 1.0
     world_steps: int = 375  # a world of ~6,000 samples per 375 x 16 draws: each sample about once
@@ -153,36 +166,6 @@ class BaseBuildConfig:
         keys = ("text_hidden", "text_layers", "text_heads", "text_kv_heads", "text_ffn")
         keys += ("vision_hidden", "vision_layers", "vision_heads", "vision_ffn")
         return {k: getattr(self, k) for k in keys}
-
-
-# ----------------------------------------------------------------------------------------------
-# initialisation
-def sincos(positions: torch.Tensor, dim: int) -> torch.Tensor:
-    """[N] positions -> [N, dim] sine-cosine features (the transformer's own encoding)."""
-    half = dim // 2
-    freq = torch.exp(-math.log(10_000.0) * torch.arange(half, dtype=torch.float64) / half)
-    ang = positions.double()[:, None] * freq[None, :]
-    out = torch.zeros(len(positions), dim, dtype=torch.float64)
-    out[:, 0 : 2 * half : 2], out[:, 1 : 2 * half : 2] = ang.sin(), ang.cos()
-    return out.float()
-
-
-@torch.no_grad()
-def structured_init(model, tokenizer, std: float = 0.02) -> None:
-    """2-D sine-cosine patch positions; sine-cosine rows for the coordinate tokens (in and out)."""
-    emb = model.model.vision_tower.embeddings
-    pos = emb.position_embeddings  # [1, 1 + n*n, d]
-    d = pos.shape[-1]
-    n = int(round((pos.shape[1] - 1) ** 0.5))
-    ys, xs = torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij")
-    grid = torch.cat([sincos(ys.flatten() * 4.0, d // 2), sincos(xs.flatten() * 4.0, d - d // 2)], dim=1)
-    pos[0, 1:] = grid * 0.5
-    pos[0, :1] = 0.0
-    ids = torch.tensor(tokenizer.convert_tokens_to_ids(COORD_TOKENS))
-    values = torch.arange(len(COORD_TOKENS), dtype=torch.float64) / 4.0  # a period of ~25 units at most
-    for table in (model.get_input_embeddings().weight, model.get_output_embeddings().weight):
-        feats = sincos(values, table.shape[1])
-        table[ids] = feats / feats.norm(dim=1, keepdim=True) * (std * math.sqrt(table.shape[1]))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -219,342 +202,6 @@ def eval_draw(examples: list, n: int, seed: int) -> list:
     rec = [e for e in examples if e.task == "rec"]
     ground = [e for e in examples if e.task == "ground"]
     return rng.sample(rec, min(n, len(rec))) + rng.sample(ground, min(n, len(ground)))
-
-
-class SceneMaps:
-    """Dense targets for the image tokens: which categories cover each cell, and where it is.
-    ``grid``: the tokens of one tile per side (8 for 224 px: 16 x 16 patches pixel-shuffled).
-
-    Every annotated box of an image (the union over all its samples in a world: a RefCOCO image
-    carries several referred objects, a CODA/BDD ``ground`` sample every instance of a category)
-    marks the cells of the 8 x 8 token grid it covers by a quarter of a cell or whose centre it
-    holds. A linear head on the projector's output predicts the multi-hot categories of its cell
-    (binary cross-entropy) and the cell's centre (squared error); with ``boxes``, also the box of
-    the smallest object on the cell (L1, 0-1 units), so that a token carries the answer itself
-    and the text model has only to find the token and copy it. The head is trained beside the
-    answers and dropped: the saved model is the plain InternVL. It exists because, trained on the
-    answers alone, the model learned the answers' priors and ignored the image (coordinates under
-    teacher forcing were as good with every image swapped for another); the dense targets give
-    the vision tower a gradient that only the image can satisfy.
-    """
-
-    def __init__(self, categories: list[str], grid: int = 8, boxes: bool = False):
-        self.categories = {c: i for i, c in enumerate(categories)}
-        self.grid = grid
-        self.with_boxes = boxes
-        self.outputs = len(categories) + 2 + (4 if boxes else 0)  # the head's width
-        self.boxes: dict[str, list[tuple[int, float, float, float, float]]] = {}
-
-    def add_world(self, examples: list) -> None:
-        for e in examples:
-            cat = self.categories.get(e.category or "")
-            if cat is None:
-                continue
-            have = self.boxes.setdefault(e.image_path, [])
-            for x1, y1, x2, y2 in e.boxes:
-                b = (cat, x1 / e.width, y1 / e.height, x2 / e.width, y2 / e.height)
-                if not any(max(abs(u - v) for u, v in zip(o, b, strict=True)) < 1e-3 for o in have):
-                    have.append(b)  # a box already marked by another sample of the image counts once
-
-    def targets(self, batch: list) -> tuple[torch.Tensor, torch.Tensor]:
-        """[B, grid * grid, n_categories] multi-hot and [B, grid * grid, 4] the box of the smallest
-        object marking each cell (NaN where none does), cells in raster order (the tokens')."""
-        g = self.grid
-        out = torch.zeros(len(batch), g, g, len(self.categories))
-        where = torch.full((len(batch), g, g, 4), float("nan"))
-        for i, e in enumerate(batch):
-            by_area = sorted(self.boxes.get(e.image_path, []), key=lambda b: -(b[3] - b[1]) * (b[4] - b[2]))
-            for cat, x1, y1, x2, y2 in by_area:  # largest first: a smaller object overwrites its cells
-                for r in range(max(0, int(y1 * g)), min(g, int(y2 * g) + 1)):
-                    for c in range(max(0, int(x1 * g)), min(g, int(x2 * g) + 1)):
-                        cover = (min(x2, (c + 1) / g) - max(x1, c / g)) * (
-                            min(y2, (r + 1) / g) - max(y1, r / g)
-                        )
-                        if cover * g * g >= 0.25:
-                            out[i, r, c, cat] = 1.0
-                            where[i, r, c] = torch.tensor([x1, y1, x2, y2])
-                cr, cc = (
-                    max(0, min(g - 1, int((y1 + y2) / 2 * g))),
-                    max(0, min(g - 1, int((x1 + x2) / 2 * g))),
-                )
-                out[i, cr, cc, cat] = 1.0
-                where[i, cr, cc] = torch.tensor([x1, y1, x2, y2])
-        return out.flatten(1, 2), where.flatten(1, 2)
-
-    def loss(self, head: torch.nn.Linear, features: torch.Tensor, batch: list) -> torch.Tensor:
-        """The head's loss on projector outputs [B, grid * grid, d]."""
-        g, k = self.grid, len(self.categories)
-        pred = head(features.float())
-        cat_t, box_t = self.targets(batch)
-        loss = torch.nn.functional.binary_cross_entropy_with_logits(pred[..., :k], cat_t)
-        rows, cols = torch.meshgrid(torch.arange(g), torch.arange(g), indexing="ij")
-        centre = (torch.stack([rows.flatten(), cols.flatten()], -1).float() + 0.5) / g  # [g*g, 2]
-        loss = loss + torch.nn.functional.mse_loss(
-            pred[..., k : k + 2], centre.expand_as(pred[..., k : k + 2])
-        )
-        marked = ~box_t[..., 0].isnan()
-        if self.with_boxes and bool(marked.any()):
-            loss = loss + torch.nn.functional.l1_loss(pred[..., k + 2 :][marked], box_t[marked])
-        return loss
-
-
-def target_cells(e, grid: int) -> torch.Tensor:
-    """[grid * grid] bool: the image-token cells whose centre lies in one of the sample's boxes
-    (or, for a box smaller than a cell, the cell holding its centre)."""
-    out = torch.zeros(grid, grid, dtype=torch.bool)
-    centres = (torch.arange(grid) + 0.5) / grid
-    for x1, y1, x2, y2 in e.boxes:
-        xs = (centres >= x1 / e.width) & (centres <= x2 / e.width)
-        ys = (centres >= y1 / e.height) & (centres <= y2 / e.height)
-        out |= ys[:, None] & xs[None, :]
-        r = min(grid - 1, max(0, int((y1 + y2) / 2 / e.height * grid)))
-        c = min(grid - 1, max(0, int((x1 + x2) / 2 / e.width * grid)))
-        out[r, c] = True
-    return out.flatten()
-
-
-def token_grid(model) -> int:
-    """Image tokens per side of one tile (8 for 224 px: 16 x 16 patches pixel-shuffled)."""
-    return round(model.config.image_seq_length**0.5)
-
-
-def coordinate_positions(
-    prompt_ids: torch.Tensor, ids: torch.Tensor, mask: torch.Tensor, coord_ids, vocab: int
-):
-    """[B, L + T] bool over prompt + answer: the positions whose next token is a coordinate."""
-    full = torch.zeros(ids.shape[0], prompt_ids.shape[1] + ids.shape[1], dtype=torch.bool)
-    full[:, prompt_ids.shape[1] - 1 : -1] = (coordinate_values(ids, coord_ids, vocab) >= 0) & mask
-    return full
-
-
-def target_share(
-    a: torch.Tensor, full_ids: torch.Tensor, cells: torch.Tensor, image_token_id: int
-) -> torch.Tensor:
-    """[B, T]: the share of one head's attention ``a`` [B, T, T] over the image tokens that falls on
-    the ``cells`` [B, n_image_tokens] (one tile a row)."""
-    b, t = full_ids.shape
-    idx = (full_ids == image_token_id).nonzero()[:, 1].view(b, -1)  # [B, n]: the image positions
-    on_img = a.float().gather(-1, idx[:, None, :].expand(b, t, idx.shape[1]))  # [B, T, n]
-    return (on_img * cells[:, None, :]).sum(-1) / on_img.sum(-1).clamp(min=1e-9)
-
-
-def route_loss(
-    weights: list[torch.Tensor], full_ids: torch.Tensor, is_coord: torch.Tensor, cells, image_token_id
-):
-    """Attention supervision: at every position that predicts a coordinate, the supervised heads'
-    attention over the image tokens should fall on the target's cells: -log of that share.
-    ``weights``: [B, T, T] per supervised head; ``cells``: [B, n_image_tokens] bool (one tile a row)."""
-    total = torch.zeros((), dtype=torch.float32)
-    for a in weights:
-        share = target_share(a, full_ids, cells.float(), image_token_id)
-        total = total - (share[is_coord] + 1e-6).log().mean()
-    return total / max(1, len(weights))
-
-
-def build_loss(
-    backend,
-    batch: list,
-    sigma: float,
-    coord_ids: torch.Tensor,
-    sorted_boxes: bool = False,
-    aux: tuple[SceneMaps, torch.nn.Linear, float] | None = None,
-    route: float = 0.0,
-):
-    """(loss, its parts as floats) for one batch: ``train.sft.sft_loss`` with the coordinate
-    tokens' targets softened to a Gaussian of width ``sigma`` (0: the same loss), plus the probes.
-
-    ``sorted_boxes``: a ``ground`` answer lists its boxes left to right rather than in the
-    annotation file's order, so that one target sequence stands for one scene (scoring matches
-    boxes by Hungarian assignment, so the order is free). ``aux`` = (maps, head, weight): the
-    dense objective on the projector's output (``SceneMaps``). ``route``: the weight of the
-    attention supervision (``route_loss``) on head 0 of every text layer after the first.
-    Parts: ``coord_nll`` (one-hot NLL of the coordinate tokens), ``aux``, ``route``."""
-    if sorted_boxes:
-        batch = [replace(e, boxes=sorted(e.boxes, key=lambda b: (b[0], b[1]))) for e in batch]
-    inputs, sizes = backend.prepare(requests_for(batch))
-    ids, mask = pad_right(answer_tokens(backend, batch, sizes), backend.pad_id)
-    seen: list[torch.Tensor] = []
-    attn: list[torch.Tensor] = []
-    hooks = []
-    if aux is not None:
-        projector = backend.model.model.multi_modal_projector
-        hooks.append(projector.register_forward_hook(lambda mod, args, out: seen.append(out)))
-    text_cfg = backend.model.config.text_config
-    impl = text_cfg._attn_implementation
-    if route > 0:  # eager attention returns its weights; head 0 of every layer from the second
-        text_cfg._attn_implementation = "eager"
-        for layer in backend.model.model.language_model.layers[1:]:
-            hooks.append(
-                layer.self_attn.register_forward_hook(lambda mod, args, out: attn.append(out[1][:, 0]))
-            )
-    try:
-        logits = completion_logits(backend.model, inputs, ids, mask, 1)
-    finally:
-        text_cfg._attn_implementation = impl
-        for h in hooks:
-            h.remove()
-    loss, coord_nll = soft_coordinate_nll(logits, ids, mask, coord_ids, sigma)
-    parts = {"coord_nll": coord_nll}
-    if route > 0:
-        cells = torch.stack([target_cells(e, token_grid(backend.model)) for e in batch])
-        full = torch.cat([inputs["input_ids"], ids], 1)
-        is_coord = coordinate_positions(inputs["input_ids"], ids, mask, coord_ids, text_cfg.vocab_size)
-        parts["route"] = route_loss(attn, full, is_coord, cells, backend.model.config.image_token_id)
-        loss = loss + route * parts["route"]
-    if aux is not None:
-        maps, head, weight = aux
-        features = seen[0]
-        if features.shape[:2] != (len(batch), maps.grid**2):
-            raise ValueError(
-                f"the dense objective needs one {maps.grid}x{maps.grid} tile per image, got {tuple(features.shape)}"
-            )
-        parts["aux"] = maps.loss(head, features, batch)
-        loss = loss + weight * parts["aux"]
-    return loss, {k: float(v.detach()) for k, v in parts.items()}
-
-
-@torch.no_grad()
-def teacher_forced(backend, examples: list, coord_ids: torch.Tensor, batch_size: int = 32) -> dict:
-    """Coordinate tokens under teacher forcing: their one-hot NLL and the mean distance (0-1000
-    units) between the most likely coordinate and the true one. One forward per batch and no
-    decoding, so a draw of hundreds of samples costs seconds: the low-noise point of the curve,
-    beside greedy IoU on a few dozen."""
-    vocab = backend.model.config.text_config.vocab_size
-    nll, err, n = 0.0, 0.0, 0
-    for i in range(0, len(examples), batch_size):
-        batch = examples[i : i + batch_size]
-        inputs, sizes = backend.prepare(requests_for(batch))
-        ids, mask = pad_right(answer_tokens(backend, batch, sizes), backend.pad_id)
-        logits = completion_logits(backend.model, inputs, ids, mask, 1)
-        value = coordinate_values(ids, coord_ids, vocab)
-        at = (value >= 0) & mask
-        lp = logits[at].log_softmax(-1)  # [M, V]
-        nll += float(-lp.gather(-1, ids[at][:, None]).sum())
-        err += float((lp[:, coord_ids].argmax(-1) - value[at]).abs().sum())
-        n += int(at.sum())
-    return {"coord_nll": nll / max(1, n), "coord_err": err / max(1, n), "coord_tokens": n}
-
-
-def shuffled_images(examples: list, seed: int = 0) -> list:
-    """The examples with their images dealt out again at random (the blind control)."""
-    paths = [e.image_path for e in examples]
-    random.Random(seed).shuffle(paths)
-    return [replace(e, image_path=p) for e, p in zip(examples, paths, strict=True)]
-
-
-# ----------------------------------------------------------------------------------------------
-# checkpoints
-def _save(backend, path: Path, state: dict, opt=None, dtype=None, head=None) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    model = backend.model
-    if dtype is not None:
-        sd = {k: v.to(dtype) if v.is_floating_point() else v for k, v in model.state_dict().items()}
-        model.save_pretrained(tmp, state_dict=sd, safe_serialization=True)
-    else:
-        model.save_pretrained(tmp, safe_serialization=True)
-    backend.processor.save_pretrained(tmp)
-    model.generation_config.save_pretrained(tmp)
-    if opt is not None:
-        extra = {"opt": opt.state_dict(), "torch_rng": torch.get_rng_state()}
-        if head is not None:
-            extra["aux_head"] = head.state_dict()
-        torch.save(extra, tmp / "optimizer.pt")
-    write_file_atomic(tmp / "build.json", json.dumps(state, indent=1) + "\n")
-    old = path.with_name(path.name + ".old")
-    shutil.rmtree(old, ignore_errors=True)
-    if path.exists():
-        path.rename(old)
-    tmp.rename(path)
-    shutil.rmtree(old, ignore_errors=True)
-
-
-# what ``build`` writes into build.json; any other key of a record it resumes from is carried over
-RECORD_KEYS = frozenset(
-    {"command", "segments", "config", "world_seeds", "heldout_seed", "parameters", "step", "best"}
-    | {"curve", "seconds", "latest_step"}
-)
-
-
-def _in_repo(path: str | Path) -> str | None:
-    """``path`` relative to the repository, None outside it (a machine path never goes into build.json)."""
-    try:
-        return Path(path).resolve().relative_to(REPO).as_posix()
-    except ValueError:
-        return None
-
-
-def work_label(work: str | Path, start: int) -> str:
-    """How the record names a segment's work folder: as given when it lies in the repository,
-    else the default's name."""
-    return _in_repo(work) or ("build/base" if start == 0 else f"build/base-from-{start}")
-
-
-def continued(
-    record: dict, start: int, steps: int, fresh_optimizer: bool, work: str, cooldown: float
-) -> list[dict]:
-    """The build's segments once it resumes ``record`` at ``start`` towards ``steps``.
-
-    An exact resume (the checkpoint's optimizer, the same target) continues the last segment; a
-    fresh optimizer (resuming the committed folder: a work folder without a checkpoint) or a new
-    step target starts a new one, so the record says how the weights came to be, e.g. 4,000 steps,
-    then on to 9,000 from them with a fresh optimizer re-warmed over ``resume_warmup`` steps.
-    ``work``: the new segment's work folder as the record names it (``work_label``); ``cooldown``:
-    the running segment's cool-down share (a segment without one ran at the default).
-    """
-    segments = [dict(sg) for sg in record.get("segments") or []] or [
-        {"from_step": 0, "steps": record["config"]["steps"], "optimizer": "fresh", "work": "build/base"}
-    ]
-    if fresh_optimizer:
-        segments.append(
-            {
-                "from_step": start,
-                "steps": steps,
-                "optimizer": "fresh, re-warmed",
-                "work": work,
-            }
-        )
-    elif segments[-1]["steps"] != steps:
-        segments.append(
-            {"from_step": start, "steps": steps, "optimizer": "restored", "work": segments[-1]["work"]}
-        )
-    return _with_cooldown(segments, cooldown)
-
-
-def _with_cooldown(segments: list[dict], cooldown: float) -> list[dict]:
-    """The running (last) segment records a cool-down share other than the default."""
-    if cooldown != BaseBuildConfig.cooldown:
-        segments[-1]["cooldown"] = cooldown
-    else:
-        segments[-1].pop("cooldown", None)
-    return segments
-
-
-def segment_command(segment: dict, seed: int, until: int | None = None, model: str = "") -> str:
-    """The command that runs one segment (the first from the seed, a continuation in its own work).
-    ``until``: the step the next segment starts from; a rebuild stops there (``--stop``), since the
-    steps after it never reach the kept weights. ``model``: the flags that name another model than
-    base (``model_flags``)."""
-    cmd = f"python -m pipelines.base_model.build{model} --steps {segment['steps']} --seed {seed}"
-    if segment["from_step"] == 0:
-        cmd += " --from-seed"
-    if until is not None and until < segment["steps"]:
-        cmd += f" --stop {until}"
-    if "cooldown" in segment:
-        cmd += f" --cooldown {segment['cooldown']}"
-    return cmd if segment["work"] == "build/base" else f"{cmd} --work {segment['work']}"
-
-
-def rebuild_command(segments: list[dict], seed: int, model: str = "") -> str:
-    """The commands that rebuild the kept weights from the seed, one per segment, joined by ``&&``."""
-    untils = [sg["from_step"] for sg in segments[1:]] + [None]
-    return " && ".join(segment_command(sg, seed, u, model) for sg, u in zip(segments, untils, strict=True))
-
-
-def out_label(out: str | Path) -> str:
-    """The model folder as the record names it: relative to the repository, else its name."""
-    return _in_repo(out) or Path(out).name
 
 
 def model_flags(cfg: BaseBuildConfig) -> str:
@@ -611,7 +258,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
     start, curve, warm_from, best, seconds = 0, [], 0, None, 0.0
     carried: dict = {}  # the source record's notes that the build does not write (levers, previous)
     end = min(cfg.stop, cfg.steps) if cfg.stop > 0 else cfg.steps
-    segments = _with_cooldown(
+    segments = with_cooldown(
         [{"from_step": 0, "steps": cfg.steps, "optimizer": "fresh", "work": work_label(work, 0)}],
         cfg.cooldown,
     )
@@ -745,7 +392,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
             score = (point["heldout_rec_miou"] or 0.0) + (point["heldout_ground_miou"] or 0.0)
             if best is None or score > best["score"]:
                 best = {"step": done, "score": score}
-                _save(backend, out, state(done), dtype=torch.bfloat16)
+                save(backend, out, state(done), dtype=torch.bfloat16)
                 log(f"best held-out so far: step {done} -> {out}")
             else:
                 # keep the committed folder's curve current, weights stay the best
@@ -754,7 +401,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
                 write_file_atomic(out / "build.json", json.dumps(rec, indent=1) + "\n")
             t_last = time.perf_counter()
         if done % cfg.ckpt_every == 0 or done == end:
-            _save(backend, ckpt, state(done), opt, head=head)
+            save(backend, ckpt, state(done), opt, head=head)
             t_last = time.perf_counter()
     return out
 

@@ -35,18 +35,15 @@ from core.models.backend import EMBEDDED_BASE, TransformersBackend
 from core.models.tinymodel import COORD_TOKENS
 from core.samples import requests_for
 from core.workspace import write_file_atomic
-from pipelines.base_model.build import (
-    HELDOUT_SEED,
+from pipelines.base_model.build import HELDOUT_SEED, cpu_bf16, eval_draw, world
+from pipelines.base_model.objectives import (
     build_loss,
     coordinate_positions,
-    cpu_bf16,
-    eval_draw,
     shuffled_images,
     target_cells,
     target_share,
     teacher_forced,
     token_grid,
-    world,
 )
 from train.sft import answer_tokens, pad_right
 
