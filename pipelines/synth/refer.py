@@ -42,6 +42,7 @@ COCO_CATS = [  # (id, name, supercategory): the COCO ids of the classes drawn, p
     (18, "dog", "animal"),
     (33, "suitcase", "accessory"),
 ]
+CAT_NAME = {c: n for c, n, _ in COCO_CATS}
 COCO_OF_KIND = {
     "pedestrian": 1,
     "cyclist": 1,
@@ -162,17 +163,63 @@ def build_refer(
                 train_keys.append(key)
     noisy = pick_noisy(rng_for(seed, CODES["refer"], 1_000_003), len(train_keys), noise)
     noise_of: dict[tuple[int, int], str] = {}
-    cat_name = {c: n for c, n, _ in COCO_CATS}
     cat_id = {n: c for c, n, _ in COCO_CATS}
-    used = sorted({cat_name[c] for c in COCO_OF_KIND.values()})
+    used = sorted({CAT_NAME[c] for c in COCO_OF_KIND.values()})
     nrng = rng_for(seed, CODES["refer"], 1_000_004)
     for k, key in enumerate(train_keys):
         if k in noisy:
-            b, cname, kind = corrupt(nrng, boxes[key], cat_name[cats[key]], used, w, h)
+            b, cname, kind = corrupt(nrng, boxes[key], CAT_NAME[cats[key]], used, w, h)
             boxes[key] = tuple(round(v, 2) for v in b)  # type: ignore[assignment]
             cats[key] = cat_id[cname]
             noise_of[key] = kind
 
+    instances = _instances(shots, image_ids, boxes, cats, ann_ids, w, h)
+    inst_bytes = json_bytes(instances)
+
+    rows: list[dict[str, Any]] = []
+    refcoco_val: list[tuple[Ref, Shot]] = []
+    styles = (("refcoco", ("unc", "google")), ("refcoco+", ("unc",)), ("refcocog", ("umd", "google")))
+    for d, (name, split_bys) in enumerate(styles):
+        primary = split_bys[0]
+        alt_key = None if len(split_bys) == 1 else ("google" if name == "refcoco" else "g_google")
+        refs = _style_refs(
+            rng_for(seed, CODES["refer"], 2_000_000 + d), name, shots, splits[primary], ann_ids, cats, w, h
+        )
+        # a few typed non-ASCII sentences (the refer data has them): first ref of each split kind
+        n_accent = 2 if name == "refcoco" else 1
+        seen_splits: list[str] = []
+        for r in refs:
+            sp = splits[primary][r.image_index]
+            if sp not in seen_splits and len(seen_splits) < n_accent:
+                seen_splits.append(sp)
+                r.sents[0] = (r.sents[0][0], accent(r.sents[0][1]))
+        folder = out / "refer" / name
+        write_bytes(folder / "instances.json", inst_bytes)
+        for sb in split_bys:
+            key = sb if not (name == "refcocog" and sb == "google") else "g_google"
+            write_bytes(
+                folder / f"refs({sb}).p",
+                pickle_bytes([_ref_record(r, shots, image_ids, key, splits) for r in refs]),
+            )
+        rows += _latent_rows(
+            name,
+            refs,
+            shots,
+            splits[primary],
+            splits[alt_key] if alt_key else None,
+            ann_ids,
+            cats,
+            boxes,
+            noise_of,
+        )
+        if name == "refcoco":
+            refcoco_val = [(r, shots[r.image_index]) for r in refs if splits["unc"][r.image_index] == "val"]
+    rows += write_exchange(out, refcoco_val, boxes, cats, CAT_NAME)
+    return rows
+
+
+def _instances(shots, image_ids, boxes, cats, ann_ids, w: int, h: int) -> dict[str, Any]:
+    """The refer data's ``instances.json``: COCO detection of every annotated object."""
     instances = {
         "info": {
             "description": "synthetic driving scenes in the refer toolkit's COCO layout",
@@ -201,78 +248,64 @@ def build_refer(
                     "id": ann_ids[(s.index, j)],
                 }
             )
-    inst_bytes = json_bytes(instances)
+    return instances
 
+
+def _style_refs(erng, name: str, shots, split_of, ann_ids, cats, w: int, h: int) -> list[Ref]:
+    """One dataset's referring expressions (``name``: refcoco, refcoco+ or refcocog): testA keeps
+    people, testB everything else; tiny or mostly hidden objects get none."""
+    refs: list[Ref] = []
+    sent_id = 0
+    for s in shots:
+        split = split_of[s.index]
+        objs = [s.scene.objects[j] for j in s.annotated]
+        for t, j in enumerate(s.annotated):
+            o = s.scene.objects[j]
+            person = COCO_OF_KIND[o.kind] == 1
+            if (split == "testA" and not person) or (split == "testB" and person):
+                continue
+            if o.size < 0.004 or o.occlusion > 0.7:
+                continue
+            k = int(erng.integers(1, 4)) if name != "refcocog" else int(erng.integers(1, 3))
+            exprs = describe(erng, objs, t, w, h, style=name, k=k)
+            if not exprs:
+                continue
+            sents = []
+            for e in exprs:
+                sents.append((sent_id, e))
+                sent_id += 1
+            refs.append(Ref(len(refs), s.index, j, ann_ids[(s.index, j)], cats[(s.index, j)], sents))
+    return refs
+
+
+def _latent_rows(
+    name: str, refs: list[Ref], shots, split_of, alt_of, ann_ids, cats, boxes, noise_of
+) -> list[dict[str, Any]]:
+    """The benchmark's truth for one dataset: a latent row per annotated object, its expressions."""
     rows: list[dict[str, Any]] = []
-    refcoco_val: list[tuple[Ref, Shot]] = []
-    styles = (("refcoco", ("unc", "google")), ("refcoco+", ("unc",)), ("refcocog", ("umd", "google")))
-    for d, (name, split_bys) in enumerate(styles):
-        primary = split_bys[0]
-        alt_key = None if len(split_bys) == 1 else ("google" if name == "refcoco" else "g_google")
-        erng = rng_for(seed, CODES["refer"], 2_000_000 + d)
-        refs: list[Ref] = []
-        sent_id = 0
-        for s in shots:
-            split = splits[primary][s.index]
-            objs = [s.scene.objects[j] for j in s.annotated]
-            for t, j in enumerate(s.annotated):
-                o = s.scene.objects[j]
-                person = COCO_OF_KIND[o.kind] == 1
-                if (split == "testA" and not person) or (split == "testB" and person):
-                    continue
-                if o.size < 0.004 or o.occlusion > 0.7:
-                    continue
-                k = int(erng.integers(1, 4)) if name != "refcocog" else int(erng.integers(1, 3))
-                exprs = describe(erng, objs, t, w, h, style=name, k=k)
-                if not exprs:
-                    continue
-                sents = []
-                for e in exprs:
-                    sents.append((sent_id, e))
-                    sent_id += 1
-                refs.append(Ref(len(refs), s.index, j, ann_ids[(s.index, j)], cats[(s.index, j)], sents))
-        # a few typed non-ASCII sentences (the refer data has them): first ref of each split kind
-        n_accent = 2 if name == "refcoco" else 1
-        seen_splits: list[str] = []
-        for r in refs:
-            sp = splits[primary][r.image_index]
-            if sp not in seen_splits and len(seen_splits) < n_accent:
-                seen_splits.append(sp)
-                r.sents[0] = (r.sents[0][0], accent(r.sents[0][1]))
-        folder = out / "refer" / name
-        write_bytes(folder / "instances.json", inst_bytes)
-        for sb in split_bys:
-            key = sb if not (name == "refcocog" and sb == "google") else "g_google"
-            write_bytes(
-                folder / f"refs({sb}).p",
-                pickle_bytes([_ref_record(r, shots, image_ids, key, splits) for r in refs]),
-            )
-        by_obj = {(r.image_index, r.obj): r for r in refs}
-        for s in shots:
-            for j in s.annotated:
-                key = (s.index, j)
-                r = by_obj.get(key)
-                rows.append(
-                    latent_row(
-                        name,
-                        splits[primary][s.index] or "",
-                        f"coco/train2014/{s.file_name}",
-                        s.file_name,
-                        s.scene,
-                        s.scene.objects[j],
-                        str(ann_ids[key]),
-                        cat_name[cats[key]],
-                        from_xywh(instances_box(boxes[key])),
-                        orig_category=cat_name[COCO_OF_KIND[s.scene.objects[j].kind]],
-                        noise=noise_of.get(key),
-                        split_alt=splits[alt_key][s.index] if alt_key else None,
-                        ref_id=r.ref_id if r else None,
-                        exprs=[(sid, e.sent, e.complexity) for sid, e in r.sents] if r else (),
-                    )
+    by_obj = {(r.image_index, r.obj): r for r in refs}
+    for s in shots:
+        for j in s.annotated:
+            key = (s.index, j)
+            r = by_obj.get(key)
+            rows.append(
+                latent_row(
+                    name,
+                    split_of[s.index] or "",
+                    f"coco/train2014/{s.file_name}",
+                    s.file_name,
+                    s.scene,
+                    s.scene.objects[j],
+                    str(ann_ids[key]),
+                    CAT_NAME[cats[key]],
+                    from_xywh(instances_box(boxes[key])),
+                    orig_category=CAT_NAME[COCO_OF_KIND[s.scene.objects[j].kind]],
+                    noise=noise_of.get(key),
+                    split_alt=alt_of[s.index] if alt_of else None,
+                    ref_id=r.ref_id if r else None,
+                    exprs=[(sid, e.sent, e.complexity) for sid, e in r.sents] if r else (),
                 )
-        if name == "refcoco":
-            refcoco_val = [(r, shots[r.image_index]) for r in refs if splits["unc"][r.image_index] == "val"]
-    rows += write_exchange(out, refcoco_val, boxes, cats, cat_name)
+            )
     return rows
 
 
