@@ -104,16 +104,7 @@ def build_bdd(
         brng = rng_for(seed, code, 1_000_002)
         keys = [(i, j) for i, sc in enumerate(scenes) for j in range(len(sc.objects))]
         # traps on det_20 (train): other vehicle (ignored), capitalised "Occluded", zero-width box
-        traps: dict[tuple[int, int], str] = {}
-        if not legacy:
-            cars = [k for k in keys if scenes[k[0]].objects[k[1]].kind == "car"]
-            signs = [k for k in keys if scenes[k[0]].objects[k[1]].kind.startswith("sign_")]
-            if cars:
-                traps[cars[0]] = "other_vehicle"
-            if len(cars) > 1:
-                traps[cars[1]] = "capitalised_key"
-            if signs:
-                traps[signs[0]] = "zero_width"
+        traps = {} if legacy else _traps(scenes, keys)
         plain = [k for k in keys if k not in traps]
         noisy = (
             {plain[q] for q in pick_noisy(rng_for(seed, code, 1_000_003), len(plain), noise)}
@@ -146,24 +137,8 @@ def build_bdd(
                     cat = orig_cat = "other vehicle"
                 if trap == "zero_width":
                     box = (box[0], box[1], box[0], box[3])
-                occ, trunc = o.occlusion >= 0.2, o.truncated
-                if legacy:
-                    light = o.light or "none"
-                    attrs: dict[str, Any] = {"occluded": occ, "truncated": trunc, "trafficLightColor": light}
-                    lid: Any = label_id
-                else:
-                    attrs = {
-                        "occluded": occ,
-                        "truncated": trunc,
-                        "trafficLightColor": LIGHT_2020.get(o.light or "", "NA"),
-                    }
-                    if trap == "capitalised_key":
-                        attrs = {
-                            "Occluded": occ,
-                            "truncated": trunc,
-                            "trafficLightColor": attrs["trafficLightColor"],
-                        }
-                    lid = str(label_id)
+                attrs = _attributes(o, legacy, trap)
+                lid: Any = label_id if legacy else str(label_id)
                 label_id += 1
                 labels.append(
                     {
@@ -192,28 +167,9 @@ def build_bdd(
                     )
                 )
             if legacy:  # lanes: poly2d labels without box2d (skipped by a box reader)
-                for (x0, y0), (x1, y1) in sc.lanes:
-                    labels.append(
-                        {
-                            "id": label_id,
-                            "category": "lane",
-                            "attributes": {
-                                "laneDirection": "parallel",
-                                "laneStyle": "dashed",
-                                "laneType": "road curb",
-                            },
-                            "manualShape": True,
-                            "manualAttributes": True,
-                            "poly2d": [
-                                {
-                                    "vertices": [[round(x0, 3), round(y0, 3)], [round(x1, 3), round(y1, 3)]],
-                                    "types": "LL",
-                                    "closed": False,
-                                }
-                            ],
-                        }
-                    )
-                    label_id += 1
+                lanes = _lanes(sc, label_id)
+                labels += lanes
+                label_id += len(lanes)
             if labels or legacy:
                 frame["labels"] = labels
             frames.append(frame)
@@ -223,3 +179,49 @@ def build_bdd(
             path = out / "bdd100k" / "labels" / "det_20" / f"det_{split}.json"
         write_bytes(path, json_bytes(frames, indent=None))
     return rows
+
+
+def _traps(scenes, keys: list[tuple[int, int]]) -> dict[tuple[int, int], str]:
+    """det_20's traps: an "other vehicle" (ignored), a capitalised "Occluded", a zero-width box."""
+    traps: dict[tuple[int, int], str] = {}
+    cars = [k for k in keys if scenes[k[0]].objects[k[1]].kind == "car"]
+    signs = [k for k in keys if scenes[k[0]].objects[k[1]].kind.startswith("sign_")]
+    if cars:
+        traps[cars[0]] = "other_vehicle"
+    if len(cars) > 1:
+        traps[cars[1]] = "capitalised_key"
+    if signs:
+        traps[signs[0]] = "zero_width"
+    return traps
+
+
+def _attributes(o, legacy: bool, trap: str | None) -> dict[str, Any]:
+    """A label's attributes in the 2018 (``legacy``) or det_20 spelling."""
+    occ, trunc = o.occlusion >= 0.2, o.truncated
+    if legacy:
+        return {"occluded": occ, "truncated": trunc, "trafficLightColor": o.light or "none"}
+    light = LIGHT_2020.get(o.light or "", "NA")
+    if trap == "capitalised_key":
+        return {"Occluded": occ, "truncated": trunc, "trafficLightColor": light}
+    return {"occluded": occ, "truncated": trunc, "trafficLightColor": light}
+
+
+def _lanes(sc, first_id: int) -> list[dict[str, Any]]:
+    """The 2018 format's lane labels: poly2d, no box2d (skipped by a box reader)."""
+    return [
+        {
+            "id": first_id + n,
+            "category": "lane",
+            "attributes": {"laneDirection": "parallel", "laneStyle": "dashed", "laneType": "road curb"},
+            "manualShape": True,
+            "manualAttributes": True,
+            "poly2d": [
+                {
+                    "vertices": [[round(x0, 3), round(y0, 3)], [round(x1, 3), round(y1, 3)]],
+                    "types": "LL",
+                    "closed": False,
+                }
+            ],
+        }
+        for n, ((x0, y0), (x1, y1)) in enumerate(sc.lanes)
+    ]
