@@ -121,18 +121,7 @@ def build_coda(
     for i, sc in enumerate(scenes):
         fn = f"{i + 1:04d}.jpg"
         write_bytes(root / "images" / fn, jpeg_bytes(sc.image))
-        c = sc.conditions
-        weather = "rainy" if c.rain else ("cloudy" if c.fog > 0 else "sunny")
-        images.append(
-            {
-                "id": i + 1,
-                "file_name": fn,
-                "width": sc.width,
-                "height": sc.height,
-                "period": "night" if c.night else "day",
-                "weather": weather,
-            }
-        )
+        images.append(_image(i + 1, fn, sc))
         for o in sc.objects:
             ann_id += 1
             x1, y1, x2, y2 = (int(v) for v in o.bbox)
@@ -189,3 +178,17 @@ def build_coda(
     }
     write_bytes(root / "annotations.json", json_bytes(coco))
     return rows
+
+
+def _image(image_id: int, file_name: str, sc) -> dict[str, Any]:
+    """An ``images`` entry: CODA's own period and weather keys."""
+    c = sc.conditions
+    weather = "rainy" if c.rain else ("cloudy" if c.fog > 0 else "sunny")
+    return {
+        "id": image_id,
+        "file_name": file_name,
+        "width": sc.width,
+        "height": sc.height,
+        "period": "night" if c.night else "day",
+        "weather": weather,
+    }
