@@ -250,6 +250,27 @@ def sample_truth(ws: Workspace, latent_path: Path) -> pl.DataFrame:
         pl.col("corrupted").any(),
         pl.col("noise").drop_nulls().unique().sort().str.join(",").alias("noise"),
     )
+    per = _with_lost_targets(per, latent, samples)
+    df = (
+        samples.drop("object_ids", "image_file", "category")
+        .join(per, on="sample_id")
+        .join(expr, on="sample_id", how="left")
+        .with_columns(
+            expression=pl.when(pl.col("task") == "ground")
+            .then(0)
+            .when(pl.col("expr_source") == "human")
+            .then(pl.col("latent_expr").fill_null(pl.col("expr_spatial") + pl.col("expr_attr")))
+            .otherwise(pl.col("expr_spatial") + pl.col("expr_attr"))
+            .cast(pl.Float64),
+            noise=pl.when(pl.col("noise") == "").then(None).otherwise(pl.col("noise")),
+        )
+        .with_columns(neg_size=-pl.col("size"))
+    )
+    return _latent_ranks(df).drop("neg_size", "latent_expr").sort("sample_id")
+
+
+def _with_lost_targets(per: pl.DataFrame, latent: pl.DataFrame, samples: pl.DataFrame) -> pl.DataFrame:
+    """``per`` with the ground samples that lost a target marked corrupted (noise kind ``lost``)."""
     # a relabelled (swapped) box also corrupts the ground sample of the category it left: that
     # sample lost a target (its own targets are clean, so only this join can see it)
     left = (
@@ -268,7 +289,7 @@ def sample_truth(ws: Workspace, latent_path: Path) -> pl.DataFrame:
         .join(left, on=["dataset", "split", "image_file", "category"], how="inner")
         .select("sample_id", "lost_target")
     )
-    per = (
+    return (
         per.join(lost_ids, on="sample_id", how="left")
         .with_columns(pl.col("lost_target").fill_null(False))
         .with_columns(
@@ -280,21 +301,11 @@ def sample_truth(ws: Workspace, latent_path: Path) -> pl.DataFrame:
             ).str.strip_chars(","),
         )
     )
-    df = (
-        samples.drop("object_ids", "image_file", "category")
-        .join(per, on="sample_id")
-        .join(expr, on="sample_id", how="left")
-        .with_columns(
-            expression=pl.when(pl.col("task") == "ground")
-            .then(0)
-            .when(pl.col("expr_source") == "human")
-            .then(pl.col("latent_expr").fill_null(pl.col("expr_spatial") + pl.col("expr_attr")))
-            .otherwise(pl.col("expr_spatial") + pl.col("expr_attr"))
-            .cast(pl.Float64),
-            noise=pl.when(pl.col("noise") == "").then(None).otherwise(pl.col("noise")),
-        )
-        .with_columns(neg_size=-pl.col("size"))
-    )
+
+
+def _latent_ranks(df: pl.DataFrame) -> pl.DataFrame:
+    """Each factor's percentile rank, their means (``latent``, ``latent_unread``) and the tertile
+    ``bucket`` of ``latent`` within each dataset split."""
     ranks = [_pct_rank("neg_size" if f == "size" else f).alias(f"r_{f}") for f in FACTORS]
     # joins and SQL leave rows in no fixed order: sort first, so that tied latent values fall into
     # buckets by sample id and the same data always gives the same buckets
@@ -315,7 +326,7 @@ def sample_truth(ws: Workspace, latent_path: Path) -> pl.DataFrame:
         .then(pl.lit(BUCKETS[1]))
         .otherwise(pl.lit(BUCKETS[2]))
     )
-    return df.drop("neg_size", "latent_expr").sort("sample_id")
+    return df
 
 
 __all__ = [
