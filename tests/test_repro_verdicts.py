@@ -77,3 +77,45 @@ def test_holm_can_turn_a_lone_significant_comparison_into_noise():
 def test_arms_must_share_their_samples():
     with pytest.raises(ValueError, match="same samples"):
         bootstrap_diff(np.zeros((2, 5)), np.zeros((2, 6)))
+
+
+def _eval_file(path, ious, extra=()):
+    """An evaluation's per-sample file as train eval writes it: driving test samples, then others."""
+    samples = [
+        {"sample_id": f"s{i:03d}", "dataset": "coda" if i % 2 else "bdd100k", "split": "test", "task": "ground"}
+        | {"iou": float(v), "ok": True}
+        for i, v in enumerate(ious)
+    ]
+    samples += [
+        {"sample_id": f"r{i}", "dataset": "refcoco", "split": "val", "task": "rec", "iou": v, "ok": True}
+        for i, v in enumerate(extra)
+    ]
+    import json
+
+    path.write_text(json.dumps({"samples": samples[::-1]}))  # stored order is not the arms' order
+    return str(path)
+
+
+def test_the_report_judges_claims_a_and_b_by_the_interval_rule(tmp_path):
+    """From the runs' evaluation files to the verdicts: curriculum clearly above SFT agrees, a random
+    arm with the same scores is within noise, a better easy-only arm does not reproduce; RefCOCO
+    samples are not counted."""
+    from pipelines.reproduce.metrics import arm_scores, claim_intervals
+
+    rng = np.random.default_rng(1)
+    base = rng.uniform(0.1, 0.6, 300)
+    arms = {"curriculum": 0.08, "sft": 0.0, "random": 0.08, "easy-only": 0.2}
+    results = {}
+    for meth, lift in arms.items():
+        for seed in (0, 1, 2):
+            noise = rng.normal(0, 0.01, base.size)
+            path = _eval_file(tmp_path / f"{meth}-{seed}.json", base + lift + noise, extra=[1.0] * 20)
+            results[f"{meth}-s{seed}"] = {"job": {"name": f"{meth}-s{seed}"}, "evals": {"test": path}}
+    results["hard-only-s0"] = {"error": "RuntimeError: boom"}
+    scores = arm_scores(results, ("curriculum", "sft", "random", "easy-only", "hard-only"))
+    assert set(scores) == {"curriculum", "sft", "random", "easy-only"} and scores["sft"].shape == (3, 300)
+    iv = claim_intervals(scores)
+    assert iv["a"]["sft"]["verdict"] == "agrees" and iv["a"]["sft"]["ci"][0] > 0.05
+    assert iv["b"]["random"]["verdict"] == "within noise"
+    assert iv["b"]["easy-only"]["verdict"] == "does not reproduce"
+    assert "hard-only" not in iv["b"]

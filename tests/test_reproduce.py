@@ -178,6 +178,9 @@ def test_jobs_cover_methods_seeds_and_sweeps():
     js = jobs(FULL)
     names = {j.name for j in js}
     assert {f"{m}-s{seed}" for m in METHODS for seed in FULL.seeds} <= names
+    # power where the claims are: 5 seeds for the arms of claims (a) and (b), 3 for the others
+    assert {f"{m}-s{seed}" for m in ("curriculum", "random", "sft") for seed in range(5)} <= names
+    assert "hard-only-s3" not in names and "oracle-s4" not in names and len(FULL.main_seeds) >= 5
     assert {method_of(n) for n in METHOD_RUNS} == set(METHODS)
     sweeps = [j for j in js if j.name.startswith("sweep-")]
     # 4 knobs x 3 values, the default value of each shared with curriculum-s0
@@ -292,7 +295,18 @@ def test_summary_has_exactly_the_tracked_keys():
         verdict_={"seed_spread_driving_miou": 0.0},
         cost_minutes=3.0,
     )
-    assert set(s) == {"generated_at", "quick", "scorer", "claim_a", "claim_b", "claim_c", "cost_minutes"}
+    assert set(s) == {
+        "generated_at",
+        "quick",
+        "seeds",
+        "start_driving_miou",
+        "scorer",
+        "claim_a",
+        "claim_b",
+        "claim_c",
+        "cost_minutes",
+    }
+    assert s["claim_a"]["grpo_minus_sft_ci"] is None  # no interval without both arms' runs
     assert set(s["claim_b"]) == {
         "curriculum_driving_miou",
         "random_driving_miou",
@@ -300,6 +314,7 @@ def test_summary_has_exactly_the_tracked_keys():
         "easy_only_driving_miou",
         "hard_only_driving_miou",
         "seed_spread_driving_miou",
+        "curriculum_minus_random_ci",
     }
     assert set(s["claim_c"]) == {
         "rho_s_diff_latent",
@@ -377,3 +392,35 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
     again = json.loads((work / "timings.json").read_text())
     assert [t for t in again if t["phase"] == "train + evaluate"] == runs_timed
     assert "scoring " not in (tmp_path / "log2.txt").read_text()  # no scorer restarted for a scored split
+
+
+def test_a_job_is_keyed_by_its_start_data_and_config(tmp_path):
+    """A finished job is reused only while its starting model, its manifests and its settings are
+    the same: another base model's weights, a retiered manifest or another lr rerun it; more seeds
+    (which add jobs) and a plan's new write time do not."""
+    from dataclasses import replace
+
+    from pipelines.reproduce.run import job_key
+
+    work = tmp_path / "work"
+    start = work / "ws" / "runs" / GROUNDING_RUN / "model"
+    start.mkdir(parents=True)
+    (start / "config.json").write_text("{}")
+    (start / "model.safetensors").write_bytes(b"weights-1")
+    plans = work / "manifests" / "curriculum"
+    plans.mkdir(parents=True)
+    (plans / "stage1.parquet").write_bytes(b"rows-1")
+    (plans / "plan.json").write_text(json.dumps({"stages": [1], "created_at": "2026-01-01"}))
+    job = next(j for j in jobs(QUICK) if j.name == "curriculum-s0")
+    key = job_key(work, QUICK, job)
+    assert job_key(work, replace(QUICK, seeds=(0, 1), main_seeds=(0, 1, 2)), job) == key
+    (plans / "plan.json").write_text(json.dumps({"stages": [1], "created_at": "2026-02-02"}))
+    assert job_key(work, QUICK, job) == key
+    assert job_key(work, replace(QUICK, lr=1e-3), job) != key
+    (plans / "stage1.parquet").write_bytes(b"rows-2")
+    key2 = job_key(work, QUICK, job)
+    assert key2 != key
+    (start / "model.safetensors").write_bytes(b"weights-2")
+    assert job_key(work, QUICK, job) not in (key, key2)
+    other = next(j for j in jobs(QUICK) if j.name == "random-s0")
+    assert job_key(work, QUICK, other) != job_key(work, QUICK, job)

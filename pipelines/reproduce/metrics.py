@@ -308,6 +308,37 @@ def per_sample(path: str | Path) -> pl.DataFrame:
     )
 
 
+def arm_scores(
+    results: dict[str, dict[str, Any]], methods: Sequence[str], which: str = "test"
+) -> dict[str, np.ndarray]:
+    """{method: [seeds, n] per-sample IoU on the driving (CODA + BDD100K) ``which`` samples}, the
+    columns in one sample order for every arm: what the paired bootstrap of the verdicts resamples.
+    A method with no finished run is left out."""
+    out = {}
+    for meth in methods:
+        rows = []
+        for name, r in sorted(results.items()):
+            if "error" in r or method_of(name) != meth or which not in r.get("evals", {}):
+                continue
+            df = per_sample(r["evals"][which]).filter(pl.col("dataset").is_in(["coda", "bdd100k"]))
+            rows.append(df.sort("sample_id")["iou"].to_numpy())
+        if rows and len({len(x) for x in rows}) == 1:
+            out[meth] = np.stack(rows)
+    return out
+
+
+def claim_intervals(scores: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The pre-registered interval verdicts (``interval_verdicts``) on driving test mIoU: claim (a)
+    curriculum GRPO vs SFT, claim (b) the curriculum vs each of ``CLAIM_B`` (Holm over (b)'s)."""
+    have = [m for m in CLAIM_B if m in scores]
+    out: dict[str, Any] = {"a": {}, "b": {}}
+    if "curriculum" in scores and "sft" in scores:
+        out["a"] = interval_verdicts({"sft": (scores["curriculum"], scores["sft"])})
+    if "curriculum" in scores and have:
+        out["b"] = interval_verdicts({m: (scores["curriculum"], scores[m]) for m in have})
+    return out
+
+
 def split_metrics(samples: pl.DataFrame, truth: pl.DataFrame) -> dict[str, dict[str, float | None]]:
     """{group: {acc50, miou, format}}: every dataset/split, ``driving`` (CODA + BDD100K test or
     val) and the driving samples by latent-difficulty bucket."""
@@ -317,6 +348,10 @@ def split_metrics(samples: pl.DataFrame, truth: pl.DataFrame) -> dict[str, dict[
     drive = df.filter(pl.col("dataset").is_in(["coda", "bdd100k"]))
     groups = {g: df.filter(pl.col("group") == g) for g in sorted(df["group"].unique())}
     groups["driving"] = drive
+    # RefCOCO's three evaluation splits together: the grounding stage judged on all, not val alone
+    ref = df.filter((pl.col("dataset") == "refcoco") & pl.col("split").is_in(["val", "testA", "testB"]))
+    if ref.height:
+        groups["refcoco/pooled"] = ref
     for b in BUCKETS:
         groups[f"driving/{b}"] = drive.filter(pl.col("bucket") == b)
     out = {}
@@ -353,6 +388,7 @@ def curve_stats(metrics: list[dict[str, Any]]) -> dict[str, float | None]:
         "grad_norm": m(metrics, "grad_norm"),
         "zero_spread": m(metrics, "zero_spread"),
         "loss_last": m(q, "loss"),
+        "truncated": m(metrics, "truncated"),  # share of answers cut at max_new_tokens, over the run
     }
 
 
@@ -422,13 +458,18 @@ def _neg(x: float | None) -> float | None:  # lower is better: compare the negat
     return None if x is None else -x
 
 
-def verdicts(runs: dict[str, Any], val: dict[str, Any], pred: dict[str, Any]) -> dict[str, Any]:
+def verdicts(
+    runs: dict[str, Any], val: dict[str, Any], pred: dict[str, Any], intervals: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """Every claim's verdicts. Claim (a)'s driving mIoU and claim (b)'s comparisons follow the
+    interval rule (``claim_intervals``: a 95% paired-bootstrap interval, Holm over (b)); the rest
+    keep the seed-spread rule (``verdict``)."""
+    intervals = intervals or {"a": {}, "b": {}}
     spread = seed_spread(runs)
     spread_acc = seed_spread(runs, "refcoco/val", "acc50")
     out: dict[str, Any] = {"seed_spread_driving_miou": spread, "seed_spread_refcoco_val_acc": spread_acc}
     mi = method_table(runs, ("sft", "curriculum", *CLAIM_B, "oracle"), "test", ("driving",), "miou")
     acc = method_table(runs, ("sft", "curriculum"), "test", ("refcoco/val",), "acc50")
-    cur = mi["curriculum"]["driving"][0]
     # (a) after the grounding stage, both from its checkpoint on CODA / BDD100K; and the grounding
     # stage itself, GRPO vs SFT from the starting model on the RefCOCO family (one run each)
     g_acc = {
@@ -439,7 +480,7 @@ def verdicts(runs: dict[str, Any], val: dict[str, Any], pred: dict[str, Any]) ->
         "driving_miou": {
             "grpo": mi["curriculum"]["driving"][:2],
             "sft": mi["sft"]["driving"][:2],
-            "verdict": verdict(cur, mi["sft"]["driving"][0], spread),
+            **_interval(intervals["a"].get("sft")),
         },
         "refcoco_val_acc": {
             "grpo": acc["curriculum"]["refcoco/val"][:2],
@@ -456,7 +497,7 @@ def verdicts(runs: dict[str, Any], val: dict[str, Any], pred: dict[str, Any]) ->
         m: {
             "curriculum": mi["curriculum"]["driving"][:2],
             "baseline": mi[m]["driving"][:2],
-            "verdict": verdict(cur, mi[m]["driving"][0], spread),
+            **_interval(intervals["b"].get(m)),
         }
         for m in CLAIM_B
     }
@@ -510,6 +551,13 @@ def verdicts(runs: dict[str, Any], val: dict[str, Any], pred: dict[str, Any]) ->
         "test_failure_verdict": verdict(pa, pa_h, 0.0, better),
     }
     return out
+
+
+def _interval(iv: dict[str, Any] | None) -> dict[str, Any]:
+    """A comparison's interval verdict as the report and summary read it ("not measured" without runs)."""
+    if iv is None:
+        return {"verdict": "not measured", "diff": None, "ci": None, "p_holm": None}
+    return {"verdict": iv["verdict"], "diff": iv["diff"], "ci": iv["ci"], "p_holm": iv["p_holm"]}
 
 
 def sweep_table(runs: dict[str, Any], settings: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
@@ -570,6 +618,7 @@ def summary(
     runs: dict[str, Any],
     verdict_: dict[str, Any],
     cost_minutes: float,
+    seeds: dict[str, list[int]] | None = None,
 ) -> dict[str, Any]:
     """``summary.json``: the fixed keys regressions are tracked by (issue 15), floats or null."""
 
@@ -579,10 +628,16 @@ def summary(
     def mean(method: str, group: str, metric: str) -> float | None:
         return f(method_table(runs, (method,), "test", (group,), metric)[method][group][0])
 
+    def ci(v: dict[str, Any] | None) -> list[float] | None:
+        return [f(x) for x in v["ci"]] if v and v.get("ci") else None
+
+    start = (runs.get("grounding", {}).get("test", {}).get("driving") or {}).get("miou")
     model, heur = scorer_rows(val)
     return {
         "generated_at": generated_at,
         "quick": bool(quick),
+        "seeds": seeds or {},
+        "start_driving_miou": f(start),
         "scorer": {
             "mean_iou": f(val["model_iou_mean"]),
             "share_any_iou_ge_0_5": f(val["share_ever_right"]),
@@ -593,6 +648,7 @@ def summary(
             "sft_driving_miou": mean("sft", "driving", "miou"),
             "grpo_refcoco_val_acc": mean("curriculum", "refcoco/val", "acc50"),
             "sft_refcoco_val_acc": mean("sft", "refcoco/val", "acc50"),
+            "grpo_minus_sft_ci": ci(verdict_.get("a", {}).get("driving_miou")),
         },
         "claim_b": {
             "curriculum_driving_miou": mean("curriculum", "driving", "miou"),
@@ -601,6 +657,7 @@ def summary(
             "easy_only_driving_miou": mean("easy-only", "driving", "miou"),
             "hard_only_driving_miou": mean("hard-only", "driving", "miou"),
             "seed_spread_driving_miou": f(verdict_["seed_spread_driving_miou"]),
+            "curriculum_minus_random_ci": ci(verdict_.get("b", {}).get("random")),
         },
         "claim_c": {
             "rho_s_diff_latent": f(model["spearman_latent"]),

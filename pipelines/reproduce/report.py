@@ -25,6 +25,8 @@ from core.workspace import Workspace, now, write_file_atomic
 from pipelines.reproduce.metrics import (
     CLAIM_B,
     SPLITS,
+    arm_scores,
+    claim_intervals,
     collect,
     mean_std,
     method_table,
@@ -175,6 +177,16 @@ def _f(x: float | None, pct: bool = False, nd: int = 3) -> str:
     return f"{100 * x:.1f}" if pct else f"{x:.{nd}f}"
 
 
+def _ci(v: dict[str, Any]) -> str:
+    """A comparison's difference and interval, in points, as the verdict's preamble."""
+    if v.get("ci") is None:
+        return ""
+    lo, hi = v["ci"]
+    return (
+        f"difference {100 * v['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] (p Holm {v['p_holm']:.3f}), "
+    )
+
+
 def _table(md: list[str], out: Path, name: str, head: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
     md.append(_md_table(head, rows) + "\n")
     _csv(out / "tables" / f"{name}.csv", head, rows)
@@ -211,7 +223,7 @@ def write(
         if "error" not in r and runs[name]["method"] in ("curriculum", *CLAIM_B) and "test" in r["evals"]
     }
     pred = predictive(ws, truth, curation["score_runs"]["test"], claim_b_evals)
-    vd = verdicts(runs, val, pred)
+    vd = verdicts(runs, val, pred, claim_intervals(arm_scores(results, ("curriculum", "sft", *CLAIM_B))))
     spread = vd["seed_spread_driving_miou"]
     sweeps = sweep_table(runs, settings)
     md: list[str] = []
@@ -220,7 +232,7 @@ def write(
     _claim_a(md, out, runs, vd)
     _claim_b(md, out, runs, vd)
     _claim_c(md, out, settings, val, pred, vd)
-    sweep_verdicts = _sweeps(md, out, sweeps, spread)
+    sweep_verdicts = _sweeps(md, out, sweeps, spread, runs.get("grounding", {}).get("val"))
     plot_curves(results, out / "curves.png")
     plot_sweeps(sweeps, out / "sweeps.png")
     failed = {k: v["error"] for k, v in results.items() if "error" in v}
@@ -236,6 +248,10 @@ def write(
         runs=runs,
         verdict_=vd,
         cost_minutes=elapsed_s / 60,
+        seeds={
+            "main": list(settings.get("main_seeds") or settings["seeds"]),
+            "other": list(settings["seeds"]),
+        },
     )
     payload = {
         "command": command,
@@ -289,11 +305,13 @@ def _intro(
         "over seeds.\n"
     )
     md.append(
-        "Verdicts follow one rule written before the run (`repro_metrics.verdict`): one named score per "
-        "verdict; the paper's side must lead by more than the seed spread to **agree**, trail by more than it "
-        "to **not reproduce**, else the verdict is **within noise**. The seed spread is the pooled standard "
-        "deviation over seeds of claim (b)'s five schedules on driving test mIoU: "
-        f"{_f(spread, True)} points"
+        "Verdicts follow rules written before the run. Claim (a)'s driving mIoU and claim (b)'s comparisons "
+        "(`metrics.interval_verdicts`): the difference in driving test mIoU with a 95% interval from a "
+        "paired bootstrap over the test samples and the seeds; **agrees** when the Holm-adjusted test "
+        "(over claim (b)'s comparisons) rejects 0 on the paper's side, **does not reproduce** on the other "
+        "side, else **within noise**. The other verdicts (`metrics.verdict`): the paper's side must lead by "
+        "more than the seed spread, the pooled standard deviation over seeds of claim (b)'s schedules on "
+        f"driving test mIoU: {_f(spread, True)} points"
         + (" (one seed: no spread could be measured, so every gap counts)" if seeds == 1 else "")
         + ".\n"
     )
@@ -314,11 +332,12 @@ def _scorer(md: list[str], settings: dict, val: dict) -> None:
 def _claim_a(md: list[str], out: Path, runs: dict, vd: dict) -> None:
     md.append("## Claim (a): GRPO beats SFT on grounding\n")
     meths = ("base", "grounding", "grounding-sft", "sft", "curriculum")
-    acc = method_table(runs, meths, "test", SPLITS + ("driving",), "acc50")
+    refcoco = (*SPLITS[:3], "refcoco/pooled")
+    acc = method_table(runs, meths, "test", refcoco + SPLITS[3:] + ("driving",), "acc50")
     miou = method_table(runs, meths, "test", SPLITS + ("driving",), "miou")
     head = [
         "method",
-        *(f"{g} Acc@0.5" for g in SPLITS[:3]),
+        *(f"{g} Acc@0.5" for g in refcoco),
         "CODA test mIoU",
         "BDD100K test mIoU",
         "driving mIoU",
@@ -326,7 +345,7 @@ def _claim_a(md: list[str], out: Path, runs: dict, vd: dict) -> None:
     rows = [
         [
             METHOD_NAMES[m],
-            *(fmt_ms(*acc[m][g][:2]) for g in SPLITS[:3]),
+            *(fmt_ms(*acc[m][g][:2]) for g in refcoco),
             *(fmt_ms(*miou[m][g][:2]) for g in ("coda/test", "bdd100k/test", "driving")),
         ]
         for m in meths
@@ -337,7 +356,7 @@ def _claim_a(md: list[str], out: Path, runs: dict, vd: dict) -> None:
     md.append(
         f"Verdict, from the grounding checkpoint on CODA / BDD100K (curriculum GRPO vs SFT on the same prompts): "
         f"driving mIoU {fmt_ms(*a['driving_miou']['grpo'])} vs {fmt_ms(*a['driving_miou']['sft'])}, "
-        f"**{a['driving_miou']['verdict']}**; RefCOCO val Acc@0.5 {fmt_ms(*a['refcoco_val_acc']['grpo'])} vs "
+        f"{_ci(a['driving_miou'])}**{a['driving_miou']['verdict']}**; RefCOCO val Acc@0.5 {fmt_ms(*a['refcoco_val_acc']['grpo'])} vs "
         f"{fmt_ms(*a['refcoco_val_acc']['sft'])}, **{a['refcoco_val_acc']['verdict']}**. The grounding stage "
         f"itself (one run each, from the starting model): RefCOCO val Acc@0.5 GRPO "
         f"{_f(a['grounding_refcoco_val_acc']['grpo'], True)} vs SFT {_f(a['grounding_refcoco_val_acc']['sft'], True)}, "
@@ -349,6 +368,7 @@ def _claim_a(md: list[str], out: Path, runs: dict, vd: dict) -> None:
 def _claim_b(md: list[str], out: Path, runs: dict, vd: dict) -> None:
     md.append("## Claim (b): the curriculum beats random mixing, easy-only, hard-only and the full set\n")
     methods = (
+        "grounding",  # the starting row: the checkpoint every run below starts from
         "sft",
         "random",
         "easy-only",
@@ -397,7 +417,7 @@ def _claim_b(md: list[str], out: Path, runs: dict, vd: dict) -> None:
     md.append(
         "Verdict (driving test mIoU, the curriculum by S_diff vs each): "
         + "; ".join(
-            f"{m}: {fmt_ms(*b[m]['curriculum'])} vs {fmt_ms(*b[m]['baseline'])}, **{b[m]['verdict']}**"
+            f"{m}: {fmt_ms(*b[m]['curriculum'])} vs {fmt_ms(*b[m]['baseline'])}, {_ci(b[m])}**{b[m]['verdict']}**"
             for m in b
         )
         + ".\n"
@@ -423,22 +443,7 @@ def _claim_b(md: list[str], out: Path, runs: dict, vd: dict) -> None:
         )
         + ". Curves: `curves.png`.\n"
     )
-    md.append("![training curves](curves.png)\n")
-    head = [
-        "method",
-        "reward (last 25%)",
-        "rollout IoU (last 25%)",
-        "gradient variance (mean)",
-        "relative to grad norm^2",
-        "reward std in group",
-        "zero-spread groups",
-    ]
-    rows = []
-    for m in methods[1:]:
-        cs = [r["curve"] for r in runs.values() if r.get("method") == m and r.get("curve")]
-        keys = ("reward_last", "iou_last", "grad_var", "grad_var_rel", "reward_std", "zero_spread")
-        rows.append([METHOD_NAMES[m], *(fmt_ms(*mean_std([c.get(k) for c in cs]), pct=False) for k in keys)])
-    _table(md, out, "training", head, rows)
+    _training_table(md, out, runs, methods[2:])
 
 
 def _claim_c(md: list[str], out: Path, settings: dict, val: dict, pred: dict, vd: dict) -> None:
@@ -517,7 +522,8 @@ def _claim_c(md: list[str], out: Path, settings: dict, val: dict, pred: dict, vd
     )
 
 
-def _sweeps(md: list[str], out: Path, sweeps: dict, spread) -> dict:
+def _sweeps(md: list[str], out: Path, sweeps: dict, spread, start: dict | None) -> dict:
+    """The four sweeps' tables, each with the starting row (the grounding checkpoint on val)."""
     md.append("## Ablations: the four hyper-parameter sweeps (val splits, seed 0, curriculum)\n")
     md.append(
         "Paper Tables 4-4 to 4-7; the paper finds the moderate value best in each. One seed per value: each "
@@ -537,6 +543,18 @@ def _sweeps(md: list[str], out: Path, sweeps: dict, spread) -> dict:
             "grad norm",
         ]
         rows = []
+        if start:
+            rows.append(
+                [
+                    "start (grounding checkpoint)",
+                    _f(start.get("refcoco/val", {}).get("acc50"), True),
+                    _f(start.get("coda/val", {}).get("miou"), True),
+                    _f(start.get("bdd100k/val", {}).get("miou"), True),
+                    _f(start.get("driving", {}).get("miou"), True),
+                    _f(start.get("driving", {}).get("format"), True),
+                    *("",) * 3,
+                ]
+            )
         for r in rows_:
             label = f"{r['value']:g}" + (" (default)" if r.get("default") else "")
             if r.get("missing"):
@@ -581,6 +599,14 @@ def _cost(
         f"{sum(train_s) / 60:.1f} min of training summed over runs (each run one "
         f"process with one thread, {jobs} at a time).\n"
     )
+    reused = sorted(k for k, v in results.items() if v.get("reused"))
+    if reused:
+        md.append(
+            f"{len(reused)} of {len(results)} runs were reused from earlier invocations (their starting "
+            "model, manifests and settings unchanged, `run.job_key`): "
+            + ", ".join(f"{k} ({results[k].get('finished_at') or 'before job keys'})" for k in reused)
+            + ".\n"
+        )
 
 
 def _noise_kinds(md: list[str], out: Path, val: dict) -> None:
@@ -616,3 +642,32 @@ def _noise_kinds(md: list[str], out: Path, val: dict) -> None:
         for k in val["by_noise_kind"]
     ]
     _table(md, out, "claim_c_noise_kinds", head, rows)
+
+
+def _training_table(md: list[str], out: Path, runs: dict, methods: tuple) -> None:
+    """What the GRPO runs of ``methods`` did while training: reward, IoU, gradient variance, spread."""
+    md.append("![training curves](curves.png)\n")
+    head = [
+        "method",
+        "reward (last 25%)",
+        "rollout IoU (last 25%)",
+        "gradient variance (mean)",
+        "relative to grad norm^2",
+        "reward std in group",
+        "zero-spread groups",
+        "truncated answers",
+    ]
+    rows = []
+    for m in methods:
+        cs = [r["curve"] for r in runs.values() if r.get("method") == m and r.get("curve")]
+        keys = (
+            "reward_last",
+            "iou_last",
+            "grad_var",
+            "grad_var_rel",
+            "reward_std",
+            "zero_spread",
+            "truncated",
+        )
+        rows.append([METHOD_NAMES[m], *(fmt_ms(*mean_std([c.get(k) for c in cs]), pct=False) for k in keys)])
+    _table(md, out, "training", head, rows)

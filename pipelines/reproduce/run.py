@@ -36,6 +36,7 @@ holds; its summary.json goes to its work folder.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -61,7 +62,8 @@ from rich.progress import (
 )
 
 from core.cli_options import job_main
-from core.models.backend import load_backend
+from core.models.backend import EMBEDDED_HOW, embedded_folder, load_backend
+from core.models.fingerprint import fingerprint_dir
 from core.plan import GROUNDING
 from core.workspace import Workspace, finished_score_run, now, write_file_atomic
 from curate.manifest import ManifestConfig, build, load_rows, run_manifest, write
@@ -88,6 +90,7 @@ SCHEDULES = ("curriculum", "random", "easy-only", "hard-only", "full")
 ALTERNATIVES = ("heuristic", "pass-rate", "oracle", "drop-all-wrong")
 ORACLE = "oracle"
 METHODS = ("sft", *SCHEDULES, *ALTERNATIVES)
+MAIN_ARMS = ("curriculum", "random", "sft")  # claims (a) and (b) rest on these: Settings.main_seeds
 GROUNDING_RUN, GROUNDING_SFT = "grounding", "grounding-sft"
 TEST_SETS = (
     ("refcoco", "val"),
@@ -107,7 +110,8 @@ class Settings:
     bench_seed: int = 1
     noise: float = 0.10
     sizes: dict[str, int] = field(default_factory=lambda: dict(repro_data.FULL))
-    seeds: tuple[int, ...] = (0, 1, 2)
+    seeds: tuple[int, ...] = (0, 1, 2)  # every compared arm
+    main_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)  # the arms claims (a) and (b) rest on: MAIN_ARMS
     base_model: str = "base"  # the starting model: the embedded base, a model folder or a hub id
     grounding_steps: int = 120  # the grounding stage (GRPO on the RefCOCO family), once, shared
     steps: int = 120  # every compared run on CODA / BDD100K, from the grounding checkpoint
@@ -149,6 +153,7 @@ QUICK = Settings(
     quick=True,
     sizes=dict(repro_data.QUICK),
     seeds=(0,),
+    main_seeds=(0,),
     base_model="tiny",
     grounding_steps=4,
     steps=8,
@@ -384,12 +389,15 @@ def jobs(s: Settings) -> list[Job]:
     """Every run on CODA / BDD100K: the methods for every seed, then the sweeps (seed 0)."""
     out = []
     first = s.seeds[0]
-    for seed in s.seeds:
+    for seed in sorted(set(s.seeds) | set(s.main_seeds)):
         # SFT follows the curriculum run's plan with its seed and prompts per step: the same prompts,
         # with their labels, at every step
         evals = ("test", "val") if seed == first else ("test",)
-        out.append(Job(f"sft-s{seed}", "sft", "curriculum", seed, evals=evals))
+        if seed in s.main_seeds:
+            out.append(Job(f"sft-s{seed}", "sft", "curriculum", seed, evals=evals))
         for meth in (*SCHEDULES, *ALTERNATIVES):
+            if seed not in (s.main_seeds if meth in MAIN_ARMS else s.seeds):
+                continue
             evals = ("test", "val") if meth == "curriculum" and seed == first else ("test",)
             out.append(Job(f"{meth}-s{seed}", "grpo", meth, seed, evals=evals))
     default = {"lr": s.lr, "iou_weight": s.iou_weight, "beta": s.beta, "stages": s.stages}
@@ -422,6 +430,32 @@ def _evaluate(backend, ws: Workspace, s: Settings, which: str, path: Path):
     return res
 
 
+# settings that decide which jobs exist, not what any one job does
+_NOT_IN_JOB_KEY = ("seeds", "main_seeds", "sweeps")
+
+
+def job_key(work: Path, s: Settings, job: Job) -> str:
+    """What a job's result depends on: the job, the settings, its starting model's fingerprint and
+    its manifest folder's bytes. A finished job is reused only while its key is the same; a new
+    base model, a rescored tier or a changed setting reruns it (``train_all``)."""
+    start = _start(work, s, job)
+    folder = embedded_folder(start) if start in EMBEDDED_HOW else Path(start)
+    h = hashlib.sha256()
+    for f in sorted(p for p in _manifest_dir(work, job.plan).rglob("*") if p.is_file()):
+        data = f.read_bytes()
+        if f.name == "plan.json":  # its content, not when it was written
+            plan = {k: v for k, v in json.loads(data).items() if k != "created_at"}
+            data = json.dumps(plan, sort_keys=True).encode()
+        h.update(f.name.encode() + b"\0" + data)
+    key = {
+        "job": asdict(job),
+        "settings": {k: v for k, v in asdict(s).items() if k not in _NOT_IN_JOB_KEY},
+        "start": fingerprint_dir(folder) if folder.is_dir() else start,
+        "manifests": h.hexdigest(),
+    }
+    return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
 def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
     """Train and evaluate one model (in a worker process); the result is also written to
     ``<work>/jobs/<name>.json``, which makes a rerun skip the job."""
@@ -438,6 +472,10 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
             logf.flush()
 
         run_dir = ws.root / "runs" / job.name
+        key, key_file = job_key(work, s, job), work / "jobs" / f"{job.name}.key"
+        if run_dir.exists() and (not key_file.is_file() or key_file.read_text() != key):
+            shutil.rmtree(run_dir)  # checkpoints of a run with another start, data or config
+        write_file_atomic(key_file, key)
         plan = _manifest_dir(work, job.plan) / "plan.json"
         if job.kind == "sft":
             schedule = load_curriculum(plan, (), steps)
@@ -489,6 +527,8 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
     metrics = [json.loads(line) for line in metrics_file.read_text().splitlines() if line.strip()]
     out = {
         "job": asdict(job),
+        "key": key,
+        "finished_at": now().isoformat(timespec="seconds"),
         "metrics": metrics,
         "evals": evals,
         "train_s": train_s,
@@ -517,16 +557,20 @@ def base_eval(work: Path, s: Settings) -> dict[str, str]:
 def train_all(
     work: Path, s: Settings, todo_jobs: list[Job], n_jobs: int, console: Console, phase: str
 ) -> dict[str, dict[str, Any]]:
-    """``todo_jobs``, ``n_jobs`` processes at a time; finished jobs (their json exists) are skipped.
+    """``todo_jobs``, ``n_jobs`` processes at a time; a finished job whose ``job_key`` is unchanged is
+    reused (marked ``reused``), any other runs (again).
     Each finished job records the wall time since the last one under ``phase`` in ``timings.json``,
     so an invocation stopped midway still accounts for the runs it finished."""
     todo, results = [], {}
     for job in todo_jobs:
         done = work / "jobs" / f"{job.name}.json"
-        if done.exists():
-            results[job.name] = json.loads(done.read_text())
-        else:
-            todo.append(job)
+        prev = json.loads(done.read_text()) if done.exists() else None
+        if prev is not None and prev.get("key") == job_key(work, s, job):
+            results[job.name] = prev | {"reused": True}
+            continue
+        if prev is not None:
+            console.print(f"{job.name}: its start, data or config changed since it ran: it runs again")
+        todo.append(job)
     if not todo:
         return results
     ctx = mp.get_context("spawn")  # a clean interpreter per run: no torch state shared
@@ -623,7 +667,12 @@ def command(
         Path | None, typer.Option(help="data, workspace and runs (default workspace/reproduce[-quick])")
     ] = None,
     jobs: Annotated[int, typer.Option(help="runs at a time")] = max(1, min(4, os.cpu_count() or 1)),
-    seeds: Annotated[int | None, typer.Option(help="number of seeds (default 3, quick 1)")] = None,
+    seeds: Annotated[
+        int | None, typer.Option(help="number of seeds of every arm (default 3, quick 1)")
+    ] = None,
+    main_seeds: Annotated[
+        int | None, typer.Option(help="number of seeds of curriculum, random and SFT (default 5, quick 1)")
+    ] = None,
     steps: Annotated[int | None, typer.Option(help="optimizer steps per compared run")] = None,
     grounding_steps: Annotated[
         int | None, typer.Option(help="optimizer steps of the grounding stage")
@@ -638,7 +687,9 @@ def command(
 ) -> int:
     s = QUICK if quick else FULL
     if seeds is not None:
-        s = replace(s, seeds=tuple(range(seeds)))
+        s = replace(s, seeds=tuple(range(seeds)), main_seeds=tuple(range(max(seeds, len(s.main_seeds)))))
+    if main_seeds is not None:
+        s = replace(s, main_seeds=tuple(range(main_seeds)))
     if steps is not None:
         s = replace(s, steps=steps)
     if grounding_steps is not None:

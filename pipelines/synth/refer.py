@@ -185,14 +185,7 @@ def build_refer(
         refs = _style_refs(
             rng_for(seed, CODES["refer"], 2_000_000 + d), name, shots, splits[primary], ann_ids, cats, w, h
         )
-        # a few typed non-ASCII sentences (the refer data has them): first ref of each split kind
-        n_accent = 2 if name == "refcoco" else 1
-        seen_splits: list[str] = []
-        for r in refs:
-            sp = splits[primary][r.image_index]
-            if sp not in seen_splits and len(seen_splits) < n_accent:
-                seen_splits.append(sp)
-                r.sents[0] = (r.sents[0][0], accent(r.sents[0][1]))
+        _accent_some(refs, splits[primary], 2 if name == "refcoco" else 1)
         folder = out / "refer" / name
         write_bytes(folder / "instances.json", inst_bytes)
         for sb in split_bys:
@@ -307,6 +300,16 @@ def _latent_rows(
                 )
             )
     return rows
+
+
+def _accent_some(refs: list[Ref], split_of, n: int) -> None:
+    """A few typed non-ASCII sentences (the refer data has them): the first ref of ``n`` splits."""
+    seen: list[str] = []
+    for r in refs:
+        sp = split_of[r.image_index]
+        if sp not in seen and len(seen) < n:
+            seen.append(sp)
+            r.sents[0] = (r.sents[0][0], accent(r.sents[0][1]))
 
 
 def _ref_record(r: Ref, shots, image_ids, key: str, splits) -> dict[str, Any]:
