@@ -466,7 +466,47 @@ def build(col: Collector, opts: ConvertOptions, detection: bool) -> ConvertResul
         "weather",
         "timeofday",
     )
-    objects = (
+    objects = _output_objects(obj, image_keys, dataset)
+    exprs = expr.filter(pl.col("reason").is_null()).select(
+        "source_id", "object_source_id", "text", pl.col("split").alias("expr_split")
+    )
+
+    samples = features.build_samples(dataset, objects, exprs, detection=detection, templated=opts.templated)
+    if detection and opts.templated:
+        samples = _templates_over_visible_boxes(samples, objects, dataset)
+
+    parts = [
+        _rejects_of(img, dataset, "image", "source_id", IMAGE_COLS),
+        _rejects_of(obj, dataset, "object", "source_id", OBJECT_COLS),
+        _rejects_of(expr, dataset, "expression", "source_id", EXPR_COLS),
+    ]
+    if col.rejects:
+        parts.insert(0, pl.DataFrame(col.rejects, schema={f.name: pl.String for f in ds.REJECTS}))
+    rejects = pl.concat(parts, how="vertical")
+
+    counts, by_reason = _counts(
+        col, dataset, rejects, (("image", img, images), ("object", obj, objects), ("expression", expr, exprs))
+    )
+    return ConvertResult(
+        dataset=dataset,
+        images=ds.conform(images.to_arrow(), ds.IMAGES),
+        objects=ds.conform(objects.to_arrow(), ds.OBJECTS),
+        samples=ds.conform(samples.to_arrow(), ds.SAMPLES),
+        rejects=ds.conform(rejects.to_arrow(), ds.REJECTS),
+        counts=counts,
+        by_reason=by_reason,
+        notes=dict(col.notes),
+        sources=sources,
+        messages=list(col.messages),
+        options=opts,
+        unknown_categories=_unknown_categories(obj),
+    )
+
+
+def _output_objects(obj: pl.DataFrame, image_keys: pl.DataFrame, dataset: str) -> pl.DataFrame:
+    """The kept boxes in output form (clipped box, area, ``clipped``), with their image's size and
+    conditions carried for sample building (the schema drops them)."""
+    return (
         obj.filter(pl.col("reason").is_null())
         .join(image_keys, on="image_source_id", how="left", maintain_order="left")
         .select(
@@ -497,27 +537,15 @@ def build(col: Collector, opts: ConvertOptions, detection: bool) -> ConvertResul
             pl.col("source_id").alias("object_source_id"),
         )
     )
-    exprs = expr.filter(pl.col("reason").is_null()).select(
-        "source_id", "object_source_id", "text", pl.col("split").alias("expr_split")
-    )
 
-    samples = features.build_samples(dataset, objects, exprs, detection=detection, templated=opts.templated)
-    if detection and opts.templated:
-        samples = _templates_over_visible_boxes(samples, objects, dataset)
 
-    parts = [
-        _rejects_of(img, dataset, "image", "source_id", IMAGE_COLS),
-        _rejects_of(obj, dataset, "object", "source_id", OBJECT_COLS),
-        _rejects_of(expr, dataset, "expression", "source_id", EXPR_COLS),
-    ]
-    if col.rejects:
-        parts.insert(0, pl.DataFrame(col.rejects, schema={f.name: pl.String for f in ds.REJECTS}))
-    rejects = pl.concat(parts, how="vertical")
-
+def _counts(col: Collector, dataset: str, rejects: pl.DataFrame, kinds) -> tuple[dict, dict]:
+    """Records in, out and rejected per kind (in = out + rejected, or nothing is written) and the
+    rejects by reason; ``kinds``: (kind, validated frame, output frame)."""
     counts: dict[str, dict[str, int]] = {}
     by_reason: dict[str, dict[str, int]] = {}
     pre = Counter(r["kind"] for r in col.rejects)
-    for kind, frame, out in (("image", img, images), ("object", obj, objects), ("expression", expr, exprs)):
+    for kind, frame, out in kinds:
         n_rej = int(rejects.filter(pl.col("kind") == kind).height)
         counts[kind] = {"in": frame.height + pre.get(kind, 0), "out": out.height, "rejected": n_rej}
         c = counts[kind]
@@ -533,20 +561,7 @@ def build(col: Collector, opts: ConvertOptions, detection: bool) -> ConvertResul
         counts[kind] = {"in": n, "out": 0, "rejected": n}
         by_reason[kind] = dict(Counter(rejects.filter(pl.col("kind") == kind)["reason"].to_list()))
 
-    return ConvertResult(
-        dataset=dataset,
-        images=ds.conform(images.to_arrow(), ds.IMAGES),
-        objects=ds.conform(objects.to_arrow(), ds.OBJECTS),
-        samples=ds.conform(samples.to_arrow(), ds.SAMPLES),
-        rejects=ds.conform(rejects.to_arrow(), ds.REJECTS),
-        counts=counts,
-        by_reason=by_reason,
-        notes=dict(col.notes),
-        sources=sources,
-        messages=list(col.messages),
-        options=opts,
-        unknown_categories=_unknown_categories(obj),
-    )
+    return counts, by_reason
 
 
 def _unknown_categories(obj: pl.DataFrame) -> dict[str, int]:
