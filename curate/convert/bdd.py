@@ -262,49 +262,33 @@ def _collect(
         if fr.url is not None or fr.videoName is not None or fr.video_name is not None or "://" in name:
             name = files.name(fr)
         i_id(name)
-        if fr.size is not None:
-            i_w(fr.size.width)
-            i_h(fr.size.height)
-        else:
-            i_w(W)
-            i_h(H)
-        a = fr.attributes
-        if a:
-            weather, timeofday, scene = a.get("weather"), a.get("timeofday"), a.get("scene")
-            if len(a) > (weather is not None) + (timeofday is not None) + (scene is not None):
-                low = _lower_keys(a, _FRAME_KEYS)  # other keys, or these in another case
-                weather, timeofday, scene = low.get("weather"), low.get("timeofday"), low.get("scene")
-            i_weather(_text(weather))
-            i_time(_text(timeofday))
-            i_scene(_text(scene))
-        else:
-            i_weather(None)
-            i_time(None)
-            i_scene(None)
+        size = fr.size
+        i_w(size.width if size is not None else W)
+        i_h(size.height if size is not None else H)
+        weather, timeofday, scene = _frame_conditions(fr.attributes)
+        i_weather(weather)
+        i_time(timeofday)
+        i_scene(scene)
 
         labels = fr.labels
         if not labels:
             continue
         if name in seen:  # a repeated frame: the core rejects the image, its boxes go with it
-            for j, lab in enumerate(labels):
-                if lab is not _SKIP:
-                    reject("object", source, f"{name}:{j}", "image_rejected", "repeated frame name", split)
+            _reject_labels(reject, source, name, labels, split)
             continue
         seen.add(name)
 
         start = n
         for j, lab in enumerate(labels):
-            b = lab.box2d
+            b, cat = lab.box2d, lab.category
             if b is None:
                 if lab is _SKIP:
                     continue
-                cat = lab.category
                 d = no_box_detail.get(cat)
                 if d is None:
                     d = no_box_detail[cat] = _json({"category": cat})
                 reject("object", source, f"{name}:{j}", "no_box2d", d, split)
                 continue
-            cat = lab.category
             m = cats.get(cat)
             if m is None:
                 m = cats[cat] = map_category(cat, declared)
@@ -339,6 +323,35 @@ def _collect(
             n += 1
         o_img_many([name] * (n - start))
 
+    _fill_constant_columns(col, source, split, i_start, n, special)
+    if scored:
+        col.notes["labels with a score (predictions, not ground truth?)"] += scored
+
+
+def _reject_labels(reject, source: str, name: str, labels, split: str) -> None:
+    """The boxes of a repeated frame, rejected with it."""
+    for j, lab in enumerate(labels):
+        if lab is not _SKIP:
+            reject("object", source, f"{name}:{j}", "image_rejected", "repeated frame name", split)
+
+
+def _frame_conditions(a: dict | None) -> tuple[str | None, str | None, str | None]:
+    """A frame's weather, time of day and scene (keys in any case; other keys ignored)."""
+    if not a:
+        return None, None, None
+    weather, timeofday, scene = a.get("weather"), a.get("timeofday"), a.get("scene")
+    if len(a) > (weather is not None) + (timeofday is not None) + (scene is not None):
+        low = _lower_keys(a, _FRAME_KEYS)  # other keys, or these in another case
+        weather, timeofday, scene = low.get("weather"), low.get("timeofday"), low.get("scene")
+    return _text(weather), _text(timeofday), _text(scene)
+
+
+def _fill_constant_columns(
+    col: Collector, source: str, split: str, i_start: int, n: int, special: list[tuple[int, bool, bool]]
+) -> None:
+    """The columns ``_collect`` leaves out of its loop, filled in bulk for this file's frames (from
+    ``i_start``) and its ``n`` boxes (crowd / ignored from ``special``: rare)."""
+    img, obj = col.images, col.objects
     n_frames = len(img["source_id"]) - i_start
     img["source"].extend([source] * n_frames)
     img["file_name"].extend(img["source_id"][i_start:])  # the source id is the file name
@@ -350,8 +363,6 @@ def _collect(
     obj["ignored"].extend(ignored_col)
     obj["source"].extend([source] * n)
     obj["corner_case"].extend([None] * n)
-    if scored:
-        col.notes["labels with a score (predictions, not ground truth?)"] += scored
 
 
 # ----------------------------------------------------------------------------------------------
