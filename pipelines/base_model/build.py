@@ -250,30 +250,41 @@ def _curve_point(
     return point
 
 
-def build(cfg: BaseBuildConfig, log=print) -> Path:
-    work, out = Path(cfg.work), Path(cfg.out)
-    work.mkdir(parents=True, exist_ok=True)
-    ckpt = work / "ckpt"
-    torch.manual_seed(cfg.seed)
-    start, curve, warm_from, best, seconds = 0, [], 0, None, 0.0
-    carried: dict = {}  # the source record's notes that the build does not write (levers, previous)
-    end = min(cfg.stop, cfg.steps) if cfg.stop > 0 else cfg.steps
-    segments = with_cooldown(
-        [{"from_step": 0, "steps": cfg.steps, "optimizer": "fresh", "work": work_label(work, 0)}],
-        cfg.cooldown,
-    )
-    src = None
+@dataclass
+class _Start:
+    """Where a build (re)starts: its step, curve, best point, time so far and record."""
+
+    start: int = 0
+    curve: list = field(default_factory=list)
+    warm_from: int = 0  # the step the lr warm-up runs from (a fresh optimizer re-warms)
+    best: dict | None = None
+    seconds: float = 0.0
+    carried: dict = field(default_factory=dict)  # the source record's notes the build does not write
+    segments: list = field(default_factory=list)
+
+
+def _resume_source(cfg: BaseBuildConfig, out: Path, ckpt: Path, end: int, log) -> tuple[Path | None, bool]:
+    """The folder a build resumes from (its own checkpoint, else without ``--from-seed`` the
+    committed model folder, else None: from the seed), and whether the committed build has already
+    run to ``end`` (nothing to do)."""
     if (ckpt / "build.json").is_file():
-        src = ckpt
-    elif not cfg.from_seed and (out / "build.json").is_file():
+        return ckpt, False
+    if not cfg.from_seed and (out / "build.json").is_file():
         committed = json.loads((out / "build.json").read_text())
         if committed.get("step"):
             reached = max(committed["step"], committed.get("latest_step") or 0)
             if reached >= end:  # this segment is behind the committed build: nothing to do
                 flag = f"--stop {end}" if cfg.stop else f"--steps {end}"
                 log(f"{out}: built to step {reached} (kept {committed['step']}), not below {flag}")
-                return out
-            src = out
+                return out, True
+            return out, False
+    return None, False
+
+
+def _starting_point(cfg: BaseBuildConfig, src: Path | None, work: Path, ckpt: Path, log):
+    """The model to train and the build's state: from the seed (``src`` None, structured init) or
+    from ``src``'s weights and record."""
+    fresh = [{"from_step": 0, "steps": cfg.steps, "optimizer": "fresh", "work": work_label(work, 0)}]
     if src is None:
         init = work / "init"
         build_tiny(
@@ -289,16 +300,78 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
         backend = TransformersBackend.from_pretrained(init, name="base", device="cpu", dtype="float32")
         structured_init(backend.model, backend.tokenizer)
         backend.model.generation_config.max_new_tokens = 96
-    else:
-        backend = TransformersBackend.from_pretrained(src, name="base", device="cpu", dtype="float32")
-        state = json.loads((src / "build.json").read_text())
-        start, best, seconds = state["step"], state.get("best"), state.get("seconds", 0.0)
+        return backend, _Start(segments=with_cooldown(fresh, cfg.cooldown))
+    backend = TransformersBackend.from_pretrained(src, name="base", device="cpu", dtype="float32")
+    state = json.loads((src / "build.json").read_text())
+    start = state["step"]
+    log(f"resuming from {src} at step {start}")
+    return backend, _Start(
+        start=start,
         # the committed folder's curve runs past its (best) weights: keep the points those weights saw
-        curve = [pt for pt in state["curve"] if pt["step"] <= start]
-        warm_from = 0 if src == ckpt else start
-        carried = {k: v for k, v in state.items() if k not in RECORD_KEYS}
-        segments = continued(state, start, cfg.steps, src != ckpt, work_label(work, start), cfg.cooldown)
-        log(f"resuming from {src} at step {start}")
+        curve=[pt for pt in state["curve"] if pt["step"] <= start],
+        warm_from=0 if src == ckpt else start,
+        best=state.get("best"),
+        seconds=state.get("seconds", 0.0),
+        carried={k: v for k, v in state.items() if k not in RECORD_KEYS},
+        segments=continued(state, start, cfg.steps, src != ckpt, work_label(work, start), cfg.cooldown),
+    )
+
+
+def _refresh_pools(pools: dict[int, list], w: int, cfg: BaseBuildConfig, work: Path, maps) -> list | None:
+    """Keep the last ``cfg.pool`` worlds up to world ``w`` in ``pools`` (generating the new ones,
+    deleting the old ones' files); the pool to draw from when it changed (once per
+    ``world_steps``), else None."""
+    for old in [k for k in pools if k <= w - cfg.pool]:
+        del pools[old]
+        shutil.rmtree(work / "worlds" / str(WORLD_SEED0 + old), ignore_errors=True)
+    wanted = range(max(0, w - cfg.pool + 1), w + 1)
+    if all(k in pools for k in wanted):
+        return None
+    for k in wanted:
+        if k not in pools:
+            pools[k] = world(work, WORLD_SEED0 + k, cfg.quick_worlds, cfg.corpus, cfg.refer_images)
+            if maps is not None:
+                maps.add_world(pools[k])
+    return [e for k in sorted(pools) for e in pools[k]]
+
+
+def _record(
+    cfg: BaseBuildConfig, carried: dict, segments: list, model, step: int, best, curve, seconds
+) -> dict:
+    """build.json as of ``step``: the command that replays the segments, the config, the curve."""
+    return carried | {
+        "command": rebuild_command(segments, cfg.seed, model_flags(cfg)),
+        "segments": segments,
+        "config": asdict(cfg) | {"out": out_label(cfg.out), "work": segments[-1]["work"]},
+        "world_seeds": [WORLD_SEED0, WORLD_SEED0 + step // cfg.world_steps],
+        "heldout_seed": HELDOUT_SEED,
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "step": step,
+        "best": best,
+        "curve": curve,
+        "seconds": seconds,
+    }
+
+
+def _record_curve(out: Path, curve: list, done: int) -> None:
+    """The committed folder's build.json with the curve so far (its weights stay the best)."""
+    rec = json.loads((out / "build.json").read_text())
+    rec["curve"], rec["latest_step"] = curve, done
+    write_file_atomic(out / "build.json", json.dumps(rec, indent=1) + "\n")
+
+
+def build(cfg: BaseBuildConfig, log=print) -> Path:
+    work, out = Path(cfg.work), Path(cfg.out)
+    work.mkdir(parents=True, exist_ok=True)
+    ckpt = work / "ckpt"
+    torch.manual_seed(cfg.seed)
+    end = min(cfg.stop, cfg.steps) if cfg.stop > 0 else cfg.steps
+    src, behind = _resume_source(cfg, out, ckpt, end, log)
+    if behind:
+        return out
+    backend, st = _starting_point(cfg, src, work, ckpt, log)
+    start, curve, warm_from, best, seconds = st.start, st.curve, st.warm_from, st.best, st.seconds
+    carried, segments = st.carried, st.segments
     model = backend.model
     held_all = world(work, HELDOUT_SEED, cfg.quick_worlds, cfg.corpus, cfg.refer_images)
     maps = head = None
@@ -322,35 +395,15 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
     pool: list = []
     coord_ids = torch.tensor(backend.tokenizer.convert_tokens_to_ids(COORD_TOKENS))
 
-    def state(step: int) -> dict:
-        return carried | {
-            "command": rebuild_command(segments, cfg.seed, model_flags(cfg)),
-            "segments": segments,
-            "config": asdict(cfg) | {"out": out_label(cfg.out), "work": segments[-1]["work"]},
-            "world_seeds": [WORLD_SEED0, WORLD_SEED0 + step // cfg.world_steps],
-            "heldout_seed": HELDOUT_SEED,
-            "parameters": sum(p.numel() for p in model.parameters()),
-            "step": step,
-            "best": best,
-            "curve": curve,
-            "seconds": seconds,
-        }
+    def state(step: int) -> dict:  # the record as of ``step`` (best, curve and seconds as they are then)
+        return _record(cfg, carried, segments, model, step, best, curve, seconds)
 
     t_last = time.perf_counter()
     ema: dict[str, float] = {}  # loss and its parts, 0.98 exponential moving averages
     for step in range(start, end):
         w = step // cfg.world_steps
-        for old in [k for k in pools if k <= w - cfg.pool]:
-            del pools[old]
-            shutil.rmtree(work / "worlds" / str(WORLD_SEED0 + old), ignore_errors=True)
-        wanted = range(max(0, w - cfg.pool + 1), w + 1)
-        if any(k not in pools for k in wanted):  # the pool changes once per world_steps, not per step
-            for k in wanted:
-                if k not in pools:
-                    pools[k] = world(work, WORLD_SEED0 + k, cfg.quick_worlds, cfg.corpus, cfg.refer_images)
-                    if maps is not None:
-                        maps.add_world(pools[k])
-            pool = [e for k in sorted(pools) for e in pools[k]]
+        if (refreshed := _refresh_pools(pools, w, cfg, work, maps)) is not None:
+            pool = refreshed
         rng = np.random.default_rng([cfg.seed, step])
         batch = [pool[i] for i in rng.integers(0, len(pool), cfg.batch_size)]
         lr = lr_at(step, cfg, warm_from)
@@ -385,8 +438,7 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.autocast):
                 train_draw = eval_draw(pools[w], cfg.eval_n, cfg.seed + done)
                 point = _curve_point(backend, done, held, train_draw, 96, held_tf, coord_ids)
-            point.update({f"{k}_ema": v for k, v in ema.items()})  # loss_ema, coord_nll_ema, aux_ema
-            point["lr"] = lr
+            point |= {f"{k}_ema": v for k, v in ema.items()} | {"lr": lr}  # loss_ema, coord_nll_ema, aux_ema
             curve.append(point)
             log(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in point.items()}))
             score = (point["heldout_rec_miou"] or 0.0) + (point["heldout_ground_miou"] or 0.0)
@@ -394,11 +446,8 @@ def build(cfg: BaseBuildConfig, log=print) -> Path:
                 best = {"step": done, "score": score}
                 save(backend, out, state(done), dtype=torch.bfloat16)
                 log(f"best held-out so far: step {done} -> {out}")
-            else:
-                # keep the committed folder's curve current, weights stay the best
-                rec = json.loads((out / "build.json").read_text())
-                rec["curve"], rec["latest_step"] = curve, done
-                write_file_atomic(out / "build.json", json.dumps(rec, indent=1) + "\n")
+            else:  # keep the committed folder's curve current, weights stay the best
+                _record_curve(out, curve, done)
             t_last = time.perf_counter()
         if done % cfg.ckpt_every == 0 or done == end:
             save(backend, ckpt, state(done), opt, head=head)
