@@ -43,6 +43,8 @@ bench: $(STAMP)
 	$(PY) -m bench.bench_sql
 	$(PY) -m bench.bench_grpo
 	$(PY) -m bench.bench_grpo_step
+	$(PY) -m bench.bench_train_rollouts
+	$(PY) -m bench.bench_curate_score
 	$(PY) -m bench.bench_vllm
 
 # the paper's claims on the synthetic benchmark (pipelines/reproduce/run.py); QUICK=1 for the CI-sized run

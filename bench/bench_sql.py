@@ -114,12 +114,13 @@ INSERT INTO scores
 WITH x AS (
     SELECT sample_id, i,
            least(1.0, greatest(0.0, (1 - rel_size * 2) * {u(11)} + 0.2 * (condition = 'night')::INT * {u(12)})) AS miss,
-           {u(13)} AS v, {u(14)} AS sem
+           {u(13)} AS v, {u(14)} AS sem, {u(15)} AS lq
     FROM (SELECT sample_id, row_number() OVER () AS i, rel_size, condition FROM samples)
 )
 SELECT '{RUN_ID}', sample_id, 8, 1 - miss, 0.25 * v * (1 - abs(1 - 2 * miss)), least(1.0, 1.2 - miss), 0.7 + 0.3 * sem,
        0.4 + 0.6 * sem,
-       (0.5 * miss + 0.25 * least(1.0, v * (1 - abs(1 - 2 * miss))) + 0.25 * (0.6 - 0.6 * sem))
+       (0.5 * miss + 0.25 * least(1.0, v * (1 - abs(1 - 2 * miss))) + 0.25 * (0.6 - 0.6 * sem)),
+       sqrt(lq), CASE WHEN lq > 0.9 THEN NULL WHEN lq > 0.3 THEN 'location' WHEN lq > 0.1 THEN 'missing' ELSE 'label' END
 FROM x
 """
 
@@ -128,7 +129,9 @@ SELECT sample_id,
        0.75 + 0.25 * {u(21)} AS parsed_share,
        greatest(0.0, iou_mean - 2 * sqrt(iou_var)) AS iou_min,
        CASE WHEN {u(22)} < 0.02 THEN 0.9 ELSE 0.2 + 0.5 * {u(23)} END AS consensus,
-       0.3 + 0.6 * {u(24)} AS confidence
+       0.3 + 0.6 * {u(24)} AS confidence,
+       8 AS n_answers,
+       sqrt(iou_var) AS reward_std
 FROM (SELECT *, row_number() OVER () AS i FROM scores)
 """
 

@@ -40,7 +40,7 @@ import pyarrow as pa
 
 from core.errors import CurateError
 
-CACHE_VERSION = 3  # bump when LIVE_SQL changes: the fingerprint includes it, so caches rebuild
+CACHE_VERSION = 4  # bump when LIVE_SQL changes: the fingerprint includes it, so caches rebuild
 
 # ----------------------------------------------------------------------------------------------
 # which score run each sample's row comes from: one rule, for every command and the view
@@ -205,7 +205,7 @@ WITH sel AS ({selection}), picked AS (
 )
 SELECT sm.*, c.any_corner_case,
        l.run_id, l.model, l.n_samples, l.iou_mean, l.iou_var, l.iou_max, l.format_rate,
-       l.p_sem, l.s_diff,
+       l.p_sem, l.s_diff, l.label_quality, l.label_issue,
        t.tier, t.rank AS tier_rank, t.pool AS tier_pool, t.kept, t.filter_reason,
        t.iou_min, t.consensus, t.confidence,
        coalesce(t.h_diff, h.h_diff) AS h_diff, h.tier AS heuristic_tier, h.rank AS heuristic_rank
@@ -218,6 +218,16 @@ LEFT JOIN tiers h ON h.run_id = l.run_id AND h.sample_id = sm.sample_id AND h.sc
 
 
 LIVE_SQL = difficulty_sql(f"SELECT * FROM ({DEFAULT_SELECTION}) WHERE chosen AND n_models = 1")
+
+# `train run`'s online difficulty (train/online.py): each (run, sample)'s latest state in the
+# history table ``train_difficulty``, which holds every sample of the run from step 0 (the prior)
+ONLINE_SQL = """
+SELECT run_id, sample_id, dataset, offline_s_diff, online_s_diff, n_updates, last_step, tier,
+       offline_tier, status, reason, online_iou_mean, online_iou_var, online_p_sem, rollouts_saved,
+       step AS state_step
+FROM train_difficulty
+QUALIFY row_number() OVER (PARTITION BY run_id, sample_id ORDER BY step DESC) = 1
+"""
 
 FINGERPRINT_SQL = f"""
 SELECT concat_ws('|', 'v{CACHE_VERSION}',
@@ -236,6 +246,7 @@ def ensure(con) -> None:
         "CREATE TABLE IF NOT EXISTS difficulty_state (fingerprint VARCHAR NOT NULL, built_at TIMESTAMPTZ)"
     )
     con.execute(f"CREATE OR REPLACE VIEW difficulty_live AS {LIVE_SQL}")
+    con.execute(f"CREATE OR REPLACE VIEW online_difficulty AS {ONLINE_SQL}")
     refresh(con)
     con.execute("CREATE OR REPLACE VIEW difficulty AS SELECT * FROM difficulty_cache")
 
@@ -412,6 +423,17 @@ GROUP BY ALL
 ORDER BY rel_size_from""",
     ),
     Recipe(
+        "train_difficulty_moved",
+        "Which samples' difficulty moved most during training run R? (here: the latest run; write its id for R)",
+        """SELECT sample_id, dataset, offline_tier, tier, n_updates,
+       round(offline_s_diff, 3) AS offline, round(online_s_diff, 3) AS online,
+       round(online_s_diff - offline_s_diff, 3) AS moved, status
+FROM online_difficulty
+WHERE run_id = (SELECT run_id FROM train_runs ORDER BY folded_at DESC, run_id DESC LIMIT 1)
+ORDER BY abs(online_s_diff - offline_s_diff) DESC, sample_id
+LIMIT 8""",
+    ),
+    Recipe(
         "why_filtered",
         "Why were samples filtered out, per dataset?",
         """SELECT dataset, filter_reason, count(*) AS samples,
@@ -420,6 +442,16 @@ FROM difficulty
 WHERE NOT kept
 GROUP BY ALL
 ORDER BY dataset, samples DESC""",
+    ),
+    Recipe(
+        "likeliest_label_errors",
+        "Which annotations are likeliest wrong, per dataset, and how? (lowest label quality first)",
+        """SELECT dataset, sample_id, task, prompt_text, round(label_quality, 3) AS label_quality,
+       label_issue, round(iou_mean, 3) AS iou_mean, round(s_diff, 3) AS s_diff, filter_reason
+FROM difficulty
+WHERE label_quality IS NOT NULL
+QUALIFY row_number() OVER (PARTITION BY dataset ORDER BY label_quality, sample_id) <= 2
+ORDER BY dataset, label_quality, sample_id""",
     ),
 )
 

@@ -14,17 +14,18 @@ from pathlib import Path
 from typing import Annotated
 
 import duckdb
+import polars as pl
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from core import views
 from core.cli_options import EngineOpt, TensorParallelOpt, WorkspaceOpt, console, fail, os_error
+from core.difficulty import DifficultyWeights
 from core.errors import CurateError
 from core.workspace import Workspace, now, write_file_atomic
 from curate import convert as conversion
 from curate import gallery
-from curate.difficulty import DifficultyWeights
 
 app = typer.Typer(
     help="Curate driving-perception grounding data: convert, score, tier, manifest, query.",
@@ -424,8 +425,18 @@ def tier(
             help="Flag (no_signal_wrong) samples no answer gets right, without signal (default: kept).",
         ),
     ] = False,
+    noise_quality: Annotated[
+        float | None,
+        typer.Option(
+            help="label_noise: label quality (scores.label_quality) below this "
+            "(default: curate.tier.NOISE_QUALITY, chosen by pipelines.label_threshold)."
+        ),
+    ] = None,
     noise_agree: Annotated[
-        float, typer.Option(help="label_noise: mean pairwise IoU between the answers at least this.")
+        float,
+        typer.Option(
+            help="label_noise, for score runs without label quality: mean pairwise IoU between the answers at least this."
+        ),
     ] = 0.7,
     noise_conf: Annotated[
         float, typer.Option(help="label_noise: mean answer probability exp(mean log-prob) at least this.")
@@ -458,6 +469,7 @@ def tier(
             noise_miss=noise_miss,
             noise_min_parsed=noise_min_parsed,
             heuristic=HeuristicWeights(w_size, w_occlusion, w_expression),
+            **({} if noise_quality is None else {"noise_quality": noise_quality}),
         )
         sel, outs = run_tiers(Workspace(workspace), cfg, run_id or (), model)
     except CurateError as e:
@@ -497,6 +509,97 @@ def print_tier_summary(out) -> None:
 
 def _num(v) -> str:
     return "-" if v is None else f"{v:.3f}"
+
+
+@app.command()
+def noise(
+    run_id: RunIdsOpt = None,
+    model: ModelOpt = None,
+    cleanlab: Annotated[
+        bool,
+        typer.Option(
+            "--cleanlab/--no-cleanlab",
+            help="Also cleanlab's object-detection label quality and find_label_issues on the same answers "
+            "(pip install '.\\[noise]').",
+        ),
+    ] = False,
+    confidence: Annotated[
+        str,
+        typer.Option(help="cleanlab: a box's confidence, agreement (share of the G answers) or logprob."),
+    ] = "agreement",
+    limit: Annotated[int, typer.Option(help="Rows to print (lowest label quality first).")] = 20,
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="Write every row to this .csv or .parquet file.")
+    ] = None,
+    noise_quality: Annotated[
+        float | None,
+        typer.Option(help="Count label_quality below this (default: curate.tier.NOISE_QUALITY)."),
+    ] = None,
+    workspace: WorkspaceOpt = Path("workspace"),
+):
+    """Likeliest label errors from the G answers: label quality and the suspected kind per sample
+    (and cleanlab's verdict on the same answers)."""
+    import io
+
+    from rich.markup import escape
+
+    from curate.label_quality import noise_table  # scipy
+    from curate.tier import NOISE_QUALITY
+
+    if out is not None and out.suffix not in (".csv", ".parquet"):
+        fail(f"--out {out}: a .csv or .parquet file")
+    threshold = NOISE_QUALITY if noise_quality is None else noise_quality
+    try:
+        sel, df = noise_table(Workspace(workspace), run_id or (), model, cleanlab, confidence)
+    except CurateError as e:
+        fail(escape(str(e)))  # "pip install '.[noise]'" is not rich markup
+    console.print(sel.line(), highlight=False, soft_wrap=True)
+    cols = [
+        "dataset",
+        "sample_id",
+        "task",
+        "prompt_text",
+        "label_quality",
+        "label_issue",
+        "iou_mean",
+        "s_diff",
+    ]
+    if cleanlab:
+        cols += ["cleanlab_quality", "cleanlab_issue"]
+    t = Table(title=f"lowest label quality ({min(limit, df.height)} of {df.height})", title_justify="left")
+    for c in cols:
+        t.add_column(
+            c,
+            justify="right" if c in ("label_quality", "iou_mean", "s_diff", "cleanlab_quality") else "left",
+            no_wrap=c == "sample_id",  # the id `curate show` takes, whole
+            max_width=32 if c == "prompt_text" else None,
+        )
+    for r in df.head(limit).iter_rows(named=True):
+        t.add_row(
+            *(_num(r[c]) if isinstance(r[c], float) else "" if r[c] is None else str(r[c]) for c in cols)
+        )
+    console.print(t)
+    flagged = df.filter(pl.col("label_quality") < threshold)
+    kinds = ", ".join(
+        f"{k} {n}" for k, n in flagged.group_by("label_issue").len().sort("label_issue").iter_rows()
+    )
+    line = f"label_quality < {threshold:g}: {flagged.height} of {df.height} ({kinds or 'none'})"
+    if cleanlab:
+        both = int((df["cleanlab_issue"].fill_null(False) & (df["label_quality"] < threshold)).sum())
+        rho = df.select(pl.corr("label_quality", "cleanlab_quality", method="spearman")).item()
+        line += (
+            f"; cleanlab find_label_issues: {int(df['cleanlab_issue'].fill_null(False).sum())}, both {both}; "
+            f"Spearman of the two scores {_num(rho)}"
+        )
+    console.print(line, highlight=False)
+    if out is not None:
+        buf = io.BytesIO()
+        df.write_csv(buf) if out.suffix == ".csv" else df.write_parquet(buf)
+        try:
+            write_file_atomic(out, buf.getvalue())
+        except OSError as e:
+            fail(os_error(e))
+        console.print(f"wrote {df.height} rows to {out}", highlight=False)
 
 
 @app.command()
@@ -605,11 +708,36 @@ def report(
         int,
         typer.Option(help="Gallery: at most this many sample cards a page, picked in SQL (0: no gallery)."),
     ] = 48,
+    train_run: Annotated[
+        str | None,
+        typer.Option(
+            help="A `train run` id: what its online difficulty changed (correlation, tier moves, deferral, "
+            "quarantine, the samples that moved most), under workspace/reports/train/<id>/."
+        ),
+    ] = None,
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Difficulty pictures (PNG), the sample gallery and a one-page HTML under workspace/reports/."""
     from curate.report import run_report  # matplotlib
 
+    if train_run is not None:
+        from curate.train_report import run_train_report
+
+        try:
+            rep, folder = run_train_report(Workspace(workspace), train_run)
+        except CurateError as e:
+            fail(str(e))
+        except OSError as e:
+            fail(os_error(e))
+        last = next((c for _, c in reversed(rep.correlation) if c is not None), None)
+        console.print(
+            f"run {rep.run_id} ({rep.curriculum}, {rep.steps} steps): spearman(online, offline) "
+            f"{'-' if last is None else f'{last:.3f}'}, {sum(t['samples'] for t in rep.transitions)} tier moves, "
+            f"{rep.deferrals} deferrals ({rep.rollouts_saved:.0f} answers saved), {len(rep.quarantine)} quarantined",
+            highlight=False,
+        )
+        console.print(f"open {folder / 'index.html'}", highlight=False)
+        return
     if cards < 0:
         fail(f"--cards {cards}: expected 0 or more")
     try:

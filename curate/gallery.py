@@ -9,7 +9,10 @@ Under ``workspace/reports/``, beside the report's pictures (static files, no ser
     card-<digest>.jpg         a card's thumbnail with its boxes drawn; card-<digest>-full.jpg at full size
 
 A card is the image with the ground-truth boxes (solid green) and the G answers (dashed, one colour
-each, labelled with their IoU) drawn over it, and the sample's numbers. Every page holds at most
+each, labelled with their IoU) drawn over it, and the sample's numbers. On the label-noise page (and
+on any card whose label quality is below ``curate.tier.NOISE_QUALITY``) the answers' consensus boxes
+(curate/label_quality.py) are drawn too, solid white, beside the annotation, and the card names the
+suspected kind (location, label, missing) with the label quality. Every page holds at most
 ``CAP`` cards (48), picked in DuckDB with ``ORDER BY ... LIMIT``: only the picked samples' rows and
 rollouts reach Python, so the cost is the same on a thousand samples or a million. Cards are shown
 by S_diff, hardest first; the filters (dataset, tier, reason, category) are plain JavaScript.
@@ -29,6 +32,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 
 from core.errors import CurateError
@@ -37,10 +41,11 @@ from core.workspace import Workspace, write_file_atomic
 
 CAP = 48  # cards per page (the random page: CAP // 3 per tier)
 SEED = "gallery-v1"  # the "random" picks: md5(seed || sample_id) order, the same on every run
-STYLE_VERSION = 1  # bump when the drawing changes: every card file is redrawn
+STYLE_VERSION = 2  # bump when the drawing changes: every card file is redrawn
 THUMB_WIDTH = 360
 FULL_MIN_WIDTH = 640  # small images are enlarged to this width for the full-size view
 GT_COLOR = (0, 200, 0)
+CONSENSUS_COLOR = (255, 255, 255)
 ANSWER_COLORS = (
     (230, 25, 75),
     (67, 99, 216),
@@ -77,8 +82,9 @@ SECTIONS = (
         "label_noise",
         "gallery-label-noise.html",
         "Flagged label_noise",
-        f"up to {CAP} samples flagged label_noise (the answers agree with each other, confidently, "
-        "and all miss the annotation), drawn at random with a fixed seed",
+        f"up to {CAP} samples flagged label_noise (label quality below the threshold: the answers' "
+        "confident consensus, drawn solid white, disagrees with the annotation), drawn at random with a "
+        "fixed seed",
     ),
     Section(
         "no_signal",
@@ -104,6 +110,8 @@ class Answer:
     boxes: list[list[float]]
     iou: float
     fail_reason: str | None = None
+    mean_logprob: float | None = None
+    label_ok: bool = True
 
 
 @dataclass
@@ -127,7 +135,24 @@ class Card:
     tier: str | None = None  # None: scored, not tiered
     kept: bool | None = None
     filter_reason: str | None = None
+    label_quality: float | None = None
+    label_issue: str | None = None  # location / label / missing (curate/label_quality.py)
     answers: list[Answer] = field(default_factory=list)
+
+    @property
+    def consensus_boxes(self) -> list[list[float]]:
+        """The answers' consensus boxes, drawn where a label issue is suspected (else none)."""
+        from curate.label_quality import answer_weight, consensus
+        from curate.tier import NOISE_QUALITY
+
+        suspect = self.label_quality is not None and self.label_quality < NOISE_QUALITY
+        if self.label_issue is None or not (self.filter_reason == "label_noise" or suspect):
+            return []
+
+        boxes = [np.asarray(a.boxes, dtype=np.float64).reshape(-1, 4) for a in self.answers]
+        w = [answer_weight(a.mean_logprob, a.parsed_ok) for a in self.answers]
+        cons = consensus(boxes, np.array(w), np.array([a.label_ok for a in self.answers]), len(self.answers))
+        return cons.boxes.tolist()
 
     @property
     def reason(self) -> str:
@@ -195,7 +220,7 @@ FROM t
 CARDS_SQL = """
 SELECT p.run_id, p.sample_id, s.dataset, s.split, s.task, s.prompt_text, s.category, s.condition, s.boxes,
        i.image_root || '/' || i.file_name AS image_path, i.width, i.height,
-       sc.iou_mean, sc.iou_var, sc.p_sem, sc.s_diff, t.tier, t.kept, t.filter_reason
+       sc.iou_mean, sc.iou_var, sc.p_sem, sc.s_diff, t.tier, t.kept, t.filter_reason, {label_quality}
 FROM _picked p
 JOIN samples s ON s.sample_id = p.sample_id
 LEFT JOIN images i ON i.image_id = s.image_id
@@ -204,7 +229,8 @@ LEFT JOIN tiers t ON t.run_id = p.run_id AND t.sample_id = p.sample_id AND t.sco
 """
 
 ANSWERS_SQL = """
-SELECT r.run_id, r.sample_id, r.k, r.text, r.parsed_ok, r.boxes, r.iou, r.fail_reason
+SELECT r.run_id, r.sample_id, r.k, r.text, r.parsed_ok, r.boxes, r.iou, r.fail_reason, r.mean_logprob,
+       r.label_ok
 FROM rollouts r JOIN _picked p ON r.run_id = p.run_id AND r.sample_id = p.sample_id
 ORDER BY r.run_id, r.sample_id, r.k
 """
@@ -223,7 +249,13 @@ def _load_cards(con, picked: list[tuple[str | None, str]]) -> dict[tuple[str | N
         ),
     )
     try:
-        rel = con.execute(CARDS_SQL)
+        have = {r[0] for r in con.execute("DESCRIBE scores").fetchall()}
+        lq = (  # a database no writer has opened since label quality was kept reads null
+            "sc.label_quality, sc.label_issue"
+            if "label_quality" in have
+            else "NULL::DOUBLE AS label_quality, NULL::VARCHAR AS label_issue"
+        )
+        rel = con.execute(CARDS_SQL.format(label_quality=lq))
         cols = [d[0] for d in rel.description]
         cards: dict[tuple[str | None, str], Card] = {}
         for row in rel.fetchall():
@@ -249,11 +281,15 @@ def _load_cards(con, picked: list[tuple[str | None, str]]) -> dict[tuple[str | N
                 tier=r["tier"],
                 kept=r["kept"],
                 filter_reason=r["filter_reason"],
+                label_quality=r["label_quality"],
+                label_issue=r["label_issue"],
             )
-        for run_id, sid, k, text, ok, boxes, iou, reason in con.execute(ANSWERS_SQL).fetchall():
+        for run_id, sid, k, text, ok, boxes, iou, reason, lp, lab in con.execute(ANSWERS_SQL).fetchall():
             card = cards.get((run_id, sid))
             if card is not None:
-                card.answers.append(Answer(k, text, ok, [list(b) for b in boxes or []], iou, reason))
+                card.answers.append(
+                    Answer(k, text, ok, [list(b) for b in boxes or []], iou, reason, lp, bool(lab))
+                )
     finally:
         con.unregister("_picked")
     return cards
@@ -379,6 +415,8 @@ def draw_boxes(im, card: Card, scale: float, labels: bool = True):
 
     for b in card.gt_boxes:
         draw.rectangle(px(b), outline=GT_COLOR, width=lw + 2)  # wider than the dashes: visible under them
+    for b in card.consensus_boxes:  # what the answers agree on, beside the annotation it disputes
+        draw.rectangle(px(b), outline=CONSENSUS_COLOR, width=lw + 1)
     taken: list[tuple[float, float, float, float]] = []
     for a in card.answers:
         color = ANSWER_COLORS[a.k % len(ANSWER_COLORS)]
@@ -431,6 +469,8 @@ def numbers(card: Card) -> list[tuple[str, str]]:
         ("P_sem", _fmt(card.p_sem)),
         ("IoU mean", _fmt(card.iou_mean)),
         ("IoU variance", _fmt(card.iou_var, 4)),
+        ("label quality", _fmt(card.label_quality)),
+        ("label issue", card.label_issue or "-"),
         ("answers (G)", str(len(card.answers))),
     ]
 
@@ -466,6 +506,15 @@ def card_png(card: Card) -> bytes:
     d.rectangle([x, y + 3, x + 28, y + 15], outline=GT_COLOR, width=3)
     d.text((x + 36, y), "ground truth", fill=(0, 0, 0), font=small)
     y += line_h
+    if card.consensus_boxes:
+        d.rectangle([x, y + 3, x + 28, y + 15], outline=(0, 0, 0), width=3)
+        d.text(
+            (x + 36, y),
+            f"consensus of the answers (suspected: {card.label_issue})",
+            fill=(0, 0, 0),
+            font=small,
+        )
+        y += line_h
     for a in card.answers:
         c = ANSWER_COLORS[a.k % len(ANSWER_COLORS)]
         _dashed_rect(d, [x, y + 3, x + 28, y + 15], c, 3, 5, 0)
@@ -490,6 +539,7 @@ def _digest(card: Card) -> str:
         card.height,
         card.gt_boxes,
         [(a.k, a.boxes, round(a.iou, 4)) for a in card.answers],
+        [[round(v, 2) for v in b] for b in card.consensus_boxes],
     ]
     return hashlib.sha1(json.dumps(key).encode()).hexdigest()[:20]
 
@@ -510,6 +560,7 @@ nav a { margin-right: 1.2em; } nav a.here { font-weight: bold; color: #222; text
   background: #f3f4f6; border-radius: 6px; position: sticky; top: 0; z-index: 1; }
 .filters label { font-size: 90%; } .legend { font-size: 90%; color: #444; }
 .legend .gt { border-top: 3px solid rgb(0,200,0); display: inline-block; width: 26px; vertical-align: middle; }
+.legend .cons { border-top: 3px solid #fff; outline: 1px solid #999; display: inline-block; width: 26px; vertical-align: middle; }
 .legend .ans { border-top: 3px dashed #e6194b; display: inline-block; width: 26px; vertical-align: middle; }
 #cards { display: grid; grid-template-columns: repeat(auto-fill, minmax(372px, 1fr)); gap: 14px; }
 .card { border: 1px solid #ddd; border-radius: 6px; padding: 6px; background: #fff; font-size: 13px; }
@@ -581,6 +632,8 @@ def _card_html(c: Card, thumb: str, full: str, thumb_size: tuple[int, int]) -> s
         ("IoU mean", _fmt(c.iou_mean)),
         ("IoU var", _fmt(c.iou_var, 4)),
         ("reason", reason),
+        ("label quality", _fmt(c.label_quality)),
+        ("label issue", c.label_issue or "-"),
         ("dataset", f"{c.dataset}/{c.split}"),
         ("condition", c.condition),
     ]
@@ -589,11 +642,16 @@ def _card_html(c: Card, thumb: str, full: str, thumb_size: tuple[int, int]) -> s
         for i in range(0, len(cells), 2)
     )
     cat = c.category or "(none)"
+    suspect = (
+        f'<span class="chip flag" title="label quality {_fmt(c.label_quality)}">suspected: {_e(c.label_issue)}</span>'
+        if c.consensus_boxes
+        else ""
+    )
     w, h = thumb_size
     return f"""<article class="card" data-dataset="{_e(c.dataset)}" data-tier="{_e(c.tier or "")}" \
 data-reason="{_e(reason)}" data-category="{_e(cat)}" data-sdiff="{_e(_fmt(c.s_diff, 6))}" data-id="{_e(c.sample_id)}">
 <a href="{_e(full)}" target="_blank"><img src="{_e(thumb)}" width="{w}" height="{h}" alt="sample {_e(c.sample_id)}"></a>
-<div class="prompt">{_e(c.prompt_text)}<span class="chip">{_e(cat)}</span><span class="chip{flag}">{_e(reason)}</span></div>
+<div class="prompt">{_e(c.prompt_text)}<span class="chip">{_e(cat)}</span><span class="chip{flag}">{_e(reason)}</span>{suspect}</div>
 <table>{rows}</table>
 <ol>{answers}</ol>
 <div class="id" title="curate show {_e(c.sample_id)}">{_e(c.sample_id)} · {_e(c.task)} · run {_e(c.run_id or "-")}</div>
@@ -623,6 +681,12 @@ def render_page(
             f'<label>{label} <select id="f-{key}" data-filter="{key}"><option value="">all</option>{opts}</select></label>'
         )
     body = "\n".join(_card_html(c, *images[c.sample_id + "|" + (c.run_id or "")]) for c in cards)
+    consensus = (
+        ' &nbsp; <span class="cons"></span> the answers\' consensus (solid white), where the card names a '
+        "suspected label issue"
+        if any(c.consensus_boxes for c in cards)
+        else ""
+    )
     empty = (
         f'<p class="empty">No sample in this section ({_e(section.title.lower())}): none in the run.</p>'
         if not cards
@@ -638,7 +702,7 @@ Every gallery page shows at most {cap} cards, picked in SQL, so it stays fast on
 <code>curate sql</code> finds the others and <code>curate show SAMPLE_ID</code> draws any one.
 Click an image for the full size.</p>
 <p class="legend"><span class="gt"></span> ground truth (solid green) &nbsp; <span class="ans"></span> the G answers
-(dashed, one colour each, listed under the image with their IoU; labelled <i>k: IoU</i> at full size)</p>
+(dashed, one colour each, listed under the image with their IoU; labelled <i>k: IoU</i> at full size){consensus}</p>
 <div class="filters">{"".join(selects)}
 <label>order <select id="order"><option value="desc">S_diff, hardest first</option><option value="asc">S_diff, easiest first</option></select></label>
 <button id="clear" type="button">clear filters</button> <span>showing <b id="count">{len(cards)}</b> of {len(cards)}</span></div>

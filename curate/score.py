@@ -40,6 +40,8 @@ import pyarrow.parquet as pq
 
 import data_schemas as ds
 from core.config import config_dict
+from core.difficulty import DEFAULT as DEFAULT_DIFFICULTY
+from core.difficulty import DifficultyWeights, formulas, get_difficulty, s_diff_frame
 from core.errors import CurateError
 from core.models.backend import synthetic_world_note
 from core.models.budget import RULE as BUDGET_RULE
@@ -58,8 +60,8 @@ from core.workspace import (
     write_file_atomic,
     write_parquet,
 )
-from curate.difficulty import DEFAULT as DEFAULT_DIFFICULTY
-from curate.difficulty import DifficultyWeights, formulas, get_difficulty, s_diff_frame
+from curate.label_quality import FORMULA as LABEL_QUALITY_FORMULA
+from curate.label_quality import label_quality_frame
 
 
 class ScoreError(CurateError):
@@ -90,7 +92,7 @@ class ScoreConfig:
     run_id: str | None = None
     part_size: int = 64
     weights: DifficultyWeights = field(default_factory=DifficultyWeights)
-    difficulty: str = DEFAULT_DIFFICULTY  # the S_diff function (curate.difficulty.DIFFICULTIES)
+    difficulty: str = DEFAULT_DIFFICULTY  # the S_diff function (core.difficulty.DIFFICULTIES)
     trust_remote_code: bool = False
     engine: str = "transformers"  # or "vllm" (core/models/vllm_engine.py)
     tensor_parallel_size: int = 1  # vllm: GPUs per model copy
@@ -405,12 +407,18 @@ def run_score(
         except KeyboardInterrupt:
             raise ScoreInterrupted(run_id, n_mine - n_todo + left, n_mine) from None
     wait()
-    if rank != 0:
-        return Outcome(run_id, len(rows), done, 0, False, {})
-    missing = sorted(set(range(len(chunks))) - run.done_chunks())
-    if missing:
-        raise ScoreError(f"run {run_id}: chunks {missing[:5]} missing after scoring (another rank failed?)")
-    return fold(ws, run, meta or _read_meta(run), sel, cfg.weights, started, cfg.difficulty)
+    out = Outcome(run_id, len(rows), done, 0, False, {})
+    if rank == 0:
+        missing = sorted(set(range(len(chunks))) - run.done_chunks())
+        if missing:
+            raise ScoreError(
+                f"run {run_id}: chunks {missing[:5]} missing after scoring (another rank failed?)"
+            )
+        out = fold(ws, run, meta or _read_meta(run), sel, cfg.weights, started, cfg.difficulty)
+    # every rank returns once rank 0 has folded the run: a caller's next run then reads a database
+    # no process is writing (DuckDB takes one writer, and no reader beside it)
+    wait()
+    return out
 
 
 def _chunks(rows: list[dict], part_size: int) -> list[list[dict]]:
@@ -538,7 +546,12 @@ def fold(
         raise ScoreError(
             f"run {run.run_id}: parts cover {len(seen)} samples, selection has {len(selected)} (or duplicates)"
         )
-    scores = s_diff_frame(rollouts, weights, difficulty).with_columns(pl.lit(run.run_id).alias("run_id"))
+    annotations = pl.from_arrow(sel.select(["sample_id", "boxes"]))
+    scores = (
+        s_diff_frame(rollouts, weights, difficulty)
+        .join(label_quality_frame(rollouts, annotations), on="sample_id", how="left")
+        .with_columns(pl.lit(run.run_id).alias("run_id"))
+    )
     finished = now()
     run_row = dict(
         run_id=run.run_id,
@@ -552,7 +565,7 @@ def fold(
         started_at=_parse_ts(meta.get("started_at")) or started,
         finished_at=finished,
         n_scored=scores.height,
-        formulas=json.dumps(meta["formulas"], sort_keys=True),
+        formulas=json.dumps({**meta["formulas"], "label_quality": LABEL_QUALITY_FORMULA}, sort_keys=True),
         difficulty=difficulty,
         truncated_share=rollouts["truncated"].cast(pl.Float64).mean(),  # None: parts from before it was kept
     )

@@ -20,10 +20,15 @@ Each factor becomes a percentile rank in [0, 1] within the pool (average rank fo
 Filters (never silent: a flagged sample stays in ``tiers`` with ``kept = false`` and its
 reason; the first rule that matches wins):
 
-    label_noise       the answers agree with each other (mean pairwise IoU of the parsed answers
-                      >= noise_agree), confidently (mean exp(mean_logprob) >= noise_conf), at least
-                      noise_min_parsed of them parsed, and every one misses the annotation
-                      (max IoU < noise_miss): the annotation is the likelier mistake
+    label_noise       the sample's label quality (``scores.label_quality``, curate/label_quality.py:
+                      the confident consensus of the answers against the annotation) is below
+                      noise_quality, a threshold chosen on a generated world of its own
+                      (``python -m pipelines.label_threshold``, bench/results/label_noise.json).
+                      Score runs folded before label quality was kept (null) fall back to the older
+                      rule: the answers agree with each other (mean pairwise IoU of the parsed
+                      answers >= noise_agree), confidently (mean exp(mean_logprob) >= noise_conf),
+                      at least noise_min_parsed of them parsed, and every one misses the
+                      annotation (max IoU < noise_miss)
     no_signal_right   no signal, and every answer right: min IoU >= right_iou
     no_signal_wrong   only with ``drop_all_wrong``: no signal, and every answer wrong (max IoU
                       < wrong_iou)
@@ -73,6 +78,9 @@ H_DIFF_FORMULA = (
 )
 TIERS = ("easy", "medium", "hard")
 REASONS = ("label_noise", "no_signal_right", "no_signal_wrong")
+# label_noise fires below this label_quality: chosen by `python -m pipelines.label_threshold` on a
+# generated world of its own (bench/results/label_noise.json holds the sweep that chose it)
+NOISE_QUALITY = 0.8
 
 
 class TierError(CurateError):
@@ -96,7 +104,8 @@ class TierConfig:
     format_weight: float = 1.0  # "no signal" is judged on its alpha * IoU + beta * format
     right_iou: float = 0.5
     wrong_iou: float = 0.5
-    noise_agree: float = 0.7
+    noise_quality: float = NOISE_QUALITY  # label_noise: label_quality below this
+    noise_agree: float = 0.7  # the older rule, for scores without label_quality
     noise_conf: float = 0.6
     noise_miss: float = 0.3
     noise_min_parsed: float = 0.75
@@ -106,6 +115,8 @@ class TierConfig:
     def __post_init__(self):
         if not (0 <= self.easy <= 1 and 0 <= self.hard <= 1 and self.easy + self.hard <= 1):
             raise TierError(f"--easy {self.easy} and --hard {self.hard}: need 0 <= each and easy + hard <= 1")
+        if not 0 <= self.noise_quality <= 1:
+            raise TierError(f"--noise-quality {self.noise_quality}: a label quality, in [0, 1]")
         if self.by not in BY:
             raise TierError(f"--by {self.by!r}: choose {' or '.join(BY)}")
         w = self.heuristic
@@ -214,12 +225,14 @@ def heuristic_difficulty(samples: pl.DataFrame, pool: str, w: HeuristicWeights) 
 def filter_reason(cfg: TierConfig) -> pl.Expr:
     """The first matching filter's name, or null (kept)."""
     flat = no_spread(pl.col("reward_std"), pl.col("n_answers"))
-    noise = (
+    older = (
         (pl.col("parsed_share") >= cfg.noise_min_parsed)
         & (pl.col("consensus") >= cfg.noise_agree)
         & (pl.col("confidence") >= cfg.noise_conf)
         & (pl.col("iou_max") < cfg.noise_miss)
-    ).fill_null(False)
+    )
+    quality = pl.col("label_quality")
+    noise = pl.when(quality.is_not_null()).then(quality < cfg.noise_quality).otherwise(older).fill_null(False)
     return (
         pl.when(noise)
         .then(pl.lit("label_noise"))
@@ -302,8 +315,10 @@ def tier(
     missing from ``samples`` (deleted since scoring) are left out and counted in the summary.
     """
     feats = ["sample_id", "dataset", "rel_size", "occlusion", "expr_tokens", "expr_spatial", "expr_attr"]
+    if "label_quality" not in scores.columns:  # scores of a run folded before label quality was kept
+        scores = scores.with_columns(pl.lit(None, pl.Float64).alias("label_quality"))
     df = (
-        scores.select("sample_id", "iou_mean", "iou_var", "iou_max", "s_diff")
+        scores.select("sample_id", "iou_mean", "iou_var", "iou_max", "s_diff", "label_quality")
         .join(samples.select(feats), on="sample_id", how="inner")
         .join(
             evidence.select(

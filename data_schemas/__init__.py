@@ -147,7 +147,7 @@ SCORE_RUNS = _schema(
         _f("finished_at", TS),
         _f("n_scored", pa.int64(), False),
         _f("formulas", S),  # JSON: the exact P_sem / S_diff definitions and their parameters
-        _f("difficulty", S),  # the S_diff function (curate.difficulty.DIFFICULTIES); null: older runs
+        _f("difficulty", S),  # the S_diff function (core.difficulty.DIFFICULTIES); null: older runs
         _f("truncated_share", F64),  # share of the run's answers cut at the token budget
     ],
 )
@@ -192,6 +192,10 @@ SCORES = _schema(
         _f("format_rate", F64, False),
         _f("p_sem", F64, False),
         _f("s_diff", F64, False),
+        # curate/label_quality.py; null in runs folded before it was kept (appended: older databases
+        # get the columns on their next writable open)
+        _f("label_quality", F64),  # in [0, 1], lower = the annotation likelier wrong
+        _f("label_issue", S),  # location / label / missing; null: no disagreement
     ],
 )
 
@@ -258,6 +262,92 @@ MANIFEST = _schema(
     ],
 )
 
+# ---- `train run`'s record (train/online.py): what each step trained on and what it made of it
+TRAIN_ROLLOUTS = _schema(
+    "train_rollouts",
+    [
+        _f("run_id", S, False),  # the training run (its folder under workspace/runs)
+        _f("step", I32, False),  # 1-based optimizer step that sampled the group (metrics.jsonl's step)
+        _f("sample_id", S, False),
+        _f("k", I32, False),  # answer index among the sample's answers at that step (0..G-1; a sample
+        # drawn twice in one step continues G..2G-1), so (run_id, step, sample_id, k) is unique
+        _f("text", S, False),
+        _f("parsed_ok", B, False),
+        _f("boxes", BOXES, False),  # original-image pixels, clipped; empty when not parsed_ok
+        _f("iou", F64, False),
+        _f("mean_logprob", F64),  # the sampling policy's mean token log-prob (raw, as scoring records)
+        _f("reward", F64),  # alpha * IoU + beta * format; null: unscorable
+        _f("advantage", F64, False),  # the group-standardised advantage the loss used (0 without spread)
+        _f("slot", I32, False),  # the prompt's position in the step's global batch
+        _f("format", F64, False),
+        _f("label_ok", B, False),  # the answer's label agrees with the sample (for P_sem)
+        _f("n_tokens", I32, False),
+        _f("truncated", B, False),  # cut at the token budget before EOS
+    ],
+)
+
+TRAIN_DIFFICULTY = _schema(
+    "train_difficulty",
+    [
+        # the online state's history: one row per (run, step, sample) whose state changed at that
+        # step (step 0: every sample of the run, at its offline prior); the latest row is the state
+        _f("run_id", S, False),
+        _f("step", I32, False),
+        _f("sample_id", S, False),
+        _f("dataset", S, False),
+        _f("offline_s_diff", F64, False),  # the prior: the manifest's S_diff
+        _f("offline_tier", S, False),
+        _f("online_s_diff", F64, False),  # recency-weighted S_diff (docs/training.md)
+        _f("online_iou_mean", F64),  # recency-weighted statistics of the groups; null before the first
+        _f("online_iou_var", F64),
+        _f("online_p_sem", F64),
+        _f("n_updates", I32, False),
+        _f("last_step", I32, False),  # the step of the last update (0: never trained on)
+        _f("tier", S, False),  # the current tier (online: re-tiered at boundaries; offline: the manifest's)
+        _f("status", S, False),  # active, deferred or quarantined
+        _f("reason", S),  # why deferred / quarantined
+        _f("deferred_until", I32),  # deferred: first step it may be drawn again
+        _f("n_deferrals", I32, False),  # deferrals in a row (reset by a group with signal)
+        _f("zero_streak", I32, False),  # groups in a row without learning signal
+        _f("rollouts_saved", F64, False),  # expected answers not sampled while deferred, so far
+        # this step's group, when the row is an update (null otherwise)
+        _f("group_iou_mean", F64),
+        _f("group_iou_var", F64),
+        _f("group_p_sem", F64),
+        _f("group_s_diff", F64),
+        _f("group_zero_spread", B),
+        _f("group_consensus", F64),  # mean pairwise IoU of the parsed answers; null if < 2 parsed
+    ],
+)
+
+TRAIN_EVENTS = _schema(
+    "train_events",
+    [
+        _f("run_id", S, False),
+        _f("step", I32, False),
+        _f("sample_id", S, False),
+        _f("event", S, False),  # promote, demote, defer, retry, quarantine
+        _f("from_tier", S),
+        _f("to_tier", S),
+        _f("s_diff", F64),  # the online S_diff when it happened
+        _f("reason", S),
+    ],
+)
+
+TRAIN_RUNS = _schema(
+    "train_runs",
+    [
+        _f("run_id", S, False),
+        _f("curriculum", S, False),  # offline or online
+        _f("model", S, False),
+        _f("max_steps", I32, False),
+        _f("group_size", I32, False),
+        _f("steps_recorded", I32, False),  # the last step whose groups are in train_rollouts
+        _f("folded_at", TS, False),
+        _f("config", S, False),  # the resolved config (TOML)
+    ],
+)
+
 TABLES: dict[str, pa.Schema] = {
     s.metadata[b"table"].decode(): s
     for s in (
@@ -273,6 +363,10 @@ TABLES: dict[str, pa.Schema] = {
         TIERS,
         TIER_RUNS,
         MANIFEST,
+        TRAIN_ROLLOUTS,
+        TRAIN_DIFFICULTY,
+        TRAIN_EVENTS,
+        TRAIN_RUNS,
     )
 }
 

@@ -29,12 +29,13 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from core.difficulty import DifficultyWeights
 from core.models.backend import embedded_folder, load_backend
 from core.workspace import Workspace, now, write_file_atomic
 from curate.convert import ConvertOptions, convert, write
 from curate.manifest import ManifestConfig, run_manifest
 from curate.report import run_report
-from curate.score import DifficultyWeights, ScoreConfig, ScoreError, run_score, skip_line
+from curate.score import ScoreConfig, ScoreError, run_score, skip_line
 from curate.tier import TierConfig, run_tier
 from pipelines import synth
 

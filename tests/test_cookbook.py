@@ -9,6 +9,7 @@ from pathlib import Path
 
 import duckdb
 import pytest
+from test_online_difficulty import synthetic_training_run
 from test_tier import scored_workspace
 from typer.testing import CliRunner
 
@@ -24,7 +25,9 @@ SQL_DOC = Path(__file__).resolve().parents[1] / "docs" / "data-and-sql.md"
 
 @pytest.fixture(scope="module")
 def tiered(sample_workspace, tmp_path_factory):
-    return scored_workspace(sample_workspace, tmp_path_factory.mktemp("cookbook_ws"))
+    ws = scored_workspace(sample_workspace, tmp_path_factory.mktemp("cookbook_ws"))
+    synthetic_training_run(ws)  # what the training questions read
+    return ws
 
 
 @pytest.mark.parametrize("recipe", COOKBOOK, ids=[r.name for r in COOKBOOK])

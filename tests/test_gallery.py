@@ -21,7 +21,7 @@ from curate.gallery import ANSWER_COLORS, CAP, GT_COLOR, SECTIONS, Answer, Card
 from curate.report import run_report
 
 runner = CliRunner()
-NOISE = 3  # samples the fixture flags label_noise by hand (the fake backend has no log-probs)
+NOISE = 3  # samples the fixture flags label_noise by hand (beside any the label quality flags)
 
 
 def sql(ws: Workspace, query: str, params=None):
@@ -86,7 +86,7 @@ def test_each_section_holds_the_right_cards_sorted_by_s_diff(reported):
     assert [c["id"] for c in pages["hardest"]] == [r[0] for r in top]
     noise = sql(ws, "SELECT sample_id FROM tiers WHERE scorer = 'model' AND filter_reason = 'label_noise'")
     assert (
-        sorted(c["id"] for c in pages["label_noise"]) == sorted(r[0] for r in noise) and len(noise) == NOISE
+        sorted(c["id"] for c in pages["label_noise"]) == sorted(r[0] for r in noise) and len(noise) >= NOISE
     )
     (n_flat,) = sql(
         ws, "SELECT count(*) FROM tiers WHERE scorer = 'model' AND filter_reason LIKE 'no_signal%'"

@@ -354,6 +354,19 @@ def test_two_processes_train_the_same_batches_as_one(refcoco_rows, tmp_path):
             assert ra[key] == pytest.approx(rb[key], abs=1e-9), key
         for key in ("loss", "grad_norm", "kl", "grad_var"):
             assert ra[key] == pytest.approx(rb[key], rel=1e-3, abs=1e-6), key
+    # the run's record: each process wrote its own groups, the online state saw them all
+    from train.online import read_parts
+
+    cols = ["step", "slot", "sample_id", "k", "text", "iou", "reward", "advantage"]
+    ta, tb = (read_parts(tmp_path / "runs" / r) for r in ("one", "two"))
+    order = [("step", "ascending"), ("slot", "ascending"), ("k", "ascending")]
+    assert (
+        ta["rollouts"].select(cols).sort_by(order).to_pylist()
+        == tb["rollouts"].select(cols).sort_by(order).to_pylist()
+    )
+    assert tb["rollouts"].num_rows == 2 * 16
+    n = [[(r["step"], r["sample_id"], r["n_updates"]) for r in t["state"].to_pylist()] for t in (ta, tb)]
+    assert n[0] == n[1] and any(u for _, _, u in n[0])
 
 
 # ----------------------------------------------------------------------------------------------

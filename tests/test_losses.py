@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import types
 from collections import defaultdict
@@ -11,12 +12,14 @@ import torch
 
 from train.losses import (
     ADV_EPS,
+    AGGREGATION,
     clipped_policy_terms,
     gradient_variance,
     group_advantages,
     grpo_loss,
     k3_kl,
     masked_sum_and_count,
+    sampling_correction,
     soft_coordinate_nll,
 )
 
@@ -158,6 +161,15 @@ def test_batch_normaliser_makes_accumulation_exact():
             for s in (slice(0, 2), slice(2, 3), slice(3, 6))
         )
         assert parts.item() == pytest.approx(whole.item(), abs=1e-6)
+    for kind in ("dr_grpo", "gspo", "cispo"):
+        kw = dict(beta=0.04, loss_type=kind, max_len=5, eps_high=1.1 if kind == "cispo" else None)
+        whole = grpo_loss(logp, old, ref, adv, mask, **kw).loss
+        _, n_all = masked_sum_and_count(torch.zeros(6, 5), mask, AGGREGATION[kind], 5)
+        parts = sum(
+            grpo_loss(logp[s], old[s], ref[s], adv[s], mask[s], normaliser=n_all, **kw).loss
+            for s in (slice(0, 2), slice(2, 3), slice(3, 6))
+        )
+        assert parts.item() == pytest.approx(whole.item(), abs=1e-6), kind
 
 
 def test_beta_needs_a_reference():
@@ -219,7 +231,21 @@ class _Accel:
         return t
 
 
-def trl_loss(logp, old, ref, adv, mask, *, loss_type, beta, eps_low, eps_high, kl_ratio=False):
+def trl_loss(
+    logp,
+    old,
+    ref,
+    adv,
+    mask,
+    *,
+    loss_type,
+    beta,
+    eps_low,
+    eps_high,
+    kl_ratio=False,
+    is_level="token",
+    is_ratio=None,
+):
     """Run TRL's own ``GRPOTrainer._compute_loss`` on given tensors.
 
     The trainer method is called on a stand-in ``self`` holding only the attributes it reads; the
@@ -232,14 +258,14 @@ def trl_loss(logp, old, ref, adv, mask, *, loss_type, beta, eps_low, eps_high, k
     stub = types.SimpleNamespace(
         top_entropy_quantile=1.0,
         off_policy_mask_threshold=None,
-        importance_sampling_level="token",
+        importance_sampling_level=is_level,
         beta=beta,
         args=types.SimpleNamespace(use_bias_correction_kl=kl_ratio, delta=None, steps_per_generation=1),
         loss_type=loss_type,
         epsilon_low=eps_low,
         epsilon_high=eps_high,
-        use_vllm=False,
-        vllm_importance_sampling_correction=False,
+        use_vllm=is_ratio is not None,
+        vllm_importance_sampling_correction=is_ratio is not None,
         model=types.SimpleNamespace(training=True),
         current_gradient_accumulation_steps=1,
         _entropy_bonus_enabled=False,
@@ -261,6 +287,8 @@ def trl_loss(logp, old, ref, adv, mask, *, loss_type, beta, eps_low, eps_high, k
     }
     if beta:
         inputs["ref_per_token_logps"] = ref
+    if is_ratio is not None:
+        inputs["importance_sampling_ratio"] = is_ratio
     loss = GRPOTrainer._compute_loss(stub, None, inputs)
     return loss, stub._metrics["train"]
 
@@ -328,6 +356,107 @@ def test_loss_value_gradient_and_metrics_match_trl(level, loss_type, beta, eps_h
         assert ours.kl_sum / ours.n_tokens == pytest.approx(metrics["kl"][0], rel=1e-6)
 
 
+# the peers' variants, by their loss_type (TRL's names; gspo = TRL's sequence-level importance
+# sampling with loss_type "grpo"): eps_low, eps_high picked so that each one's clip or cap bites
+@pytest.mark.parametrize(
+    "loss_type,trl_type,is_level,beta,eps_low,eps_high,kl_ratio",
+    [
+        ("dr_grpo", "dr_grpo", "token", 0.0, 0.2, None, False),
+        ("dr_grpo", "dr_grpo", "token", 0.04, 0.2, 0.28, True),
+        ("gspo", "grpo", "sequence", 0.0, 0.03, 0.04, False),
+        ("gspo", "grpo", "sequence", 0.04, 0.03, 0.04, True),
+        ("cispo", "cispo", "token", 0.0, 0.2, 1.2, False),
+        ("cispo", "cispo", "token", 0.04, 0.2, 1.2, False),
+    ],
+)
+def test_loss_variants_match_trl(loss_type, trl_type, is_level, beta, eps_low, eps_high, kl_ratio):
+    logp, old, ref, adv, mask = _random_batch(seed=11)
+    t = logp.shape[1]
+    mine_lp = logp.clone().requires_grad_(True)
+    ours = grpo_loss(
+        mine_lp,
+        old,
+        ref,
+        adv,
+        mask,
+        eps_low=eps_low,
+        eps_high=eps_high,
+        beta=beta,
+        kl_ratio=kl_ratio,
+        loss_type=loss_type,
+        max_len=t,  # TRL's max_completion_length in the stand-in
+    )
+    ours.loss.backward()
+    trl_lp = logp.clone().requires_grad_(True)
+    theirs, metrics = trl_loss(
+        trl_lp,
+        old,
+        ref,
+        adv,
+        mask,
+        loss_type=trl_type,
+        beta=beta,
+        eps_low=eps_low,
+        eps_high=eps_low if eps_high is None else eps_high,
+        kl_ratio=kl_ratio,
+        is_level=is_level,
+    )
+    theirs.backward()
+    assert ours.loss.item() == pytest.approx(theirs.item(), rel=1e-6, abs=1e-7)
+    assert torch.allclose(mine_lp.grad, trl_lp.grad, rtol=1e-5, atol=1e-7)
+    assert ours.clipped_sum > 0  # the batch does exercise the clip (cispo: the cap)
+    if loss_type == "cispo":
+        assert ours.clipped_sum / ours.n_tokens == pytest.approx(metrics["cispo_clip_ratio"][0], abs=1e-7)
+    elif loss_type == "dr_grpo":
+        assert ours.clipped_sum / ours.n_tokens == pytest.approx(
+            metrics["clip_ratio/region_mean"][0], abs=1e-7
+        )
+    else:  # gspo: TRL counts clipped completions, we count their tokens (the gradient each removes)
+        rows = mask.any(-1)
+        assert 0 < metrics["clip_ratio/region_mean"][0] < 1
+        assert ours.clipped_sum <= int(mask[rows].sum())
+
+
+def test_gspo_ratio_is_one_per_completion_by_hand():
+    # row 0: log-ratios 0.1 and 0.3 -> one weight e^0.2 for both tokens; row 1 empty: weight 1
+    logp = torch.tensor([[0.1, 0.3, 9.0], [0.0, 0.0, 0.0]], requires_grad=True)
+    old = torch.zeros(2, 3)
+    mask = torch.tensor([[1, 1, 0], [0, 0, 0]], dtype=torch.bool)
+    out = grpo_loss(logp, old, None, torch.tensor([1.0, 1.0]), mask, eps_low=0.5, loss_type="gspo")
+    w = math.exp(0.2)
+    assert out.loss.item() == pytest.approx(-(w + 0) / 2)  # the empty completion counts as 0
+    out.loss.backward()
+    # d/dlogp_t of -w / 2 with w = exp(mean_t logp_t): -w / (2 * 2) for each real token
+    assert logp.grad[0].tolist() == pytest.approx([-w / 4, -w / 4, 0.0])
+    assert out.ratio_max == pytest.approx(w)
+
+
+def test_cispo_caps_the_weight_but_keeps_the_gradient_by_hand():
+    # ratio e (above the cap 2) with A = 1: the weight is 2, and the token still gets a gradient
+    # -2 * A (PPO's clip would give it none); ratio 1 with A = -1: weight 1, gradient +1
+    logp = torch.tensor([[1.0], [0.0]], requires_grad=True)
+    old = torch.tensor([[0.0], [0.0]])
+    mask = torch.ones(2, 1, dtype=torch.bool)
+    out = grpo_loss(logp, old, None, torch.tensor([1.0, -1.0]), mask, eps_high=2.0, loss_type="cispo")
+    assert out.loss.item() == pytest.approx(-(2.0 * 1.0 * 1.0 + 1.0 * -1.0 * 0.0) / 2)
+    out.loss.backward()
+    assert logp.grad[:, 0].tolist() == pytest.approx([-2.0 / 2, 1.0 / 2])
+    assert out.clipped_sum == 1
+
+
+def test_dr_grpo_divides_by_a_constant_length():
+    logp = torch.zeros(2, 4, requires_grad=True)
+    mask = torch.tensor([[1, 1, 1, 0], [1, 0, 0, 0]], dtype=torch.bool)
+    out = grpo_loss(
+        logp, logp.detach(), None, torch.tensor([1.0, -1.0]), mask, loss_type="dr_grpo", max_len=8
+    )
+    assert out.loss.item() == pytest.approx(-(3 * 1.0 + 1 * -1.0) / (2 * 8))
+    with pytest.raises(ValueError, match="max_len"):
+        grpo_loss(logp, logp.detach(), None, torch.ones(2), mask, loss_type="dr_grpo")
+    with pytest.raises(ValueError, match="loss type"):
+        grpo_loss(logp, logp.detach(), None, torch.ones(2), mask, loss_type="ppo")
+
+
 def test_advantages_match_trl_formula_with_nan_rewards():
     from trl.trainer.utils import nanstd  # a pinned dev dependency: a broken install fails here
 
@@ -387,3 +516,81 @@ def test_soft_coordinate_gradient_points_toward_the_true_value():
     soft.backward()
     g = -logits.grad[0, 0]  # descent direction
     assert g[52].item() > 0 > g[70].item()  # mass moves from beyond the peak toward 50
+
+
+# ----------------------------------------------------------------------------------------------
+# `train run --loss-type`
+def test_loss_type_config_is_checked_in_one_place():
+    from train.config import GRPOConfig
+
+    base = dict(model="tiny", manifests=("m.parquet",))
+    assert GRPOConfig(**base).objective == "grpo"
+    assert GRPOConfig(**base, loss_level="token").objective == "dapo"
+    assert GRPOConfig(**base, loss_type="cispo", loss_level="token").objective == "cispo"
+    for bad, match in (
+        (dict(loss_type="ppo"), "loss_type 'ppo'"),
+        (dict(loss_type="dr_grpo"), "give max_new_tokens"),
+        (dict(loss_type="gspo", loss_level="token"), "drop loss_level token"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            GRPOConfig(**base, **bad)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("loss_type", ["bnpo", "dr_grpo", "gspo", "cispo"])
+def test_train_run_trains_with_each_new_loss_type(loss_type, sample_workspace, tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from typer.testing import CliRunner
+
+    import data_schemas as ds
+    from train.cli import app
+    from train.data import from_workspace
+
+    rows = from_workspace(sample_workspace, "refcoco", "train")[:12]
+    m = tmp_path / "m.parquet"
+    pq.write_table(pa.Table.from_pylist([r.__dict__ for r in rows], schema=ds.MANIFEST), m)
+    args = ["run", "--manifest", str(m), "--model", "tiny", "-w", str(tmp_path), "--run-id", "r"]
+    args += ["--max-steps", "1", "--batch-size", "16", "--micro-batch-size", "8", "--group-size", "4"]
+    args += ["--max-new-tokens", "32", "--lr", "1e-4", "--grad-var-every", "0", "--no-progress"]
+    res = CliRunner().invoke(app, [*args, "--loss-type", loss_type])
+    assert res.exit_code == 0, res.output
+    run = tmp_path / "runs" / "r"
+    assert f'loss_type = "{loss_type}"' in (run / "config.toml").read_text()
+    row = json.loads((run / "metrics.jsonl").read_text().splitlines()[0])
+    assert row["grad_norm"] > 0 and math.isfinite(row["loss"])
+
+
+# ----------------------------------------------------------------------------------------------
+# sampler / trainer mismatch (vLLM rollouts)
+def test_truncated_importance_weights_by_hand():
+    trainer = torch.tensor([[0.0, -1.0, 5.0], [-2.0, -2.0, 0.0]])
+    sampler = torch.tensor([[-2.0, -1.0, 0.0], [-1.0, float("nan"), 0.0]])
+    mask = torch.tensor([[1, 1, 0], [1, 1, 0]], dtype=torch.bool)
+    w, share = sampling_correction(trainer, sampler, mask, cap=3.0)
+    # e^2 = 7.39 capped at 3; e^0 = 1; padding 1; e^-1; a NaN sampler log-prob: no correction
+    assert torch.allclose(w, torch.tensor([[3.0, 1.0, 1.0], [math.exp(-1), 1.0, 1.0]]))
+    assert share == pytest.approx(1 / 4)
+    ws, share_s = sampling_correction(trainer, sampler, mask, cap=3.0, level="sequence")
+    assert ws[:, 0].tolist() == pytest.approx([3.0, math.exp(-1)])  # e^(2 + 0) capped; e^(-1 + 0)
+    assert share_s == pytest.approx(1 / 2)
+
+
+@pytest.mark.parametrize(
+    "level,loss_type,trl_type", [("token", "grpo", "grpo"), ("sequence", "dapo", "dapo")]
+)
+def test_sampling_correction_weighs_the_policy_term_as_trl_does(level, loss_type, trl_type):
+    logp, old, ref, adv, mask = _random_batch(seed=5)
+    sampler = old + 0.4 * torch.randn(old.shape, generator=torch.Generator().manual_seed(1))
+    w, share = sampling_correction(old, sampler, mask, cap=2.0, level=level)
+    assert 0 < share < 1  # the cap bites
+    mine_lp = logp.clone().requires_grad_(True)
+    ours = grpo_loss(mine_lp, old, ref, adv, mask, beta=0.04, loss_type=loss_type, is_ratio=w)
+    ours.loss.backward()
+    trl_lp = logp.clone().requires_grad_(True)
+    theirs, _ = trl_loss(
+        trl_lp, old, ref, adv, mask, loss_type=trl_type, beta=0.04, eps_low=0.2, eps_high=0.2, is_ratio=w
+    )
+    theirs.backward()
+    assert ours.loss.item() == pytest.approx(theirs.item(), rel=1e-6, abs=1e-7)
+    assert torch.allclose(mine_lp.grad, trl_lp.grad, rtol=1e-5, atol=1e-7)

@@ -63,24 +63,29 @@ def test_rerun_changes_nothing(sample_ws):
     assert snapshot(sample_ws) == before
 
 
-def test_score_stage_under_torchrun_scores_as_one_process(sample_workspace, tmp_path, monkeypatch):
-    """`make curate`'s score stage with two scorer processes (what an idle 2-core CPU gets): the same
-    run ids and the same scores, answer for answer, as the one-process stage."""
+def test_score_runs_under_torchrun_score_as_one_process(sample_workspace, tmp_path, monkeypatch):
+    """`make curate`'s scorer with two processes (what an idle 2-core CPU gets), over two score runs
+    in a row as `make curate` scores five: the same run ids and scores, answer for answer, as one
+    process (the second run starts only once the first is folded: DuckDB's one writer)."""
+    from curate.score import ScoreConfig
+
     quiet = Console(file=open(os.devnull, "w"))
+    configs = [
+        ScoreConfig(model="tiny", n_samples=2, dataset=d, limit=12) for d in ("coda", "bdd100k", "refcoco")
+    ]
     got = {}
-    for procs in ("2", "1"):
-        ws = Workspace(tmp_path / procs)
+    for procs in (2, 1):
+        ws = Workspace(tmp_path / str(procs))
         ws.root.mkdir()
         shutil.copy2(sample_workspace.db_path, ws.db_path)  # converted, never scored
-        monkeypatch.setenv("CURATE_SCORE_PROCS", procs)
-        assert curation.score_processes("fake") == int(procs)
-        (run_id,) = curation.score_stage(ws, quiet, "fake")
+        runs = curation.score_all(ws, quiet, "tiny", configs, procs)
         with duckdb.connect(str(ws.db_path), read_only=True) as con:
             got[procs] = (
-                run_id,
+                runs,
                 con.execute(
-                    "SELECT sample_id, iou_mean, iou_var, p_sem, s_diff FROM scores WHERE run_id = ? ORDER BY 1",
-                    [run_id],
+                    "SELECT run_id, sample_id, iou_mean, iou_var, p_sem, s_diff FROM scores ORDER BY 1, 2"
                 ).fetchall(),
             )
-    assert got["2"] == got["1"] and len(got["2"][1]) > 1000
+    assert got[2] == got[1] and len(got[2][0]) == 3 and len(got[2][1]) == 36
+    monkeypatch.setenv("CURATE_SCORE_PROCS", "2")
+    assert curation.score_processes("base") == 2  # the override; without it, idle cores decide

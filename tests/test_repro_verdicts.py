@@ -82,7 +82,12 @@ def test_arms_must_share_their_samples():
 def _eval_file(path, ious, extra=()):
     """An evaluation's per-sample file as train eval writes it: driving test samples, then others."""
     samples = [
-        {"sample_id": f"s{i:03d}", "dataset": "coda" if i % 2 else "bdd100k", "split": "test", "task": "ground"}
+        {
+            "sample_id": f"s{i:03d}",
+            "dataset": "coda" if i % 2 else "bdd100k",
+            "split": "test",
+            "task": "ground",
+        }
         | {"iou": float(v), "ok": True}
         for i, v in enumerate(ious)
     ]

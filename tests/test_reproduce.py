@@ -325,6 +325,10 @@ def test_summary_has_exactly_the_tracked_keys():
         "auroc_h_diff_test_failure",
         "auroc_noise_s_diff",
         "auroc_noise_h_diff",
+        "auroc_noise_label_quality",
+        "auroc_noise_cleanlab",
+        "noise_filter_precision",
+        "noise_filter_recall",
     }
     assert s["claim_b"]["curriculum_driving_miou"] == 0.25 and s["claim_b"]["random_driving_miou"] is None
     assert s["claim_c"]["auroc_h_diff_test_failure"] is None
@@ -366,8 +370,19 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
     # the paper's order: the grounding checkpoint scored the driving data and started every run
     assert res["curation"]["scorer"].endswith("runs/grounding/model")
     assert res["settings"]["grounding_steps"] == QUICK.grounding_steps
-    assert len(res["predictive"]["runs"]) == len([m for m in METHODS if m not in ("sft", "oracle")])
-    for csv in ("claim_a", "claim_b", "claim_c", "claim_c_noise_kinds", "sweep_lr", "sweep_beta"):
+    assert len(res["predictive"]["runs"]) == len([m for m in METHODS if m not in ("sft", "oracle", "online")])
+    assert "online-s0" in res["runs"] and "vs curriculum" in report  # the online-difficulty arm
+    c = json.loads((work / "summary.json").read_text())["claim_c"]
+    assert "label_quality" in report and c["auroc_noise_label_quality"] is not None
+    for csv in (
+        "claim_a",
+        "claim_b",
+        "claim_c",
+        "claim_c_noise_kinds",
+        "claim_c_label_errors",
+        "sweep_lr",
+        "sweep_beta",
+    ):
         assert pl.read_csv(out / "tables" / f"{csv}.csv").height >= 2
     # the plans: driving rows only, the drop-all-wrong one never holds more rows than the curriculum
     plans = res["curation"]["manifests"]

@@ -18,11 +18,11 @@ from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 import data_schemas as ds
+from core.difficulty import DIFFICULTIES, DifficultyWeights, s_diff_frame
 from core.models.fake import FakeBackend
 from core.rewards import label_agrees
 from core.workspace import Workspace
 from curate.cli import app
-from curate.difficulty import DIFFICULTIES, DifficultyWeights, s_diff_frame
 from curate.score import Run, ScoreConfig, run_score
 from curate.tier import TierConfig, run_tier
 

@@ -1,7 +1,8 @@
 """`train run`'s checkpoints: ``<run>/checkpoints/step-N/`` with the model (safetensors),
 processor, optimizer, step, sampler state, each process's RNG and any rollout batch still in use;
-written to a temporary folder renamed into place, the oldest beyond ``keep`` removed. Also the
-seeding and RNG state of a run."""
+written to a temporary folder renamed into place, the oldest beyond ``keep`` removed. Under FSDP
+the model and optimizer are accelerate's sharded ``state/`` instead (torch.distributed.checkpoint,
+every process its shards; train/distributed.py). Also the seeding and RNG state of a run."""
 
 from __future__ import annotations
 
@@ -15,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from train import distributed
 
 STATE = "trainer_state.json"
 
@@ -77,16 +80,22 @@ def save_checkpoint(
     if buffer is not None:
         torch.save(buffer, tmp / f"buffer-{rank}.pt")
     acc.wait_for_everyone()
+    sharded = distributed.is_fsdp(acc)
+    if sharded:
+        distributed.save_state(acc, tmp)  # every process writes its shards
     if acc.is_main_process:
-        acc.unwrap_model(model).save_pretrained(tmp / "model", safe_serialization=True)
-        processor.save_pretrained(tmp / "model")
-        torch.save(opt.state_dict(), tmp / "optimizer.pt")
+        if not sharded:
+            acc.unwrap_model(model).save_pretrained(tmp / "model", safe_serialization=True)
+            processor.save_pretrained(tmp / "model")
+            torch.save(opt.state_dict(), tmp / "optimizer.pt")
         state = {
             "step": step,
             "sampler": sampler.state(),
             "world_size": acc.num_processes,
             "saved_at": datetime.now(UTC).isoformat(timespec="seconds"),
         }
+        if sharded:
+            state["sharded"] = True
         (tmp / STATE).write_text(json.dumps(state))
         shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
@@ -97,15 +106,22 @@ def save_checkpoint(
 
 
 def load_checkpoint(acc, ckpt: Path, opt, sampler, device) -> tuple[int, list[dict] | None]:
-    """Restore the optimizer, sampler and this process's RNG; (step, its rollout buffer's states
-    or None)."""
+    """Restore the optimizer (under FSDP: the model's and optimizer's shards), sampler and this
+    process's RNG; (step, its rollout buffer's states or None)."""
     state = json.loads((ckpt / STATE).read_text())
     if state["world_size"] != acc.num_processes:
         raise ValueError(
             f"{ckpt} was written by {state['world_size']} processes; resume it with as many "
             f"(this run has {acc.num_processes})"
         )
-    opt.load_state_dict(torch.load(ckpt / "optimizer.pt", map_location=device, weights_only=True))
+    sharded = distributed.is_fsdp(acc)
+    if bool(state.get("sharded")) != sharded:
+        how = "sharded (FSDP)" if state.get("sharded") else "unsharded (DDP or one process)"
+        raise ValueError(f"{ckpt} is {how}: resume it under the accelerate config that wrote it")
+    if sharded:
+        distributed.load_state(acc, ckpt)  # before the RNG below: accelerate restores its own too
+    else:
+        opt.load_state_dict(torch.load(ckpt / "optimizer.pt", map_location=device, weights_only=True))
     sampler.load_state(state["sampler"])
     set_rng_state(json.loads((ckpt / f"rng-{acc.process_index}.json").read_text()))
     buf_path = ckpt / f"buffer-{acc.process_index}.pt"
@@ -126,7 +142,13 @@ def start_run_files(run_dir: Path, config: str, curriculum: dict, resumed_at: in
 
 
 def save_final(acc, model, processor, folder: Path) -> None:
-    """The final policy as a normal model folder (safetensors and processor)."""
+    """The final policy as a normal model folder (safetensors and processor), written by process 0;
+    every process calls it (under FSDP the shards are gathered first)."""
+    if distributed.is_fsdp(acc):
+        distributed.save_full_model(acc, model, processor, folder)
+        return
+    if not acc.is_main_process:
+        return
     shutil.rmtree(folder, ignore_errors=True)
     acc.unwrap_model(model).save_pretrained(folder, safe_serialization=True)
     processor.save_pretrained(folder)

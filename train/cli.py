@@ -5,6 +5,7 @@ The recipes (torch, transformers) are imported in their command, so that `train 
 
 from __future__ import annotations
 
+import os
 from datetime import datetime
 from pathlib import Path
 from typing import Annotated
@@ -106,6 +107,8 @@ def sft(
     ws = Workspace(workspace)
     if sum(x is not None and x != [] for x in (manifest, plan, dataset)) != 1:
         fail("give --plan plan.json, --manifest FILE (repeatable) or --dataset D [--split S] (one of them)")
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and run_id is None and out is None:
+        fail("under several processes name the run with --run-id (each would pick its own timestamp)")
     folder = None
     try:
         if dataset is not None:
@@ -127,7 +130,8 @@ def sft(
         if out is None and run_id is None and folder is not None and not any(folder.iterdir()):
             folder.rmdir()  # the new run failed before writing anything: leave no empty folder
         fail(os_error(e) if isinstance(e, OSError) else str(e))
-    console.print(f"run {folder.name}: saved {path}")
+    if int(os.environ.get("RANK", "0")) == 0:  # under a launcher, process 0 reports
+        console.print(f"run {folder.name}: saved {path}")
 
 
 @app.command()
@@ -184,6 +188,12 @@ def run(
     loss_level: Annotated[
         str | None, typer.Option(help="Loss averaging: sequence or token (default sequence).")
     ] = None,
+    loss_type: Annotated[
+        str | None,
+        typer.Option(
+            help="grpo, bnpo, dapo, dr_grpo, gspo or cispo (docs/training.md; default: --loss-level's)."
+        ),
+    ] = None,
     iou_weight: Annotated[
         float | None, typer.Option(help="Reward weight alpha of IoU (default 1.0).")
     ] = None,
@@ -198,6 +208,17 @@ def run(
         typer.Option(help="Steps between policy-gradient variance estimates; 0: never (default 10)."),
     ] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of sampling and data order (default 0).")] = None,
+    curriculum: Annotated[
+        str | None,
+        typer.Option(
+            help="offline: the manifests' tiers (default); online: re-tier from the run's own groups, "
+            "defer groups without signal, quarantine label suspects (docs/training.md)."
+        ),
+    ] = None,
+    retier_every: Annotated[
+        int | None,
+        typer.Option(help="--curriculum online: also re-tier every N steps (default 0: stage starts)."),
+    ] = None,
     stop_at: Annotated[
         int | None, typer.Option(help="End this invocation after step N (checkpointed); --resume continues.")
     ] = None,
@@ -231,11 +252,14 @@ def run(
         epsilon_high=epsilon_high,
         num_iterations=num_iterations,
         loss_level=loss_level,
+        loss_type=loss_type,
         iou_weight=iou_weight,
         format_weight=format_weight,
         checkpoint_every=checkpoint_every,
         seed=seed,
         grad_var_every=grad_var_every,
+        curriculum=curriculum,
+        retier_every=retier_every,
         trust_remote_code=trust_remote_code,
         runs_dir=str(ws.root / "runs"),
     )

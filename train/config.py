@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from core import config
-from train.losses import LEVELS
+from train.losses import AGGREGATION, LEVELS, LOSS_TYPES
 
 
 @dataclass(frozen=True)
@@ -52,6 +52,8 @@ class GRPOConfig:
     epsilon_high: float | None = None  # None: symmetric clip
     num_iterations: int = 1
     loss_level: str = "sequence"  # or "token"
+    # grpo, bnpo, dapo, dr_grpo, gspo, cispo (train/losses.py); None: loss_level's (grpo / dapo)
+    loss_type: str | None = None
     scale_rewards: bool = True  # divide by the group std (False: only centre, as Dr. GRPO)
     # bookkeeping
     seed: int = 0
@@ -60,6 +62,15 @@ class GRPOConfig:
     log_every: int = 10
     grad_var_every: int = 10  # steps between policy-gradient variance estimates (0: never)
     precision: str = "auto"  # auto: bf16 autocast on CUDA, fp32 on CPU; or "fp32", "bf16"
+    # the run's record and its online difficulty (train/online.py, docs/training.md "Online difficulty")
+    record_rollouts: bool = True  # every trained group into workspace table train_rollouts
+    curriculum: str = "offline"  # offline: the manifests' tiers; online: re-tiered from the run's groups
+    retier_every: int = 0  # online: also re-tier every N steps (0: at stage boundaries only)
+    online_ema: float = 0.5  # weight of the newest group in a sample's online statistics
+    hysteresis: float = 0.05  # S_diff margin past a tier cut before a sample changes tier
+    defer_after: int = 1  # online: groups in a row without signal before a sample is deferred
+    defer_steps: int = 20  # online: steps a deferred sample sits out
+    defer_cap: int = 3  # online: deferrals in a row at most; then it is drawn again as usual
 
     def __post_init__(self):
         p = []
@@ -96,6 +107,24 @@ class GRPOConfig:
             p.append("beta must be >= 0 and the epsilons > 0")
         if self.loss_level not in LEVELS:
             p.append(f"loss_level must be one of {', '.join(LEVELS)}")
+        if self.loss_type is not None and self.loss_type not in LOSS_TYPES:
+            p.append(f"loss_type {self.loss_type!r}: choose one of {', '.join(LOSS_TYPES)}")
+        elif (
+            self.loss_type is not None
+            and self.loss_level == "token"
+            and AGGREGATION[self.loss_type] != "token"
+        ):
+            p.append(f"loss_type {self.loss_type} sets its own averaging: drop loss_level token")
+        if self.loss_type == "dr_grpo" and self.max_new_tokens is None:
+            p.append("loss_type dr_grpo divides by a constant answer length: give max_new_tokens")
+        if self.curriculum not in ("offline", "online"):
+            p.append(f"curriculum {self.curriculum!r}: choose offline or online")
+        if self.curriculum == "online" and not self.record_rollouts:
+            p.append("curriculum online needs record_rollouts (the state is what the groups recorded)")
+        if self.retier_every < 0 or self.defer_after < 1 or self.defer_steps < 1 or self.defer_cap < 0:
+            p.append("retier_every must be >= 0, defer_after and defer_steps >= 1, defer_cap >= 0")
+        if not 0 < self.online_ema <= 1 or self.hysteresis < 0:
+            p.append("online_ema must lie in (0, 1] and hysteresis be >= 0")
         if self.precision not in ("auto", "fp32", "bf16"):
             p.append("precision must be auto, fp32 or bf16")
         if not self.temperature > 0:
@@ -107,6 +136,11 @@ class GRPOConfig:
             )
         if p:
             raise ValueError("; ".join(p))
+
+    @property
+    def objective(self) -> str:
+        """The loss type the run trains with (``loss_type``, or ``loss_level``'s grpo / dapo)."""
+        return self.loss_type or ("grpo" if self.loss_level == "sequence" else "dapo")
 
     @property
     def prompts_per_step(self) -> int:

@@ -29,9 +29,11 @@ autocast (pure bf16 weights would round away the paper's 5e-7 updates: bf16 has 
 mantissa). The reference model is never updated; it is loaded and run exactly like the policy
 (float32 weights, the same autocast), so that the KL at step 0, with identical weights, is 0.
 
-Deliberately left out: vLLM generation, LoRA, gradient checkpointing, sequence packing, entropy
-bonuses and the other loss variants of TRL (DAPO-style token averaging and the higher upper clip
-are here, as options).
+Sharded (FSDP2, with optional activation checkpointing) under ``accelerate launch --config_file
+configs/accelerate/fsdp.yaml``: train/distributed.py, the call sites marked ``distributed.``.
+Loss variants (grpo, bnpo, dapo, dr_grpo, gspo, cispo): ``--loss-type``, train/losses.py.
+
+Deliberately left out: vLLM generation, LoRA, sequence packing, entropy bonuses.
 """
 
 from __future__ import annotations
@@ -51,7 +53,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from accelerate import Accelerator
 from accelerate.utils import broadcast_object_list
 from transformers.utils import logging as hf_logging
 
@@ -63,12 +64,13 @@ from core.models.protocol import BackendError
 from core.models.sampling import prefix_logprobs, sample
 from core.rewards import score_answer
 from core.samples import gt_boxes, requests_for
-from train import losses
+from train import distributed, losses
 from train.checkpoint import checkpoints, load_checkpoint, save_checkpoint, save_final, start_run_files
 from train.config import GRPOConfig, config_toml
-from train.curriculum import Curriculum, CurriculumSampler, load_curriculum
+from train.curriculum import Curriculum, load_curriculum
 from train.data import Example
 from train.metrics import policy_gradient_variance, progress_bar, step_metrics, summary_line
+from train.online import OnlineSampler, Recorder
 from train.plots import plot_metrics
 
 
@@ -88,6 +90,8 @@ class RolloutBatch:
     rewards, iou, fmt: [B, G] float32 (reward is NaN for an unscorable answer)
     advantages: [B*G] float32; zero_spread: [B] bool (set by the loop, from the rewards)
     ref_logp:  [B*G, T] reference log-probs (None when beta = 0)
+    mean_logp: [B*G] the sampling policy's mean token log-prob (raw, as scoring records)
+    answers:   B*G (text, core.rewards.Scored), for the run's record (not checkpointed)
     old_logp:  [B*G, T] the sampling policy's log-probs, filled by the first update when reused
     inputs:    the processor batch (not checkpointed: rebuilt from the examples)
     """
@@ -103,6 +107,8 @@ class RolloutBatch:
     zero_spread: torch.Tensor | None = None
     ref_logp: torch.Tensor | None = None
     old_logp: torch.Tensor | None = None
+    mean_logp: torch.Tensor | None = None
+    answers: list | None = field(default=None, repr=False)
     inputs: Any = field(default=None, repr=False)
 
     _TENSORS = (
@@ -116,6 +122,7 @@ class RolloutBatch:
         "zero_spread",
         "ref_logp",
         "old_logp",
+        "mean_logp",
     )
 
     def state(self) -> dict:
@@ -153,6 +160,8 @@ class RolloutBatch:
                     iou=cut(self.iou, True),
                     fmt=cut(self.fmt, True),
                     ref_logp=cut(self.ref_logp),
+                    mean_logp=cut(self.mean_logp),
+                    answers=self.answers[rows] if self.answers is not None else None,
                     inputs=prepare(examples),
                 )
             )
@@ -172,31 +181,44 @@ def generation_seed(seed: int, step: int, index: int) -> int:
 
 
 def score_group(
-    backend, example: Example, token_rows: list[list[int]], finished: list[bool], input_size, cfg
+    backend,
+    example: Example,
+    token_rows: list[list[int]],
+    finished: list[bool],
+    input_size,
+    cfg,
+    answers=None,
 ):
-    """Rewards, IoU and format of one prompt's answers, with the function scoring uses."""
+    """Rewards, IoU and format of one prompt's answers, with the function scoring uses;
+    ``answers``: a list each answer's (text, Scored) is appended to (the run's record)."""
     to_pixels = backend.adapter.pixel_mapper((example.width, example.height), input_size)
     gt = gt_boxes(example.boxes)
     out = []
     for ids, fin in zip(token_rows, finished, strict=True):
+        text = backend.decode(ids, fin)
         s = score_answer(
-            backend.decode(ids, fin),
+            text,
             gt,
             example.width,
             example.height,
             to_pixels=to_pixels,
             alpha=cfg.iou_weight,
             beta=cfg.format_weight,
+            category=example.category,  # for label_ok only: the reward does not read it
+            prompt_text=example.prompt_text,
         )
         out.append((s.reward, s.iou, s.format))
+        if answers is not None:
+            answers.append((text, s))
     return out
 
 
 def rollout(
-    backend, ref_model, examples: list[Example], step: int, first_index: int, cfg, autocast
+    backend, ref_model, examples: list[Example], step: int, first_index: int, cfg, autocast, policy=None
 ) -> RolloutBatch:
-    """Sample G answers per prompt from the policy and score them (the reference's log-probs too)."""
-    model, device, g = backend.model, backend.device, cfg.group_size
+    """Sample G answers per prompt from the policy and score them (the reference's log-probs too).
+    ``policy``: the model to sample with (default ``backend.model``; under FSDP its gathered view)."""
+    model, device, g = backend.model if policy is None else policy, backend.device, cfg.group_size
     requests = requests_for(examples)
     inputs, sizes = backend.prepare(requests)
     budget = batch_budget(backend, requests, cfg.max_new_tokens)  # enough for every prompt's targets
@@ -220,8 +242,9 @@ def rollout(
         )
     model.train()
     ids, fin = roll.token_lists(), roll.finished.tolist()
+    answers: list = []
     scored = [
-        score_group(backend, ex, ids[b * g : (b + 1) * g], fin[b * g : (b + 1) * g], sizes[b], cfg)
+        score_group(backend, ex, ids[b * g : (b + 1) * g], fin[b * g : (b + 1) * g], sizes[b], cfg, answers)
         for b, ex in enumerate(examples)
     ]
     stats = torch.tensor(scored, dtype=torch.float32)  # [B, G, 3]: reward, IoU, format
@@ -240,6 +263,8 @@ def rollout(
         iou=stats[..., 1].to(device),
         fmt=stats[..., 2].to(device),
         ref_logp=ref_logp,
+        mean_logp=roll.mean_logprobs(),
+        answers=answers,
         inputs=inputs,
     )
 
@@ -263,13 +288,18 @@ def collect(acc, backend, ref_model, prompts: list[Example], step: int, cfg, aut
         return backend.prepare(requests_for(examples))[0]
 
     out, failure = [], None
-    for i in range(0, per_rank, per_roll):
-        try:
-            batch = rollout(backend, ref_model, mine[i : i + per_roll], step, first + i, cfg, autocast)
-        except (RuntimeError, ValueError) as e:  # e.g. NaN probabilities in torch.multinomial
-            failure = f"step {step + 1} batch {i // per_roll + 1}: rollout failed: {_line(e)}"
-            break
-        out.extend(batch.split(cfg.prompts_per_micro, cfg.group_size, prepare))
+    ref = distributed.view(acc, ref_model)
+    # under FSDP the whole weights for the rollout: decoding then needs no collectives
+    with distributed.gathered(acc, backend.model) as policy:
+        for i in range(0, per_rank, per_roll):
+            try:
+                batch = rollout(
+                    backend, ref, mine[i : i + per_roll], step, first + i, cfg, autocast, policy=policy
+                )
+            except (RuntimeError, ValueError) as e:  # e.g. NaN probabilities in torch.multinomial
+                failure = f"step {step + 1} batch {i // per_roll + 1}: rollout failed: {_line(e)}"
+                break
+            out.extend(batch.split(cfg.prompts_per_micro, cfg.group_size, prepare))
     if _agree(acc, failure is not None):
         raise TrainingError(failure or f"step {step + 1}: a rollout failed on another process")
     return out
@@ -284,7 +314,7 @@ def batch_loss(
     (``losses.grpo_loss``: its sum / the whole batch's count). Log-probs are those of the
     distribution that sampled: logits / temperature, like the reference's."""
     with autocast():
-        logp = prefix_logprobs(
+        logp = distributed.policy_logprobs(
             model, batch.inputs, batch.tokens, batch.mask, cfg.group_size, call, temperature=cfg.temperature
         )  # [B*G, T]
     if cfg.num_iterations > 1 and batch.old_logp is None:
@@ -302,6 +332,8 @@ def batch_loss(
         level=cfg.loss_level,
         normaliser=normaliser,
         kl_ratio=cfg.kl_ratio,
+        loss_type=cfg.objective,
+        max_len=cfg.max_new_tokens,
     )
 
 
@@ -318,7 +350,10 @@ def accumulate(acc, wrapped, bare, buffer: list[RolloutBatch], step: int, cfg, a
     would mix that micro-batch's gradient with the other processes' before it could be measured.
     """
     world = acc.num_processes
-    count = float(sum(losses.masked_sum_and_count(b.mask.float(), b.mask, cfg.loss_level)[1] for b in buffer))
+    level = losses.AGGREGATION[cfg.objective]
+    count = float(
+        sum(losses.masked_sum_and_count(b.mask.float(), b.mask, level, cfg.max_new_tokens)[1] for b in buffer)
+    )
     if world > 1:
         count = float(acc.reduce(torch.tensor([count], device=acc.device), reduction="sum").item())
     normaliser = count / world  # DDP averages the processes' gradients: undo its division
@@ -329,7 +364,11 @@ def accumulate(acc, wrapped, bare, buffer: list[RolloutBatch], step: int, cfg, a
     for m, batch in enumerate(buffer):
         sync = m == len(buffer) - 1 and not measure
         with contextlib.nullcontext() if sync else acc.no_sync(wrapped):
-            out = batch_loss(bare, batch, cfg, normaliser, autocast, call=wrapped)
+            # bnpo: each micro-batch's own token mean (TRL's "local batch"), averaged over them
+            local = max(int(batch.mask.sum()), 1) * len(buffer) if cfg.objective == "bnpo" else normaliser
+            out = batch_loss(
+                distributed.view(acc, bare), batch, cfg, local, autocast, call=distributed.view(acc, wrapped)
+            )
             bad = not bool(torch.isfinite(out.loss))
             if _agree(acc, bad):
                 where = f"batch {m + 1}" if bad else "a batch of another process"
@@ -385,7 +424,7 @@ def train_grpo(
     # printed on every backward otherwise.
     warnings.filterwarnings("ignore", message="Grad strides do not match bucket view strides")
     # cpu= when there is no GPU: `accelerate launch --multi_gpu` then runs gloo processes on CPU.
-    acc = Accelerator(cpu=not torch.cuda.is_available())
+    acc = distributed.make_accelerator()  # FSDP when the accelerate config says so (train/distributed.py)
     rank, world, main = acc.process_index, acc.num_processes, acc.is_main_process
     say = log if main else (lambda *_: None)
     per_micro = cfg.prompts_per_micro
@@ -420,7 +459,9 @@ def train_grpo(
     # one way to load both: dtype "auto" would give the reference bfloat16 weights on CUDA, and a
     # KL that is not 0 at step 0 although the weights are the same
     kw = dict(trust_remote_code=cfg.trust_remote_code, device=str(device), dtype="float32")
-    backend = load_backend(str(latest / "model") if latest is not None else cfg.model, **kw)
+    # a sharded (FSDP) checkpoint has no model folder: the start model, then its shards are loaded
+    saved = latest / "model" if latest is not None else None
+    backend = load_backend(str(saved) if saved is not None and saved.is_dir() else cfg.model, **kw)
     if not isinstance(backend, TransformersBackend):
         raise BackendError("train run needs a transformers model (the fake backend cannot be trained)")
     ref_model = None
@@ -433,8 +474,11 @@ def train_grpo(
         betas=(cfg.adam_beta1, cfg.adam_beta2),
         weight_decay=cfg.weight_decay,
     )
-    wrapped = acc.prepare(bare)  # DDP under `accelerate launch`, the model itself otherwise
-    sampler = CurriculumSampler(curriculum, cfg.seed)
+    # DDP under `accelerate launch`, FSDP2 (model and optimizer sharded) under its config, the
+    # model itself otherwise; the reference sharded like the policy under FSDP
+    wrapped, opt = distributed.prepare(acc, bare, opt)
+    ref_model = distributed.prepare_frozen(acc, ref_model) if ref_model is not None else None
+    sampler = OnlineSampler(curriculum, cfg)  # --curriculum offline: CurriculumSampler's draws
 
     # ---- state: fresh, or the checkpoint's
     torch.manual_seed(cfg.seed + rank)
@@ -448,6 +492,7 @@ def train_grpo(
     if main:
         start_run_files(run_dir, config_toml(cfg), curriculum.describe(), start if resume else None)
     acc.wait_for_everyone()
+    record = Recorder(run_dir, cfg, acc, sampler, start, resume=latest is not None)  # train_rollouts
     for note in curriculum.notes:
         say(f"note: {note}")
 
@@ -472,6 +517,7 @@ def train_grpo(
                     buffer = collect(acc, backend, ref_model, prompts, step, cfg, autocast)
                     for b in buffer:
                         set_advantages(b, cfg)  # within each group: (r - mean) / (std + eps)
+                    record.step(step + 1, buffer)  # the groups as data; the online state updated
                 for b in buffer:
                     if b.inputs is None:  # restored from a checkpoint: rebuild the processor batch
                         b.inputs, _ = backend.prepare(requests_for(b.examples))
@@ -479,6 +525,7 @@ def train_grpo(
 
                 # loss -> backward -> clipped AdamW step
                 measure = cfg.grad_var_every > 0 and (step + 1) % cfg.grad_var_every == 0
+                measure = measure and not distributed.is_fsdp(acc)  # not measured under FSDP
                 outs, loss, unit_sq = accumulate(acc, wrapped, bare, buffer, step, cfg, autocast, measure)
                 grad_norm = float(acc.clip_grad_norm_(bare.parameters(), cfg.max_grad_norm))
                 grad_var = policy_gradient_variance(acc, unit_sq, len(buffer), grad_norm)
@@ -530,6 +577,7 @@ def train_grpo(
                         states,
                         cfg.keep_checkpoints,
                     )
+                    record.fold(step + 1, config_toml(cfg), say)  # the record, queryable in `curate sql`
     except TrainingError as e:
         kept = checkpoints(run_dir)
         raise TrainingError(
@@ -540,9 +588,10 @@ def train_grpo(
             metrics.close()
 
     # ---- the end: the final policy as a model folder, and the curves
-    if end == cfg.max_steps and end > start and main:
-        save_final(acc, wrapped, backend.processor, run_dir / "model")
-        plot_metrics(run_dir / "metrics.jsonl", run_dir / "plots")
+    if end == cfg.max_steps and end > start:
+        save_final(acc, wrapped, backend.processor, run_dir / "model")  # every process (FSDP gathers)
+        if main:
+            plot_metrics(run_dir / "metrics.jsonl", run_dir / "plots")
     if end == start:
         say(f"run {run_dir.name} is at step {start} of {cfg.max_steps}: nothing to do")
     acc.wait_for_everyone()

@@ -21,6 +21,16 @@ TRL 1.16 on identical tensors): ``std`` is the sample standard deviation (Bessel
 token mean, then the mean over completions) and token-level is ``"bnpo"`` / ``"dapo"`` (one mean
 over every token of the batch, so long answers weigh more).
 
+Loss types (``LOSS_TYPES``, TRL's ``loss_type`` names; ``gspo`` is TRL's ``importance_sampling_level=
+"sequence"`` with ``loss_type="grpo"``), each a ratio and an aggregation (``AGGREGATION``):
+
+    grpo     token ratio, clipped; each completion's token mean, then the mean over completions
+    bnpo     token ratio, clipped; token mean of each micro-batch (then the mean over micro-batches)
+    dapo     token ratio, clipped; token mean over the whole step (every micro-batch and process)
+    dr_grpo  token ratio, clipped; token sum / (completions x max_len), max_len a constant
+    gspo     w_i = exp(mean_t(logp_it - old_it)) one ratio per completion, clipped; as grpo
+    cispo    -sg(min(ratio_it, cap)) * A_i * logp_it: the weight clipped, never the gradient; as dapo
+
 Edge cases, decided once here:
 - A NaN reward marks an unscorable answer: it is left out of its group's mean and std and gets
   advantage 0, so it never moves the baseline of its siblings.
@@ -42,7 +52,19 @@ import torch.distributed as dist
 
 from core.rewards import no_spread  # the zero-spread rule, shared with `curate tier`'s no-signal filter
 
-LEVELS = ("sequence", "token")
+LEVELS = ("sequence", "token")  # the averaging `--loss-level` chooses (grpo and dapo)
+LOSS_TYPES = ("grpo", "bnpo", "dapo", "dr_grpo", "gspo", "cispo")
+# how each loss type averages its per-token terms: "sequence", "token", or "fixed" (a constant
+# denominator, completions x max_len); bnpo is "token" taken per micro-batch (``normaliser``)
+AGGREGATION = {
+    "grpo": "sequence",
+    "gspo": "sequence",
+    "bnpo": "token",
+    "dapo": "token",
+    "cispo": "token",
+    "dr_grpo": "fixed",
+}
+CISPO_CAP = 5.0  # cispo's cap on the weight when epsilon_high is not given (TRL's recommended value)
 ADV_EPS = 1e-4  # TRL's epsilon in (r - mean) / (std + eps)
 
 
@@ -79,14 +101,34 @@ def clipped_policy_terms(
     Returns (pg [N, T], ratio [N, T], clipped [N, T] bool). ``clipped`` marks tokens whose gradient
     the clip removes: ratio below 1 - eps_low with A < 0, or above 1 + eps_high with A > 0.
     """
+    ratio = torch.exp(logp - old_logp)  # [N, T]
+    pg, active = clipped_surrogate(ratio, advantages, eps_low, eps_high)
+    return pg, ratio, active
+
+
+def clipped_surrogate(
+    ratio: torch.Tensor, advantages: torch.Tensor, eps_low: float, eps_high: float | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """-min(ratio * A, clip(ratio, 1 - eps_low, 1 + eps_high) * A) and where the clip is active.
+
+    ratio: [N, T] (one per token) or [N, 1] (one per completion, GSPO); advantages: [N].
+    """
     hi = eps_low if eps_high is None else eps_high
     adv = advantages[:, None]  # [N, 1]
-    ratio = torch.exp(logp - old_logp)  # [N, T]
-    unclipped = ratio * adv  # [N, T]
-    clipped_obj = torch.clamp(ratio, 1 - eps_low, 1 + hi) * adv  # [N, T]
-    pg = -torch.minimum(unclipped, clipped_obj)  # [N, T]
-    active = ((ratio < 1 - eps_low) & (adv < 0)) | ((ratio > 1 + hi) & (adv > 0))  # [N, T]
-    return pg, ratio, active
+    unclipped = ratio * adv
+    clipped_obj = torch.clamp(ratio, 1 - eps_low, 1 + hi) * adv
+    pg = -torch.minimum(unclipped, clipped_obj)
+    active = ((ratio < 1 - eps_low) & (adv < 0)) | ((ratio > 1 + hi) & (adv > 0))
+    return pg, active
+
+
+def sequence_log_ratio(logp: torch.Tensor, old_logp: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """GSPO's log importance weight per completion: the mean over its real tokens of logp - old.
+
+    logp, old_logp: [N, T]; mask: [N, T] bool -> [N, 1] (0 for an empty completion).
+    """
+    d = torch.where(mask, logp - old_logp, torch.zeros_like(logp))  # [N, T]
+    return d.sum(-1, keepdim=True) / mask.sum(-1, keepdim=True).clamp(min=1)  # [N, 1]
 
 
 def k3_kl(logp: torch.Tensor, ref_logp: torch.Tensor) -> torch.Tensor:
@@ -98,19 +140,26 @@ def k3_kl(logp: torch.Tensor, ref_logp: torch.Tensor) -> torch.Tensor:
     return torch.exp(d) - d - 1
 
 
-def masked_sum_and_count(per_token: torch.Tensor, mask: torch.Tensor, level: str) -> tuple[torch.Tensor, int]:
+def masked_sum_and_count(
+    per_token: torch.Tensor, mask: torch.Tensor, level: str, max_len: int | None = None
+) -> tuple[torch.Tensor, int]:
     """The numerator and denominator of a token- or sequence-level mean.
 
     per_token: [N, T]; mask: [N, T] bool. token: (sum of every real token, number of real tokens);
-    sequence: (sum over rows of each row's token mean, N). Splitting mean into (sum, count) lets a
-    gradient-accumulation loop divide every micro-batch by the count of the whole batch, which makes
-    the accumulated loss exactly the batch's mean whatever the micro-batch sizes.
+    sequence: (sum over rows of each row's token mean, N); fixed (Dr. GRPO): (sum of every real
+    token, N * max_len). Splitting mean into (sum, count) lets a gradient-accumulation loop divide
+    every micro-batch by the count of the whole batch, which makes the accumulated loss exactly the
+    batch's mean whatever the micro-batch sizes.
     """
-    if level not in LEVELS:
-        raise ValueError(f"loss level must be one of {', '.join(LEVELS)}, got {level!r}")
+    if level not in (*LEVELS, "fixed"):
+        raise ValueError(f"loss level must be one of {', '.join(LEVELS)}, fixed; got {level!r}")
     x = torch.where(mask, per_token, torch.zeros_like(per_token))  # [N, T]
     if level == "token":
         return x.sum(), int(mask.sum())
+    if level == "fixed":
+        if max_len is None or max_len < 1:
+            raise ValueError("a fixed-denominator loss (dr_grpo) needs max_len, the longest answer allowed")
+        return x.sum(), int(mask.shape[0]) * int(max_len)
     per_row = x.sum(-1) / mask.sum(-1).clamp(min=1)  # [N]
     return per_row.sum(), int(mask.shape[0])
 
@@ -150,6 +199,9 @@ def grpo_loss(
     level: str = "sequence",
     normaliser: float | None = None,
     kl_ratio: bool = False,
+    loss_type: str | None = None,
+    max_len: int | None = None,
+    is_ratio: torch.Tensor | None = None,
 ) -> LossOut:
     """The GRPO objective on one micro-batch.
 
@@ -158,8 +210,16 @@ def grpo_loss(
     needed only when beta > 0; detached here); advantages: [N]; mask: [N, T] bool. ``normaliser``: the denominator of the
     whole batch (``masked_sum_and_count`` summed over micro-batches and processes); None uses this
     micro-batch's own count, i.e. a plain mean. ``kl_ratio``: see the module docstring. The reported
-    ``kl_sum`` is always the plain k3 sum.
+    ``kl_sum`` is always the plain k3 sum. ``loss_type``: one of ``LOSS_TYPES`` (module docstring);
+    None keeps ``level``'s choice (sequence: grpo, token: dapo). ``max_len``: dr_grpo's constant
+    answer length. For cispo ``eps_high`` is the cap on the weight (``CISPO_CAP`` when None) and
+    ``clipped_sum`` counts the tokens whose weight it caps (A > 0); for gspo a clipped completion
+    counts all its tokens. ``is_ratio``: [N, T] or [N, 1] sampler-mismatch weights
+    (``sampling_correction``) multiplying the policy term, not the KL (TRL's order).
     """
+    kind = loss_type or ("grpo" if level == "sequence" else "dapo")
+    if kind not in LOSS_TYPES:
+        raise ValueError(f"loss type must be one of {', '.join(LOSS_TYPES)}, got {kind!r}")
     if beta and ref_logp is None:
         raise ValueError("beta > 0 needs reference log-probs")
     mask = mask.bool()
@@ -173,13 +233,26 @@ def grpo_loss(
     old_logp = torch.where(mask, old_logp, torch.zeros_like(old_logp))
     if ref_logp is not None:
         ref_logp = torch.where(mask, ref_logp, torch.zeros_like(ref_logp))
-    pg, ratio, active = clipped_policy_terms(logp, old_logp, advantages, eps_low, eps_high)  # [N, T] x3
+    if kind == "gspo":
+        ratio = torch.exp(sequence_log_ratio(logp, old_logp, mask))  # [N, 1]
+    else:
+        ratio = torch.exp(logp - old_logp)  # [N, T]
+    if kind == "cispo":
+        cap = CISPO_CAP if eps_high is None else eps_high
+        weight = torch.clamp(ratio, max=cap).detach()  # [N, T]: the gradient is never clipped away
+        pg = -weight * advantages[:, None] * logp  # [N, T]
+        active = (ratio > cap) & (advantages[:, None] > 0)
+    else:
+        pg, active = clipped_surrogate(ratio, advantages, eps_low, eps_high)  # [N, T] or [N, 1]
+    if is_ratio is not None:
+        pg = pg * is_ratio.detach()  # the sampler's draws reweighted towards the trainer's policy
+    pg, ratio, active = (x.expand_as(logp) for x in (pg, ratio, active))  # [N, T] x3
     per_token = pg  # [N, T]
     kl = None
     if beta:
         kl = k3_kl(logp, ref_logp)  # [N, T]
         per_token = pg + beta * (kl * ratio if kl_ratio else kl)
-    total, count = masked_sum_and_count(per_token, mask, level)
+    total, count = masked_sum_and_count(per_token, mask, AGGREGATION[kind], max_len)
     denom = float(count) if normaliser is None else float(normaliser)
     loss = total / max(denom, 1.0)
     with torch.no_grad():
@@ -193,6 +266,38 @@ def grpo_loss(
         n_tokens=n_tok,
         ratio_max=ratio_max,
     )
+
+
+def sampling_correction(
+    trainer_logp: torch.Tensor,
+    sampler_logp: torch.Tensor,
+    mask: torch.Tensor,
+    cap: float = 3.0,
+    level: str = "token",
+) -> tuple[torch.Tensor, float]:
+    """Truncated importance weights for answers drawn by another engine (vLLM) than the one that
+    scores them: min(exp(trainer - sampler), cap), per token or per answer (the sum of its tokens'
+    log-ratios), as TRL's ``vllm_importance_sampling_mode="token_truncate"`` / ``"sequence_truncate"``.
+
+    trainer_logp, sampler_logp: [N, T] (a NaN sampler log-prob counts as no mismatch); mask [N, T].
+    Returns (weights [N, T] or [N, 1], the share of real tokens (answers) whose weight the cap cut).
+    """
+    if level not in ("token", "sequence"):
+        raise ValueError(f"sampling correction level must be token or sequence, got {level!r}")
+    d = torch.nan_to_num(
+        torch.where(mask, trainer_logp - sampler_logp, torch.zeros_like(trainer_logp)), nan=0.0
+    )
+    if level == "sequence":
+        d = d.sum(-1, keepdim=True)  # [N, 1]
+    raw = torch.exp(d)
+    weights = torch.clamp(raw, max=cap)
+    over = raw > cap
+    if level == "sequence":
+        share = float(over.float().mean()) if over.numel() else 0.0
+    else:
+        n = int(mask.sum())
+        share = float((over & mask).sum()) / n if n else 0.0
+    return weights, share
 
 
 def gradient_variance(

@@ -15,7 +15,12 @@ Writes the run folder (``train sft``: ``<workspace>/runs/sft/<run_id>/``): sft_c
 resolved config), curriculum.json, metrics.jsonl, and last ``model/`` (renamed into place when
 complete: a run with ``model/`` is finished, and is not trained over unless asked).
 
-Deliberately left out: packing, gradient checkpointing, mixed precision on CPU, resuming.
+Several processes (``accelerate launch``, DDP or FSDP2 by its config, train/distributed.py): every
+process draws the same batch and trains on its slice, each slice's token sum divided by the whole
+batch's token count, so the step is the one process's step; the final model is gathered into one
+ordinary folder. One process runs exactly as it always did.
+
+Deliberately left out: packing, mixed precision on CPU, resuming.
 Run: ``train sft --plan workspace/manifests/plan.json --run-id demo`` (or ``--manifest F``).
 """
 
@@ -37,6 +42,7 @@ from core.models.hf import TransformersBackend
 from core.models.sampling import completion_logprobs
 from core.samples import requests_for
 from core.workspace import write_file_atomic
+from train import distributed
 from train.checkpoint import seed_everything
 from train.curriculum import Curriculum, CurriculumSampler, from_examples
 from train.data import Example
@@ -79,12 +85,13 @@ def pad_right(seqs: Sequence[Sequence[int]], pad_id: int) -> tuple[torch.Tensor,
     return ids, mask
 
 
-def sft_loss(backend, batch: list[Example]) -> tuple[torch.Tensor, int]:
-    """Mean negative log-likelihood of the target answer tokens; (loss, n_tokens)."""
+def sft_loss(backend, batch: list[Example], model=None) -> tuple[torch.Tensor, int]:
+    """Mean negative log-likelihood of the target answer tokens; (loss, n_tokens). ``model``: the
+    module to run (default ``backend.model``; several processes: the wrapped one)."""
     inputs, sizes = backend.prepare(requests_for(batch))
     ids, mask = pad_right(answer_tokens(backend, batch, sizes), backend.pad_id)
     ids, mask = ids.to(backend.device), mask.to(backend.device)
-    lp = completion_logprobs(backend.model, inputs, ids, mask, 1)  # [B, T]
+    lp = completion_logprobs(backend.model if model is None else model, inputs, ids, mask, 1)  # [B, T]
     n = int(mask.sum())
     return -(lp * mask).sum() / max(1, n), n
 
@@ -104,8 +111,16 @@ def train_sft(
             f"SFT run {out.name} is finished ({out / 'model'}): pass another --run-id, or --overwrite to train it again"
         )
     seed_everything(cfg.seed)
+    acc = distributed.make_accelerator()
+    multi = acc.num_processes > 1 or distributed.is_fsdp(acc)  # else: the one-process path as before
+    if multi and cfg.batch_size % acc.num_processes:
+        raise ValueError(f"batch size {cfg.batch_size} must split evenly over {acc.num_processes} processes")
+    main = acc.is_main_process
+    if not main:
+        log = lambda *_: None  # noqa: E731 - process 0 reports
     if backend is None:
-        backend = load_backend(cfg.model, trust_remote_code=cfg.trust_remote_code)
+        kw = dict(device=str(acc.device), dtype="float32") if multi else {}
+        backend = load_backend(cfg.model, trust_remote_code=cfg.trust_remote_code, **kw)
     if not isinstance(backend, TransformersBackend):
         raise ValueError("train sft needs a transformers model (not the fake backend)")
     model = backend.model
@@ -113,23 +128,32 @@ def train_sft(
     opt = torch.optim.AdamW(
         [p for p in model.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
     )
-    out.mkdir(parents=True, exist_ok=True)
-    write_file_atomic(out / "sft_config.json", config_json(cfg))
-    write_file_atomic(out / "curriculum.json", json.dumps(curriculum.describe(), indent=2, default=str))
+    call = None
+    if multi:  # DDP or FSDP2 by the accelerate config; the forward goes through the wrapper
+        wrapped, opt = distributed.prepare(acc, model, opt)
+        call = distributed.RootForward(model, wrapped)
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+        write_file_atomic(out / "sft_config.json", config_json(cfg))
+        write_file_atomic(out / "curriculum.json", json.dumps(curriculum.describe(), indent=2, default=str))
     sampler = CurriculumSampler(curriculum, cfg.seed)  # GRPO's: the same seed draws the same rows
-    metrics = open(out / "metrics.jsonl", "w")
+    metrics = open(out / "metrics.jsonl", "w") if main else open(os.devnull, "w")
     t0, ema = time.perf_counter(), None
     for step in range(cfg.steps):
         lr = lr_at(step, cfg.steps, cfg.lr, cfg.warmup)
         for g in opt.param_groups:
             g["lr"] = lr
         stage, _ = curriculum.at(step)
-        loss, n_tok = sft_loss(backend, sampler.draw(step, cfg.batch_size))
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"non-finite SFT loss at step {step}")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        gn = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+        batch = sampler.draw(step, cfg.batch_size)
+        if not multi:
+            loss, n_tok = sft_loss(backend, batch)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"non-finite SFT loss at step {step}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gn = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+        else:
+            loss, n_tok, gn = _sharded_step(acc, backend, call, batch, opt, cfg, step)
         opt.step()
         ema = loss.item() if ema is None else 0.9 * ema + 0.1 * loss.item()
         row = dict(
@@ -147,6 +171,9 @@ def train_sft(
             log(f"step {step + 1}/{cfg.steps} loss {ema:.4f} lr {lr:.2e} {rate:.2f} steps/s")
     metrics.close()
     model.eval()
+    if multi:
+        distributed.save_full_model(acc, model, backend.processor, out / "model")  # gathered, renamed last
+        return out / "model"
     tmp, final = out / "model.tmp", out / "model"
     shutil.rmtree(tmp, ignore_errors=True)
     model.save_pretrained(tmp, safe_serialization=True)
@@ -156,3 +183,21 @@ def train_sft(
     shutil.rmtree(final, ignore_errors=True)  # only with overwrite: a finished run was refused above
     os.replace(tmp, final)  # last: a run with model/ is finished
     return final
+
+
+def _sharded_step(acc, backend, call, batch: list[Example], opt, cfg: SFTConfig, step: int):
+    """This process's slice of the batch: its token sum over the whole batch's token count (times
+    the processes, whose gradients DDP / FSDP average), so the gradient is the one-process step's.
+    (loss of the whole batch, its tokens, grad norm)."""
+    world, rank = acc.num_processes, acc.process_index
+    per = len(batch) // world
+    mean, n_local = sft_loss(backend, batch[rank * per : (rank + 1) * per], model=call)
+    n_all = int(acc.reduce(torch.tensor([n_local], device=acc.device), reduction="sum").item())
+    part = mean * (n_local / max(1, n_all))  # this slice's share of the batch mean
+    loss = float(acc.reduce(part.detach().reshape(1), reduction="sum").item())
+    if not torch.isfinite(torch.tensor(loss)):
+        raise FloatingPointError(f"non-finite SFT loss at step {step}")
+    opt.zero_grad(set_to_none=True)
+    (part * world).backward()
+    gn = acc.clip_grad_norm_(call._model.parameters(), cfg.max_grad_norm)
+    return torch.tensor(loss), n_all, gn

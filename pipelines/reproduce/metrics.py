@@ -258,7 +258,24 @@ def validity(ws: Workspace, truth: pl.DataFrame, run_ids: Sequence[str]) -> dict
     out["share_all_below_0_1"] = float((df["iou_max"] < 0.1).mean()) if df.height else None
     out["filtered"] = {r: int(n) for r, n in df.group_by("filter_reason").len().iter_rows() if r is not None}
     out["rows"] = rows
+    out["label_quality"] = label_noise_claim(ws, truth, run_ids)
     return out
+
+
+def label_noise_claim(ws: Workspace, truth: pl.DataFrame, run_ids: Sequence[str]) -> dict[str, Any]:
+    """Claim (c)'s label-error half on the same G answers: AUROC of label quality, S_diff and
+    cleanlab's object-detection score for corrupted vs clean (overall and per kind), the
+    ``label_noise`` filter's precision and recall, and cleanlab's ``find_label_issues`` at its
+    defaults (``pipelines.label_threshold.noise_measures``). cleanlab is optional (``.[noise]``):
+    without it its entries are absent."""
+    import importlib.util
+
+    from pipelines.label_threshold import answers, noise_measures
+
+    rollouts, samples = answers(ws, run_ids)
+    with_cleanlab = importlib.util.find_spec("cleanlab") is not None
+    measures, _ = noise_measures(rollouts, samples, truth, with_cleanlab=with_cleanlab)
+    return measures
 
 
 def predictive(
@@ -329,13 +346,21 @@ def arm_scores(
 
 def claim_intervals(scores: dict[str, np.ndarray]) -> dict[str, Any]:
     """The pre-registered interval verdicts (``interval_verdicts``) on driving test mIoU: claim (a)
-    curriculum GRPO vs SFT, claim (b) the curriculum vs each of ``CLAIM_B`` (Holm over (b)'s)."""
+    curriculum GRPO vs SFT, claim (b) the curriculum vs each of ``CLAIM_B`` (Holm over (b)'s), and
+    the online curriculum vs the offline one and random mixing (its own Holm family)."""
     have = [m for m in CLAIM_B if m in scores]
     out: dict[str, Any] = {"a": {}, "b": {}}
     if "curriculum" in scores and "sft" in scores:
         out["a"] = interval_verdicts({"sft": (scores["curriculum"], scores["sft"])})
     if "curriculum" in scores and have:
         out["b"] = interval_verdicts({m: (scores["curriculum"], scores[m]) for m in have})
+    # issue 31: does re-estimating difficulty online beat the offline curriculum and random mixing
+    others = [m for m in ("curriculum", "random") if m in scores]
+    out["online"] = (
+        interval_verdicts({m: (scores["online"], scores[m]) for m in others}, words=("better", "worse"))
+        if "online" in scores and others
+        else {}
+    )
     return out
 
 
@@ -469,6 +494,7 @@ def verdicts(
     spread_acc = seed_spread(runs, "refcoco/val", "acc50")
     out: dict[str, Any] = {"seed_spread_driving_miou": spread, "seed_spread_refcoco_val_acc": spread_acc}
     mi = method_table(runs, ("sft", "curriculum", *CLAIM_B, "oracle"), "test", ("driving",), "miou")
+    mi_online = method_table(runs, ("online", "curriculum", "random"), "test", ("driving",), "miou")
     acc = method_table(runs, ("sft", "curriculum"), "test", ("refcoco/val",), "acc50")
     # (a) after the grounding stage, both from its checkpoint on CODA / BDD100K; and the grounding
     # stage itself, GRPO vs SFT from the starting model on the RefCOCO family (one run each)
@@ -500,6 +526,14 @@ def verdicts(
             **_interval(intervals["b"].get(m)),
         }
         for m in CLAIM_B
+    }
+    out["b_online"] = {
+        m: {
+            "online": mi_online["online"]["driving"][:2],
+            "other": mi_online[m]["driving"][:2],
+            **_interval(iv),
+        }
+        for m, iv in (intervals.get("online") or {}).items()
     }
     out["b_oracle"] = {
         m: {
@@ -632,6 +666,7 @@ def summary(
         return [f(x) for x in v["ci"]] if v and v.get("ci") else None
 
     start = (runs.get("grounding", {}).get("test", {}).get("driving") or {}).get("miou")
+    lq = val.get("label_quality") or {}
     model, heur = scorer_rows(val)
     return {
         "generated_at": generated_at,
@@ -668,6 +703,10 @@ def summary(
             "auroc_h_diff_test_failure": f(pred["auroc_h_diff"][0]),
             "auroc_noise_s_diff": f(model["auroc_noise"]),
             "auroc_noise_h_diff": f(heur["auroc_noise"]),
+            "auroc_noise_label_quality": f((lq.get("auroc_noise_label_quality") or {}).get("all")),
+            "auroc_noise_cleanlab": f((lq.get("auroc_noise_cleanlab") or {}).get("all")),
+            "noise_filter_precision": f(lq.get("noise_filter_precision")),
+            "noise_filter_recall": f(lq.get("noise_filter_recall")),
         },
         "cost_minutes": f(cost_minutes),
     }

@@ -55,6 +55,7 @@ METHOD_NAMES = {
     "pass-rate": "GRPO, curriculum by pass-rate tiers",
     "drop-all-wrong": "GRPO, curriculum, all-wrong filter on",
     "oracle": "GRPO, curriculum by true difficulty (control)",
+    "online": "GRPO, curriculum with online difficulty",
 }
 SWEEP_NAMES = {
     "lr": "learning rate",
@@ -98,6 +99,7 @@ def plot_curves(results: dict[str, dict[str, Any]], path: Path) -> Path:
         "heuristic",
         "pass-rate",
         "oracle",
+        "online",
     ):
         runs = [r for n, r in results.items() if n.startswith(f"{meth}-s") and "metrics" in r]
         if not runs:
@@ -223,7 +225,9 @@ def write(
         if "error" not in r and runs[name]["method"] in ("curriculum", *CLAIM_B) and "test" in r["evals"]
     }
     pred = predictive(ws, truth, curation["score_runs"]["test"], claim_b_evals)
-    vd = verdicts(runs, val, pred, claim_intervals(arm_scores(results, ("curriculum", "sft", *CLAIM_B))))
+    vd = verdicts(
+        runs, val, pred, claim_intervals(arm_scores(results, ("curriculum", "sft", "online", *CLAIM_B)))
+    )
     spread = vd["seed_spread_driving_miou"]
     sweeps = sweep_table(runs, settings)
     md: list[str] = []
@@ -379,6 +383,7 @@ def _claim_b(md: list[str], out: Path, runs: dict, vd: dict) -> None:
         "pass-rate",
         "drop-all-wrong",
         "oracle",
+        "online",
     )
     groups = ("coda/test", "bdd100k/test", "driving", "driving/easy", "driving/medium", "driving/hard")
     mt = method_table(runs, methods, "test", groups, "miou")
@@ -422,6 +427,18 @@ def _claim_b(md: list[str], out: Path, runs: dict, vd: dict) -> None:
         )
         + ".\n"
     )
+    bn = vd.get("b_online") or {}
+    if bn:
+        md.append(
+            "Online difficulty (issue 31: the curriculum's plan, each slot filled from tiers re-estimated "
+            "from the run's own groups, `train run --curriculum online`), at the same compute; its own "
+            "Holm family: "
+            + "; ".join(
+                f"vs {m}: {fmt_ms(*bn[m]['online'])} vs {fmt_ms(*bn[m]['other'])}, {_ci(bn[m])}**{bn[m]['verdict']}**"
+                for m in bn
+            )
+            + ".\n"
+        )
     bo = vd["b_oracle"]
     md.append(
         "Control: the curriculum with its tiers cut from the benchmark's true difficulty (same rows, same "
@@ -494,6 +511,7 @@ def _claim_c(md: list[str], out: Path, settings: dict, val: dict, pred: dict, vd
         [[r["scorer"], *(_f(r.get(f"spearman_r_{f}")) for f in facs)] for r in val["rows"][:2]],
     )
     _noise_kinds(md, out, val)
+    _label_errors(md, out, val.get("label_quality") or {})
     fl = val["flag"]
     md.append(
         f"The `label_noise` filter flagged {fl['flagged']} samples, {fl['true_positives']} of them corrupted "
@@ -671,3 +689,36 @@ def _training_table(md: list[str], out: Path, runs: dict, methods: tuple) -> Non
         )
         rows.append([METHOD_NAMES[m], *(fmt_ms(*mean_std([c.get(k) for c in cs]), pct=False) for k in keys)])
     _table(md, out, "training", head, rows)
+
+
+def _label_errors(md: list[str], out: Path, lq: dict) -> None:
+    """Label quality (curate/label_quality.py) beside S_diff and cleanlab, on the same answers."""
+    if not lq:
+        return
+    kinds = ("all", "shift", "rescale", "swap", "lost")
+    md.append(
+        "Label errors from the same G answers: AUROC for corrupted vs clean of `label_quality` (the "
+        "confident consensus of the answers against the annotation; lower = likelier wrong), of S_diff, "
+        "and of cleanlab's object-detection label quality score fed the same answers as predictions "
+        "(`curate noise --cleanlab`; absent where cleanlab is not installed).\n"
+    )
+    names = (
+        ("label_quality", "auroc_noise_label_quality"),
+        ("S_diff", "auroc_noise_s_diff"),
+        ("cleanlab", "auroc_noise_cleanlab"),
+    )
+    rows = [[name, *(_f((lq.get(key) or {}).get(k)) for k in kinds)] for name, key in names if key in lq]
+    _table(md, out, "claim_c_label_errors", ["score", *(f"AUROC {k}" for k in kinds)], rows)
+    fl, cl = lq.get("noise_filter") or {}, lq.get("cleanlab_find_label_issues")
+    md.append(
+        f"The `label_noise` filter ({lq.get('filter')}) flags {fl.get('flagged')} samples: precision "
+        f"{_f(lq.get('noise_filter_precision'))}, recall {_f(lq.get('noise_filter_recall'))} (targets: "
+        "precision >= 0.5 at recall >= 0.3)"
+        + (
+            f"; cleanlab's `find_label_issues` at its defaults flags {cl.get('flagged')}: precision "
+            f"{_f(cl.get('precision'))}, recall {_f(cl.get('recall'))}"
+            if cl
+            else ""
+        )
+        + ".\n"
+    )

@@ -89,7 +89,10 @@ SCHEDULES = ("curriculum", "random", "easy-only", "hard-only", "full")
 # trains on fewer rows: that is the filter)
 ALTERNATIVES = ("heuristic", "pass-rate", "oracle", "drop-all-wrong")
 ORACLE = "oracle"
-METHODS = ("sft", *SCHEDULES, *ALTERNATIVES)
+# the curriculum's plan with online difficulty (`train run --curriculum online`, train/online.py):
+# the same stages and mix, each slot filled from the tiers re-estimated from the run's own groups
+ONLINE = "online"
+METHODS = ("sft", *SCHEDULES, *ALTERNATIVES, ONLINE)
 MAIN_ARMS = ("curriculum", "random", "sft")  # claims (a) and (b) rest on these: Settings.main_seeds
 GROUNDING_RUN, GROUNDING_SFT = "grounding", "grounding-sft"
 TEST_SETS = (
@@ -291,7 +294,7 @@ def _retiered(ws: Workspace, mcfg: ManifestConfig, how: str, truth: pl.DataFrame
         stats = pl.from_arrow(
             con.sql(
                 "SELECT t.sample_id, p.n_answers, p.parsed_share, t.iou_min, t.consensus, t.confidence, "
-                "t.reward_std, s.iou_max, p.pass_rate FROM tiers t JOIN scores s USING (run_id, sample_id) "
+                "t.reward_std, s.iou_max, s.label_quality, p.pass_rate FROM tiers t JOIN scores s USING (run_id, sample_id) "
                 "JOIN (SELECT run_id, sample_id, count(*) AS n_answers, avg(parsed_ok::DOUBLE) AS parsed_share, "
                 "avg((coalesce(iou, 0) >= 0.5)::DOUBLE) AS pass_rate FROM rollouts "
                 "WHERE run_id IN (SELECT unnest($runs)) GROUP BY ALL) p "
@@ -400,6 +403,9 @@ def jobs(s: Settings) -> list[Job]:
                 continue
             evals = ("test", "val") if meth == "curriculum" and seed == first else ("test",)
             out.append(Job(f"{meth}-s{seed}", "grpo", meth, seed, evals=evals))
+        if seed in s.seeds:  # re-tiered as often as the plan recomposes its mix (curate's recompose_every)
+            online = {"curriculum": "online", "retier_every": max(1, s.steps // 9), "record_rollouts": True}
+            out.append(Job(f"{ONLINE}-s{seed}", "grpo", "curriculum", seed, online))
     default = {"lr": s.lr, "iou_weight": s.iou_weight, "beta": s.beta, "stages": s.stages}
     for knob, values in s.sweeps.items():
         for v in values:
@@ -489,7 +495,10 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
             )
             model_dir = train_sft(schedule, cfg, log=log, overwrite=True)  # a rerun trains the job again
         else:
-            knobs = {"lr": s.lr, "iou_weight": s.iou_weight, "beta": s.beta, **job.overrides}
+            # the workspace's train_rollouts table is kept by the online arm only: many runs at a time
+            # would take turns at the database's one writer for rows no report reads
+            knobs = {"lr": s.lr, "iou_weight": s.iou_weight, "beta": s.beta, "record_rollouts": False}
+            knobs |= job.overrides
             cfg = load_config(
                 None,
                 model=_start(work, s, job),

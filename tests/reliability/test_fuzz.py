@@ -18,12 +18,12 @@ import polars as pl
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from core.difficulty import s_diff_frame
 from core.models.adapters import get_adapter
 from core.rewards import iou_matrix, match_iou, parse_answer, sanitize, score_answer
 from curate.convert.cctsdb import ImageIndex, read_voc_file
 from curate.convert.core import Collector
 from curate.convert.vlmr1 import extract_expression, parse_box
-from curate.difficulty import s_diff_frame
 from curate.safe_pickle import BadPickleError, UnsafePickleError, safe_loads
 from train.grpo import score_group
 
@@ -210,7 +210,7 @@ answer_text = (
 )
 def test_grpo_rewards_are_finite_and_in_range_for_any_answer(texts, family, w, h, alpha, beta, gt):
     backend = _Decoder(texts, get_adapter(family))
-    example = SimpleNamespace(width=w, height=h, boxes=gt)
+    example = SimpleNamespace(width=w, height=h, boxes=gt, category=None, prompt_text="")
     cfg = SimpleNamespace(iou_weight=alpha, format_weight=beta)
     rows = [[i, 99] for i in range(len(texts))]
     out = score_group(backend, example, rows, [True] * len(texts), (w, h), cfg)

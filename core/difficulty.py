@@ -1,5 +1,8 @@
 """Per-sample difficulty from G scored answers: the paper's S_diff = D(P_sem, V, mean IoU).
 
+Shared by `curate score` (offline, over a score run's rollouts) and `train run` (online, over each
+group GRPO trains on: train/online.py), so that both compute S_diff by the same definitions.
+
 For one sample with G answers k = 1..G:
 
     iou_k        matched IoU of answer k against the annotation (0 for an unusable answer)
@@ -116,6 +119,30 @@ def get_difficulty(name: str) -> Difficulty:
 def formulas(name: str, weights: DifficultyWeights) -> dict:
     """What a score run records of how its S_diff was computed (``score_runs.formulas``)."""
     return {**weights.as_dict(), "difficulty": name, "s_diff": get_difficulty(name).formula}
+
+
+def group_stats(
+    iou,
+    parsed_ok,
+    label_ok,
+    mean_logprob,
+    weights: DifficultyWeights = DifficultyWeights(),
+    difficulty: str = DEFAULT,
+) -> dict[str, float]:
+    """The statistics of one group of G answers (arrays of length G), by ``s_diff_frame``'s
+    definitions: iou_mean, iou_var, iou_max, format_rate, p_sem, s_diff. ``mean_logprob`` NaN or
+    None counts as probability 1, as there."""
+    frame = pl.DataFrame(
+        {
+            "sample_id": ["x"] * len(iou),
+            "iou": pl.Series(list(iou), dtype=pl.Float64),
+            "parsed_ok": pl.Series(list(parsed_ok), dtype=pl.Boolean),
+            "label_ok": pl.Series(list(label_ok), dtype=pl.Boolean),
+            "mean_logprob": pl.Series(list(mean_logprob), dtype=pl.Float64, strict=False),
+        }
+    )
+    row = s_diff_frame(frame, weights, difficulty).row(0, named=True)
+    return {k: float(row[k]) for k in ("iou_mean", "iou_var", "iou_max", "format_rate", "p_sem", "s_diff")}
 
 
 def s_diff_frame(
