@@ -152,27 +152,20 @@ def score_configs(model: str) -> tuple[list[ScoreConfig], str]:
     return [ScoreConfig(model=model, n_samples=8)], note
 
 
-def score_processes(model: str) -> int:
-    """Scorer processes for ``model``: one per idle core for an embedded model on a CPU-only machine
-    (one thread each: two 1-thread processes score the base model's small matrices faster than one
-    2-thread process, bench/bench_curate_score.py), else one. ``CURATE_SCORE_PROCS`` overrides."""
-    if os.environ.get("CURATE_SCORE_PROCS"):
+def score_processes() -> int:
+    """Scorer processes: ``CURATE_SCORE_PROCS`` (torchrun, one thread each) when set,
+    else one. One is the default because on this project's 2-vCPU machine two 1-thread processes
+    scored the make curate runs at 0.79x the speed of one 2-thread process (bench/bench_curate_score.py:
+    the two vCPUs give about 1.1x of one core, and each process loads the model and starts gloo)."""
+    if os.environ.get("CURATE_SCORE_PROCS") and not os.environ.get("WORLD_SIZE"):
         return max(1, int(os.environ["CURATE_SCORE_PROCS"]))
-    if model not in ("base", "tiny") or os.environ.get("WORLD_SIZE"):
-        return 1
-    import torch
-
-    if torch.cuda.is_available():
-        return 1
-    return max(
-        1, min(len(os.sched_getaffinity(0)), 4, round(len(os.sched_getaffinity(0)) - os.getloadavg()[0]))
-    )
+    return 1
 
 
 def score_stage(ws: Workspace, console: Console, model: str) -> list[str]:
     """Score runs for the pipeline; returns their ids."""
     configs, note = score_configs(model)
-    n_procs = score_processes(model)
+    n_procs = score_processes()
     procs = f", {n_procs} processes" if n_procs > 1 else ""
     console.print(f"scoring with {note}{procs}", highlight=False, soft_wrap=True)
     return score_all(ws, console, model, configs, n_procs)

@@ -87,5 +87,6 @@ def test_score_runs_under_torchrun_score_as_one_process(sample_workspace, tmp_pa
                 ).fetchall(),
             )
     assert got[2] == got[1] and len(got[2][0]) == 3 and len(got[2][1]) == 36
+    assert curation.score_processes() == 1  # the default: one process (bench_curate_score)
     monkeypatch.setenv("CURATE_SCORE_PROCS", "2")
-    assert curation.score_processes("base") == 2  # the override; without it, idle cores decide
+    assert curation.score_processes() == 2
