@@ -31,6 +31,17 @@ A = [0.0, 0.0, 10.0, 10.0]  # the annotation of most samples below
 RIGHT = [5.0, 0.0, 15.0, 10.0]  # where the object "really" is: IoU with A = 50 / 150 = 1/3
 
 
+def _need_cleanlab() -> None:
+    """cleanlab is the optional extra (and the dev extra): skipped without it, except in CI."""
+    import importlib.util
+    import os
+
+    if importlib.util.find_spec("cleanlab") is None:
+        if os.environ.get("CI") == "true":
+            pytest.fail("cleanlab is missing under CI=true: the dev extra installs it")
+        pytest.skip("cleanlab is the optional extra: pip install '.[noise]'")
+
+
 def answers(boxes, k=G):
     return [np.array([b], dtype=np.float64) for b in boxes] if boxes else [np.zeros((0, 4))] * k
 
@@ -322,7 +333,7 @@ def test_curate_noise_puts_cleanlab_beside_it(oracle_world, monkeypatch):
     res = CliRunner().invoke(app, ["noise", "-w", str(ws.root), "--cleanlab"])
     assert res.exit_code == 1 and "pip install '.[noise]'" in res.output and "Traceback" not in res.output
     monkeypatch.undo()
-    pytest.importorskip("cleanlab", reason="cleanlab is the optional extra: pip install '.[noise]'")
+    _need_cleanlab()
     res = CliRunner().invoke(app, ["noise", "-w", str(ws.root), "--cleanlab", "--limit", "3"])
     assert res.exit_code == 0, res.output
     assert "cleanlab find_label_issues:" in res.output and "Spearman of the two scores" in res.output
@@ -369,7 +380,7 @@ def test_cleanlab_inputs_follow_its_format():
 
 @pytest.mark.slow
 def test_cleanlab_comparison_on_a_small_fixed_set():
-    pytest.importorskip("cleanlab", reason="cleanlab is the optional extra: pip install '.[noise]'")
+    _need_cleanlab()
     groups = {f"clean{i}": ([A] * G, 0.0, True) for i in range(6)}
     groups |= {"shifted": ([RIGHT] * G, 0.0, True), "relabelled": ([A] * G, 0.0, False)}
     ro = _rollouts(groups)
