@@ -91,8 +91,8 @@ $(VLLM_STAMP):
 	python3 -m venv $(VLLM_VENV)
 	$(VLLM_VENV)/bin/python -m pip install --quiet --no-compile "$(VLLM_SPEC)"
 	$(VLLM_VENV)/bin/python -m pip uninstall --quiet --yes torchaudio torchcodec
-	$(VLLM_VENV)/bin/python core/models/vllm_engine.py patch-torchvision
-	$(VLLM_VENV)/bin/python core/models/vllm_engine.py check
+	$(VLLM_VENV)/bin/python core/models/vllm_worker.py patch-torchvision
+	$(VLLM_VENV)/bin/python core/models/vllm_worker.py check
 	touch $(VLLM_STAMP)
 
 clean:
