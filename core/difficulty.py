@@ -1,51 +1,11 @@
-"""Per-sample difficulty from G scored answers: the paper's S_diff = D(P_sem, V, mean IoU).
+"""Per-sample difficulty from G scored answers: the paper's S_diff = D(P_sem, V, mean IoU), and the
+variants it is compared against (``DIFFICULTIES``: paper, pass-rate, mean-iou).
 
 Shared by `curate score` (offline, over a score run's rollouts) and `train run` (online, over each
-group GRPO trains on: train/online.py), so that both compute S_diff by the same definitions.
-
-For one sample with G answers k = 1..G:
-
-    iou_k        matched IoU of answer k against the annotation (0 for an unusable answer)
-    ok_k         1 if the answer parsed into valid boxes, else 0
-    agree_k      1 if the answer's label agrees with the sample's category (an answer without a
-                 label counts as agreeing: REC answers are often bare boxes), else 0
-    p_k          exp(mean token log-prob of answer k): the model's own per-token answer probability
-
-    iou_mean     = mean_k iou_k
-    iou_var  V   = mean_k (iou_k - iou_mean)^2        (population variance, in [0, 0.25])
-    iou_max      = max_k iou_k
-    format_rate  = mean_k ok_k
-    P_sem        = mean_k p_k ok_k agree_k            (the model's own probability of its well-formed,
-                   label-consistent answers: high only when the answers are valid *and* confident;
-                   the plain share of such answers when no log-probs are available, p_k = 1)
-    miss         = 1 - iou_mean + w_var V             (variance-penalised miss, in [0, 1])
-    S_diff       = (w_iou miss + w_sem (1 - P_sem)) / (w_iou + w_sem)
-
-S_diff lies in [0, 1]; higher is harder. Why this D: the paper names its ingredients (higher
-variance and lower semantic confidence mean more ambiguity; Fig. 2-1 reads difficulty off the mean
-*and* the variance of the IoUs) but not the function. Two orderings must hold:
-
-1. More correct answers never make a sample harder: raising any one answer's IoU lowers S_diff.
-2. At equal mean IoU, answers that disagree more (higher V) make it harder.
-
-A sum of separate mean and variance terms breaks 1: for k of G answers at IoU 1 and the rest at 0,
-V = k/G (1 - k/G) grows with k up to G/2, and with 4V weighted 0.25 against 0.5 (1 - mean) one
-right answer ranked harder than none. In the miss term the variance is a penalty on the mean IoU
-(a mean-variance utility): d miss / d iou_j = (-1 + 2 w_var (iou_j - iou_mean)) / G, negative for
-every answer because iou_j - iou_mean < 1, so 1 holds for any G when 0 <= w_var <= 1/2; 2 holds
-for w_var > 0. The penalty is at most w_var iou_mean (1 - iou_mean) <= 1/8: it orders samples of
-similar mean IoU and never outranks the IoU itself. P_sem enters as a separate term so that, at
-equal IoUs, less confident or less well-formed answers mean a harder sample (and all-wrong samples
-still differ by how sure the model was). Defaults w_iou 0.75, w_var 0.5, w_sem 0.25, recorded in
-the score run.
-
-Other difficulty functions to compare against (``DIFFICULTIES``, ``curate score --difficulty``;
-the one used and its formula are recorded in ``score_runs.difficulty`` / ``formulas`` and in
-``tier_runs``):
-
-    paper        the S_diff above (default)
-    pass-rate    1 - mean_k [iou_k >= 0.5]     (the share of answers that miss at Acc@0.5)
-    mean-iou     1 - iou_mean                   (the mean alone: no variance, no confidence)
+group GRPO trains on: train/online.py), so that both compute S_diff by the same definitions. The
+definitions, the defaults (w_iou 0.75, w_var 0.5, w_sem 0.25) and why this D keeps its two
+orderings are written once, in docs/curation.md ("Difficulty from the G answers");
+tests/test_score.py holds the orderings as property tests.
 """
 
 from __future__ import annotations

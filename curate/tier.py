@@ -1,55 +1,11 @@
 """`curate tier`: difficulty tiers and difficulty-aware filtering over one score run.
 
-Tiers. Within each pool (a dataset, or every sample with ``--pooled``), samples are ordered by
-their difficulty (the model's S_diff with ``--by model``, the heuristic composite h_diff with
-``--by heuristic``; ties by sample id) and cut at quantiles of the *kept* samples: the easiest
-``easy`` share (default 40%) is ``easy``, the hardest ``hard`` share (30%) is ``hard``, the rest
-``medium``. Quantiles are taken over kept samples so the data that reaches the manifests splits
-exactly 40 / 30 / 30; a flagged sample gets the tier its difficulty falls in. ``rank`` is its 1-based
-position in the pool (1 = easiest), over all samples of the pool.
-
-Heuristic difficulty (the paper's ablation scorer: object size, occlusion, expression complexity).
-Each factor becomes a percentile rank in [0, 1] within the pool (average rank for ties;
-``(rank - 1) / (n - 1)``, 0.5 for a pool of one or a value the source does not give):
-
-    r_size = pct_rank(-rel_size)                       smaller targets are harder
-    r_occ  = pct_rank(occlusion)                       share of targets marked occluded; 0.5 if unknown
-    r_expr = pct_rank(expr_tokens + expr_spatial + expr_attr)   longer, relational, attributed text
-    h_diff = (w_size r_size + w_occ r_occ + w_expr r_expr) / (w_size + w_occ + w_expr)
-
-Filters (never silent: a flagged sample stays in ``tiers`` with ``kept = false`` and its
-reason; the first rule that matches wins):
-
-    label_noise       the sample's label quality (``scores.label_quality``, curate/label_quality.py:
-                      the confident consensus of the answers against the annotation) is below
-                      noise_quality, a threshold chosen on a generated world of its own
-                      (``python -m pipelines.label_threshold``, bench/results/label_noise.json).
-                      Score runs folded before label quality was kept (null) fall back to the older
-                      rule: the answers agree with each other (mean pairwise IoU of the parsed
-                      answers >= noise_agree), confidently (mean exp(mean_logprob) >= noise_conf),
-                      at least noise_min_parsed of them parsed, and every one misses the
-                      annotation (max IoU < noise_miss)
-    no_signal_right   no signal, and every answer right: min IoU >= right_iou
-    no_signal_wrong   only with ``drop_all_wrong``: no signal, and every answer wrong (max IoU
-                      < wrong_iou)
-
-All-wrong samples are kept by default: they are the hardest the model meets, what a curriculum's
-last stage is for, and they rank at the hard end by their S_diff (the miss is largest at mean IoU
-0), so they are tiered ``hard`` like any kept sample there (quantiles stay quantiles: where they
-are more than the ``hard`` share, the least hard of them fall in ``medium``, or in ``easy`` where
-nearly every sample of the pool is all-wrong).
-
-"No signal" is what the trainer sees: the answers' GRPO rewards alpha * IoU + beta * format
-(``iou_weight``, ``format_weight``: give ``train run``'s) do not spread by the trainer's own rule,
-``core.rewards.no_spread`` (sample std below ``ZERO_SPREAD`` = 1e-6), under which every
-advantage is 0. Advantages are divided by the group's std, so any spread above that is a signal:
-IoUs of 0.27-0.33, or all-IoU-0 answers of which some fail the format, move the policy. A
-confidently "wrong" group that contradicts a bad label teaches the label's mistake. Without
-log-probs confidence is unknown and nothing is flagged as label noise.
-
-The core (``answer_evidence``, ``tier``) is pure: frames in, frames out. ``run_tiers`` tiers each
-score run the run-selection rule picks (``core.views.select_runs``, the rule every command
-prints), each run whole, and writes ``tiers`` / ``tier_runs`` (a rerun with the same result is a no-op).
+Within each pool (a dataset, or every sample with ``--pooled``) samples are ordered by the model's
+S_diff (``--by model``) or the heuristic h_diff (``--by heuristic``) and cut at quantiles of the
+kept samples (easy 40%, medium, hard 30%). The filters (``label_noise``, ``no_signal_right``,
+``no_signal_wrong``) never drop silently: a flagged sample stays in ``tiers`` with ``kept = false``
+and its reason. The definitions (h_diff's formula, each filter's rule, why all-wrong samples stay,
+what "no signal" means to the trainer) are written once, in docs/curation.md ("curate tier").
 """
 
 from __future__ import annotations

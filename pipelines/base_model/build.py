@@ -1,53 +1,15 @@
-"""Build the embedded base model (``core/models/base/``): an InternVL that sees unseen scenes.
+"""Build the embedded base models (``core/models/base/``, ``core/models/base-refer/``): an InternVL
+that sees unseen scenes, trained on a stream of freshly generated worlds.
 
-    make base-model                      # the four segments below (each resumes where it stopped)
-    python -m pipelines.base_model.build --steps 4000 --seed 0 --from-seed
-    python -m pipelines.base_model.build --steps 9000 --seed 0 --stop 8400 --work build/base-from-4000
-    python -m pipelines.base_model.build --steps 15000 --seed 0 --stop 14000 --work build/base-from-8400
-    python -m pipelines.base_model.build --steps 20000 --seed 0 --cooldown 0.25 --work build/base-from-14000
+    make base-model      # the base's four segments (each resumes where it stopped)
+    make base-refer      # the grounding-only starting model (--corpus refer)
+    python -m pipelines.base_model.build --help    # one option per BaseBuildConfig field
 
-(``--stop``: a segment runs its ``--steps`` schedule only up to the step the next one starts from.)
-
-The embedded ``tiny`` model (1.5M parameters, one 112 px tile, 16 image tokens) memorises its
-corpus; this one is trained to generalise, on a stream of freshly generated worlds that the
-reproduction benchmark, the sample data and every ``curate sample --seed S`` with S < 10,000 never
-use. What it is, and why (measured probes in docs/base-model.md):
-
-- InternVL architecture (``InternVLForConditionalGeneration``, a qwen2 text model), loaded like any
-  checkpoint by ``AutoProcessor`` + ``AutoModelForImageTextToText``;
-- one token per coordinate: every integer 0-1000 is one token, so ``[[x1, y1, x2, y2]]`` costs 4
-  coordinate tokens and the text stays byte for byte InternVL's answer;
-- structure in the initialisation, not in the architecture: 2-D sine-cosine patch position
-  embeddings, and sine-cosine coordinate embeddings (input and output rows), so that neighbouring
-  positions and neighbouring coordinates start out similar;
-- bf16 autocast on a CPU with native bf16 matrix units (AVX-512 BF16 / AMX), fp32 master weights;
-  elsewhere fp32 (``cpu_bf16``: emulated bf16 on an AVX2-only CPU made a step 6x slower);
-- AdamW, linear warm-up, constant learning rate, linear cool-down over the last ``cooldown``
-  share of the steps (the loss keeps falling at a constant rate; a cosine would decay too early);
-- data: world ``w`` (generator seed ``WORLD_SEED0 + w``, benchmark layout: RefCOCO/+/g, CODA,
-  BDD100K, every split, clean labels) is generated and converted when step ``w * world_steps``
-  is reached; batches are drawn uniformly from the last ``pool`` worlds;
-- a held-out curve: every ``eval_every`` steps greedy answers on a fixed draw of samples of a
-  held-out world (``HELDOUT_SEED``) and of the current training world; the best held-out
-  checkpoint is the one kept (stopping on the curve).
-
-The objective (docs/base-model.md, where each part was measured as a probe):
-soft coordinate targets (``--coord-sigma 15``: a Gaussian over the coordinate tokens), the dense
-"what is where" objective on the image tokens (``--aux-weight 1``, ``SceneMaps``, its head dropped
-at save time) and attention supervision (``--route-weight 1``, ``route_loss``: one head per text
-layer taught to look at the target's cells). ``--coord-sigma 0 --aux-weight 0 --route-weight 0``
-is the previous one-hot recipe, which learned to answer from the text alone; ``--sorted-boxes`` and
-``--aux-boxes`` stay probes, off. ``pipelines.base_model.probe`` tells whether a checkpoint reads the
-image.
-
-Resumable: ``<work>/ckpt`` holds the model, optimizer and build state (atomic folder swap); a
-killed build restarts from it. Across sessions the committed ``core/models/base/`` folder
-(weights + ``build.json`` with the step and the curve) is a resume point too: the optimizer's
-moments restart from zero with a short warm-up (``resume_warmup``), and ``build.json`` records
-the continuation as a new segment (the committed base: 4,000 steps, then on to 9,000 from the
-kept step 4,000, then on to 15,000 from the kept step 8,400). A segment whose ``--steps`` the
-committed build has already run past is a no-op; ``--from-seed`` ignores the committed folder
-(only its own ``<work>/ckpt`` is resumed), so the first line rebuilds from the seed.
+What it is, the recipe and why (each part measured as a probe), the segments and the held-out
+curve: docs/base-model.md. Its objectives are in ``objectives.py``, its record (build.json, the
+checkpoints, the command that replays the segments) in ``record.py``. Resumable: ``<work>/ckpt``
+holds the model, optimizer and build state (atomic folder swap); across sessions the committed
+model folder is a resume point too (a fresh optimizer, re-warmed over ``resume_warmup`` steps).
 """
 
 from __future__ import annotations
