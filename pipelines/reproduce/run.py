@@ -440,29 +440,40 @@ def _evaluate(backend, ws: Workspace, s: Settings, which: str, path: Path):
 _NOT_IN_JOB_KEY = ("seeds", "main_seeds", "sweeps")
 
 
-def job_key(work: Path, s: Settings, job: Job) -> str:
+def job_key(work: Path, s: Settings, job: Job, cache: dict | None = None) -> str:
     """What a job's result depends on: the job, the settings, its starting model's fingerprint and
     its manifest folder's bytes. A finished job is reused only while its key is the same; a new
-    base model, a rescored tier or a changed setting reruns it (``train_all``)."""
+    base model, a rescored tier or a changed setting reruns it (``train_all``). ``cache``: the
+    fingerprints and manifest hashes already taken in this pass (many jobs share a start and a plan)."""
+    cache = {} if cache is None else cache
     start = _start(work, s, job)
-    folder = embedded_folder(start) if start in EMBEDDED_HOW else Path(start)
-    h = hashlib.sha256()
-    for f in sorted(p for p in _manifest_dir(work, job.plan).rglob("*") if p.is_file()):
-        data = f.read_bytes()
-        if f.name == "plan.json":  # its content, not when it was written
-            plan = {k: v for k, v in json.loads(data).items() if k != "created_at"}
-            data = json.dumps(plan, sort_keys=True).encode()
-        h.update(f.name.encode() + b"\0" + data)
+    if ("start", start) not in cache:
+        folder = embedded_folder(start) if start in EMBEDDED_HOW else Path(start)
+        cache["start", start] = fingerprint_dir(folder) if folder.is_dir() else start
+    if ("plan", job.plan) not in cache:
+        cache["plan", job.plan] = _manifests_hash(_manifest_dir(work, job.plan))
     key = {
         "job": asdict(job),
         "settings": {k: v for k, v in asdict(s).items() if k not in _NOT_IN_JOB_KEY},
-        "start": fingerprint_dir(folder) if folder.is_dir() else start,
-        "manifests": h.hexdigest(),
+        "start": cache["start", start],
+        "manifests": cache["plan", job.plan],
     }
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
+def _manifests_hash(folder: Path) -> str:
+    """sha256 of a manifest folder's files, plan.json by its content (not when it was written)."""
+    h = hashlib.sha256()
+    for f in sorted(p for p in folder.rglob("*") if p.is_file()):
+        data = f.read_bytes()
+        if f.name == "plan.json":
+            plan = {k: v for k, v in json.loads(data).items() if k != "created_at"}
+            data = json.dumps(plan, sort_keys=True).encode()
+        h.update(f.name.encode() + b"\0" + data)
+    return h.hexdigest()
+
+
+def run_job(job: Job, s: Settings, work: Path, key: str | None = None) -> dict[str, Any]:
     """Train and evaluate one model (in a worker process); the result is also written to
     ``<work>/jobs/<name>.json``, which makes a rerun skip the job."""
     torch.set_num_threads(1)
@@ -478,7 +489,7 @@ def run_job(job: Job, s: Settings, work: Path) -> dict[str, Any]:
             logf.flush()
 
         run_dir = ws.root / "runs" / job.name
-        key, key_file = job_key(work, s, job), work / "jobs" / f"{job.name}.key"
+        key, key_file = key or job_key(work, s, job), work / "jobs" / f"{job.name}.key"
         if run_dir.exists() and (not key_file.is_file() or key_file.read_text() != key):
             shutil.rmtree(run_dir)  # checkpoints of a run with another start, data or config
         write_file_atomic(key_file, key)
@@ -570,11 +581,12 @@ def train_all(
     reused (marked ``reused``), any other runs (again).
     Each finished job records the wall time since the last one under ``phase`` in ``timings.json``,
     so an invocation stopped midway still accounts for the runs it finished."""
-    todo, results = [], {}
+    todo, results, cache = [], {}, {}
+    keys = {job.name: job_key(work, s, job, cache) for job in todo_jobs}
     for job in todo_jobs:
         done = work / "jobs" / f"{job.name}.json"
         prev = json.loads(done.read_text()) if done.exists() else None
-        if prev is not None and prev.get("key") == job_key(work, s, job):
+        if prev is not None and prev.get("key") == keys[job.name]:
             results[job.name] = prev | {"reused": True}
             continue
         if prev is not None:
@@ -596,7 +608,7 @@ def train_all(
         ProcessPoolExecutor(max_workers=n_jobs, mp_context=ctx, max_tasks_per_child=1) as pool,
     ):
         task = bar.add_task("jobs", total=len(todo), last="")
-        futures = {pool.submit(run_job, job, s, work): job for job in todo}
+        futures = {pool.submit(run_job, job, s, work, keys[job.name]): job for job in todo}
         mark = time.perf_counter()
         for fut in as_completed(futures):
             job = futures[fut]
