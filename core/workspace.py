@@ -137,6 +137,16 @@ def _kept(name: str, split: pa.ChunkedArray, splits: list[str]) -> pa.Array:
     return keep
 
 
+def stored_label_quality(con: duckdb.DuckDBPyConnection, alias: str = "sc", issue: bool = True) -> str:
+    """The SELECT terms of ``scores``' label quality (and ``label_issue``): the columns, or nulls
+    where a read-only open meets a database no writer has opened since they were added (a writable
+    open adds them)."""
+    have = {r[0] for r in con.execute("DESCRIBE scores").fetchall()}
+    if "label_quality" in have:
+        return f"{alias}.label_quality" + (f", {alias}.label_issue" if issue else "")
+    return "NULL::DOUBLE AS label_quality" + (", NULL::VARCHAR AS label_issue" if issue else "")
+
+
 def _recreate_derived(con: duckdb.DuckDBPyConnection) -> None:
     """An empty derived table of an older schema is recreated; one holding rows is the user's to drop."""
     for name in DERIVED:

@@ -37,7 +37,7 @@ import pyarrow as pa
 
 from core.errors import CurateError
 from core.views import NoScoreRunError, Selection, select_runs
-from core.workspace import Workspace, write_file_atomic
+from core.workspace import Workspace, stored_label_quality, write_file_atomic
 
 CAP = 48  # cards per page (the random page: CAP // 3 per tier)
 SEED = "gallery-v1"  # the "random" picks: md5(seed || sample_id) order, the same on every run
@@ -249,12 +249,7 @@ def _load_cards(con, picked: list[tuple[str | None, str]]) -> dict[tuple[str | N
         ),
     )
     try:
-        have = {r[0] for r in con.execute("DESCRIBE scores").fetchall()}
-        lq = (  # a database no writer has opened since label quality was kept reads null
-            "sc.label_quality, sc.label_issue"
-            if "label_quality" in have
-            else "NULL::DOUBLE AS label_quality, NULL::VARCHAR AS label_issue"
-        )
+        lq = stored_label_quality(con)
         rel = con.execute(CARDS_SQL.format(label_quality=lq))
         cols = [d[0] for d in rel.description]
         cards: dict[tuple[str | None, str], Card] = {}

@@ -43,6 +43,7 @@ from scipy.optimize import linear_sum_assignment
 from core.errors import CurateError
 from core.rewards import iou_matrix, match_iou
 from core.views import select_runs
+from core.workspace import stored_label_quality
 
 ISSUES = ("location", "label", "missing")
 JOIN_IOU = 0.5  # an answer's box joins a consensus cluster at this IoU (Acc@0.5's threshold)
@@ -318,12 +319,7 @@ def noise_table(
     with ws.connect(read_only=True) as con:
         sel = select_runs(con, run_ids, model)
         sel.register(con)
-        have = {r[0] for r in con.execute("DESCRIBE scores").fetchall()}
-        lq = (
-            "sc.label_quality, sc.label_issue"
-            if "label_quality" in have
-            else ("NULL::DOUBLE AS label_quality, NULL::VARCHAR AS label_issue")
-        )
+        lq = stored_label_quality(con)
         picked = f"""
             SELECT sc.run_id, s.sample_id, s.dataset, s.split, s.task, s.category, s.prompt_text, s.boxes,
                    sc.iou_mean, sc.s_diff, {lq}

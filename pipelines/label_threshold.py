@@ -35,7 +35,7 @@ import typer
 
 from core.cli_options import job_main
 from core.errors import CurateError
-from core.workspace import Workspace, write_file_atomic
+from core.workspace import Workspace, stored_label_quality, write_file_atomic
 from curate.label_quality import cleanlab_scores, label_quality_frame
 from curate.score import ScoreConfig, run_score
 from curate.tier import TierConfig
@@ -104,8 +104,7 @@ def answers(ws: Workspace, runs: Sequence[str]) -> tuple[pl.DataFrame, pl.DataFr
                 params=p,
             ).to_arrow_table()
         )
-        have = {r[0] for r in con.execute("DESCRIBE scores").fetchall()}
-        lq = "sc.label_quality" if "label_quality" in have else "NULL::DOUBLE AS label_quality"
+        lq = stored_label_quality(con, issue=False)
         samples = pl.from_arrow(
             con.sql(
                 f"SELECT s.sample_id, s.dataset, s.task, s.category, s.boxes, sc.s_diff, sc.iou_mean, {lq}, "
