@@ -42,7 +42,7 @@ class _GenerateBackend(TransformersBackend):
 
     nrs = False
 
-    def sample(self, requests, k, gen):
+    def sample(self, requests, n_samples, gen):
         out = []
         for sl in self._chunks(len(requests)):
             chunk = list(requests[sl])
@@ -61,7 +61,7 @@ class _GenerateBackend(TransformersBackend):
             )
             rows = []  # per (prompt b, answer g): (ids, logprobs)
             with torch.no_grad():
-                calls = [dict(num_return_sequences=k)] if self.nrs else [{} for _ in range(k)]
+                calls = [dict(num_return_sequences=n_samples)] if self.nrs else [{} for _ in range(n_samples)]
                 for extra in calls:
                     res = self.model.generate(**inputs, **kw, **extra)
                     new = res.sequences[:, inputs["input_ids"].shape[1] :]
@@ -71,9 +71,11 @@ class _GenerateBackend(TransformersBackend):
             for b in range(len(chunk)):
                 if self.nrs:
                     ids, lps = rows[0]
-                    group_rows.append([(ids[b * k + g], lps[b * k + g]) for g in range(k)])
+                    group_rows.append(
+                        [(ids[b * n_samples + g], lps[b * n_samples + g]) for g in range(n_samples)]
+                    )
                 else:
-                    group_rows.append([(rows[g][0][b], rows[g][1][b]) for g in range(k)])
+                    group_rows.append([(rows[g][0][b], rows[g][1][b]) for g in range(n_samples)])
             for b in range(len(chunk)):
                 group = []
                 for ids, lps in group_rows[b]:

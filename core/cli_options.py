@@ -19,6 +19,18 @@ WorkspaceOpt = Annotated[
 ]
 EngineOpt = Annotated[str, typer.Option(help="transformers, or vllm (its own environment: make vllm-env).")]
 TensorParallelOpt = Annotated[int, typer.Option(help="--engine vllm: GPUs that hold one copy of the model.")]
+# which score run each sample's row comes from: one rule (core.views.select_runs), these options
+RunIdsOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--run-id",
+        help="Score run to read (repeatable; default: per dataset/split the latest finished run of each model).",
+    ),
+]
+ModelOpt = Annotated[
+    str | None,
+    typer.Option("--model", help="Only score runs of this model (when several models scored a split)."),
+]
 
 
 def fail(msg: str, code: int = 1):

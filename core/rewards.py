@@ -43,6 +43,9 @@ Numbers are ASCII decimals: ints or floats, signed, with exponent, any spacing a
 
 Every regex here is linear (no nested quantifiers over the same characters) and every scan moves
 forward, so a parse is linear in the (capped) region length.
+
+Over 500 lines because the accepted answer grammar, the contract ``parse_answer`` implements, is
+written out above it, and parsing, IoU and the reward are defined once for every caller.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The sample gallery of `curate report` and the card of `curate show`: what the scorer saw.
+"""The sample gallery of `curate report` and the card loader of `curate show`: which cards, their pages.
 
 Under ``workspace/reports/``, beside the report's pictures (static files, no server):
 
@@ -8,11 +8,8 @@ Under ``workspace/reports/``, beside the report's pictures (static files, no ser
     gallery-random.html       a random sample (fixed seed) of the kept samples of each tier
     card-<digest>.jpg         a card's thumbnail with its boxes drawn; card-<digest>-full.jpg at full size
 
-A card is the image with the ground-truth boxes (solid green) and the G answers (dashed, one colour
-each, labelled with their IoU) drawn over it, and the sample's numbers. On the label-noise page (and
-on any card whose label quality is below ``curate.tier.NOISE_QUALITY``) the answers' consensus boxes
-(curate/label_quality.py) are drawn too, solid white, beside the annotation, and the card names the
-suspected kind (location, label, missing) with the label quality. Every page holds at most
+What a card shows and how it is drawn is curate/cards.py's; the label-noise page draws the answers'
+consensus boxes and names the suspected kind with the label quality. Every page holds at most
 ``CAP`` cards (48), picked in DuckDB with ``ORDER BY ... LIMIT``: only the picked samples' rows and
 rollouts reach Python, so the cost is the same on a thousand samples or a million. Cards are shown
 by S_diff, hardest first; the filters (dataset, tier, reason, category) are plain JavaScript.
@@ -23,39 +20,21 @@ before and a changed score gets a new file; card files no page uses any more are
 
 from __future__ import annotations
 
-import hashlib
 import html
-import io
-import json
-import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import pyarrow as pa
 
 from core.errors import CurateError
 from core.views import NoScoreRunError, Selection, select_runs
 from core.workspace import Workspace, stored_label_quality, write_file_atomic
+from curate.cards import ANSWER_COLORS, Answer, Card, card_image, digest, fmt, full_width, jpeg
 
 CAP = 48  # cards per page (the random page: CAP // 3 per tier)
 SEED = "gallery-v1"  # the "random" picks: md5(seed || sample_id) order, the same on every run
-STYLE_VERSION = 2  # bump when the drawing changes: every card file is redrawn
 THUMB_WIDTH = 360
-FULL_MIN_WIDTH = 640  # small images are enlarged to this width for the full-size view
-GT_COLOR = (0, 200, 0)
-CONSENSUS_COLOR = (255, 255, 255)
-ANSWER_COLORS = (
-    (230, 25, 75),
-    (67, 99, 216),
-    (245, 130, 49),
-    (145, 30, 180),
-    (66, 212, 244),
-    (240, 50, 230),
-    (255, 225, 25),
-    (154, 99, 36),
-)
 TIERS = ("easy", "medium", "hard")
 
 
@@ -100,66 +79,6 @@ SECTIONS = (
         f"up to {CAP // 3} kept samples of each tier, drawn at random with a fixed seed",
     ),
 )
-
-
-@dataclass(frozen=True)
-class Answer:
-    k: int
-    text: str
-    parsed_ok: bool
-    boxes: list[list[float]]
-    iou: float
-    fail_reason: str | None = None
-    mean_logprob: float | None = None
-    label_ok: bool = True
-
-
-@dataclass
-class Card:
-    sample_id: str
-    dataset: str
-    split: str
-    task: str
-    prompt_text: str
-    category: str | None
-    condition: str
-    image_path: str | None
-    width: int
-    height: int
-    gt_boxes: list[list[float]]
-    run_id: str | None = None  # None: the sample was never scored
-    iou_mean: float | None = None
-    iou_var: float | None = None
-    p_sem: float | None = None
-    s_diff: float | None = None
-    tier: str | None = None  # None: scored, not tiered
-    kept: bool | None = None
-    filter_reason: str | None = None
-    label_quality: float | None = None
-    label_issue: str | None = None  # location / label / missing (curate/label_quality.py)
-    answers: list[Answer] = field(default_factory=list)
-
-    @property
-    def consensus_boxes(self) -> list[list[float]]:
-        """The answers' consensus boxes, drawn where a label issue is suspected (else none)."""
-        from curate.label_quality import answer_weight, consensus
-        from curate.tier import NOISE_QUALITY
-
-        suspect = self.label_quality is not None and self.label_quality < NOISE_QUALITY
-        if self.label_issue is None or not (self.filter_reason == "label_noise" or suspect):
-            return []
-
-        boxes = [np.asarray(a.boxes, dtype=np.float64).reshape(-1, 4) for a in self.answers]
-        w = [answer_weight(a.mean_logprob, a.parsed_ok) for a in self.answers]
-        cons = consensus(boxes, np.array(w), np.array([a.label_ok for a in self.answers]), len(self.answers))
-        return cons.boxes.tolist()
-
-    @property
-    def reason(self) -> str:
-        """The filter value: the flag, 'kept', or 'untiered'."""
-        if self.kept is None:
-            return "untiered"
-        return self.filter_reason or "kept"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -338,214 +257,6 @@ def load_card(
 
 
 # ----------------------------------------------------------------------------------------------
-# drawing (Pillow)
-
-
-def _font(size: int):
-    from PIL import ImageFont
-
-    return ImageFont.load_default(size=size)
-
-
-def _base_image(card: Card, width: int):
-    """The sample's image resized to ``width`` (a grey canvas saying why when it cannot be read)."""
-    from PIL import Image, ImageDraw
-
-    w0, h0 = card.width or 640, card.height or 360
-    size = (width, max(1, round(h0 * width / w0)))
-    try:
-        if not card.image_path:
-            raise OSError("no image row")
-        with Image.open(card.image_path) as im:
-            return im.convert("RGB").resize(size, Image.Resampling.BILINEAR)
-    except (OSError, ValueError) as e:
-        im = Image.new("RGB", size, (90, 90, 90))
-        ImageDraw.Draw(im).text(
-            (8, 8),
-            f"image unreadable: {type(e).__name__}",
-            fill=(255, 255, 255),
-            font=_font(max(10, width // 40)),
-        )
-        return im
-
-
-def _dashed_rect(draw, box, color, width: int, dash: int, phase: int) -> None:
-    """A rectangle outline of dashes, ``width`` pixels thick inside the box (as Pillow's solid one)."""
-    x1, y1, x2, y2 = (round(v) for v in box)
-    w = width
-    # the outline walked clockwise from the top-left corner: (length, run [a, b) -> its rectangle)
-    edges = (
-        (x2 - x1 + 1, lambda a, b: (x1 + a, y1, x1 + b - 1, y1 + w - 1)),
-        (y2 - y1 + 1, lambda a, b: (x2 - w + 1, y1 + a, x2, y1 + b - 1)),
-        (x2 - x1 + 1, lambda a, b: (x2 - b + 1, y2 - w + 1, x2 - a, y2)),
-        (y2 - y1 + 1, lambda a, b: (x1, y2 - b + 1, x1 + w - 1, y2 - a)),
-    )
-    t = phase
-    for length, run in edges:
-        pos = 0
-        while pos < length:
-            end = min(length, pos + dash - t % dash)
-            if (t // dash) % 2 == 0:
-                draw.rectangle(run(pos, end), fill=color)
-            t += end - pos
-            pos = end
-
-
-def draw_boxes(im, card: Card, scale: float, labels: bool = True):
-    """Draw the ground truth (solid green) and each parsed answer (dashed, its own colour, labelled
-    ``k: IoU``) on ``im``, whose pixels are the original image's times ``scale``. Returns ``im``."""
-    from PIL import ImageDraw
-
-    draw = ImageDraw.Draw(im)
-    lw = max(2, round(min(im.size) / 180))
-    font = _font(max(10, min(18, round(im.width / 45))))
-
-    def px(b):  # [x1, y1, x2, y2) in original pixels -> the drawn pixels, inclusive
-        return [
-            b[0] * scale,
-            b[1] * scale,
-            max(b[0] * scale, b[2] * scale - 1),
-            max(b[1] * scale, b[3] * scale - 1),
-        ]
-
-    for b in card.gt_boxes:
-        draw.rectangle(px(b), outline=GT_COLOR, width=lw + 2)  # wider than the dashes: visible under them
-    for b in card.consensus_boxes:  # what the answers agree on, beside the annotation it disputes
-        draw.rectangle(px(b), outline=CONSENSUS_COLOR, width=lw + 1)
-    taken: list[tuple[float, float, float, float]] = []
-    for a in card.answers:
-        color = ANSWER_COLORS[a.k % len(ANSWER_COLORS)]
-        for b in a.boxes:
-            _dashed_rect(draw, px(b), color, lw, dash=3 * lw + 2, phase=a.k * lw)
-        if labels and a.boxes:
-            text = f"{a.k}: {a.iou:.2f}"
-            x1, y1 = px(a.boxes[0])[:2]
-            left, top, right, bottom = draw.textbbox((0, 0), text, font=font)
-            w, h = right - left + 4, bottom - top + 3
-            x, y = min(max(0, x1), im.width - w), y1 - h if y1 - h >= 0 else y1
-            for _ in range(len(card.answers) + 1):  # stack labels that would overlap
-                if not any(x < q[2] and q[0] < x + w and y < q[3] and q[1] < y + h for q in taken):
-                    break
-                y += h
-            taken.append((x, y, x + w, y + h))
-            draw.rectangle([x, y, x + w - 1, y + h - 1], fill=color)
-            dark = sum(color) > 450
-            draw.text(
-                (x + 2 - left, y + 1 - top), text, fill=(0, 0, 0) if dark else (255, 255, 255), font=font
-            )
-    return im
-
-
-def card_image(card: Card, width: int, labels: bool = True):
-    im = _base_image(card, width)
-    return draw_boxes(im, card, width / (card.width or 640), labels)
-
-
-def full_width(card: Card) -> int:
-    return max(card.width or 640, FULL_MIN_WIDTH)
-
-
-def _fmt(v, nd: int = 3) -> str:
-    return "-" if v is None else f"{v:.{nd}f}"
-
-
-def numbers(card: Card) -> list[tuple[str, str]]:
-    """The card's numbers as (label, value) lines: what `curate show` prints and the PNG lists."""
-    return [
-        ("sample", card.sample_id),
-        ("dataset", f"{card.dataset} / {card.split} ({card.task})"),
-        ("condition", card.condition),
-        ("prompt", card.prompt_text),
-        ("category", card.category or "-"),
-        ("score run", card.run_id or "not scored"),
-        ("S_diff", _fmt(card.s_diff)),
-        ("tier", card.tier or "-"),
-        ("filter", card.reason if card.run_id else "-"),
-        ("P_sem", _fmt(card.p_sem)),
-        ("IoU mean", _fmt(card.iou_mean)),
-        ("IoU variance", _fmt(card.iou_var, 4)),
-        ("label quality", _fmt(card.label_quality)),
-        ("label issue", card.label_issue or "-"),
-        ("answers (G)", str(len(card.answers))),
-    ]
-
-
-def answer_line(a: Answer) -> str:
-    if not a.parsed_ok:
-        return f"unparsed ({a.fail_reason or 'no box'})"
-    return f"IoU {a.iou:.3f}, {len(a.boxes)} box{'es' if len(a.boxes) != 1 else ''}"
-
-
-def card_png(card: Card) -> bytes:
-    """`curate show`'s picture: the full-size drawing with a panel of the numbers on its right."""
-    from PIL import Image, ImageDraw
-
-    im = card_image(card, full_width(card))
-    font, small = _font(15), _font(13)
-    lines = numbers(card)
-    panel_w, line_h = 420, 21
-    height = max(im.height, 20 + line_h * (len(lines) + len(card.answers) + 3))
-    out = Image.new("RGB", (im.width + panel_w, height), (255, 255, 255))
-    out.paste(im, (0, 0))
-    d = ImageDraw.Draw(out)
-    x, y = im.width + 14, 10
-
-    def clip(s: str, n: int = 44) -> str:
-        return s if len(s) <= n else s[: n - 1] + "…"
-
-    for label, value in lines:
-        d.text((x, y), label, fill=(90, 90, 90), font=small)
-        d.text((x + 110, y), clip(value, 36), fill=(0, 0, 0), font=font)
-        y += line_h
-    y += 6
-    d.rectangle([x, y + 3, x + 28, y + 15], outline=GT_COLOR, width=3)
-    d.text((x + 36, y), "ground truth", fill=(0, 0, 0), font=small)
-    y += line_h
-    if card.consensus_boxes:
-        d.rectangle([x, y + 3, x + 28, y + 15], outline=(0, 0, 0), width=3)
-        d.text(
-            (x + 36, y),
-            f"consensus of the answers (suspected: {card.label_issue})",
-            fill=(0, 0, 0),
-            font=small,
-        )
-        y += line_h
-    for a in card.answers:
-        c = ANSWER_COLORS[a.k % len(ANSWER_COLORS)]
-        _dashed_rect(d, [x, y + 3, x + 28, y + 15], c, 3, 5, 0)
-        d.text((x + 36, y), clip(f"answer {a.k}: {answer_line(a)}"), fill=(0, 0, 0), font=small)
-        y += line_h
-    buf = io.BytesIO()
-    out.save(buf, format="PNG")
-    return buf.getvalue()
-
-
-def _digest(card: Card) -> str:
-    try:
-        st = os.stat(card.image_path) if card.image_path else None
-        stamp = [st.st_size, st.st_mtime_ns] if st else None
-    except OSError:
-        stamp = None
-    key = [
-        STYLE_VERSION,
-        card.image_path,
-        stamp,
-        card.width,
-        card.height,
-        card.gt_boxes,
-        [(a.k, a.boxes, round(a.iou, 4)) for a in card.answers],
-        [[round(v, 2) for v in b] for b in card.consensus_boxes],
-    ]
-    return hashlib.sha1(json.dumps(key).encode()).hexdigest()[:20]
-
-
-def _jpeg(im) -> bytes:
-    buf = io.BytesIO()
-    im.save(buf, format="JPEG", quality=90)
-    return buf.getvalue()
-
-
-# ----------------------------------------------------------------------------------------------
 # pages
 
 CSS = """
@@ -621,13 +332,13 @@ def _card_html(c: Card, thumb: str, full: str, thumb_size: tuple[int, int]) -> s
         for a in c.answers
     )
     cells = [
-        ("S_diff", _fmt(c.s_diff)),
+        ("S_diff", fmt(c.s_diff)),
         ("tier", c.tier or "-"),
-        ("P_sem", _fmt(c.p_sem)),
-        ("IoU mean", _fmt(c.iou_mean)),
-        ("IoU var", _fmt(c.iou_var, 4)),
+        ("P_sem", fmt(c.p_sem)),
+        ("IoU mean", fmt(c.iou_mean)),
+        ("IoU var", fmt(c.iou_var, 4)),
         ("reason", reason),
-        ("label quality", _fmt(c.label_quality)),
+        ("label quality", fmt(c.label_quality)),
         ("label issue", c.label_issue or "-"),
         ("dataset", f"{c.dataset}/{c.split}"),
         ("condition", c.condition),
@@ -638,13 +349,13 @@ def _card_html(c: Card, thumb: str, full: str, thumb_size: tuple[int, int]) -> s
     )
     cat = c.category or "(none)"
     suspect = (
-        f'<span class="chip flag" title="label quality {_fmt(c.label_quality)}">suspected: {_e(c.label_issue)}</span>'
+        f'<span class="chip flag" title="label quality {fmt(c.label_quality)}">suspected: {_e(c.label_issue)}</span>'
         if c.consensus_boxes
         else ""
     )
     w, h = thumb_size
     return f"""<article class="card" data-dataset="{_e(c.dataset)}" data-tier="{_e(c.tier or "")}" \
-data-reason="{_e(reason)}" data-category="{_e(cat)}" data-sdiff="{_e(_fmt(c.s_diff, 6))}" data-id="{_e(c.sample_id)}">
+data-reason="{_e(reason)}" data-category="{_e(cat)}" data-sdiff="{_e(fmt(c.s_diff, 6))}" data-id="{_e(c.sample_id)}">
 <a href="{_e(full)}" target="_blank"><img src="{_e(thumb)}" width="{w}" height="{h}" alt="sample {_e(c.sample_id)}"></a>
 <div class="prompt">{_e(c.prompt_text)}<span class="chip">{_e(cat)}</span><span class="chip{flag}">{_e(reason)}</span>{suspect}</div>
 <table>{rows}</table>
@@ -741,15 +452,15 @@ def write(ws: Workspace, selection: Selection, out: Path, cap: int = CAP) -> Gal
             key = c.sample_id + "|" + (c.run_id or "")
             if key in images:
                 continue
-            d = _digest(c)
+            d = digest(c)
             thumb, full = f"card-{d}.jpg", f"card-{d}-full.jpg"
             tw = THUMB_WIDTH
             size = (tw, max(1, round((c.height or 360) * tw / (c.width or 640))))
             if not (out / thumb).exists():
-                write_file_atomic(out / thumb, _jpeg(card_image(c, tw, labels=False)))
+                write_file_atomic(out / thumb, jpeg(card_image(c, tw, labels=False)))
                 changed.append(thumb)
             if not (out / full).exists():
-                write_file_atomic(out / full, _jpeg(card_image(c, full_width(c))))
+                write_file_atomic(out / full, jpeg(card_image(c, full_width(c))))
                 changed.append(full)
             images[key] = (thumb, full, size)
     used = {f for t, f, _ in images.values() for f in (t, f)}

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -19,11 +19,12 @@ import numpy as np
 import polars as pl
 
 import data_schemas as ds
+from core.config import config_values
 from core.plan import (
-    FORMULAS,
-    PLAN_VERSION,
     ManifestConfig,
     ManifestError,
+    Plan,
+    Stage,
     block_mix,
     blocks,
     entry_stage,
@@ -60,12 +61,12 @@ def choose_splits(rows: pl.DataFrame, cfg: ManifestConfig) -> tuple[dict[str, st
 
 
 @dataclass
-class Plan:
+class BuiltPlan:
     stages: dict[int, pl.DataFrame]  # stage -> MANIFEST rows
-    plan: dict[str, Any]
+    plan: Plan
 
 
-def build(rows: pl.DataFrame, cfg: ManifestConfig, source: dict[str, Any] | None = None) -> Plan:
+def build(rows: pl.DataFrame, cfg: ManifestConfig, source: dict[str, Any] | None = None) -> BuiltPlan:
     """Stage manifests from tier rows joined with their samples (``MANIFEST`` columns plus kept,
     filter_reason, pool, rank). Pure: no I/O."""
     wanted = set(cfg.datasets) | set(cfg.grounding_datasets)
@@ -96,7 +97,7 @@ def build(rows: pl.DataFrame, cfg: ManifestConfig, source: dict[str, Any] | None
     ranges = stage_ranges(cfg, has_ground)
     blks = blocks(cfg, ranges)
     stages: dict[int, pl.DataFrame] = {}
-    info = []
+    info: list[Stage] = []
     order = ["dataset", "tier", "s_diff", "sample_id"]
     for stage, a, b in ranges:
         if stage == 0:
@@ -106,51 +107,52 @@ def build(rows: pl.DataFrame, cfg: ManifestConfig, source: dict[str, Any] | None
             if cfg.schedule == "curriculum":
                 part = part.filter(pl.col("_entry") <= stage)
         part = part.sort(order)
-        first = next(blk for blk in blks if blk["steps"][0] == a)
-        for blk in blks:
-            if blk["stage"] == stage:
-                empty = {"dataset_share": {}, "easy_share": None, "uniform": True}
-                blk.update(block_mix(part, blk, cfg) if part.height else empty)
+        blks = [block_mix(part, blk, cfg) if blk.stage == stage else blk for blk in blks]
+        first = next(blk for blk in blks if blk.steps[0] == a)
         w = mix_weights(part, first) if part.height else np.zeros(0)
         stages[stage] = part.with_columns(
             pl.lit(stage, pl.Int32).alias("stage"), pl.Series("weight", w, pl.Float64)
         ).select(ds.MANIFEST.names)
-        if part.height == 0:
-            notes.append(f"stage {stage} is empty")
-        elif cfg.schedule == "curriculum" and stage > 0:
-            held = set(part["tier"].unique().to_list())
-            if "easy" not in held:
-                notes.append(f"stage {stage} holds no easy rows: its other rows take the share m(t) too")
-            elif held == {"easy"}:
-                notes.append(f"stage {stage} holds only easy rows: they take the share 1 - m(t) too")
+        notes += _stage_notes(part, stage, cfg)
         info.append(
-            {
-                "stage": stage,
-                "name": "grounding" if stage == 0 else f"curriculum {stage}",
-                "file": f"stage{stage}.parquet",
-                "steps": [a, b],
-                "rows": part.height,
-                "tiers": stage_tiers(cfg, stage),
-                "rows_by_dataset": dict(sorted(part.group_by("dataset").len().iter_rows())),
-                "rows_by_tier": dict(sorted(part.group_by("tier").len().iter_rows())),
-            }
+            Stage(
+                stage=stage,
+                name="grounding" if stage == 0 else f"curriculum {stage}",
+                file=f"stage{stage}.parquet",
+                steps=(a, b),
+                rows=part.height,
+                tiers=tuple(stage_tiers(cfg, stage)),
+                rows_by_dataset=dict(sorted(part.group_by("dataset").len().iter_rows())),
+                rows_by_tier=dict(sorted(part.group_by("tier").len().iter_rows())),
+            )
         )
-    plan = {
-        "plan_version": PLAN_VERSION,
-        "schedule": cfg.schedule,
-        "params": cfg.as_dict(),
-        "total_steps": cfg.total_steps,
-        "recompose_every": cfg.recompose_every,
-        "curriculum_start": ranges[0][2] if ranges[0][0] == 0 else 0,
-        "formulas": FORMULAS,
-        "splits": chosen,
-        "filtered_out": dropped,
-        "stages": info,
-        "blocks": blks,
-        "source": source or {},
-        "notes": notes,
-    }
-    return Plan(stages, plan)
+    plan = Plan(
+        schedule=cfg.schedule,
+        params=cfg,
+        total_steps=cfg.total_steps,
+        recompose_every=cfg.recompose_every,
+        curriculum_start=ranges[0][2] if ranges[0][0] == 0 else 0,
+        stages=tuple(info),
+        blocks=tuple(blks),
+        splits=chosen,
+        filtered_out=dropped,
+        source=source or {},
+        notes=tuple(notes),
+    )
+    return BuiltPlan(stages, plan)
+
+
+def _stage_notes(part: pl.DataFrame, stage: int, cfg: ManifestConfig) -> list[str]:
+    """What the plan says of a stage's rows: empty, or a curriculum stage lacking a kind."""
+    if part.height == 0:
+        return [f"stage {stage} is empty"]
+    if cfg.schedule == "curriculum" and stage > 0:
+        held = set(part["tier"].unique().to_list())
+        if "easy" not in held:
+            return [f"stage {stage} holds no easy rows: its other rows take the share m(t) too"]
+        if held == {"easy"}:
+            return [f"stage {stage} holds only easy rows: they take the share 1 - m(t) too"]
+    return []
 
 
 # ----------------------------------------------------------------------------------------------
@@ -202,7 +204,9 @@ def _load_rows(con, cfg: ManifestConfig) -> tuple[pl.DataFrame, dict[str, Any]]:
 def _jsonable(d: dict) -> dict:
     out = {}
     for k, v in d.items():
-        if k in ("formulas", "params", "flagged_by_reason") and isinstance(v, str):
+        if k == "params" and isinstance(v, str):  # a tier run's resolved config
+            v = config_values(v)
+        elif k in ("formulas", "flagged_by_reason") and isinstance(v, str):
             v = json.loads(v)
         elif hasattr(v, "isoformat"):
             v = v.isoformat()
@@ -213,23 +217,22 @@ def _jsonable(d: dict) -> dict:
 @dataclass
 class ManifestOutcome:
     out_dir: Path
-    plan: dict[str, Any]
+    plan: Plan
     changed: list[str]  # files written (unchanged files are left alone)
 
 
-def write(ws: Workspace, built: Plan) -> ManifestOutcome:
+def write(ws: Workspace, built: BuiltPlan) -> ManifestOutcome:
     """Stage files, then plan.json last (the completion record). A file whose bytes would not
     change is not touched; stage files of an older, longer plan are removed."""
     out = ws.root / "manifests"
     out.mkdir(parents=True, exist_ok=True)
-    changed, staged = [], []
+    changed, staged, digests = [], [], {}
     try:
         for stage, table in built.stages.items():
             path = out / f"stage{stage}.parquet"
             tmp = write_parquet_staged(table.to_arrow(), path, ds.MANIFEST)
-            digest = file_sha256(tmp)
-            next(s for s in built.plan["stages"] if s["stage"] == stage)["sha256"] = digest
-            if path.exists() and file_sha256(path) == digest:
+            digests[stage] = file_sha256(tmp)
+            if path.exists() and file_sha256(path) == digests[stage]:
                 os.unlink(tmp)
             else:
                 staged.append((tmp, path))
@@ -246,14 +249,13 @@ def write(ws: Workspace, built: Plan) -> ManifestOutcome:
             p.unlink()
             changed.append(f"-{p.name}")
     plan_path = out / "plan.json"
-    plan = dict(built.plan)
+    stages = tuple(replace(s, sha256=digests.get(s.stage, s.sha256)) for s in built.plan.stages)
+    plan = replace(built.plan, stages=stages, created_at=None)
     old = json.loads(plan_path.read_text()) if plan_path.exists() else None
-    if old is not None and {k: v for k, v in old.items() if k != "created_at"} == json.loads(
-        json.dumps(plan, sort_keys=True, default=str)
-    ):
-        return ManifestOutcome(out, old, changed)
-    plan["created_at"] = now().isoformat()
-    write_file_atomic(plan_path, json.dumps(plan, indent=2, sort_keys=True, default=str) + "\n")
+    if old is not None and {k: v for k, v in old.items() if k != "created_at"} == json.loads(plan.to_json()):
+        return ManifestOutcome(out, replace(plan, created_at=old.get("created_at")), changed)
+    plan = replace(plan, created_at=now().isoformat())
+    write_file_atomic(plan_path, plan.to_json())
     changed.append("plan.json")
     return ManifestOutcome(out, plan, changed)
 

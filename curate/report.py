@@ -17,16 +17,15 @@ from __future__ import annotations
 
 import html
 import io
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import polars as pl
 
 from core.errors import CurateError
+from core.plan import Plan
 from core.views import Selection, select_runs
 from core.workspace import Workspace, write_file_atomic
 from curate import gallery
@@ -60,7 +59,7 @@ class ReportData:
     selection: Selection
     rows: pl.DataFrame  # one row per tiered sample (ROWS_SQL)
     stages: pl.DataFrame | None  # manifest rows of every stage file, or None
-    plan: dict[str, Any] | None
+    plan: Plan | None  # the manifests' plan.json, if written
 
     @property
     def run_ids(self) -> list[str]:
@@ -86,10 +85,12 @@ def load(ws: Workspace, run_ids: Sequence[str] = (), model: str | None = None) -
         r = untiered[0]
         raise ReportError(f"score run {r} has no model tiers: run `curate tier --run-id {r}` first")
     mdir = ws.root / "manifests"
-    plan = json.loads((mdir / "plan.json").read_text()) if (mdir / "plan.json").exists() else None
+    plan = (
+        Plan.read(mdir / "plan.json") if (mdir / "plan.json").exists() else None
+    )  # checked, as train reads it
     stages = None
     if plan is not None:
-        files = [mdir / s["file"] for s in plan["stages"] if (mdir / s["file"]).exists()]
+        files = [mdir / s.file for s in plan.stages if (mdir / s.file).exists()]
         if files:
             stages = pl.concat(
                 [pl.read_parquet(f, columns=["dataset", "tier", "stage", "weight"]) for f in files]
@@ -285,7 +286,7 @@ def fig_stages(d: ReportData):
     tier_colors = [TIER_COLORS[t] for t in TIER_ORDER]
     stacked(axes[0], "tier", list(TIER_ORDER), tier_colors, lambda g: g.height)
     axes[0].set_ylabel("rows in the stage file")
-    axes[0].set_title(f"Rows per tier ({d.plan['schedule'] if d.plan else ''} schedule)")
+    axes[0].set_title(f"Rows per tier ({d.plan.schedule if d.plan else ''} schedule)")
     axes[0].legend(frameon=False)
     stacked(axes[1], "tier", list(TIER_ORDER), tier_colors, lambda g: g["weight"].sum())
     axes[1].set_title("Sampling share per tier (stage start)")
@@ -356,12 +357,10 @@ def render_html(d: ReportData, images: list[tuple[str, str]], gallery_html: str 
     plan = ""
     if d.plan:
         plan = "<p>Manifests: {} schedule, {} stages, {} steps; from score run(s) {}.</p>".format(
-            html.escape(d.plan["schedule"]),
-            len(d.plan["stages"]),
-            d.plan["total_steps"],
-            html.escape(
-                ", ".join(r.get("run_id", "?") for r in d.plan.get("source", {}).get("score_runs", []))
-            ),
+            html.escape(d.plan.schedule),
+            len(d.plan.stages),
+            d.plan.total_steps,
+            html.escape(", ".join(r.get("run_id", "?") for r in d.plan.source.get("score_runs", []))),
         )
     figs = "".join(
         f'<figure><img src="{html.escape(name)}" alt="{html.escape(name)}"><figcaption>{html.escape(cap)}'

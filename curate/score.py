@@ -2,7 +2,8 @@
 
 Layout of a run (``workspace/scores/<run_id>/``):
 
-    run.json             the resolved config, model fingerprint, prompt version, formulas
+    config.toml          the resolved config (core/config.py: every run kind keeps it so)
+    run.json             the model fingerprint, prompt version, formulas
     selection.parquet    the exact sample ids of the run, fixed at its first start
     part-000042.parquet  rollouts of chunk 42 (``part_size`` samples), written atomically
 
@@ -17,6 +18,9 @@ missing image now exists, the unreadable one now opens): those are scored, their
 (atomically) and the run folded again, as a rerun of `make` rebuilds what failed.
 
 The core, ``score_chunk``, is pure: rows + backend + config -> rollout rows.
+
+Over 500 lines because one run's life (selection, parts, ranks, resume, fold, the skips it reports)
+shares its run folder, config and error, and reads best in that order.
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 import data_schemas as ds
-from core.config import config_dict
+from core.config import config_dict, config_toml, load_config
 from core.difficulty import DEFAULT as DEFAULT_DIFFICULTY
 from core.difficulty import DifficultyWeights, formulas, get_difficulty, s_diff_frame
 from core.errors import CurateError
@@ -482,12 +486,15 @@ def _merge_part(old: pa.Table, new: pa.Table) -> pa.Table:
 
 
 def _write_meta(run: Run, cfg: ScoreConfig, backend, started) -> dict:
+    """The run's record at its first start: config.toml (the resolved config, as every run keeps
+    it), then run.json (what else makes the run: the model's fingerprint, the prompt version, the
+    formulas). A run that has them is resumed from them."""
     path = run.dir / "run.json"
     if path.exists():
         return _read_meta(run)
+    write_file_atomic(run.dir / "config.toml", config_toml(cfg, "resolved `curate score` config"))
     meta = dict(
         run_id=run.run_id,
-        config=config_dict(cfg),
         model=cfg.model,
         model_fingerprint=backend.fingerprint,
         prompt_version=backend.prompt_version,
@@ -495,16 +502,27 @@ def _write_meta(run: Run, cfg: ScoreConfig, backend, started) -> dict:
         formulas={**formulas(cfg.difficulty, cfg.weights), "token_budget": cfg.max_new_tokens or BUDGET_RULE},
     )
     write_file_atomic(path, json.dumps(meta, indent=2, sort_keys=True, default=str))
-    return meta
+    return {**meta, "config": config_dict(cfg)}
 
 
 def _read_meta(run: Run) -> dict:
+    """run.json, with the run's config (``meta["config"]``) from its config.toml, or from run.json
+    itself for a run started before config.toml was kept."""
     path = run.dir / "run.json"
     try:
-        return json.loads(path.read_text())
+        meta = json.loads(path.read_text())
     except (OSError, ValueError) as e:
         raise ScoreError(
             f"{path}: unreadable run record ({e}); delete the run folder to start over"
+        ) from None
+    if "config" in meta:
+        return meta
+    path = run.dir / "config.toml"
+    try:
+        return {**meta, "config": config_dict(load_config(ScoreConfig, path))}
+    except ValueError as e:
+        raise ScoreError(
+            f"{path}: unreadable run config ({e}); delete the run folder to start over"
         ) from None
 
 
@@ -529,7 +547,7 @@ def fold(
     difficulty: str = DEFAULT_DIFFICULTY,
 ) -> Outcome:
     """All parts -> rollouts / scores / score_skips / score_runs in DuckDB (one transaction).
-    S_diff is the run's own difficulty function (run.json), else ``difficulty``."""
+    S_diff is the run's own difficulty function (run.json's formulas), else ``difficulty``."""
     difficulty = meta.get("formulas", {}).get("difficulty", difficulty)
     parts = []
     for p in sorted(run.dir.glob("part-*.parquet")):

@@ -21,7 +21,7 @@ import polars as pl
 import pyarrow as pa
 
 import data_schemas as ds
-from core.config import config_dict
+from core.config import config_dict, config_toml
 from core.errors import CurateError
 from core.rewards import match_iou, no_spread, total_reward
 from core.views import Selection, select_runs
@@ -411,7 +411,7 @@ def _tier_run(con, cfg: TierConfig, run_id: str) -> TierOutcome:
         n_flagged=s["n_flagged"],
         flagged_by_reason=json.dumps(s["flagged_by_reason"], sort_keys=True),
         spearman=s["spearman"],
-        params=json.dumps(cfg.as_dict(), sort_keys=True),
+        params=config_toml(cfg),  # the resolved config, as every run keeps it (core/config.py)
         digest=dig,
         difficulty=difficulty,
         formula=s_diff_formula if cfg.by == "model" else H_DIFF_FORMULA,

@@ -25,7 +25,7 @@ import polars as pl
 
 from core.errors import CurateError
 from core.workspace import Workspace, write_file_atomic
-from curate.gallery import Answer, Card, card_image
+from curate.cards import Answer, Card, card_image
 from curate.tier import spearman
 
 POINTS = 40  # correlation points over the run at most

@@ -235,7 +235,7 @@ TIER_RUNS = _schema(
         _f("n_flagged", pa.int64(), False),
         _f("flagged_by_reason", S, False),  # JSON object reason -> count
         _f("spearman", F64),  # rank correlation of model S_diff and heuristic h_diff (all rows)
-        _f("params", S, False),  # JSON of the resolved TierConfig
+        _f("params", S, False),  # the resolved TierConfig: config.toml text (core/config.py; older rows JSON)
         _f("digest", S, False),  # hash of the inputs and params: a rerun with the same digest is a no-op
         _f("difficulty", S),  # the score run's S_diff function (score_runs.difficulty)
         _f("formula", S),  # what ranked the tiers: the run's S_diff formula, or h_diff's (--by heuristic)

@@ -250,19 +250,18 @@ def tier_stage(ws: Workspace, console: Console, runs: list[str]) -> None:
 
 def manifest_stage(ws: Workspace, console: Console, runs: list[str]) -> None:
     out = run_manifest(ws, ManifestConfig(run_ids=tuple(runs)))
-    t = Table(title=f"manifests ({out.plan['schedule']})", title_justify="left")
+    t = Table(title=f"manifests ({out.plan.schedule})", title_justify="left")
     for c in ("file", "steps", "rows", "easy", "medium", "hard"):
         t.add_column(c, justify="left" if c in ("file", "steps") else "right")
-    for st in out.plan["stages"]:
-        n = st["rows_by_tier"]
+    for st in out.plan.stages:
         t.add_row(
-            st["file"],
-            f"{st['steps'][0]}-{st['steps'][1]}",
-            str(st["rows"]),
-            *(str(n.get(k, 0)) for k in ("easy", "medium", "hard")),
+            st.file,
+            f"{st.steps[0]}-{st.steps[1]}",
+            str(st.rows),
+            *(str(st.rows_by_tier.get(k, 0)) for k in ("easy", "medium", "hard")),
         )
     console.print(t)
-    for note in out.plan["notes"]:
+    for note in out.plan.notes:
         console.print(f"note: {note}", highlight=False, soft_wrap=True)
 
 

@@ -122,11 +122,12 @@ class Cut:
         self.cut = cut
         self.budgets = []
 
-    def sample(self, requests, k, gen):
+    def sample(self, requests, n_samples, gen):
         self.budgets.append(gen.max_new_tokens)
         text = json.dumps([{"bbox_2d": [1, 1, 5, 5], "label": "car"}])
         return [
-            [Completion.of(text, [1, 2], [-0.1, -0.1], r.size, r.key not in self.cut)] * k for r in requests
+            [Completion.of(text, [1, 2], [-0.1, -0.1], r.size, r.key not in self.cut)] * n_samples
+            for r in requests
         ]
 
 

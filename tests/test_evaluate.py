@@ -56,12 +56,12 @@ class Scripted:
         self.adapter = get_adapter("generic")
         self.calls = []
 
-    def sample(self, requests, k, gen):
-        self.calls.append((len(requests), k, gen.temperature))
+    def sample(self, requests, n_samples, gen):
+        self.calls.append((len(requests), n_samples, gen.temperature))
         out = []
         for r in requests:
             text, lp = self.answers[r.key]
-            out.append([Completion.of(text, [1, 2, 3], [lp] * 3, r.size)] * k)
+            out.append([Completion.of(text, [1, 2, 3], [lp] * 3, r.size)] * n_samples)
         return out
 
 
@@ -310,7 +310,7 @@ class Garbage:
     name = "garbage"
     adapter = get_adapter("generic")
 
-    def sample(self, requests, k, gen):
+    def sample(self, requests, n_samples, gen):
         texts = [
             "",
             "[1, 2, 3",

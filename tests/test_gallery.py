@@ -16,8 +16,18 @@ from typer.testing import CliRunner
 from core.views import select_runs
 from core.workspace import Workspace
 from curate import gallery
+from curate.cards import (
+    ANSWER_COLORS,
+    FULL_MIN_WIDTH,
+    GT_COLOR,
+    Answer,
+    Card,
+    card_image,
+    card_png,
+    full_width,
+)
 from curate.cli import app
-from curate.gallery import ANSWER_COLORS, CAP, GT_COLOR, SECTIONS, Answer, Card
+from curate.gallery import CAP, SECTIONS
 from curate.report import run_report
 
 runner = CliRunner()
@@ -228,7 +238,7 @@ def colour_bbox(im, rgb):
 def test_box_pixels_are_where_the_boxes_are(tmp_path):
     card = synthetic_card(tmp_path)
     path = tmp_path / "drawn.png"
-    gallery.card_image(card, 640, labels=False).save(path)  # twice the original size
+    card_image(card, 640, labels=False).save(path)  # twice the original size
     with Image.open(path) as im:
         im = im.convert("RGB")
         assert im.size == (640, 360)
@@ -249,9 +259,9 @@ def test_box_pixels_are_where_the_boxes_are(tmp_path):
 
 def test_an_unreadable_image_still_gives_a_card(tmp_path):
     card = synthetic_card(tmp_path, image=False)
-    im = gallery.card_image(card, 360)
+    im = card_image(card, 360)
     assert im.size == (360, 202) and colour_bbox(im, GT_COLOR) is not None
-    assert len(gallery.card_png(card)) > 1000
+    assert len(card_png(card)) > 1000
 
 
 # ----------------------------------------------------------------------------------------------
@@ -273,7 +283,7 @@ def test_show_writes_the_card_and_prints_its_numbers(reported, tmp_path):
     with Image.open(out) as im:
         assert im.format == "PNG"
         im = im.convert("RGB")
-        scale = gallery.full_width(gallery.load_card(ws, sid)[0]) / width
+        scale = full_width(gallery.load_card(ws, sid)[0]) / width
         # the image sits at the left; the panel's legend swatch is the only other green
         green = colour_bbox(im.crop((0, 0, round(width * scale), im.height)), GT_COLOR)
         assert green == pytest.approx((x1 * scale, y1 * scale, x2 * scale - 1, y2 * scale - 1), abs=1.5)
@@ -365,7 +375,7 @@ def test_the_gallery_in_a_browser(reported, tmp_path):
             tiers = page.locator(".card:visible").evaluate_all("cs => cs.map(c => c.dataset.tier)")
             assert tiers == ["hard"] * (CAP // 3) and page.locator(".card").count() == 3 * (CAP // 3)
             page.goto((out.out_dir / hardest[0]["full"]).as_uri())
-            assert page.evaluate("document.images[0].naturalWidth") >= gallery.FULL_MIN_WIDTH
+            assert page.evaluate("document.images[0].naturalWidth") >= FULL_MIN_WIDTH
             assert errors == []
         finally:
             browser.close()

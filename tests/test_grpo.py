@@ -22,7 +22,8 @@ import data_schemas as ds
 from core.models.backend import load_backend
 from core.models.sampling import completion_logprobs, prefix_logprobs
 from core.models.tinymodel import build_tiny
-from core.plan import weights_at
+from core.plan import read_plan, weights_at
+from core.samples import requests_for
 from core.workspace import Workspace
 from curate.manifest import ManifestConfig, build, write
 from train import losses
@@ -179,7 +180,7 @@ def test_plan_stages_blocks_and_easy_weight_follow_curate_manifest(converted, tm
     )
     out = write(Workspace(tmp_path / "ws"), build(tier_rows(converted), mcfg))
     plan_path = out.out_dir / "plan.json"
-    plan = json.loads(plan_path.read_text())
+    plan = read_plan(plan_path)
     cur = from_plan(plan_path, total_steps=60)  # a 60-step run walks the 600-step plan at 1:10
     assert [(s.index, s.start, s.end) for s in cur.stages] == [(1, 0, 20), (2, 20, 40), (3, 40, 60)]
     stage_rows = {s.index: pl.read_parquet(out.out_dir / f"stage{s.index}.parquet") for s in cur.stages}
@@ -634,7 +635,8 @@ def test_the_policy_gradient_variance_is_that_of_the_micro_batch_gradients(refco
         b.advantages = torch.tensor([1.0, -1.0, 0.5, -0.5]) * (i + 1)
     acc = Accelerator(cpu=True)
     model.zero_grad(set_to_none=True)
-    outs, _, unit_sq = accumulate(acc, model, model, buffer, 0, cfg, _nullcontext, measure=True)
+    outs, _, (unit_sq, n) = accumulate(acc, model, model, buffer, 0, cfg, _nullcontext, measure=True)
+    assert n == 3
     step_grad = torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None])
     grad_var = losses.gradient_variance(unit_sq, 3, float(step_grad.square().sum()))
     # by hand: each micro-batch's gradient alone (its loss divided by the whole step's count)
@@ -651,6 +653,74 @@ def test_the_policy_gradient_variance_is_that_of_the_micro_batch_gradients(refco
     assert len(outs) == 3
     _, _, none = accumulate(acc, model, model, buffer, 0, cfg, _nullcontext)
     assert none is None
+
+
+@pytest.mark.parametrize("objective", ["grpo", "bnpo"])
+def test_the_gradient_units_are_the_prompts_and_sum_to_the_step_gradient(refcoco_rows, objective):
+    # two micro-batches of 4 prompts: 8 per-prompt estimates (issue 33: at least 8 a step), each a
+    # prompt's own gradient, summing to exactly the gradient of the unmeasured step
+    from accelerate import Accelerator
+
+    backend = load_backend("tiny", dtype="float32")
+    model = backend.model
+    cfg = GRPOConfig(
+        manifests=("m",),
+        group_size=4,
+        batch_size=32,
+        micro_batch_size=16,
+        max_new_tokens=24,
+        beta=0.0,
+        loss_type=objective,
+    )
+
+    def prepare(examples):
+        return backend.prepare(requests_for(examples))[0]
+
+    buffer = [
+        rollout(backend, None, refcoco_rows[i : i + 4], 0, i, cfg, autocast=_nullcontext) for i in (0, 4)
+    ]
+    gen = torch.Generator().manual_seed(0)
+    for b in buffer:  # made-up advantages: the point is the gradients' spread
+        b.advantages = torch.randn(16, generator=gen)
+        b.zero_spread = torch.zeros(4, dtype=torch.bool)
+    acc = Accelerator(cpu=True)
+
+    def flat():
+        return torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None]).double()
+
+    model.zero_grad(set_to_none=True)
+    plain_outs, plain_loss, none = accumulate(acc, model, model, buffer, 0, cfg, _nullcontext)
+    assert none is None
+    plain = flat()
+    model.zero_grad(set_to_none=True)
+    outs, loss, (unit_sq, n) = accumulate(
+        acc, model, model, buffer, 0, cfg, _nullcontext, measure=True, prepare=prepare
+    )
+    assert n == 8 and len(outs) == 2
+
+    def close(a, b):  # float32 sums in another order: seen 8e-7 of the norm
+        return float((a - b).norm() / b.norm()) < 1e-5
+
+    assert close(flat(), plain)
+    assert loss == pytest.approx(plain_loss, rel=1e-5)
+    for a, b in zip(outs, plain_outs, strict=True):  # the micro-batches' statistics, unchanged
+        assert (a.n_tokens, a.clipped_sum) == (b.n_tokens, b.clipped_sum)
+    # by hand: each prompt's gradient alone, with the step's normaliser (bnpo: its micro-batch's)
+    level = losses.AGGREGATION[cfg.objective]
+    count = sum(float(losses.masked_sum_and_count(b.mask.float(), b.mask, level, 24)[1]) for b in buffer)
+    alone = []
+    for b in buffer:
+        norm = max(int(b.mask.sum()), 1) * len(buffer) if objective == "bnpo" else count
+        for part in b.split(1, cfg.group_size, prepare):
+            model.zero_grad(set_to_none=True)
+            batch_loss(model, part, cfg, normaliser=norm, autocast=_nullcontext).loss.backward()
+            alone.append(flat())
+    g = torch.stack(alone)  # [8, P]
+    assert close(g.sum(0), plain)
+    est = 8 * g  # each prompt's estimate of the step's gradient
+    expect = float((est - est.mean(0)).square().sum(-1).sum() / 7)
+    got = losses.gradient_variance(unit_sq, n, float(plain.square().sum()))
+    assert expect > 0 and got == pytest.approx(expect, rel=1e-3)
 
 
 @pytest.mark.slow

@@ -343,6 +343,7 @@ def test_curate_noise_puts_cleanlab_beside_it(oracle_world, monkeypatch):
 def test_the_label_noise_page_draws_the_consensus_and_names_the_kind(oracle_world, tmp_path):
     from core.views import select_runs
     from curate import gallery
+    from curate.cards import card_image
 
     ws, run_id, _ = oracle_world
     with ws.connect(read_only=True) as con:
@@ -356,9 +357,9 @@ def test_the_label_noise_page_draws_the_consensus_and_names_the_kind(oracle_worl
     assert "suspected: location" in page and "consensus (solid white)" in page
     # the drawing differs from the same card without the consensus box
     c = cards[0]
-    with_box = np.asarray(gallery.card_image(c, 360, labels=False))
+    with_box = np.asarray(card_image(c, 360, labels=False))
     c.label_issue = None
-    assert not np.array_equal(with_box, np.asarray(gallery.card_image(c, 360, labels=False)))
+    assert not np.array_equal(with_box, np.asarray(card_image(c, 360, labels=False)))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -14,7 +14,17 @@ from test_tier import scored_workspace
 from typer.testing import CliRunner
 
 import data_schemas as ds
-from core.plan import ManifestConfig, ManifestError, easy_weight, stage_ranges, weights_at
+from core.plan import (
+    Block,
+    ManifestConfig,
+    ManifestError,
+    Plan,
+    Stage,
+    easy_weight,
+    read_plan,
+    stage_ranges,
+    weights_at,
+)
 from curate.cli import app
 from curate.manifest import build, run_manifest
 
@@ -153,27 +163,27 @@ def test_curriculum_stages_add_medium_then_hard_and_stage1_draws_the_easiest_40_
         assert t["stage"].unique().to_list() == [k]
         assert t["weight"].sum() == pytest.approx(1.0)
         assert t.columns == ds.MANIFEST.names
-    steps = {s["stage"]: s["steps"] for s in p.plan["stages"]}
-    assert steps == {0: [0, 500], 1: [500, 2000], 2: [2000, 3500], 3: [3500, 5000]}
+    steps = {s.stage: s.steps for s in p.plan.stages}
+    assert steps == {0: (0, 500), 1: (500, 2000), 2: (2000, 3500), 3: (3500, 5000)}
 
 
 def test_splits_train_where_present_else_the_only_one_with_a_note():
     p = build(tier_rows(ROWS), ManifestConfig())
-    assert p.plan["splits"] == {"bdd100k": "train", "coda": "val", "refcoco": "train"}
-    assert any("coda: only split 'val'" in n for n in p.plan["notes"])
+    assert p.plan.splits == {"bdd100k": "train", "coda": "val", "refcoco": "train"}
+    assert any("coda: only split 'val'" in n for n in p.plan.notes)
     assert set(p.stages[3].filter(pl.col("dataset") == "bdd100k")["split"]) == {"train"}
     rows = tier_rows({("coda", "val"): 10, ("coda", "test"): 10, ("bdd100k", "train"): 10})
     p = build(rows, ManifestConfig())
-    assert "coda" not in p.plan["splits"] and any("coda: splits test, val" in n for n in p.plan["notes"])
+    assert "coda" not in p.plan.splits and any("coda: splits test, val" in n for n in p.plan.notes)
     p = build(rows, ManifestConfig(split="val"))
-    assert p.plan["splits"] == {"coda": "val"}
+    assert p.plan.splits == {"coda": "val"}
 
 
 def test_coda_share_moves_from_60_to_80_percent_every_k_steps():
     p = build(tier_rows(ROWS), ManifestConfig())
-    cur = [b for b in p.plan["blocks"] if b["stage"] > 0]
-    assert [b["steps"][0] for b in cur] == list(range(500, 5000, 500))
-    assert [b["primary_share"] for b in cur] == pytest.approx(list(np.linspace(0.6, 0.8, 9)))
+    cur = [b for b in p.plan.blocks if b.stage > 0]
+    assert [b.steps[0] for b in cur] == list(range(500, 5000, 500))
+    assert [b.primary_share for b in cur] == pytest.approx(list(np.linspace(0.6, 0.8, 9)))
     s3 = p.stages[3]
     assert shares(s3, weights_at(s3, p.plan, 4999)) == {"coda": 0.8, "bdd100k": 0.2}
     s1 = p.stages[1]
@@ -196,8 +206,8 @@ def test_the_easy_share_of_the_draws_is_m_of_t_in_every_block():
     )
     assert np.allclose(w1[coda1 & (s1["tier"] == "easy").to_numpy()], 0.65 * 0.6 / 40)  # even within a kind
     # stage 2 starts at step 2000 = curriculum step 1500: m = 1 - 1500 / 2500 = 0.4
-    blk = next(b for b in p.plan["blocks"] if b["steps"][0] == 2000)
-    assert blk["m"] == pytest.approx(0.4) and blk["easy_share"] == pytest.approx(0.4)
+    blk = next(b for b in p.plan.blocks if b.steps[0] == 2000)
+    assert blk.m == pytest.approx(0.4) and blk.easy_share == pytest.approx(0.4)
     assert tier_share(s2, weights_at(s2, p.plan, 2000)) == pytest.approx({"easy": 0.4, "medium": 0.6})
     # the dataset mix is untouched by it
     assert shares(s2, weights_at(s2, p.plan, 2000)) == pytest.approx({"coda": 0.675, "bdd100k": 0.325})
@@ -220,13 +230,13 @@ def test_the_easy_share_of_the_draws_is_m_of_t_in_every_block():
 def test_the_easy_share_falls_block_by_block_without_a_cliff_and_is_0_after_wT(kw):
     cfg = ManifestConfig(**kw)
     p = build(tier_rows(ROWS), cfg)
-    g = p.plan["curriculum_start"]
+    g = p.plan.curriculum_start
     wT = cfg.warmup * cfg.total_steps
     slope_per_block = cfg.m0 * cfg.recompose_every / wT
     easy = []
-    for blk in (b for b in p.plan["blocks"] if b["stage"] > 0):
-        a = blk["steps"][0]
-        rows = p.stages[blk["stage"]]
+    for blk in (b for b in p.plan.blocks if b.stage > 0):
+        a = blk.steps[0]
+        rows = p.stages[blk.stage]
         share = tier_share(rows, weights_at(rows, p.plan, a)).get("easy", 0.0)
         assert share == pytest.approx(easy_weight(a - g, cfg.m0, cfg.warmup, cfg.total_steps), abs=1e-9)
         easy.append((a, share))
@@ -241,7 +251,7 @@ def test_a_kind_a_stage_lacks_gives_its_share_of_the_draws_to_the_other():
     p = build(tier_rows(ROWS).filter(pl.col("tier") != "easy"), ManifestConfig())
     s1 = p.stages[1]
     assert tier_share(s1, weights_at(s1, p.plan, 500)) == {"medium": 1.0}
-    assert "stage 1 holds no easy rows: its other rows take the share m(t) too" in p.plan["notes"]
+    assert "stage 1 holds no easy rows: its other rows take the share m(t) too" in p.plan.notes
     # CODA holds only easy rows: the easy share stays m, BDD100K takes every harder draw
     rows = tier_rows(ROWS).filter((pl.col("dataset") != "coda") | (pl.col("tier") == "easy"))
     p = build(rows, ManifestConfig())
@@ -250,8 +260,8 @@ def test_a_kind_a_stage_lacks_gives_its_share_of_the_draws_to_the_other():
     assert tier_share(s2, w) == pytest.approx({"easy": 0.4, "medium": 0.6})
     assert shares(s2, w) == pytest.approx({"coda": 0.4 * 0.675, "bdd100k": 0.4 * 0.325 + 0.6})
     # after w T CODA has nothing to draw: its share goes to BDD100K (and the plan says so)
-    blk = next(b for b in p.plan["blocks"] if b["steps"][0] == 4000)
-    assert blk["dataset_share"] == {"bdd100k": 1.0, "coda": 0.0}
+    blk = next(b for b in p.plan.blocks if b.steps[0] == 4000)
+    assert blk.dataset_share == {"bdd100k": 1.0, "coda": 0.0}
     s3 = p.stages[3]
     assert shares(s3, weights_at(s3, p.plan, 4000)) == {"bdd100k": 1.0, "coda": 0.0}
 
@@ -267,7 +277,7 @@ def test_more_stages_cut_the_medium_tier_into_slices():
 def test_flagged_rows_stay_out_unless_asked_and_are_counted():
     rows = tier_rows(ROWS, flagged={"coda": 7})
     p = build(rows, ManifestConfig())
-    assert p.plan["filtered_out"] == {"no_signal_right": 7}
+    assert p.plan.filtered_out == {"no_signal_right": 7}
     assert not p.stages[3]["sample_id"].str.contains("flag").any()
     p = build(rows, ManifestConfig(include_filtered=True))
     assert p.stages[3]["sample_id"].str.contains("flag").sum() == 7
@@ -275,8 +285,8 @@ def test_flagged_rows_stay_out_unless_asked_and_are_counted():
 
 def test_no_grounding_rows_gives_the_curriculum_every_step():
     p = build(tier_rows({("coda", "val"): 50, ("bdd100k", "train"): 50}), ManifestConfig())
-    assert 0 not in p.stages and p.plan["stages"][0]["steps"] == [0, 1667]
-    assert any("stage 0 dropped" in n for n in p.plan["notes"])
+    assert 0 not in p.stages and p.plan.stages[0].steps == (0, 1667)
+    assert any("stage 0 dropped" in n for n in p.plan.notes)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -303,7 +313,7 @@ def test_ablation_schedules_write_the_same_files(schedule, tiers):
     else:
         assert shares(s1, w) == {"coda": 0.6, "bdd100k": 0.4}
         assert tier_share(s1, weights_at(s1, p.plan, 4999)) == tier_share(s1, w) or schedule != "full"
-    assert p.plan["schedule"] == schedule and p.plan["params"]["schedule"] == schedule
+    assert p.plan.schedule == schedule and p.plan.params.schedule == schedule
 
 
 def test_full_schedule_never_down_weights_easy_rows():
@@ -312,6 +322,47 @@ def test_full_schedule_never_down_weights_easy_rows():
     w = weights_at(s, p.plan, 4999)
     coda = (s["dataset"] == "coda").to_numpy()
     assert np.allclose(w[coda], 0.8 / coda.sum())  # uniform within the dataset, whatever the tier
+
+
+# ----------------------------------------------------------------------------------------------
+# plan.json: one writer, one reader
+
+
+def test_plan_json_reads_back_to_the_same_plan_and_the_same_text(tmp_path):
+    p = build(tier_rows(ROWS, flagged={"coda": 3}), ManifestConfig(), {"score_runs": [{"run_id": "t"}]})
+    plan = Plan.from_json(p.plan.to_json())
+    assert plan == p.plan and plan.to_json() == p.plan.to_json()
+    (tmp_path / "plan.json").write_text(p.plan.to_json())
+    assert read_plan(tmp_path / "plan.json") == p.plan
+    assert isinstance(plan.stages[1], Stage) and isinstance(plan.blocks[-1], Block)
+    assert plan.params == ManifestConfig() and plan.stage(3).tiers == ("easy", "medium", "hard")
+
+
+@pytest.mark.parametrize(
+    "edit, key",
+    [
+        (lambda d: d.pop("schedule"), "plan key schedule is missing"),
+        (lambda d: d.update(total_steps="many"), "plan key total_steps is"),
+        (
+            lambda d: d["stages"][1].update(steps=[5]),
+            "plan key stages[1].steps is [5], expected [start, end]",
+        ),
+        (lambda d: d["stages"][0].pop("file"), "plan key stages[0].file is missing"),
+        (lambda d: d["blocks"][2]["dataset_share"].update(coda="lots"), "plan key blocks[2].dataset_share"),
+        (lambda d: d["params"].update(sideways=1), "plan key params.sideways is not a `curate manifest`"),
+        (lambda d: d["params"].update(stages=0), "plan key params holds bad parameters (--stages 0"),
+        (lambda d: d.update(notes="one"), "plan key notes is"),
+    ],
+)
+def test_a_bad_plan_key_is_named_in_one_line(tmp_path, edit, key):
+    data = json.loads(build(tier_rows(ROWS), ManifestConfig()).plan.to_json())
+    edit(data)
+    path = tmp_path / "plan.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(ManifestError) as e:
+        read_plan(path)
+    msg = str(e.value)
+    assert msg.startswith(f"{path}: ") and key in msg and "\n" not in msg, msg
 
 
 # ----------------------------------------------------------------------------------------------
@@ -344,7 +395,7 @@ def test_files_plan_and_idempotent_rerun(tiered):
     mtimes = {p.name: p.stat().st_mtime_ns for p in mdir.iterdir()}
     again = run_manifest(tiered, ManifestConfig(run_ids=("t",)))
     assert again.changed == [] and {p.name: p.stat().st_mtime_ns for p in mdir.iterdir()} == mtimes
-    assert out.plan["created_at"] == again.plan["created_at"]
+    assert out.plan.created_at == again.plan.created_at
     # a shorter plan removes the stage files it no longer has
     fewer = run_manifest(tiered, ManifestConfig(run_ids=("t",), stages=2))
     assert "-stage3.parquet" in fewer.changed and not (mdir / "stage3.parquet").exists()
@@ -384,7 +435,7 @@ def test_several_score_runs_build_one_plan_and_the_latest_run_wins(tiered, tmp_p
         run_manifest(ws, ManifestConfig(run_ids=("t", "u")))
     run_tier(ws, TierConfig(), "u")
     out = run_manifest(ws, ManifestConfig(run_ids=("t", "u")))
-    assert [r["run_id"] for r in out.plan["source"]["score_runs"]] == ["t", "u"]
+    assert [r["run_id"] for r in out.plan.source["score_runs"]] == ["t", "u"]
     s3 = pl.read_parquet(out.out_dir / "stage3.parquet")
     con = duckdb.connect(str(ws.db_path), read_only=True)
     want = dict(con.execute("SELECT sample_id, s_diff FROM scores WHERE run_id = 'u'").fetchall())

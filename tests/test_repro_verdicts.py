@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipelines.reproduce.metrics import bootstrap_diff, holm, interval_verdicts, two_sided_p
+from pipelines.reproduce.verdicts import bootstrap_diff, holm, interval_verdicts, two_sided_p
 
 
 def test_holm_matches_the_hand_computed_step_down():
@@ -105,7 +105,8 @@ def test_the_report_judges_claims_a_and_b_by_the_interval_rule(tmp_path):
     """From the runs' evaluation files to the verdicts: curriculum clearly above SFT agrees, a random
     arm with the same scores is within noise, a better easy-only arm does not reproduce; RefCOCO
     samples are not counted."""
-    from pipelines.reproduce.metrics import arm_scores, claim_intervals
+    from pipelines.reproduce.metrics import arm_scores
+    from pipelines.reproduce.verdicts import claim_intervals
 
     rng = np.random.default_rng(1)
     base = rng.uniform(0.1, 0.6, 300)
@@ -124,3 +125,35 @@ def test_the_report_judges_claims_a_and_b_by_the_interval_rule(tmp_path):
     assert iv["b"]["random"]["verdict"] == "within noise"
     assert iv["b"]["easy-only"]["verdict"] == "does not reproduce"
     assert "hard-only" not in iv["b"]
+
+
+def test_the_gradient_variance_is_judged_by_the_same_rule_with_steps_paired(tmp_path):
+    """Claim (b)'s policy-gradient variance (issue 33 item 4): lower with the curriculum than with
+    random mixing agrees, equal to full within noise, higher does not reproduce; a run without the
+    metric, or with another number of measured steps, leaves its arm out."""
+    from pipelines.reproduce.metrics import grad_var_series
+    from pipelines.reproduce.verdicts import claim_intervals
+
+    rng = np.random.default_rng(3)
+    trend = np.linspace(2.0, 1.0, 40)  # the schedule's shape, shared by every arm (it cancels)
+
+    def run(name, level, n=40):
+        rel = trend[:n] * level + rng.normal(0, 0.05, n)
+        metrics = [{"step": i + 1, "grad_var_rel": float(v), "grad_var_n": 8} for i, v in enumerate(rel)]
+        metrics.insert(3, {"step": 0, "grad_var_rel": None})  # an unmeasured step is skipped
+        return name, {"job": {"name": name, "kind": "grpo"}, "metrics": metrics}
+
+    results = dict(
+        [run(f"curriculum-s{s}", 1.0) for s in range(3)]
+        + [run(f"random-s{s}", 1.3) for s in range(3)]
+        + [run(f"full-s{s}", 1.0) for s in range(3)]
+        + [run(f"easy-only-s{s}", 0.5) for s in range(2)]
+        + [run("easy-only-s2", 0.5, n=30)]  # another length: the arm cannot be paired by step
+    )
+    series = grad_var_series(results, ("curriculum", "random", "full", "easy-only"))
+    assert set(series) == {"curriculum", "random", "full"} and series["random"].shape == (3, 40)
+    iv = claim_intervals({}, series)["grad_var"]
+    assert iv["random"]["verdict"] == "agrees" and iv["random"]["ci"][0] > 0  # random - curriculum
+    assert iv["full"]["verdict"] == "within noise"
+    worse = claim_intervals({}, {"curriculum": series["random"], "random": series["curriculum"]})["grad_var"]
+    assert worse["random"]["verdict"] == "does not reproduce"

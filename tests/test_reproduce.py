@@ -19,10 +19,9 @@ from pipelines.reproduce.metrics import (
     seed_spread,
     split_metrics,
     summary,
-    sweep_verdict,
-    verdict,
 )
 from pipelines.reproduce.run import FULL, GROUNDING_RUN, METHODS, QUICK, Job, _convert, grounding_jobs, jobs
+from pipelines.reproduce.verdicts import sweep_verdict, verdict
 from train.data import DataError, from_workspace, samples_of
 
 # every method of the comparison, seed 0 (the quick run's one seed)
@@ -439,3 +438,55 @@ def test_a_job_is_keyed_by_its_start_data_and_config(tmp_path):
     assert job_key(work, QUICK, job) not in (key, key2)
     other = next(j for j in jobs(QUICK) if j.name == "random-s0")
     assert job_key(work, QUICK, other) != job_key(work, QUICK, job)
+
+
+def test_gains_per_held_out_factor_are_measured_from_the_start(tmp_path):
+    """Issue 33 item 5: each method's gain over the grounding checkpoint on the driving test
+    samples with a factor the start never saw (fog, a class name outside COCO's) and without."""
+    import duckdb
+    import polars as pl
+
+    from pipelines.reproduce.metrics import held_out_gains
+
+    ids = [f"d{i}" for i in range(8)]
+    cats = ["car", "car", "pedestrian", "pedestrian"] * 2  # car is COCO's, pedestrian is not
+    fog = [0.0, 0.5] * 4
+    ws = Workspace(tmp_path / "ws")
+    ws.root.mkdir(parents=True)
+    con = duckdb.connect(str(ws.db_path))
+    con.execute(
+        "CREATE TABLE samples AS SELECT * FROM (VALUES "
+        + ", ".join(f"('{s}', '{c}')" for s, c in zip(ids, cats, strict=True))
+        + ") t(sample_id, category)"
+    )
+    con.close()
+    truth = pl.DataFrame({"sample_id": ids, "fog": fog})
+
+    def eval_file(name, ious):
+        rows = [
+            {"sample_id": s, "dataset": "coda", "split": "test", "task": "ground", "iou": v, "ok": True}
+            for s, v in zip(ids, ious, strict=True)
+        ] + [{"sample_id": "r0", "dataset": "refcoco", "split": "val", "task": "rec", "iou": 1.0, "ok": True}]
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps({"samples": rows}))
+        return {"job": {"name": name}, "evals": {"test": str(path)}}
+
+    start = [0.2] * 8
+    # curriculum gains 0.3 on pedestrians only, in both seeds; random gains 0.1 everywhere
+    lift = [0.0 if c == "car" else 0.3 for c in cats]
+    results = {
+        "grounding": eval_file("grounding", start),
+        "curriculum-s0": eval_file("curriculum-s0", [a + b for a, b in zip(start, lift, strict=True)]),
+        "curriculum-s1": eval_file("curriculum-s1", [a + b for a, b in zip(start, lift, strict=True)]),
+        "random-s0": eval_file("random-s0", [a + 0.1 for a in start]),
+        "easy-only-s0": {"error": "boom"},
+    }
+    got = held_out_gains(ws, truth, results, ("curriculum", "random", "easy-only"), "grounding")
+    cls = got["class name outside COCO's"]
+    assert cls["curriculum"]["unseen"] == pytest.approx((0.3, 0.0, 4)) and cls["curriculum"]["seen"][
+        :1
+    ] == pytest.approx((0.0,))
+    assert got["fog"]["curriculum"]["unseen"][0] == pytest.approx(0.15)  # half the foggy ones are pedestrians
+    assert got["fog"]["random"]["seen"][0] == pytest.approx(0.1) and got["fog"]["random"]["seen"][1] == 0.0
+    assert got["fog"]["easy-only"]["unseen"][0] is None  # no finished run
+    assert held_out_gains(ws, truth, {}, ("curriculum",), "grounding") == {}

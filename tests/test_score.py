@@ -18,12 +18,13 @@ from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 import data_schemas as ds
+from core.config import config_dict, config_toml, config_values, load_config
 from core.difficulty import DIFFICULTIES, DifficultyWeights, s_diff_frame
 from core.models.fake import FakeBackend
 from core.rewards import label_agrees
 from core.workspace import Workspace
 from curate.cli import app
-from curate.score import Run, ScoreConfig, run_score
+from curate.score import Run, ScoreConfig, ScoreError, run_score
 from curate.tier import TierConfig, run_tier
 
 REPO = Path(__file__).resolve().parents[1]
@@ -214,11 +215,11 @@ def test_a_database_of_an_older_version_gets_the_new_columns(tmp_path):
 class CutFake(FakeBackend):
     """The fake model, its answers cut (unfinished) where longer than the decoding limit."""
 
-    def sample(self, requests, k, gen):
+    def sample(self, requests, n_samples, gen):
         from dataclasses import replace
 
         self.limits = [*getattr(self, "limits", []), gen.max_new_tokens]
-        groups = super().sample(requests, k, gen)
+        groups = super().sample(requests, n_samples, gen)
         return [[replace(c, finished=len(c.token_ids) < gen.max_new_tokens) for c in g] for g in groups]
 
 
@@ -301,6 +302,44 @@ def test_scores_every_sample_exactly_once_and_rerun_does_nothing(fresh_workspace
         )
     again = run_score(ws, CFG, backend=FakeBackend())
     assert again.already_finished
+
+
+def test_a_run_keeps_its_resolved_config_as_config_toml_beside_run_json(fresh_workspace):
+    ws = fresh_workspace
+    cfg = ScoreConfig(model="fake", n_samples=4, dataset="cctsdb", run_id="c", weights=DifficultyWeights(0.5))
+    run_score(ws, cfg, backend=FakeBackend())
+    run = Run(ws, "c")
+    assert load_config(ScoreConfig, run.dir / "config.toml") == cfg  # written by core.config, read back
+    meta = json.loads((run.dir / "run.json").read_text())
+    assert "config" not in meta and meta["model_fingerprint"] == FakeBackend().fingerprint
+    assert "w_iou" in json.dumps(meta["formulas"])
+
+
+def test_the_resolved_config_text_reads_back_nested_tables_and_odd_values_included(tmp_path):
+    cfg = ScoreConfig(model='a "quoted" \\path é😀', weights=DifficultyWeights(0.5, 0.25, 0.5), limit=3)
+    text = config_toml(cfg, "a header")
+    assert text.startswith("# a header\n") and "\n[weights]\nw_iou = 0.5\n" in text and "dataset" not in text
+    (tmp_path / "config.toml").write_text(text)
+    assert load_config(ScoreConfig, tmp_path / "config.toml") == cfg
+    assert config_values(text) == {k: v for k, v in config_dict(cfg).items() if v is not None}
+    assert config_values(json.dumps({"easy": 0.4})) == {"easy": 0.4}  # a row stored before: JSON
+    (tmp_path / "bad.toml").write_text("[weights]\nw_vibes = 1.0\n")
+    with pytest.raises(ValueError, match="unknown config keys weights.w_vibes"):
+        load_config(ScoreConfig, tmp_path / "bad.toml")
+
+
+def test_a_run_started_before_config_toml_resumes_from_its_run_json(fresh_workspace):
+    ws = fresh_workspace
+    cfg = ScoreConfig(model="fake", n_samples=4, dataset="cctsdb", run_id="old", engine="vllm")
+    run = Run(ws, "old")
+    run.dir.mkdir(parents=True)
+    meta = {"run_id": "old", "config": config_dict(cfg), "model": "fake", "formulas": {}}
+    meta |= {"model_fingerprint": "f", "prompt_version": "p", "started_at": "2026-01-01T00:00:00"}
+    (run.dir / "run.json").write_text(json.dumps(meta))  # the older layout: the config inside run.json
+    with pytest.raises(ScoreError, match="--engine vllm"):
+        run_score(
+            ws, ScoreConfig(model="fake", n_samples=4, dataset="cctsdb", run_id="old"), backend=FakeBackend()
+        )
 
 
 def test_missing_images_and_empty_prompts_are_skipped_with_a_reason(fresh_workspace):

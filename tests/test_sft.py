@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import tomllib
 
 import polars as pl
 import pyarrow as pa
@@ -179,7 +180,7 @@ def test_each_sft_run_has_its_own_folder_and_a_finished_one_is_kept(fresh_worksp
     runs = sorted(root.iterdir())
     assert len(runs) == 2 and all(p.name.startswith("sft-") for p in runs)
     for p in runs:
-        assert (p / "model" / "config.json").is_file() and json.loads((p / "sft_config.json").read_text())[
+        assert (p / "model" / "config.json").is_file() and tomllib.loads((p / "config.toml").read_text())[
             "out"
         ] == str(p)
         assert (p / "metrics.jsonl").read_text().count("\n") == 1

@@ -13,6 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 import data_schemas as ds
+from core.config import config_values
 from core.models.fake import FakeBackend
 from core.rewards import match_iou
 from core.workspace import Workspace
@@ -432,7 +433,7 @@ def test_tier_cli_prints_the_summary_and_fails_in_one_line(tiered, tmp_path):
     res = runner.invoke(app, ["tier", "--drop-all-wrong", "-w", str(ws.root)])
     assert res.exit_code == 0, res.output
     (params,) = rows(ws, "SELECT params FROM tier_runs WHERE run_id = 't' AND scorer = 'model'")[0]
-    assert '"drop_all_wrong": true' in params
+    assert config_values(params)["drop_all_wrong"] is True  # the resolved config, as config.toml holds it
     for args, msg in (
         (["--easy", "0.8"], "easy + hard"),
         (["--run-id", "nope"], "no finished score run"),

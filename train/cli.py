@@ -219,6 +219,20 @@ def run(
         int | None,
         typer.Option(help="--curriculum online: also re-tier every N steps (default 0: stage starts)."),
     ] = None,
+    engine: Annotated[
+        str | None,
+        typer.Option(
+            help="Who samples: transformers (the trainer, default) or vllm (a vLLM worker per process, "
+            "given the weights after each step; make vllm-env; docs/scale-out.md)."
+        ),
+    ] = None,
+    is_cap: Annotated[
+        float | None,
+        typer.Option(help="--engine vllm: cap of the sampler-mismatch importance weights (default 3.0)."),
+    ] = None,
+    is_level: Annotated[
+        str | None, typer.Option(help="--engine vllm: those weights per token or sequence (default token).")
+    ] = None,
     stop_at: Annotated[
         int | None, typer.Option(help="End this invocation after step N (checkpointed); --resume continues.")
     ] = None,
@@ -260,6 +274,9 @@ def run(
         grad_var_every=grad_var_every,
         curriculum=curriculum,
         retier_every=retier_every,
+        engine=engine,
+        is_cap=is_cap,
+        is_level=is_level,
         trust_remote_code=trust_remote_code,
         runs_dir=str(ws.root / "runs"),
     )

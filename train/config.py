@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from core import config
+from core.models.vllm_engine import ENGINES, MAX_TEMPERATURE
 from train.losses import AGGREGATION, LEVELS, LOSS_TYPES
 
 
@@ -42,6 +43,14 @@ class GRPOConfig:
     max_new_tokens: int | None = None  # None: each micro-batch's answer budget (core/models/budget.py)
     temperature: float = 1.0  # the policy, old policy and reference log-probs are taken at it too
     top_p: float = 1.0  # only 1: the log-probs of a truncated distribution are not modelled
+    # who samples: transformers (the trainer's own model) or vllm (a vLLM worker per process, given
+    # the weights after each step; docs/scale-out.md "vLLM rollouts inside GRPO")
+    engine: str = "transformers"
+    # --engine vllm: the sampler/trainer mismatch weights min(exp(trainer - sampler), is_cap), per
+    # token or per answer (TRL's vllm_importance_sampling_cap and token_ / sequence_truncate)
+    is_cap: float = 3.0
+    is_level: str = "token"
+    vllm_gpu_memory: float = 0.3  # --engine vllm on GPUs: the share of the card the worker takes
     # reward = iou_weight * IoU + format_weight * format (the paper's alpha and beta)
     iou_weight: float = 1.0
     format_weight: float = 1.0
@@ -129,6 +138,14 @@ class GRPOConfig:
             p.append("precision must be auto, fp32 or bf16")
         if not self.temperature > 0:
             p.append("temperature must be > 0 (GRPO needs varied answers)")
+        if self.engine not in ENGINES:
+            p.append(f"engine {self.engine!r}: choose one of {', '.join(ENGINES)}")
+        if self.engine == "vllm" and self.temperature > MAX_TEMPERATURE:
+            p.append(f"engine vllm samples at temperature up to {MAX_TEMPERATURE} (vLLM's range)")
+        if not self.is_cap > 0 or self.is_level not in ("token", "sequence"):
+            p.append("is_cap must be > 0 and is_level token or sequence")
+        if not 0 < self.vllm_gpu_memory < 1:
+            p.append("vllm_gpu_memory must lie in (0, 1)")
         if self.top_p != 1:
             p.append(
                 f"top_p {self.top_p}: train run samples from the full distribution (top_p 1); the ratio "

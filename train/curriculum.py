@@ -34,7 +34,8 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from core.plan import ManifestError, file_sha256, mix_weights, read_plan
+from core.plan import Block as PlanBlock
+from core.plan import ManifestError, Plan, file_sha256, mix_weights
 from train.data import DataError, Example, load_manifest
 
 
@@ -158,7 +159,7 @@ def from_manifests(
 
 # ----------------------------------------------------------------------------------------------
 # --plan
-def block_weights(examples: Sequence[Example], blk: dict[str, Any], where: str) -> np.ndarray:
+def block_weights(examples: Sequence[Example], blk: PlanBlock, where: str) -> np.ndarray:
     """A plan block's row probabilities, computed by the plan's own ``mix_weights``."""
     rows = pl.DataFrame(
         {"dataset": [e.dataset for e in examples], "tier": [e.tier for e in examples]},
@@ -167,18 +168,22 @@ def block_weights(examples: Sequence[Example], blk: dict[str, Any], where: str) 
     try:
         w = mix_weights(rows, blk)
     except (KeyError, ValueError, pl.exceptions.PolarsError) as e:
-        raise DataError(f"{where}: cannot apply block {blk.get('steps')}: {str(e).splitlines()[0]}") from None
-    return _normalised(np.asarray(w, dtype=np.float64), f"{where} block {blk.get('steps')}")
+        raise DataError(f"{where}: cannot apply block {list(blk.steps)}: {str(e).splitlines()[0]}") from None
+    return _normalised(np.asarray(w, dtype=np.float64), f"{where} block {list(blk.steps)}")
+
+
+# what a run's record (curriculum.json) keeps of a plan block
+BLOCK_INFO = ("primary_share", "m", "dataset_share", "easy_share")
 
 
 def from_plan(path: str | Path, total_steps: int | None = None, check_images: bool = True) -> Curriculum:
     """The plan's stages and blocks, scaled to ``total_steps`` (None: the plan's own length)."""
     path = Path(path)
     try:
-        plan = read_plan(path)
+        plan = Plan.read(path)
     except ManifestError as e:  # the trainer's own error: its CLI and callers catch DataError
         raise DataError(str(e)) from None
-    plan_total = int(plan["total_steps"])
+    plan_total = plan.total_steps
     total = plan_total if total_steps is None else int(total_steps)
     if total < 1 or plan_total < 1:
         raise DataError(f"{path}: total steps must be >= 1")
@@ -188,41 +193,39 @@ def from_plan(path: str | Path, total_steps: int | None = None, check_images: bo
 
     notes: list[str] = []
     built: list[Stage] = []
-    for info in sorted(plan["stages"], key=lambda s: s["steps"][0]):
-        file = path.parent / info["file"]
+    for info in sorted(plan.stages, key=lambda s: s.steps[0]):
+        file = path.parent / info.file
         where = str(file)
-        if info.get("sha256") and file.is_file() and file_sha256(file) != info["sha256"]:
+        if info.sha256 and file.is_file() and file_sha256(file) != info.sha256:
             raise DataError(
                 f"{file}: changed since {path.name} was written (sha256 differs): rerun `curate manifest`"
             )
-        a, b = scale(info["steps"][0]), scale(info["steps"][1])
+        a, b = scale(info.steps[0]), scale(info.steps[1])
         if b <= a:
-            notes.append(f"stage {info['stage']} has no steps at max_steps {total}: skipped")
+            notes.append(f"stage {info.stage} has no steps at max_steps {total}: skipped")
             continue
-        rows = load_manifest(file, check_images=check_images) if info.get("rows", 1) else []
+        rows = load_manifest(file, check_images=check_images) if info.rows else []
         blocks = []
-        for blk in plan["blocks"]:
-            if blk.get("stage") != info["stage"]:
+        for blk in plan.blocks:
+            if blk.stage != info.stage:
                 continue
-            ba, bb = max(a, scale(blk["steps"][0])), min(b, scale(blk["steps"][1]))
+            ba, bb = max(a, scale(blk.steps[0])), min(b, scale(blk.steps[1]))
             if bb <= ba:
                 continue
             w = block_weights(rows, blk, where) if rows else np.zeros(0)
-            keep = {k: blk[k] for k in ("primary_share", "m", "dataset_share", "easy_share") if k in blk}
-            blocks.append(Block(ba, bb, w, {"plan_steps": blk["steps"], **keep}))
+            keep = {k: v for k, v in blk.to_dict().items() if k in BLOCK_INFO}
+            blocks.append(Block(ba, bb, w, {"plan_steps": list(blk.steps), **keep}))
         if not blocks or blocks[0].start != a or blocks[-1].end != b:
             raise DataError(
-                f"{path}: the blocks of stage {info['stage']} do not cover its steps {info['steps']}"
+                f"{path}: the blocks of stage {info.stage} do not cover its steps {list(info.steps)}"
             )
-        built.append(
-            Stage(int(info["stage"]), info.get("name", f"stage {info['stage']}"), where, rows, a, b, blocks)
-        )
+        built.append(Stage(info.stage, info.name, where, rows, a, b, blocks))
     stages = _absorb_empty(built, notes)
     if not stages:
         raise DataError(f"{path}: every stage is empty")
     if stages[0].start != 0 or stages[-1].end != total:
         raise DataError(f"{path}: the stages do not cover steps 0..{plan_total}")
-    return Curriculum(stages, total, notes + list(plan.get("notes", [])))
+    return Curriculum(stages, total, notes + list(plan.notes))
 
 
 def _absorb_empty(stages: list[Stage], notes: list[str]) -> list[Stage]:

@@ -132,15 +132,17 @@ def view(acc, model):
     return RootForward(model, recomputes=bool(acc.state.fsdp_plugin.activation_checkpointing))
 
 
-def policy_logprobs(model, inputs, completions, mask, k: int, call=None, temperature: float = 1.0):
-    """``prefix_logprobs`` (the prompt run once, its KV cache shared by the k answers); under
+def policy_logprobs(model, inputs, completions, mask, group_size: int, call=None, temperature: float = 1.0):
+    """``prefix_logprobs`` (the prompt run once, its KV cache shared by its group_size answers); under
     activation checkpointing ``completion_logprobs`` (one forward over prompt + answer, no cache):
     a block recomputed in the backward would append its keys and values to the cache again."""
     from core.models.sampling import completion_logprobs, prefix_logprobs
 
     if isinstance(model, RootForward) and model.recomputes:
-        return completion_logprobs(call or model, inputs, completions, mask, k, temperature=temperature)
-    return prefix_logprobs(model, inputs, completions, mask, k, call, temperature=temperature)
+        return completion_logprobs(
+            call or model, inputs, completions, mask, group_size, temperature=temperature
+        )
+    return prefix_logprobs(model, inputs, completions, mask, group_size, call, temperature=temperature)
 
 
 def _fsdp_modules(model) -> list:

@@ -33,7 +33,11 @@ Sharded (FSDP2, with optional activation checkpointing) under ``accelerate launc
 configs/accelerate/fsdp.yaml``: train/distributed.py, the call sites marked ``distributed.``.
 Loss variants (grpo, bnpo, dapo, dr_grpo, gspo, cispo): ``--loss-type``, train/losses.py.
 
-Deliberately left out: vLLM generation, LoRA, sequence packing, entropy bonuses.
+``--engine vllm``: a vLLM worker per process draws the answers, the trainer's weights are pushed
+into it after each optimizer step, and the policy term is weighted by truncated importance weights
+for the sampler/trainer mismatch (train/vllm_rollout.py, docs/scale-out.md).
+
+Deliberately left out: LoRA, sequence packing, entropy bonuses.
 """
 
 from __future__ import annotations
@@ -72,6 +76,7 @@ from train.data import Example
 from train.metrics import policy_gradient_variance, progress_bar, step_metrics, summary_line
 from train.online import OnlineSampler, Recorder
 from train.plots import plot_metrics
+from train.vllm_rollout import VLLMRollout, mismatch_metrics
 
 
 class TrainingError(CurateError):
@@ -93,6 +98,8 @@ class RolloutBatch:
     mean_logp: [B*G] the sampling policy's mean token log-prob (raw, as scoring records)
     answers:   B*G (text, core.rewards.Scored), for the run's record (not checkpointed)
     old_logp:  [B*G, T] the sampling policy's log-probs, filled by the first update when reused
+               (--engine vllm: by the rollout, the trainer's own forward)
+    sampler_logp: [B*G, T] --engine vllm: the sampler's log-probs of its tokens (None otherwise)
     inputs:    the processor batch (not checkpointed: rebuilt from the examples)
     """
 
@@ -108,6 +115,7 @@ class RolloutBatch:
     ref_logp: torch.Tensor | None = None
     old_logp: torch.Tensor | None = None
     mean_logp: torch.Tensor | None = None
+    sampler_logp: torch.Tensor | None = None
     answers: list | None = field(default=None, repr=False)
     inputs: Any = field(default=None, repr=False)
 
@@ -123,6 +131,7 @@ class RolloutBatch:
         "ref_logp",
         "old_logp",
         "mean_logp",
+        "sampler_logp",
     )
 
     def state(self) -> dict:
@@ -159,13 +168,29 @@ class RolloutBatch:
                     rewards=cut(self.rewards, True),
                     iou=cut(self.iou, True),
                     fmt=cut(self.fmt, True),
+                    advantages=cut(self.advantages),
+                    zero_spread=cut(self.zero_spread, True),
                     ref_logp=cut(self.ref_logp),
+                    old_logp=cut(self.old_logp),
+                    sampler_logp=cut(self.sampler_logp),
                     mean_logp=cut(self.mean_logp),
                     answers=self.answers[rows] if self.answers is not None else None,
                     inputs=prepare(examples),
                 )
             )
         return out
+
+    def take_old_logp(self, parts: list[RolloutBatch]) -> None:
+        """The old log-probs its ``split(1, ...)`` parts recorded, back in this batch's rows."""
+        if self.old_logp is not None or any(p.old_logp is None for p in parts):
+            return
+        old = torch.zeros(self.tokens.shape, dtype=parts[0].old_logp.dtype, device=self.tokens.device)
+        row = 0
+        for p in parts:
+            n, w = p.old_logp.shape
+            old[row : row + n, :w] = p.old_logp
+            row += n
+        self.old_logp = old
 
     @classmethod
     def from_state(cls, d: dict, device) -> RolloutBatch:
@@ -214,33 +239,44 @@ def score_group(
 
 
 def rollout(
-    backend, ref_model, examples: list[Example], step: int, first_index: int, cfg, autocast, policy=None
+    backend,
+    ref_model,
+    examples: list[Example],
+    step: int,
+    first_index: int,
+    cfg,
+    autocast,
+    policy=None,
+    engine=None,
 ) -> RolloutBatch:
     """Sample G answers per prompt from the policy and score them (the reference's log-probs too).
-    ``policy``: the model to sample with (default ``backend.model``; under FSDP its gathered view)."""
+    ``policy``: the model to sample with (default ``backend.model``; under FSDP its gathered view).
+    ``engine``: a ``train.vllm_rollout.VLLMRollout`` that samples instead (its weights the policy's);
+    the policy's own forward then gives the old log-probs, beside the sampler's."""
     model, device, g = backend.model if policy is None else policy, backend.device, cfg.group_size
     requests = requests_for(examples)
     inputs, sizes = backend.prepare(requests)
     budget = batch_budget(backend, requests, cfg.max_new_tokens)  # enough for every prompt's targets
-    gens = [
-        torch.Generator(device=device).manual_seed(generation_seed(cfg.seed, step, first_index + i))
-        for i in range(len(examples))
-    ]
-    model.eval()
-    with autocast():
-        roll = sample(
-            model,
-            inputs,
-            g,
-            max_new_tokens=budget,
-            temperature=cfg.temperature,
-            top_p=cfg.top_p,
-            generator=gens,
-            eos_token_ids=backend.eos_ids,
-            suppress_token_ids=backend.suppress_ids,
-            pad_token_id=backend.pad_id,
-        )
-    model.train()
+    seeds = [generation_seed(cfg.seed, step, first_index + i) for i in range(len(examples))]
+    if engine is not None:
+        roll = engine.generate(requests, seeds, g, budget, cfg.temperature, device)
+    else:
+        gens = [torch.Generator(device=device).manual_seed(s) for s in seeds]
+        model.eval()
+        with autocast():
+            roll = sample(
+                model,
+                inputs,
+                g,
+                max_new_tokens=budget,
+                temperature=cfg.temperature,
+                top_p=cfg.top_p,
+                generator=gens,
+                eos_token_ids=backend.eos_ids,
+                suppress_token_ids=backend.suppress_ids,
+                pad_token_id=backend.pad_id,
+            )
+        model.train()
     ids, fin = roll.token_lists(), roll.finished.tolist()
     answers: list = []
     scored = [
@@ -254,6 +290,15 @@ def rollout(
             ref_logp = prefix_logprobs(
                 ref_model, inputs, roll.tokens, roll.mask, g, temperature=cfg.temperature
             )  # [B*G, T]
+    old_logp = sampler_logp = None
+    if engine is not None:  # the sampler is never the trainer: the trainer's own log-probs (TRL's)
+        sampler_logp = roll.logprobs  # [B*G, T] at the sampling temperature
+        with torch.no_grad(), autocast():
+            old_logp = prefix_logprobs(model, inputs, roll.tokens, roll.mask, g, temperature=cfg.temperature)
+            raw = old_logp
+            if cfg.temperature != 1:  # the record's mean log-prob is the raw policy's
+                raw = prefix_logprobs(model, inputs, roll.tokens, roll.mask, g)
+        roll = dataclasses.replace(roll, logprobs=torch.where(roll.mask, raw, torch.zeros_like(raw)))
     return RolloutBatch(
         examples=list(examples),
         tokens=roll.tokens,
@@ -263,7 +308,9 @@ def rollout(
         iou=stats[..., 1].to(device),
         fmt=stats[..., 2].to(device),
         ref_logp=ref_logp,
+        old_logp=old_logp,
         mean_logp=roll.mean_logprobs(),
+        sampler_logp=sampler_logp,
         answers=answers,
         inputs=inputs,
     )
@@ -276,9 +323,12 @@ def set_advantages(batch: RolloutBatch, cfg: GRPOConfig) -> None:
     batch.zero_spread = zero.to(batch.rewards.device)
 
 
-def collect(acc, backend, ref_model, prompts: list[Example], step: int, cfg, autocast) -> list[RolloutBatch]:
+def collect(
+    acc, backend, ref_model, prompts: list[Example], step: int, cfg, autocast, engine=None
+) -> list[RolloutBatch]:
     """This process's share of the step's prompts, rolled out ``prompts_per_rollout`` at a time
-    (one generation call and one reference pass each) and cut into micro-batches for the loss."""
+    (one generation call and one reference pass each) and cut into micro-batches for the loss;
+    ``engine``: this process's vLLM rollout engine (``rollout``)."""
     per_rank = len(prompts) // acc.num_processes
     first = acc.process_index * per_rank
     mine = prompts[first : first + per_rank]
@@ -294,9 +344,9 @@ def collect(acc, backend, ref_model, prompts: list[Example], step: int, cfg, aut
         for i in range(0, per_rank, per_roll):
             try:
                 batch = rollout(
-                    backend, ref, mine[i : i + per_roll], step, first + i, cfg, autocast, policy=policy
+                    backend, ref, mine[i : i + per_roll], step, first + i, cfg, autocast, policy, engine
                 )
-            except (RuntimeError, ValueError) as e:  # e.g. NaN probabilities in torch.multinomial
+            except (RuntimeError, ValueError, BackendError) as e:  # e.g. NaN probabilities in multinomial
                 failure = f"step {step + 1} batch {i // per_roll + 1}: rollout failed: {_line(e)}"
                 break
             out.extend(batch.split(cfg.prompts_per_micro, cfg.group_size, prepare))
@@ -320,6 +370,11 @@ def batch_loss(
     if cfg.num_iterations > 1 and batch.old_logp is None:
         batch.old_logp = logp.detach()  # first use: the weights that sampled are the weights here
     old = batch.old_logp if batch.old_logp is not None else logp.detach()
+    is_ratio = None
+    if batch.sampler_logp is not None:  # --engine vllm: drawn by the sampler, weighed towards the trainer
+        is_ratio, _ = losses.sampling_correction(
+            old, batch.sampler_logp, batch.mask, cfg.is_cap, cfg.is_level
+        )
     return losses.grpo_loss(
         logp,
         old,
@@ -334,20 +389,27 @@ def batch_loss(
         kl_ratio=cfg.kl_ratio,
         loss_type=cfg.objective,
         max_len=cfg.max_new_tokens,
+        is_ratio=is_ratio,
     )
 
 
-def accumulate(acc, wrapped, bare, buffer: list[RolloutBatch], step: int, cfg, autocast, measure=False):
+def accumulate(
+    acc, wrapped, bare, buffer: list[RolloutBatch], step: int, cfg, autocast, measure=False, prepare=None
+):
     """Loss and backward over the micro-batches, the gradient synchronised on the last one.
 
     Each micro-batch divides its sum by the count of the whole step (all micro-batches, all
     processes), so the accumulated gradient is exactly that of the step's mean.
 
-    ``measure``: also return the sum over this process's micro-batches of ||g_m||^2, g_m being the
-    gradient micro-batch m added (for ``losses.gradient_variance``; None otherwise). It costs one
-    gradient-sized buffer. Every micro-batch then runs unsynchronised and the processes' gradients
-    are averaged at the end, as DDP would have: DDP's own averaging, during the last backward,
-    would mix that micro-batch's gradient with the other processes' before it could be measured.
+    ``measure``: also return ``(sum_u ||g_u||^2, n)`` over this process's n gradient units u, g_u
+    being the gradient unit u added (for ``losses.gradient_variance``; None otherwise). A unit is
+    one prompt (its G answers) when ``prepare(examples)`` (the processor batch of a part) is given,
+    else one micro-batch: each unit runs its own forward and backward, and the units' gradients sum
+    to exactly the step's gradient (bnpo's local normaliser stays its micro-batch's). It costs one
+    gradient-sized buffer. Every unit then runs unsynchronised and the processes' gradients are
+    averaged at the end, as DDP would have: DDP's own averaging, during the last backward, would
+    mix that unit's gradient with the other processes' before it could be measured. Returns
+    (one ``LossOut`` per micro-batch, the step's loss, the measurement).
     """
     world = acc.num_processes
     level = losses.AGGREGATION[cfg.objective]
@@ -357,33 +419,46 @@ def accumulate(acc, wrapped, bare, buffer: list[RolloutBatch], step: int, cfg, a
     if world > 1:
         count = float(acc.reduce(torch.tensor([count], device=acc.device), reduction="sum").item())
     normaliser = count / world  # DDP averages the processes' gradients: undo its division
-    outs, total = [], 0.0
+    outs, total, n_units = [], 0.0, 0
     params = [p for p in bare.parameters() if p.requires_grad]
     before = [torch.zeros_like(p) for p in params] if measure else []  # the gradient so far
     unit_sq = torch.zeros((), dtype=torch.float64, device=acc.device)
     for m, batch in enumerate(buffer):
-        sync = m == len(buffer) - 1 and not measure
-        with contextlib.nullcontext() if sync else acc.no_sync(wrapped):
-            # bnpo: each micro-batch's own token mean (TRL's "local batch"), averaged over them
-            local = max(int(batch.mask.sum()), 1) * len(buffer) if cfg.objective == "bnpo" else normaliser
-            out = batch_loss(
-                distributed.view(acc, bare), batch, cfg, local, autocast, call=distributed.view(acc, wrapped)
-            )
-            bad = not bool(torch.isfinite(out.loss))
-            if _agree(acc, bad):
-                where = f"batch {m + 1}" if bad else "a batch of another process"
-                ids = ", ".join(e.sample_id for e in batch.examples)
-                raise TrainingError(
-                    f"step {step + 1} {where}: non-finite loss ({out.loss.item()}) on samples {ids}"
+        # bnpo: each micro-batch's own token mean (TRL's "local batch"), averaged over them
+        local = max(int(batch.mask.sum()), 1) * len(buffer) if cfg.objective == "bnpo" else normaliser
+        parts = batch.split(1, cfg.group_size, prepare) if measure and prepare is not None else [batch]
+        part_outs = []
+        for j, part in enumerate(parts):
+            sync = m == len(buffer) - 1 and j == len(parts) - 1 and not measure
+            with contextlib.nullcontext() if sync else acc.no_sync(wrapped):
+                out = batch_loss(
+                    distributed.view(acc, bare),
+                    part,
+                    cfg,
+                    local,
+                    autocast,
+                    call=distributed.view(acc, wrapped),
                 )
-            out.loss.backward()
-        if measure:
-            unit_sq += losses.gradient_change(params, before)
+                bad = not bool(torch.isfinite(out.loss))
+                if _agree(acc, bad):
+                    where = f"batch {m + 1}" if bad else "a batch of another process"
+                    ids = ", ".join(e.sample_id for e in part.examples)
+                    raise TrainingError(
+                        f"step {step + 1} {where}: non-finite loss ({out.loss.item()}) on samples {ids}"
+                    )
+                out.loss.backward()
+            if measure:
+                unit_sq += losses.gradient_change(params, before)
+                n_units += 1
+            part_outs.append(out)
+        if len(parts) > 1:
+            batch.take_old_logp(parts)  # num_iterations > 1: the later steps reuse them
+        out = losses.LossOut.combine(part_outs)
         outs.append(out)
         total += out.loss.item() / world
     if measure and world > 1:
         losses.average_gradients(params, world)
-    return outs, total, (float(unit_sq) if measure else None)
+    return outs, total, ((float(unit_sq), n_units) if measure else None)
 
 
 def _agree(acc, bad: bool) -> bool:
@@ -468,6 +543,10 @@ def train_grpo(
     if cfg.beta > 0:  # the model the run started from, also when resuming
         ref_model = load_backend(cfg.model, **kw).model.eval().requires_grad_(False)
     bare = backend.model.train()
+
+    def backend_prepare(examples):  # the processor batch of a part of a rollout batch
+        return backend.prepare(requests_for(examples))[0]
+
     opt = torch.optim.AdamW(
         [p for p in bare.parameters() if p.requires_grad],
         lr=cfg.lr,
@@ -489,6 +568,11 @@ def train_grpo(
         start, states = load_checkpoint(acc, latest, opt, sampler, device)
         buffer = [RolloutBatch.from_state(d, device) for d in states] if states is not None else None
         say(f"resumed {run_dir.name} from {latest.name} (step {start})")
+    engine = None  # before the run's files: a worker that cannot start leaves none
+    if cfg.engine == "vllm":  # a vLLM worker per process samples (train/vllm_rollout.py)
+        engine = VLLMRollout(cfg, backend.pad_id, run_dir.name, acc)
+        if start > 0:  # it starts from the start model: give it the resumed weights
+            engine.sync(acc, wrapped)
     if main:
         start_run_files(run_dir, config_toml(cfg), curriculum.describe(), start if resume else None)
     acc.wait_for_everyone()
@@ -514,7 +598,7 @@ def train_grpo(
                 # rollout -> reward -> advantage, a fresh batch every num_iterations steps
                 if buffer is None:
                     prompts = sampler.draw(step, cfg.prompts_per_step)  # the same on every process
-                    buffer = collect(acc, backend, ref_model, prompts, step, cfg, autocast)
+                    buffer = collect(acc, backend, ref_model, prompts, step, cfg, autocast, engine)
                     for b in buffer:
                         set_advantages(b, cfg)  # within each group: (r - mean) / (std + eps)
                     record.step(step + 1, buffer)  # the groups as data; the online state updated
@@ -526,9 +610,11 @@ def train_grpo(
                 # loss -> backward -> clipped AdamW step
                 measure = cfg.grad_var_every > 0 and (step + 1) % cfg.grad_var_every == 0
                 measure = measure and not distributed.is_fsdp(acc)  # not measured under FSDP
-                outs, loss, unit_sq = accumulate(acc, wrapped, bare, buffer, step, cfg, autocast, measure)
+                outs, loss, units = accumulate(
+                    acc, wrapped, bare, buffer, step, cfg, autocast, measure, prepare=backend_prepare
+                )  # measured: one gradient unit per prompt
                 grad_norm = float(acc.clip_grad_norm_(bare.parameters(), cfg.max_grad_norm))
-                grad_var = policy_gradient_variance(acc, unit_sq, len(buffer), grad_norm)
+                grad_var, grad_var_n = policy_gradient_variance(acc, units, grad_norm)
                 if not np.isfinite(grad_norm):
                     raise TrainingError(
                         f"step {step + 1}: non-finite gradient norm ({grad_norm}) after all batches"
@@ -538,6 +624,8 @@ def train_grpo(
                 batches = buffer
                 if (step + 1) % cfg.num_iterations == 0:
                     buffer = None  # spent: the next step samples afresh (and checkpoints carry none)
+                if engine is not None and buffer is None and step + 1 < end:
+                    engine.sync(acc, wrapped)  # the next rollout samples with the weights just stepped
 
                 # metrics, progress, checkpoint
                 dt = time.perf_counter() - t0
@@ -546,11 +634,13 @@ def train_grpo(
                     "stage": stage.index,
                     "lr": lr,
                     **step_metrics(acc, batches, outs, loss, cfg),
+                    **(mismatch_metrics(acc, batches, cfg) if engine is not None else {}),
                     "grad_norm": grad_norm,
                     "grad_var": grad_var,
                     "grad_var_rel": grad_var / grad_norm**2
                     if grad_var is not None and grad_norm > 0
                     else None,
+                    "grad_var_n": grad_var_n,
                     "samples_per_s": cfg.batch_size / dt,
                     "rollout_s": t_roll,
                     "update_s": dt - t_roll,
@@ -586,6 +676,8 @@ def train_grpo(
     finally:
         if metrics is not None:
             metrics.close()
+        if engine is not None:
+            engine.close()
 
     # ---- the end: the final policy as a model folder, and the curves
     if end == cfg.max_steps and end > start:

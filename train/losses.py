@@ -185,6 +185,19 @@ class LossOut:
     n_tokens: int
     ratio_max: float
 
+    @classmethod
+    def combine(cls, parts: list[LossOut]) -> LossOut:
+        """The statistics of the union of ``parts`` (the loss detached when they are several)."""
+        if len(parts) == 1:
+            return parts[0]
+        return cls(
+            loss=sum(p.loss.detach() for p in parts),
+            kl_sum=sum(p.kl_sum for p in parts),
+            clipped_sum=sum(p.clipped_sum for p in parts),
+            n_tokens=sum(p.n_tokens for p in parts),
+            ratio_max=max(p.ratio_max for p in parts),
+        )
+
 
 def grpo_loss(
     logp: torch.Tensor,

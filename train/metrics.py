@@ -4,10 +4,10 @@ Metrics (one line per step; sums over micro-batches and processes before dividin
 reward / iou / format (means over the step's completions), reward_std (mean within-group std), kl
 (mean k3 per token, null when beta = 0), clip_frac (share of tokens whose gradient the clip
 removes), grad_norm (before clipping), grad_var (every ``grad_var_every`` steps, null between: the
-policy-gradient variance, i.e. the variance across the step's micro-batches, over every process, of
-each one's estimate of the step's gradient, summed over parameters; see
+policy-gradient variance, i.e. the variance across the step's prompts, over every process, of each
+prompt's estimate of the step's gradient, summed over parameters: the trace of their covariance; see
 ``losses.gradient_variance``), grad_var_rel (grad_var / grad_norm^2: the same, relative to the
-step's squared gradient), zero_spread (share of groups with no reward spread), completion_len,
+squared norm of their mean, the step's gradient), grad_var_n (the number of estimates), zero_spread (share of groups with no reward spread), completion_len,
 truncated (share cut at max_new_tokens), loss, lr, stage, samples_per_s
 (completions / s), rollout_s, update_s, time_s.
 """
@@ -91,16 +91,21 @@ def step_metrics(acc, buffer: list, outs: list[losses.LossOut], loss: float, cfg
     }
 
 
-def policy_gradient_variance(acc, unit_sq: float | None, n_micro: int, grad_norm: float) -> float | None:
-    """The step's policy-gradient variance over its micro-batches on every process (None when not
-    measured this step): ``unit_sq`` is this process's sum of ||g_m||^2 (``grpo.accumulate``)."""
-    if unit_sq is None:
-        return None
+def policy_gradient_variance(
+    acc, units: tuple[float, int] | None, grad_norm: float
+) -> tuple[float | None, int | None]:
+    """(the step's policy-gradient variance over its gradient units on every process, their
+    count); (None, None) when not measured this step. ``units``: this process's (sum of
+    ||g_u||^2, number of units), from ``grpo.accumulate``."""
+    if units is None:
+        return None, None
+    unit_sq, n = units
     world = acc.num_processes
     if world > 1:
-        t = torch.tensor([unit_sq], dtype=torch.float64, device=acc.device)
-        unit_sq = float(acc.reduce(t, reduction="sum").item())
-    return losses.gradient_variance(unit_sq, n_micro * world, grad_norm**2, 1 / world)
+        t = torch.tensor([unit_sq, float(n)], dtype=torch.float64, device=acc.device)
+        unit_sq, n = acc.reduce(t, reduction="sum").tolist()
+        n = int(round(n))
+    return losses.gradient_variance(unit_sq, n, grad_norm**2, 1 / world), n
 
 
 def summary_line(m: dict[str, Any], short: bool = False) -> str:

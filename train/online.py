@@ -17,7 +17,8 @@ Three pieces, each used by train/grpo.py at one call site:
                    ``<run>/record/`` (atomic, one writer each), prunes the parts after the checkpoint
                    a resume starts from, and folds them into the workspace database (``fold``).
 
-docs/training.md ("Online difficulty") defines every rule; the tables are data_schemas'.
+docs/training.md ("Online difficulty") defines every rule; the tables are data_schemas'. Over 500
+lines because the three pieces share one state (``OnlineState``) and its checkpoint format.
 """
 
 from __future__ import annotations

@@ -11,9 +11,9 @@ plan or manifests, ``CurriculumSampler``), so with the same plan, steps, seed an
 prompts per step, rollouts used once) SFT draws exactly the prompts a GRPO run draws, with their
 labels: the same stages, dataset mix and easy weight m(t) at every step.
 
-Writes the run folder (``train sft``: ``<workspace>/runs/sft/<run_id>/``): sft_config.json (the
-resolved config), curriculum.json, metrics.jsonl, and last ``model/`` (renamed into place when
-complete: a run with ``model/`` is finished, and is not trained over unless asked).
+Writes the run folder (``train sft``: ``<workspace>/runs/sft/<run_id>/``): config.toml (the
+resolved config, core/config.py), curriculum.json, metrics.jsonl, and last ``model/`` (renamed into
+place when complete: a run with ``model/`` is finished, and is not trained over unless asked).
 
 Several processes (``accelerate launch``, DDP or FSDP2 by its config, train/distributed.py): every
 process draws the same batch and trains on its slice, each slice's token sum divided by the whole
@@ -36,7 +36,7 @@ from pathlib import Path
 
 import torch
 
-from core.config import config_json
+from core.config import config_toml
 from core.models.backend import load_backend
 from core.models.hf import TransformersBackend
 from core.models.sampling import completion_logprobs
@@ -134,7 +134,7 @@ def train_sft(
         call = distributed.RootForward(model, wrapped)
     if main:
         out.mkdir(parents=True, exist_ok=True)
-        write_file_atomic(out / "sft_config.json", config_json(cfg))
+        write_file_atomic(out / "config.toml", config_toml(cfg, "resolved `train sft` config"))
         write_file_atomic(out / "curriculum.json", json.dumps(curriculum.describe(), indent=2, default=str))
     sampler = CurriculumSampler(curriculum, cfg.seed)  # GRPO's: the same seed draws the same rows
     metrics = open(out / "metrics.jsonl", "w") if main else open(os.devnull, "w")

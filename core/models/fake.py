@@ -51,9 +51,9 @@ class FakeBackend:
     (boxes jittered by 2% of their size), *noisy* (jittered by ``noise``, sometimes a box dropped or
     the wrong label) or *malformed* (text the parser rejects), drawn per answer from
     ``mix = (good, noisy, malformed)`` tilted by ``u`` with weight ``spread`` (0: every sample uses
-    ``mix`` exactly). Everything derives from sha256 of (seed, sample text, k): reruns are
-    identical, and temperature 0 returns k copies of answer 0. Answers are written in ``family``'s
-    convention, so the adapter and parser paths are the real ones.
+    ``mix`` exactly). Everything derives from sha256 of (seed, sample text, k), k the answer's
+    index: reruns are identical, and temperature 0 returns n_samples copies of answer 0. Answers
+    are written in ``family``'s convention, so the adapter and parser paths are the real ones.
     """
 
     family: str = "generic"

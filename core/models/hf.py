@@ -170,12 +170,13 @@ class TransformersBackend:
         if len(answers) != len(requests):
             raise ValueError(f"{len(answers)} answer lists for {len(requests)} requests")
         result: list[list[float]] = [[] for _ in requests]
-        # Prompts with the same number of answers share a batch (completion_logprobs takes k per prompt).
-        by_k: dict[int, list[int]] = {}
+        # Prompts with the same number of answers share a batch (completion_logprobs takes one group
+        # size for every prompt).
+        by_size: dict[int, list[int]] = {}
         for i, a in enumerate(answers):
             if len(a):
-                by_k.setdefault(len(a), []).append(i)
-        for k, idx in by_k.items():
+                by_size.setdefault(len(a), []).append(i)
+        for group_size, idx in by_size.items():
             for sl in self._chunks(len(idx)):
                 sel = idx[sl]
                 inputs, _ = self.prepare([requests[i] for i in sel])
@@ -187,10 +188,12 @@ class TransformersBackend:
                     ids[j, : len(t)] = torch.tensor(t)
                     mask[j, : len(t)] = True
                 with torch.no_grad():
-                    lp = completion_logprobs(self.model, inputs, ids.to(self.device), mask.to(self.device), k)
+                    lp = completion_logprobs(
+                        self.model, inputs, ids.to(self.device), mask.to(self.device), group_size
+                    )
                 means = (lp.sum(-1) / mask.to(lp.device).sum(-1)).tolist()
                 for n, i in enumerate(sel):
-                    result[i] = [float(x) for x in means[n * k : (n + 1) * k]]
+                    result[i] = [float(x) for x in means[n * group_size : (n + 1) * group_size]]
         return result
 
 

@@ -1,8 +1,8 @@
 """What a model backend is: requests in, raw completions out.
 
-``Backend.sample(requests, k, gen)`` returns k raw completions per request (text, token ids,
-log-probs, the size of the image the model saw); parsing, the map to original pixels and the reward
-are ``core.rewards.score_answer``'s, the one path scoring, evaluation and GRPO share.
+``Backend.sample(requests, n_samples, gen)`` returns n_samples (G) raw completions per request (text,
+token ids, log-probs, the size of the image the model saw); parsing, the map to original pixels and
+the reward are ``core.rewards.score_answer``'s, the one path scoring, evaluation and GRPO share.
 ``Backend.logprobs(requests, answers)`` scores given answers (mean token log-prob).
 """
 

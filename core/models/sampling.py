@@ -184,6 +184,57 @@ def _top_p_filter(logits: torch.Tensor, top_p: float) -> torch.Tensor:
     return logits.masked_fill(drop.scatter(-1, idx, drop), float("-inf"))
 
 
+def _pick(
+    logits: torch.Tensor,
+    suppress: torch.Tensor,
+    temperature: float,
+    top_p: float,
+    generator: torch.Generator | Sequence[torch.Generator] | None,
+    group_size: int,
+) -> torch.Tensor:
+    """[B*G] the next token of every row: argmax at ``temperature <= 0``, else a draw from the
+    suppressed, tempered, top-p filtered distribution (one generator per prompt, or one for all)."""
+    proc = logits.index_fill(-1, suppress, float("-inf")) if suppress.numel() else logits
+    if temperature is None or temperature <= 0:
+        return proc.argmax(-1)
+    proc = proc / temperature
+    if top_p < 1.0:
+        proc = _top_p_filter(proc, top_p)
+    probs = proc.softmax(-1)
+    if isinstance(generator, Sequence):
+        # One generator per prompt: a prompt's samples do not depend on its batch-mates.
+        return torch.cat(
+            [
+                torch.multinomial(probs[i * group_size : (i + 1) * group_size], 1, generator=gi)
+                for i, gi in enumerate(generator)
+            ]
+        ).squeeze(-1)
+    return torch.multinomial(probs, 1, generator=generator).squeeze(-1)
+
+
+def _prefill(model, inputs: dict[str, Any], group_size: int):
+    """The vision tower and the prompt once per prompt, the KV cache then repeated to B*G rows:
+    (cache, last logits [B*G, V], attention mask [B*G, L], next position [B*G])."""
+    ids, mask = inputs["input_ids"], inputs["attention_mask"]
+    pos, nxt = prompt_positions(model, inputs)
+    mm = encode_images(model, inputs)
+    extra = {} if mm is not None else _pixel_kwargs(model, inputs, 1)
+    out = _forward(
+        model,
+        mm,
+        input_ids=ids,
+        attention_mask=mask,
+        position_ids=pos,
+        use_cache=True,
+        logits_to_keep=1,
+        **extra,
+    )
+    cache = out.cache
+    cache.batch_repeat_interleave(group_size)  # [B, ...] -> [B*G, ...]: the G samples share the prefix
+    logits = out.logits[:, -1].float().repeat_interleave(group_size, 0)  # [B*G, V]
+    return cache, logits, mask.repeat_interleave(group_size, 0), nxt.repeat_interleave(group_size, 0)
+
+
 @torch.no_grad()
 def sample(
     model,
@@ -215,25 +266,7 @@ def sample(
     b, device = ids.shape[0], ids.device
     rows = b * group_size
     mrope = _uses_mrope(model)
-
-    pos, nxt = prompt_positions(model, inputs)
-    mm = encode_images(model, inputs)
-    extra = {} if mm is not None else _pixel_kwargs(model, inputs, 1)
-    out = _forward(
-        model,
-        mm,
-        input_ids=ids,
-        attention_mask=mask,
-        position_ids=pos,
-        use_cache=True,
-        logits_to_keep=1,
-        **extra,
-    )
-    cache = out.cache
-    cache.batch_repeat_interleave(group_size)  # [B, ...] -> [B*G, ...]: the G samples share the prefix
-    logits = out.logits[:, -1].float().repeat_interleave(group_size, 0)  # [B*G, V]
-    mask = mask.repeat_interleave(group_size, 0)
-    nxt = nxt.repeat_interleave(group_size, 0)
+    cache, logits, mask, nxt = _prefill(model, inputs, group_size)
 
     eos = torch.tensor(sorted(set(eos_token_ids)), dtype=torch.long, device=device)
     suppress = torch.tensor(sorted(set(suppress_token_ids)), dtype=torch.long, device=device)
@@ -247,24 +280,7 @@ def sample(
     active = torch.arange(rows, device=device)
     for t in range(max_new_tokens):
         raw = logits.log_softmax(-1)  # [B*G, V] raw policy
-        proc = logits.index_fill(-1, suppress, float("-inf")) if suppress.numel() else logits
-        if temperature is None or temperature <= 0:
-            tok = proc.argmax(-1)
-        else:
-            proc = proc / temperature
-            if top_p < 1.0:
-                proc = _top_p_filter(proc, top_p)
-            probs = proc.softmax(-1)
-            if isinstance(generator, Sequence):
-                # One generator per prompt: a prompt's samples do not depend on its batch-mates.
-                tok = torch.cat(
-                    [
-                        torch.multinomial(probs[i * group_size : (i + 1) * group_size], 1, generator=gi)
-                        for i, gi in enumerate(generator)
-                    ]
-                ).squeeze(-1)
-            else:
-                tok = torch.multinomial(probs, 1, generator=generator).squeeze(-1)
+        tok = _pick(logits, suppress, temperature, top_p, generator, group_size)
         live = ~done
         tok = torch.where(live, tok, torch.full_like(tok, pad_token_id))
         lp = torch.where(live, raw.gather(-1, tok[:, None]).squeeze(-1), torch.zeros_like(logits[:, 0]))

@@ -1,4 +1,5 @@
-"""The vLLM engine of `curate score --engine vllm` and `train eval --engine vllm`.
+"""The vLLM engine of `curate score --engine vllm` and `train eval --engine vllm` (and the worker
+behind `train run --engine vllm`'s rollouts: train/vllm_rollout.py).
 
 vLLM pins its own torch and an older transformers than the project's, so it cannot live in
 ``.venv``: it gets its own environment (``make vllm-env`` -> ``.venv-vllm``) and a worker process
@@ -17,8 +18,10 @@ there, on the other side of a pipe.
 
 Protocol: one JSON object per line each way, over the worker's stdin/stdout. A request line may
 announce ``payload`` bytes that follow it raw (the images, RGB, row-major, in request order).
-The worker answers every line with ``{"ok": true, ...}`` or ``{"error": "one line"}``. It exits on
-EOF, on ``{"op": "close"}``, or when its parent dies (a killed `curate score` leaves no worker).
+The worker answers every line with ``{"ok": true, ...}`` or ``{"error": "one line"}``. Ops:
+``generate``, ``score``, and ``load_weights`` (``path``: a safetensors file or a folder of them, loaded
+in place into the running engine; answered once loaded). It exits on EOF, on ``{"op": "close"}``, or
+when its parent dies (a killed `curate score` leaves no worker).
 
 What the engine guarantees, with the transformers engine's meaning:
 - an answer depends only on the run seed and the sample: each request carries
@@ -145,6 +148,8 @@ def _worker_devices(tensor_parallel_size: int) -> str | None:
     else:
         import torch
 
+        if not torch.cuda.is_available():
+            return None  # gloo processes on the CPU: each worker runs on the CPU too
         devices = [str(i) for i in range(torch.cuda.device_count())]
     mine = devices[local * tensor_parallel_size : (local + 1) * tensor_parallel_size]
     if len(mine) < tensor_parallel_size:
@@ -236,6 +241,8 @@ class VLLMBackend:
     ``dtype="auto"``: bfloat16 on CUDA, float32 on CPU (the transformers engine's choice).
     ``kv_cache_gib``: the CPU build's KV cache (``VLLM_CPU_KVCACHE_SPACE``); on GPUs vLLM takes
     ``gpu_memory_utilization`` of the card. ``max_model_len``: None for the checkpoint's own.
+    ``logprobs_mode``: ``raw_logprobs`` (scoring's, temperature 1) or ``processed_logprobs`` (those of
+    the distribution sampled from: after the suppression bias and temperature; GRPO's sampler).
     """
 
     prompt_version: str
@@ -254,6 +261,7 @@ class VLLMBackend:
         kv_cache_gib: int = 1,
         gpu_memory_utilization: float = 0.9,
         python: str | Path | None = None,
+        logprobs_mode: str = "raw_logprobs",
     ):
         import weakref
 
@@ -311,6 +319,7 @@ class VLLMBackend:
             tensor_parallel_size=tensor_parallel_size,
             max_model_len=max_model_len,
             gpu_memory_utilization=gpu_memory_utilization,
+            logprobs_mode=logprobs_mode,
         )
         self._worker = _Worker(py, options, env)
         self._finalizer = weakref.finalize(self, _stop, self._worker.proc, self._worker.log.name)
@@ -358,7 +367,22 @@ class VLLMBackend:
 
     # ---- protocol -------------------------------------------------------------------------------
     def sample(self, requests, n_samples: int, gen):
-        from core.models.protocol import BackendError, Completion, request_seed
+        from core.models.protocol import Completion
+
+        out = []
+        for answers, size in self.generate(requests, n_samples, gen):
+            group = []
+            for a in answers:
+                ids, fin = a["ids"], bool(a["finished"])
+                text = self.tokenizer.decode(ids[:-1] if fin and ids else ids, skip_special_tokens=False)
+                group.append(Completion.of(text, ids, a["logprobs"], size, fin))
+            out.append(group)
+        return out
+
+    def generate(self, requests, n_samples: int, gen, seeds=None):
+        """Per request (its ``n_samples`` answers as ``{"ids", "logprobs", "finished"}``, its input
+        size). ``seeds``: one per request (default ``request_seed(gen.seed, request)``), 63 bits."""
+        from core.models.protocol import BackendError, request_seed
 
         if n_samples < 1:
             raise ValueError(f"n_samples must be >= 1, got {n_samples}")
@@ -366,13 +390,17 @@ class VLLMBackend:
             raise BackendError(
                 f"--engine vllm samples at --temperature 0 to 2 (vLLM's range), not {gen.temperature}"
             )
+        if seeds is None:
+            seeds = [request_seed(gen.seed, r) for r in requests]
+        if len(seeds) != len(requests):
+            raise ValueError(f"{len(seeds)} seeds for {len(requests)} requests")
         out = []
         for sl in self._chunks(len(requests)):
             chunk = list(requests[sl])
             prompts, images, sizes = self.prepare(chunk)
             rows, payload = self._pack(prompts, images)
-            for row, r in zip(rows, chunk, strict=True):
-                row["seed"] = request_seed(gen.seed, r) >> 2  # vLLM adds j < n to it per answer
+            for row, seed in zip(rows, seeds[sl], strict=True):
+                row["seed"] = int(seed) >> 2  # vLLM adds j < n to it per answer
             reply = self._worker.call(
                 dict(
                     op="generate",
@@ -386,14 +414,13 @@ class VLLMBackend:
                 ),
                 payload,
             )
-            for answers, size in zip(reply["outputs"], sizes, strict=True):
-                group = []
-                for a in answers:
-                    ids, fin = a["ids"], bool(a["finished"])
-                    text = self.tokenizer.decode(ids[:-1] if fin and ids else ids, skip_special_tokens=False)
-                    group.append(Completion.of(text, ids, a["logprobs"], size, fin))
-                out.append(group)
+            out.extend(zip(reply["outputs"], sizes, strict=True))
         return out
+
+    def load_weights(self, path: str | Path) -> dict:
+        """Load new weights into the running engine (a safetensors file or a folder of them, in
+        checkpoint names); returns once loaded, with the tensor count and the seconds it took."""
+        return self._worker.call(dict(op="load_weights", path=str(path)))
 
     def encode_answers(self, answers) -> list[list[int]]:
         """Token ids of complete answers: the text's tokens then EOS, as a sampled answer ends."""

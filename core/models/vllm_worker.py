@@ -1,7 +1,8 @@
 """The vLLM engine's worker: runs in ``.venv-vllm`` (``.venv-vllm/bin/python
 core/models/vllm_worker.py serve OPTIONS_JSON``), holds one in-process ``vllm.LLM`` and only
-generates: token ids in, token ids and raw-policy log-probs out, one JSON line per message over
-stdin/stdout (the protocol: ``core/models/vllm_engine.py``, the project's side). It imports nothing
+generates: token ids in, token ids and log-probs out, one JSON line per message over stdin/stdout
+(the protocol: ``core/models/vllm_engine.py``, the project's side); under ``train run --engine vllm``
+it also loads the trainer's weights after each step (``load_weights``). It imports nothing
 but the standard library, PIL and vllm, never the project, so the two transformers versions never
 meet in one interpreter; the project's side imports only its constants.
 
@@ -16,8 +17,11 @@ import os
 import sys
 from pathlib import Path
 
-PROTOCOL = 1  # the pipe protocol's version: both sides must agree
+PROTOCOL = 2  # the pipe protocol's version: both sides must agree (2: load_weights, logprobs_mode)
 SUPPRESS_BIAS = -100.0  # vLLM clamps logit_bias to [-100, 100]
+# raw: log_softmax of the logits at temperature 1 (scoring's); processed: of the distribution drawn
+# from, after logit_bias and temperature (GRPO's sampler log-probs, against the trainer's logits / T)
+LOGPROBS_MODES = ("raw_logprobs", "processed_logprobs")
 
 
 def _serve(options: dict) -> int:
@@ -67,6 +71,8 @@ def _serve(options: dict) -> int:
                 send({"ok": True, "outputs": _generate(llm, SamplingParams, msg, images)})
             elif msg["op"] == "score":
                 send({"ok": True, "logprobs": _score(llm, SamplingParams, msg, images)})
+            elif msg["op"] == "load_weights":
+                send({"ok": True, **_load_weights(llm, msg["path"])})
             else:
                 send({"error": f"unknown op {msg.get('op')!r}"})
         except Exception as e:
@@ -84,6 +90,9 @@ def _build_llm(LLM, torch, o: dict):
     cuda = torch.cuda.is_available()
     dtype = o["dtype"] if o["dtype"] != "auto" else ("bfloat16" if cuda else "float32")
     tp = int(o["tensor_parallel_size"])
+    mode = o.get("logprobs_mode") or "raw_logprobs"
+    if mode not in LOGPROBS_MODES:
+        raise ValueError(f"logprobs_mode {mode!r}: choose one of {', '.join(LOGPROBS_MODES)}")
     kw = dict(
         model=o["model"],
         tokenizer=o["model"],
@@ -94,7 +103,7 @@ def _build_llm(LLM, torch, o: dict):
         seed=0,
         limit_mm_per_prompt={"image": 1},
         generation_config="vllm",  # the checkpoint's sampling defaults must not leak in
-        logprobs_mode="raw_logprobs",
+        logprobs_mode=mode,
         disable_log_stats=True,
     )
     if o.get("max_model_len"):
@@ -108,7 +117,13 @@ def _build_llm(LLM, torch, o: dict):
         kw["enable_chunked_prefill"] = False
         kw["max_num_batched_tokens"] = max(8192, int(o.get("max_model_len") or _max_positions(o["model"])))
     llm = LLM(**kw)
-    return llm, {"vllm": vllm.__version__, "device": "cuda" if cuda else "cpu", "dtype": dtype}
+    info = {
+        "vllm": vllm.__version__,
+        "device": "cuda" if cuda else "cpu",
+        "dtype": dtype,
+        "logprobs_mode": mode,
+    }
+    return llm, info
 
 
 def _max_positions(folder: str) -> int:
@@ -185,6 +200,41 @@ def _score(llm, SamplingParams, msg: dict, images: list) -> list[list[list[float
         out.append(flat[at : at + len(r["answers"])])
         at += len(r["answers"])
     return out
+
+
+def _load_weights(llm, path: str) -> dict:
+    """Load the weights of a safetensors file, or of every one in a folder (checkpoint names, as
+    ``save_pretrained`` writes them), into the running engine, in place; then drop what the old
+    weights computed (cached KV blocks of prompts, the vision tower's embeddings). Answers once done."""
+    import time
+
+    t0 = time.perf_counter()
+    where = Path(path)
+    files = sorted(str(f) for f in where.glob("*.safetensors")) if where.is_dir() else [str(where)]
+    if not files or not all(Path(f).is_file() for f in files):
+        raise FileNotFoundError(f"no safetensors weights at {path}")
+    counts = llm.collective_rpc(_reload_weights, args=(files,))  # every worker (tensor-parallel shard)
+    if not llm.reset_prefix_cache():  # refused while requests run: its blocks would be stale
+        raise RuntimeError("the prefix cache could not be reset after loading the weights")
+    llm.llm_engine.reset_encoder_cache()  # the scheduler's record and the runner's store together
+    llm.reset_mm_cache()
+    return {"tensors": int(counts[0]), "load_s": round(time.perf_counter() - t0, 3)}
+
+
+def _reload_weights(worker, files: list[str]) -> int:
+    """Run inside a vLLM worker: ``reload_weights`` (vLLM's in-place reload: the model's own
+    ``load_weights`` name mapping and post-processing) from the files' tensors; their count."""
+    from vllm.model_executor.model_loader.weight_utils import safetensors_weights_iterator
+
+    seen = [0]
+
+    def tensors():
+        for item in safetensors_weights_iterator(files, False):
+            seen[0] += 1
+            yield item
+
+    worker.reload_weights(weights_iterator=tensors())
+    return seen[0]
 
 
 # ----------------------------------------------------------------------------------------------

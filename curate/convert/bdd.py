@@ -41,6 +41,9 @@ Decisions (formats.md):
 Speed: a det file holds 1.2M boxes, so the file is decoded straight into typed msgspec Structs and
 the columns are filled in one tight loop. Only if the typed decode finds a record of the wrong
 shape is the file decoded generically and validated record by record, rejecting bad ones.
+
+Over 500 lines because one reader takes all three BDD100K label releases (2018, det_20,
+box_track_20), their file layouts and their quirks above, through one frame model.
 """
 
 from __future__ import annotations

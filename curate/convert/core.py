@@ -7,6 +7,9 @@ and human expressions. Every keep-or-reject decision is made here, once, vectori
 (the first failing one names the reject), are the table "Validation rules" in docs/curation.md; each
 rejected row keeps its raw record. Before anything is written, every kind must balance:
 records in = records out + records rejected.
+
+Over 500 lines because every keep-or-reject rule of every format lives here once, in the order of
+the validation table, with the balance check that counts them.
 """
 
 from __future__ import annotations

@@ -129,8 +129,8 @@ def coverage(
 # predicates over a test sample and its latent truth: each row of the held-out table compares the
 # samples that have the factor with those that do not, within a family.
 HELD_OUT = {
-    "fog": lambda e, t: (t.get("fog") or 0.0) > 0,
-    "class name outside COCO's": lambda e, t: (e.category or "") not in repro_data.REFER_CORPUS_CATEGORIES,
+    name: (lambda e, t, has=has: has(e.category or "", t.get("fog") or 0.0))
+    for name, has in repro_data.HELD_OUT.items()
 }
 
 

@@ -36,6 +36,7 @@ Sizes: ``FULL`` (about 5,000 samples after conversion) and ``QUICK`` (a few hund
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -139,6 +140,12 @@ REFER_CORPUS_CONDITIONS = {"p_fog": 0.0}
 REFER_CORPUS_CATEGORIES = frozenset(
     name for cid, name, _ in refer.COCO_CATS if cid in set(refer.COCO_OF_KIND.values())
 )
+# what the corpus held out, as predicates over a sample's class name and its latent fog: the
+# competence table's held-out rows and the reproduction's gains per held-out factor
+HELD_OUT: dict[str, Callable[[str, float], bool]] = {
+    "fog": lambda category, fog: fog > 0,
+    "class name outside COCO's": lambda category, fog: category not in REFER_CORPUS_CATEGORIES,
+}
 
 
 def write_refer_corpus(out: Path, seed: int, n_images: int) -> dict[str, dict[str, Any]]:

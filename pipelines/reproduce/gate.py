@@ -41,7 +41,8 @@ from core.cli_options import job_main
 from core.models.backend import load_backend
 from core.workspace import Workspace
 from pipelines.reproduce import run as rp
-from pipelines.reproduce.metrics import bootstrap_diff, per_sample
+from pipelines.reproduce.metrics import per_sample
+from pipelines.reproduce.verdicts import bootstrap_diff
 
 MIN_GAIN = 0.05  # driving val mIoU, a fraction: 5 points
 Z = 3.0  # standard errors the gain must exceed
@@ -85,7 +86,7 @@ def paired_gain(
     """(gain, its standard error) of ``runs`` [S, n] (per-sample IoU of S seeds) over ``start`` [n]
     (the same n samples): gain = mean over seeds and samples of (run - start). The standard error
     is the spread of that mean under the reproduction's paired bootstrap
-    (``repro_metrics.bootstrap_diff``: the samples resampled once for the runs and the start, the
+    (``verdicts.bootstrap_diff``: the samples resampled once for the runs and the start, the
     seeds on their own), so it counts both the val set's noise and the seeds'."""
     start, runs = np.asarray(start, dtype=float), np.asarray(runs, dtype=float)
     if runs.ndim != 2 or runs.shape[1] != start.shape[0] or start.shape[0] == 0:

@@ -3,10 +3,14 @@ rendered from the numbers of ``pipelines.reproduce.metrics``. ``write(out, ...)`
 
     report.md         claim by claim: what the paper says, what the miniature measured, a verdict
     results.json      every number of the report, and the settings and the command that made it
-    summary.json      the fixed keys regressions are tracked by (``repro_metrics.summary``)
+    summary.json      the fixed keys regressions are tracked by (``metrics.summary``)
     tables/*.csv      the tables of the report
     curves.png        reward, IoU and policy-gradient variance per step, per method (mean of seeds)
     sweeps.png        the four ablation sweeps on val
+
+Over 500 lines because the report is one document: one function per section (``_intro``,
+``_claim_a``, ``_claim_b``, ``_claim_c``, ``_sweeps``, ``_cost``) sharing the table and number
+formatters above them.
 """
 
 from __future__ import annotations
@@ -26,17 +30,17 @@ from pipelines.reproduce.metrics import (
     CLAIM_B,
     SPLITS,
     arm_scores,
-    claim_intervals,
     collect,
+    grad_var_series,
+    held_out_gains,
     mean_std,
     method_table,
     predictive,
     summary,
     sweep_table,
-    sweep_verdict,
     validity,
-    verdicts,
 )
+from pipelines.reproduce.verdicts import claim_intervals, sweep_verdict, verdicts
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (after the backend is chosen)
@@ -179,14 +183,13 @@ def _f(x: float | None, pct: bool = False, nd: int = 3) -> str:
     return f"{100 * x:.1f}" if pct else f"{x:.{nd}f}"
 
 
-def _ci(v: dict[str, Any]) -> str:
-    """A comparison's difference and interval, in points, as the verdict's preamble."""
+def _ci(v: dict[str, Any], pct: bool = True) -> str:
+    """A comparison's difference and interval (in points with ``pct``), as the verdict's preamble."""
     if v.get("ci") is None:
         return ""
-    lo, hi = v["ci"]
-    return (
-        f"difference {100 * v['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] (p Holm {v['p_holm']:.3f}), "
-    )
+    k, nd = (100, 1) if pct else (1, 3)
+    d, lo, hi = (k * x for x in (v["diff"], *v["ci"]))
+    return f"difference {d:+.{nd}f} [{lo:+.{nd}f}, {hi:+.{nd}f}] (p Holm {v['p_holm']:.3f}), "
 
 
 def _table(md: list[str], out: Path, name: str, head: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
@@ -225,8 +228,9 @@ def write(
         if "error" not in r and runs[name]["method"] in ("curriculum", *CLAIM_B) and "test" in r["evals"]
     }
     pred = predictive(ws, truth, curation["score_runs"]["test"], claim_b_evals)
+    scores = arm_scores(results, ("curriculum", "sft", "online", *CLAIM_B))
     vd = verdicts(
-        runs, val, pred, claim_intervals(arm_scores(results, ("curriculum", "sft", "online", *CLAIM_B)))
+        runs, val, pred, claim_intervals(scores, grad_var_series(results, ("curriculum", *CLAIM_B)))
     )
     spread = vd["seed_spread_driving_miou"]
     sweeps = sweep_table(runs, settings)
@@ -235,6 +239,8 @@ def write(
     _scorer(md, settings, val)
     _claim_a(md, out, runs, vd)
     _claim_b(md, out, runs, vd)
+    held = held_out_gains(ws, truth, results, HELD_OUT_METHODS, "grounding")
+    _held_out(md, out, held)
     _claim_c(md, out, settings, val, pred, vd)
     sweep_verdicts = _sweeps(md, out, sweeps, spread, runs.get("grounding", {}).get("val"))
     plot_curves(results, out / "curves.png")
@@ -266,6 +272,7 @@ def write(
         "validity": val,
         "predictive": pred,
         "verdicts": vd,
+        "held_out_gains": held,
         "sweep_verdicts": sweep_verdicts,
         "runs": runs,
         "sweeps": sweeps,
@@ -310,10 +317,10 @@ def _intro(
     )
     md.append(
         "Verdicts follow rules written before the run. Claim (a)'s driving mIoU and claim (b)'s comparisons "
-        "(`metrics.interval_verdicts`): the difference in driving test mIoU with a 95% interval from a "
+        "(`verdicts.interval_verdicts`): the difference in driving test mIoU with a 95% interval from a "
         "paired bootstrap over the test samples and the seeds; **agrees** when the Holm-adjusted test "
         "(over claim (b)'s comparisons) rejects 0 on the paper's side, **does not reproduce** on the other "
-        "side, else **within noise**. The other verdicts (`metrics.verdict`): the paper's side must lead by "
+        "side, else **within noise**. The other verdicts (`verdicts.verdict`): the paper's side must lead by "
         "more than the seed spread, the pooled standard deviation over seeds of claim (b)'s schedules on "
         f"driving test mIoU: {_f(spread, True)} points"
         + (" (one seed: no spread could be measured, so every gap counts)" if seeds == 1 else "")
@@ -450,17 +457,51 @@ def _claim_b(md: list[str], out: Path, runs: dict, vd: dict) -> None:
         + ".\n"
     )
     pgt = vd["b_grad_var"]
+    n_est = next((pgt[m]["estimates"] for m in pgt if pgt[m]["estimates"] is not None), None)
     md.append(
-        "Policy-gradient variance over training (the variance across a step's micro-batches of their gradient "
-        "estimates, `grad_var`; the paper: lower with the curriculum; judged against its own seed spread): "
+        "Policy-gradient variance over training (`grad_var_rel`: the trace of the covariance of a step's "
+        f"per-prompt gradient estimates ({n_est:.0f} a step) over the squared norm of their mean, averaged over the "
+        if n_est is not None
+        else "Policy-gradient variance over training (`grad_var_rel`, not measured in these runs; averaged over the "
+    )
+    md[-1] += (
+        "run; the paper: lower with the curriculum; judged by claim (b)'s interval rule, the steps paired by index "
+        "in place of the test samples, Holm over the two baselines): "
         + "; ".join(
             f"curriculum {fmt_ms(*pgt[m]['curriculum'], pct=False)} vs {m} {fmt_ms(*pgt[m]['baseline'], pct=False)}, "
-            f"**{pgt[m]['verdict']}**"
+            f"{m} − curriculum: {_ci(pgt[m], pct=False)}**{pgt[m]['verdict']}**"
             for m in pgt
         )
         + ". Curves: `curves.png`.\n"
     )
     _training_table(md, out, runs, methods[2:])
+
+
+HELD_OUT_METHODS = ("sft", "random", "easy-only", "hard-only", "full", "curriculum", "online")
+
+
+def _held_out(md: list[str], out: Path, held: dict[str, dict[str, dict[str, Any]]]) -> None:
+    """Each method's gain over the grounding checkpoint, on what the starting model never saw."""
+    if not held:
+        return
+    md.append(
+        "What each method gained on what the starting model never saw (`pipelines/reproduce/data.py: HELD_OUT`): "
+        "driving test mIoU over the grounding checkpoint, in points, on the samples with the held-out factor and "
+        "on the rest (mean ± SD over seeds; samples in brackets).\n"
+    )
+    have = [
+        m
+        for m in HELD_OUT_METHODS
+        if any(v[m][s][0] is not None for v in held.values() for s in ("unseen", "seen"))
+    ]
+    head = ["factor", *(METHOD_NAMES[m] for m in have)]
+    rows = []
+    for factor, by_method in held.items():
+        for side in ("unseen", "seen"):
+            n = next(iter(by_method.values()))[side][2]
+            label = f"{factor}: {'never seen' if side == 'unseen' else 'seen'} ({n})"
+            rows.append([label, *(fmt_ms(*by_method[m][side][:2]) for m in have)])
+    _table(md, out, "held_out_gains", head, rows)
 
 
 def _claim_c(md: list[str], out: Path, settings: dict, val: dict, pred: dict, vd: dict) -> None:

@@ -26,7 +26,11 @@ The order of work is the paper's (Fig. 2-1); every step is resumable (a rerun sk
               sweeps of the paper's ablation (seed 0, curriculum). Every model is evaluated
               greedily on the test splits (methods) or the val splits (sweeps).
 5. report     ``<out>/report.md``, ``results.json``, ``summary.json``, tables and curves
-              (``pipelines.reproduce.report`` over ``pipelines.reproduce.metrics``).
+              (``pipelines.reproduce.report`` over ``pipelines.reproduce.metrics`` and
+              ``pipelines.reproduce.verdicts``).
+
+Over 500 lines because it holds the whole job graph in one place (settings, the five phases, the
+job keys that decide what reruns): split, the order of work would have to be read across files.
 
 ``--quick`` runs the same steps on a tiny benchmark with a few optimizer steps and one seed: it
 shows that the pipeline runs and the report is complete (the tests run it), not that any claim
@@ -189,7 +193,7 @@ def _keep(work: Path, name: str, built) -> dict[str, Any]:
     if dest.exists():
         shutil.rmtree(dest)
     shutil.copytree(built.out_dir, dest)
-    return {"file": str(dest / "plan.json"), "stages": [st["rows"] for st in built.plan["stages"]]}
+    return {"file": str(dest / "plan.json"), "stages": [st.rows for st in built.plan.stages]}
 
 
 # ----------------------------------------------------------------------------------------------

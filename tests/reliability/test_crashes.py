@@ -167,11 +167,11 @@ class CrashingBackend(FakeBackend):
         super().__init__()
         self.calls, self.after = 0, after
 
-    def sample(self, requests, k, gen):
+    def sample(self, requests, n_samples, gen):
         self.calls += 1
         if self.calls > self.after:
             raise Crash("power cut")
-        return super().sample(requests, k, gen)
+        return super().sample(requests, n_samples, gen)
 
 
 def test_resume_after_an_exception_equals_an_uninterrupted_run(fresh_workspace, sample_workspace, tmp_path):

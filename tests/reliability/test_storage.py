@@ -254,11 +254,11 @@ def test_corrupted_score_part_is_named_and_the_run_recovers(fresh_workspace):
     class Stopping(FakeBackend):
         calls = 0
 
-        def sample(self, requests, k, gen):
+        def sample(self, requests, n_samples, gen):
             Stopping.calls += 1
             if Stopping.calls > 8:
                 raise Stop
-            return super().sample(requests, k, gen)
+            return super().sample(requests, n_samples, gen)
 
     with pytest.raises(Stop):
         run_score(ws, cfg, backend=Stopping())
@@ -294,7 +294,7 @@ def test_corrupted_run_files_are_named(fresh_workspace):
         pass
 
     class Never(FakeBackend):
-        def sample(self, requests, k, gen):
+        def sample(self, requests, n_samples, gen):
             raise Stop
 
     with pytest.raises(Stop):
