@@ -71,6 +71,7 @@ base-model: $(STAMP)
 # build on the grounding-only corpus (no road-camera frames, no corner-case classes, no fog)
 base-refer: $(STAMP)
 	$(PY) -u -m pipelines.base_model.build --corpus refer --out core/models/base-refer --steps 6000 --seed 0 --from-seed --cooldown 0.3 --work build/base-refer
+	$(PY) -u -m pipelines.base_model.build --corpus refer --out core/models/base-refer --steps 12000 --seed 0 --cooldown 0.3 --work build/base-refer-from-6000
 
 # what the base model sees: competence per test split and latent tertile, G=8 coverage, an unseen world
 competence: $(STAMP)
