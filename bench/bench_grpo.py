@@ -50,7 +50,8 @@ from core.workspace import Workspace
 from pipelines import curation
 from train.config import GRPOConfig
 from train.data import from_workspace
-from train.grpo import batch_loss, rollout, train_grpo
+from train.grpo import batch_loss, train_grpo
+from train.rollout import rollout
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "bench" / "results"

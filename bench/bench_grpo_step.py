@@ -42,6 +42,7 @@ from pipelines.reproduce import data as repro_data
 from pipelines.reproduce import gate
 from pipelines.reproduce import run as rp
 from train import grpo
+from train import rollout as grpo_rollout
 from train.config import GRPOConfig
 
 REPO = Path(__file__).resolve().parent.parent
@@ -72,19 +73,19 @@ class Clock:
 
 @contextlib.contextmanager
 def instrumented(clock: Clock):
-    saved = {k: getattr(grpo, k) for k in ("sample", "prefix_logprobs", "score_group")}
-    grpo.sample = clock.wrap("generation", saved["sample"])
-    grpo.prefix_logprobs = clock.wrap(
+    saved = {k: getattr(grpo_rollout, k) for k in ("sample", "prefix_logprobs", "score_group")}
+    grpo_rollout.sample = clock.wrap("generation", saved["sample"])
+    grpo_rollout.prefix_logprobs = clock.wrap(
         "logprobs",
         saved["prefix_logprobs"],
         label=lambda a, kw: "policy forward" if torch.is_grad_enabled() else "reference",
     )
-    grpo.score_group = clock.wrap("reward", saved["score_group"])
+    grpo_rollout.score_group = clock.wrap("reward", saved["score_group"])
     try:
         yield
     finally:
         for k, v in saved.items():
-            setattr(grpo, k, v)
+            setattr(grpo_rollout, k, v)
 
 
 def data(tmp: Path) -> Path:

@@ -31,11 +31,6 @@ def config_dict(cfg) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
-def config_json(cfg) -> str:
-    """The config as indented JSON (`train eval`'s eval_config.json)."""
-    return json.dumps(config_dict(cfg), indent=2)
-
-
 def config_toml(cfg, header: str = "") -> str:
     """The resolved config as TOML that ``load_config`` reads back (None values are left out)."""
     lines = [f"# {header}"] if header else []

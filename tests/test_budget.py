@@ -88,19 +88,19 @@ def test_a_batch_decodes_to_its_largest_budget_or_the_override(tiny):
 def test_grpo_rollouts_decode_to_the_budget_unless_a_limit_is_given(tiny, sample_workspace, monkeypatch):
     import contextlib
 
-    import train.grpo as grpo
+    import train.rollout as grpo_rollout
     from core.samples import requests_for
     from train.config import GRPOConfig
-    from train.grpo import rollout
+    from train.rollout import rollout
 
     seen = []
-    real = grpo.sample
+    real = grpo_rollout.sample
 
     def spy(*args, **kw):
         seen.append(kw["max_new_tokens"])
         return real(*args, **{**kw, "max_new_tokens": 2})  # the length is the point, not the answer
 
-    monkeypatch.setattr(grpo, "sample", spy)
+    monkeypatch.setattr(grpo_rollout, "sample", spy)
     rows = [r for r in from_workspace(sample_workspace, "bdd100k", "train") if len(r.boxes) >= 3][:2]
     cfg = GRPOConfig(manifests=("m",), group_size=2, batch_size=4, micro_batch_size=4, beta=0.0)
     assert cfg.max_new_tokens is None

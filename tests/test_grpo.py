@@ -31,8 +31,9 @@ from train.cli import app
 from train.config import GRPOConfig, config_toml, load_config
 from train.curriculum import CurriculumSampler, from_manifests, from_plan
 from train.data import DataError, from_workspace
-from train.grpo import accumulate, batch_loss, rollout, set_advantages, train_grpo
+from train.grpo import accumulate, batch_loss, train_grpo
 from train.metrics import TIME_KEYS
+from train.rollout import rollout, set_advantages
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]

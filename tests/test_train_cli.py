@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import tomllib
 
 from typer.testing import CliRunner
 
@@ -79,7 +80,7 @@ def test_eval_of_two_trained_models_keeps_both_outputs(fresh_workspace, tmp_path
     runs = eval_runs(fresh_workspace)
     assert len(runs) == 2 and sorted(r["meta"]["model"] for r in runs.values()) == sorted(models)
     for name, r in runs.items():
-        cfg = json.loads((fresh_workspace.root / "runs" / "eval" / name / "eval_config.json").read_text())
+        cfg = tomllib.loads((fresh_workspace.root / "runs" / "eval" / name / "config.toml").read_text())
         assert (
             name.startswith("eval-") and cfg["model"] == r["meta"]["model"] and cfg["manifests"] == [str(m)]
         )

@@ -32,7 +32,8 @@ from core.samples import requests_for
 from train.cli import app
 from train.config import GRPOConfig
 from train.data import from_workspace
-from train.grpo import batch_loss, generation_seed, rollout, set_advantages
+from train.grpo import batch_loss
+from train.rollout import generation_seed, rollout, set_advantages
 from train.vllm_rollout import VLLMRollout, mismatch_metrics
 
 TOL = 1e-4  # both engines float32 on the CPU

@@ -101,7 +101,7 @@ def sft(
 ):
     """Supervised fine-tuning on GRPO's schedule (the paper's SFT baseline): with the same --plan or
     --manifest, steps, seed and prompts per step it draws the prompts `train run` draws. Writes
-    <workspace>/runs/sft/<run-id>/ (sft_config.json, curriculum.json, metrics.jsonl, model/)."""
+    <workspace>/runs/sft/<run-id>/ (config.toml, curriculum.json, metrics.jsonl, model/)."""
     from train.sft import SFTConfig, train_sft
 
     ws = Workspace(workspace)
@@ -134,112 +134,134 @@ def sft(
         console.print(f"run {folder.name}: saved {path}")
 
 
+# `train run`'s options (one alias each: the command's signature stays one line per option)
+ManifestOpt = Annotated[
+    list[Path] | None, typer.Option(help="Stage manifest parquet (repeatable: stages in order).")
+]
+PlanOpt = Annotated[Path | None, typer.Option(help="plan.json from `curate manifest`: stages, mix, m(t).")]
+ModelOpt = Annotated[
+    str | None, typer.Option(help="'base', 'tiny', a local folder or a hub id (default base).")
+]
+ConfigOpt = Annotated[
+    Path | None, typer.Option(help="TOML file of GRPO settings (keys as in the run's config.toml).")
+]
+MaxStepsOpt = Annotated[int | None, typer.Option(help="Optimizer steps in all (default 5000).")]
+ResumeOpt = Annotated[
+    bool, typer.Option(help="Continue --run-id (default: the latest run) from its last checkpoint.")
+]
+RunIdOpt = Annotated[str | None, typer.Option(help="Run folder name under <workspace>/runs.")]
+LrOpt = Annotated[
+    float | None, typer.Option(help="Peak learning rate, 10% warm-up then cosine (default 5e-7).")
+]
+BatchSizeOpt = Annotated[int | None, typer.Option(help="Completions per step, all processes (default 32).")]
+MicroBatchSizeOpt = Annotated[
+    int | None, typer.Option(help="Completions per forward; below batch-size accumulates (default 8).")
+]
+RolloutBatchSizeOpt = Annotated[
+    int | None,
+    typer.Option(
+        help="Completions per generation call, a multiple of micro-batch-size (default: one micro-batch)."
+    ),
+]
+GroupSizeOpt = Annotated[
+    int | None, typer.Option("--group-size", "-G", help="Answers per prompt (default 8).")
+]
+MaxNewTokensOpt = Annotated[
+    int | None,
+    typer.Option(help="Longest answer in tokens (default: a budget from each prompt's targets)."),
+]
+TemperatureOpt = Annotated[
+    float | None,
+    typer.Option(help="Sampling temperature; the ratio and KL use log-probs at it too (default 1.0)."),
+]
+BetaOpt = Annotated[float | None, typer.Option(help="KL coefficient; 0 loads no reference (default 0.04).")]
+EpsilonOpt = Annotated[float | None, typer.Option(help="Ratio clip (default 0.2).")]
+EpsilonHighOpt = Annotated[float | None, typer.Option(help="Upper ratio clip (default: epsilon).")]
+NumIterationsOpt = Annotated[int | None, typer.Option(help="Steps per rollout batch (default 1).")]
+LossLevelOpt = Annotated[
+    str | None, typer.Option(help="Loss averaging: sequence or token (default sequence).")
+]
+LossTypeOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="grpo, bnpo, dapo, dr_grpo, gspo or cispo (docs/training.md; default: --loss-level's)."
+    ),
+]
+IouWeightOpt = Annotated[float | None, typer.Option(help="Reward weight alpha of IoU (default 1.0).")]
+FormatWeightOpt = Annotated[float | None, typer.Option(help="Reward weight beta of format (default 1.0).")]
+CheckpointEveryOpt = Annotated[int | None, typer.Option(help="Steps between checkpoints (default 500).")]
+GradVarEveryOpt = Annotated[
+    int | None,
+    typer.Option(help="Steps between policy-gradient variance estimates; 0: never (default 10)."),
+]
+SeedOpt = Annotated[int | None, typer.Option(help="Seed of sampling and data order (default 0).")]
+CurriculumOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="offline: the manifests' tiers (default); online: re-tier from the run's own groups, "
+        "defer groups without signal, quarantine label suspects (docs/training.md)."
+    ),
+]
+RetierEveryOpt = Annotated[
+    int | None,
+    typer.Option(help="--curriculum online: also re-tier every N steps (default 0: stage starts)."),
+]
+RolloutEngineOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="Who samples: transformers (the trainer, default) or vllm (a vLLM worker per process, "
+        "given the weights after each step; make vllm-env; docs/scale-out.md)."
+    ),
+]
+IsCapOpt = Annotated[
+    float | None,
+    typer.Option(help="--engine vllm: cap of the sampler-mismatch importance weights (default 3.0)."),
+]
+IsLevelOpt = Annotated[
+    str | None, typer.Option(help="--engine vllm: those weights per token or sequence (default token).")
+]
+StopAtOpt = Annotated[
+    int | None, typer.Option(help="End this invocation after step N (checkpointed); --resume continues.")
+]
+ProgressOpt = Annotated[bool, typer.Option(help="Show the progress bar.")]
+TrustRemoteCodeOpt = Annotated[bool | None, typer.Option(help="Allow the model repo's own code to run.")]
+
+
 @app.command()
 def run(
-    manifest: Annotated[
-        list[Path] | None, typer.Option(help="Stage manifest parquet (repeatable: stages in order).")
-    ] = None,
-    plan: Annotated[
-        Path | None, typer.Option(help="plan.json from `curate manifest`: stages, mix, m(t).")
-    ] = None,
-    model: Annotated[
-        str | None, typer.Option(help="'base', 'tiny', a local folder or a hub id (default base).")
-    ] = None,
-    config: Annotated[
-        Path | None, typer.Option(help="TOML file of GRPO settings (keys as in the run's config.toml).")
-    ] = None,
-    max_steps: Annotated[int | None, typer.Option(help="Optimizer steps in all (default 5000).")] = None,
-    resume: Annotated[
-        bool, typer.Option(help="Continue --run-id (default: the latest run) from its last checkpoint.")
-    ] = False,
-    run_id: Annotated[str | None, typer.Option(help="Run folder name under <workspace>/runs.")] = None,
-    lr: Annotated[
-        float | None, typer.Option(help="Peak learning rate, 10% warm-up then cosine (default 5e-7).")
-    ] = None,
-    batch_size: Annotated[
-        int | None, typer.Option(help="Completions per step, all processes (default 32).")
-    ] = None,
-    micro_batch_size: Annotated[
-        int | None, typer.Option(help="Completions per forward; below batch-size accumulates (default 8).")
-    ] = None,
-    rollout_batch_size: Annotated[
-        int | None,
-        typer.Option(
-            help="Completions per generation call, a multiple of micro-batch-size (default: one micro-batch)."
-        ),
-    ] = None,
-    group_size: Annotated[
-        int | None, typer.Option("--group-size", "-G", help="Answers per prompt (default 8).")
-    ] = None,
-    max_new_tokens: Annotated[
-        int | None,
-        typer.Option(help="Longest answer in tokens (default: a budget from each prompt's targets)."),
-    ] = None,
-    temperature: Annotated[
-        float | None,
-        typer.Option(help="Sampling temperature; the ratio and KL use log-probs at it too (default 1.0)."),
-    ] = None,
-    beta: Annotated[
-        float | None, typer.Option(help="KL coefficient; 0 loads no reference (default 0.04).")
-    ] = None,
-    epsilon: Annotated[float | None, typer.Option(help="Ratio clip (default 0.2).")] = None,
-    epsilon_high: Annotated[float | None, typer.Option(help="Upper ratio clip (default: epsilon).")] = None,
-    num_iterations: Annotated[int | None, typer.Option(help="Steps per rollout batch (default 1).")] = None,
-    loss_level: Annotated[
-        str | None, typer.Option(help="Loss averaging: sequence or token (default sequence).")
-    ] = None,
-    loss_type: Annotated[
-        str | None,
-        typer.Option(
-            help="grpo, bnpo, dapo, dr_grpo, gspo or cispo (docs/training.md; default: --loss-level's)."
-        ),
-    ] = None,
-    iou_weight: Annotated[
-        float | None, typer.Option(help="Reward weight alpha of IoU (default 1.0).")
-    ] = None,
-    format_weight: Annotated[
-        float | None, typer.Option(help="Reward weight beta of format (default 1.0).")
-    ] = None,
-    checkpoint_every: Annotated[
-        int | None, typer.Option(help="Steps between checkpoints (default 500).")
-    ] = None,
-    grad_var_every: Annotated[
-        int | None,
-        typer.Option(help="Steps between policy-gradient variance estimates; 0: never (default 10)."),
-    ] = None,
-    seed: Annotated[int | None, typer.Option(help="Seed of sampling and data order (default 0).")] = None,
-    curriculum: Annotated[
-        str | None,
-        typer.Option(
-            help="offline: the manifests' tiers (default); online: re-tier from the run's own groups, "
-            "defer groups without signal, quarantine label suspects (docs/training.md)."
-        ),
-    ] = None,
-    retier_every: Annotated[
-        int | None,
-        typer.Option(help="--curriculum online: also re-tier every N steps (default 0: stage starts)."),
-    ] = None,
-    engine: Annotated[
-        str | None,
-        typer.Option(
-            help="Who samples: transformers (the trainer, default) or vllm (a vLLM worker per process, "
-            "given the weights after each step; make vllm-env; docs/scale-out.md)."
-        ),
-    ] = None,
-    is_cap: Annotated[
-        float | None,
-        typer.Option(help="--engine vllm: cap of the sampler-mismatch importance weights (default 3.0)."),
-    ] = None,
-    is_level: Annotated[
-        str | None, typer.Option(help="--engine vllm: those weights per token or sequence (default token).")
-    ] = None,
-    stop_at: Annotated[
-        int | None, typer.Option(help="End this invocation after step N (checkpointed); --resume continues.")
-    ] = None,
-    progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
-    trust_remote_code: Annotated[
-        bool | None, typer.Option(help="Allow the model repo's own code to run.")
-    ] = None,
+    manifest: ManifestOpt = None,
+    plan: PlanOpt = None,
+    model: ModelOpt = None,
+    config: ConfigOpt = None,
+    max_steps: MaxStepsOpt = None,
+    resume: ResumeOpt = False,
+    run_id: RunIdOpt = None,
+    lr: LrOpt = None,
+    batch_size: BatchSizeOpt = None,
+    micro_batch_size: MicroBatchSizeOpt = None,
+    rollout_batch_size: RolloutBatchSizeOpt = None,
+    group_size: GroupSizeOpt = None,
+    max_new_tokens: MaxNewTokensOpt = None,
+    temperature: TemperatureOpt = None,
+    beta: BetaOpt = None,
+    epsilon: EpsilonOpt = None,
+    epsilon_high: EpsilonHighOpt = None,
+    num_iterations: NumIterationsOpt = None,
+    loss_level: LossLevelOpt = None,
+    loss_type: LossTypeOpt = None,
+    iou_weight: IouWeightOpt = None,
+    format_weight: FormatWeightOpt = None,
+    checkpoint_every: CheckpointEveryOpt = None,
+    grad_var_every: GradVarEveryOpt = None,
+    seed: SeedOpt = None,
+    curriculum: CurriculumOpt = None,
+    retier_every: RetierEveryOpt = None,
+    engine: RolloutEngineOpt = None,
+    is_cap: IsCapOpt = None,
+    is_level: IsLevelOpt = None,
+    stop_at: StopAtOpt = None,
+    progress: ProgressOpt = True,
+    trust_remote_code: TrustRemoteCodeOpt = None,
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """GRPO on curated manifests (rollout -> IoU + format reward -> group advantage -> clipped loss)."""
@@ -332,8 +354,8 @@ def eval_(
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Acc@0.5 and mean IoU (rec), COCO AP and mean IoU (ground), per dataset/category/condition/size.
-    Writes <workspace>/runs/eval/<run-id>/ (eval_config.json, eval.md, eval.json last)."""
-    from core.config import config_json
+    Writes <workspace>/runs/eval/<run-id>/ (config.toml, eval.md, eval.json last)."""
+    from core.config import config_toml
     from core.models.vllm_engine import load_engine
     from train.evaluate import EvalConfig, conditions_from_workspace, evaluate
 
@@ -386,7 +408,7 @@ def eval_(
     try:
         folder = folder or run_folder(root, "eval", None)  # named once there is something to write
         folder.mkdir(parents=True, exist_ok=True)
-        write_file_atomic(folder / "eval_config.json", config_json(cfg) + "\n")
+        write_file_atomic(folder / "config.toml", config_toml(cfg, "resolved `train eval` config"))
         write_file_atomic(folder / "eval.md", res.to_markdown() + "\n")
         res.to_json(folder / "eval.json")  # last: a folder with eval.json is a finished evaluation
     except OSError as e:

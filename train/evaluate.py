@@ -60,7 +60,7 @@ MAX_DETS = 100  # COCO's per-image detection cap for AP
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """What `train eval` was asked, written beside its results (``eval_config.json``)."""
+    """What `train eval` was asked, written beside its results (``config.toml``)."""
 
     model: str = "base"
     manifests: tuple[str, ...] = ()

@@ -4,7 +4,7 @@ Each step draws ``batch_size / group_size`` prompts from the curriculum (train/c
 samples ``group_size`` answers per prompt from the current policy (shared prefix: the image is
 encoded and the prompt prefilled once per prompt), scores every answer with the reward scoring
 uses (``core.rewards.score_answer``: alpha * IoU + beta * format, through the model adapter's
-coordinate map), standardises rewards within each group, and takes one AdamW step on the clipped
+coordinate map), standardises rewards within each group (the rollout: train/rollout.py), and takes one AdamW step on the clipped
 importance-ratio objective with a k3 KL penalty to the frozen starting model (train/losses.py).
 The settings are train/config.py's ``GRPOConfig``; checkpoints and RNG state train/checkpoint.py's.
 ``num_iterations > 1`` reuses a rollout batch for that many steps, the first step's log-probs
@@ -44,13 +44,12 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
 import json
 import random
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -60,299 +59,19 @@ import torch
 from accelerate.utils import broadcast_object_list
 from transformers.utils import logging as hf_logging
 
-from core.errors import CurateError
 from core.models.backend import load_backend
-from core.models.budget import batch_budget
 from core.models.hf import TransformersBackend
 from core.models.protocol import BackendError
-from core.models.sampling import prefix_logprobs, sample
-from core.rewards import score_answer
-from core.samples import gt_boxes, requests_for
+from core.samples import requests_for
 from train import distributed, losses
 from train.checkpoint import checkpoints, load_checkpoint, save_checkpoint, save_final, start_run_files
 from train.config import GRPOConfig, config_toml
 from train.curriculum import Curriculum, load_curriculum
-from train.data import Example
 from train.metrics import policy_gradient_variance, progress_bar, step_metrics, summary_line
 from train.online import OnlineSampler, Recorder
 from train.plots import plot_metrics
+from train.rollout import RolloutBatch, TrainingError, agree, collect, set_advantages
 from train.vllm_rollout import VLLMRollout, mismatch_metrics
-
-
-class TrainingError(CurateError):
-    """A run that cannot go on (non-finite loss, a failed rollout): one line naming step and batch."""
-
-
-# ----------------------------------------------------------------------------------------------
-# rollout -> reward
-@dataclass
-class RolloutBatch:
-    """One micro-batch of B prompts x G answers, rows prompt-major (b * G + g).
-
-    examples:  B manifest rows
-    tokens:    [B*G, T] int64 completion ids, right-padded; mask [B*G, T] bool (EOS included)
-    finished:  [B*G] bool, ended with EOS
-    rewards, iou, fmt: [B, G] float32 (reward is NaN for an unscorable answer)
-    advantages: [B*G] float32; zero_spread: [B] bool (set by the loop, from the rewards)
-    ref_logp:  [B*G, T] reference log-probs (None when beta = 0)
-    mean_logp: [B*G] the sampling policy's mean token log-prob (raw, as scoring records)
-    answers:   B*G (text, core.rewards.Scored), for the run's record (not checkpointed)
-    old_logp:  [B*G, T] the sampling policy's log-probs, filled by the first update when reused
-               (--engine vllm: by the rollout, the trainer's own forward)
-    sampler_logp: [B*G, T] --engine vllm: the sampler's log-probs of its tokens (None otherwise)
-    inputs:    the processor batch (not checkpointed: rebuilt from the examples)
-    """
-
-    examples: list[Example]
-    tokens: torch.Tensor
-    mask: torch.Tensor
-    finished: torch.Tensor
-    rewards: torch.Tensor
-    iou: torch.Tensor
-    fmt: torch.Tensor
-    advantages: torch.Tensor | None = None
-    zero_spread: torch.Tensor | None = None
-    ref_logp: torch.Tensor | None = None
-    old_logp: torch.Tensor | None = None
-    mean_logp: torch.Tensor | None = None
-    sampler_logp: torch.Tensor | None = None
-    answers: list | None = field(default=None, repr=False)
-    inputs: Any = field(default=None, repr=False)
-
-    _TENSORS = (
-        "tokens",
-        "mask",
-        "finished",
-        "rewards",
-        "iou",
-        "fmt",
-        "advantages",
-        "zero_spread",
-        "ref_logp",
-        "old_logp",
-        "mean_logp",
-        "sampler_logp",
-    )
-
-    def state(self) -> dict:
-        d = {k: getattr(self, k) for k in self._TENSORS}
-        d = {k: (v.cpu() if v is not None else None) for k, v in d.items()}
-        return {"examples": [asdict(e) for e in self.examples], **d}
-
-    def split(self, prompts: int, group_size: int, prepare) -> list[RolloutBatch]:
-        """Micro-batches of ``prompts`` prompts each (rows stay prompt-major), every tensor cut to
-        its own rows and to the longest answer among them; ``prepare(examples)`` rebuilds each one's
-        processor batch. A batch of at most ``prompts`` prompts is returned as it is."""
-        if len(self.examples) <= prompts:
-            return [self]
-        out = []
-        for i in range(0, len(self.examples), prompts):
-            rows = slice(i * group_size, (i + prompts) * group_size)
-            used = self.mask[rows].any(0).nonzero()  # the answer positions any of these rows fills
-            width = int(used.max()) + 1 if used.numel() else 1
-
-            def cut(t, per_prompt=False, rows=rows, width=width, i=i):
-                if t is None:
-                    return None
-                if per_prompt:
-                    return t[i : i + prompts]
-                return t[rows, :width] if t.dim() == 2 else t[rows]
-
-            examples = self.examples[i : i + prompts]
-            out.append(
-                RolloutBatch(
-                    examples=examples,
-                    tokens=cut(self.tokens),
-                    mask=cut(self.mask),
-                    finished=cut(self.finished),
-                    rewards=cut(self.rewards, True),
-                    iou=cut(self.iou, True),
-                    fmt=cut(self.fmt, True),
-                    advantages=cut(self.advantages),
-                    zero_spread=cut(self.zero_spread, True),
-                    ref_logp=cut(self.ref_logp),
-                    old_logp=cut(self.old_logp),
-                    sampler_logp=cut(self.sampler_logp),
-                    mean_logp=cut(self.mean_logp),
-                    answers=self.answers[rows] if self.answers is not None else None,
-                    inputs=prepare(examples),
-                )
-            )
-        return out
-
-    def take_old_logp(self, parts: list[RolloutBatch]) -> None:
-        """The old log-probs its ``split(1, ...)`` parts recorded, back in this batch's rows."""
-        if self.old_logp is not None or any(p.old_logp is None for p in parts):
-            return
-        old = torch.zeros(self.tokens.shape, dtype=parts[0].old_logp.dtype, device=self.tokens.device)
-        row = 0
-        for p in parts:
-            n, w = p.old_logp.shape
-            old[row : row + n, :w] = p.old_logp
-            row += n
-        self.old_logp = old
-
-    @classmethod
-    def from_state(cls, d: dict, device) -> RolloutBatch:
-        t = {k: (d[k].to(device) if d.get(k) is not None else None) for k in cls._TENSORS}
-        return cls(examples=[Example(**e) for e in d["examples"]], **t)
-
-
-def generation_seed(seed: int, step: int, index: int) -> int:
-    """A 63-bit seed per (run seed, step, prompt position in the global batch): the answers of a
-    step do not depend on how prompts are split over processes or on a resume in between."""
-    h = hashlib.sha256(f"grpo\x1e{seed}\x1e{step}\x1e{index}".encode()).digest()
-    return int.from_bytes(h[:8], "little") >> 1
-
-
-def score_group(
-    backend,
-    example: Example,
-    token_rows: list[list[int]],
-    finished: list[bool],
-    input_size,
-    cfg,
-    answers=None,
-):
-    """Rewards, IoU and format of one prompt's answers, with the function scoring uses;
-    ``answers``: a list each answer's (text, Scored) is appended to (the run's record)."""
-    to_pixels = backend.adapter.pixel_mapper((example.width, example.height), input_size)
-    gt = gt_boxes(example.boxes)
-    out = []
-    for ids, fin in zip(token_rows, finished, strict=True):
-        text = backend.decode(ids, fin)
-        s = score_answer(
-            text,
-            gt,
-            example.width,
-            example.height,
-            to_pixels=to_pixels,
-            alpha=cfg.iou_weight,
-            beta=cfg.format_weight,
-            category=example.category,  # for label_ok only: the reward does not read it
-            prompt_text=example.prompt_text,
-        )
-        out.append((s.reward, s.iou, s.format))
-        if answers is not None:
-            answers.append((text, s))
-    return out
-
-
-def rollout(
-    backend,
-    ref_model,
-    examples: list[Example],
-    step: int,
-    first_index: int,
-    cfg,
-    autocast,
-    policy=None,
-    engine=None,
-) -> RolloutBatch:
-    """Sample G answers per prompt from the policy and score them (the reference's log-probs too).
-    ``policy``: the model to sample with (default ``backend.model``; under FSDP its gathered view).
-    ``engine``: a ``train.vllm_rollout.VLLMRollout`` that samples instead (its weights the policy's);
-    the policy's own forward then gives the old log-probs, beside the sampler's."""
-    model, device, g = backend.model if policy is None else policy, backend.device, cfg.group_size
-    requests = requests_for(examples)
-    inputs, sizes = backend.prepare(requests)
-    budget = batch_budget(backend, requests, cfg.max_new_tokens)  # enough for every prompt's targets
-    seeds = [generation_seed(cfg.seed, step, first_index + i) for i in range(len(examples))]
-    if engine is not None:
-        roll = engine.generate(requests, seeds, g, budget, cfg.temperature, device)
-    else:
-        gens = [torch.Generator(device=device).manual_seed(s) for s in seeds]
-        model.eval()
-        with autocast():
-            roll = sample(
-                model,
-                inputs,
-                g,
-                max_new_tokens=budget,
-                temperature=cfg.temperature,
-                top_p=cfg.top_p,
-                generator=gens,
-                eos_token_ids=backend.eos_ids,
-                suppress_token_ids=backend.suppress_ids,
-                pad_token_id=backend.pad_id,
-            )
-        model.train()
-    ids, fin = roll.token_lists(), roll.finished.tolist()
-    answers: list = []
-    scored = [
-        score_group(backend, ex, ids[b * g : (b + 1) * g], fin[b * g : (b + 1) * g], sizes[b], cfg, answers)
-        for b, ex in enumerate(examples)
-    ]
-    stats = torch.tensor(scored, dtype=torch.float32)  # [B, G, 3]: reward, IoU, format
-    ref_logp = None
-    if ref_model is not None:
-        with torch.no_grad(), autocast():
-            ref_logp = prefix_logprobs(
-                ref_model, inputs, roll.tokens, roll.mask, g, temperature=cfg.temperature
-            )  # [B*G, T]
-    old_logp = sampler_logp = None
-    if engine is not None:  # the sampler is never the trainer: the trainer's own log-probs (TRL's)
-        sampler_logp = roll.logprobs  # [B*G, T] at the sampling temperature
-        with torch.no_grad(), autocast():
-            old_logp = prefix_logprobs(model, inputs, roll.tokens, roll.mask, g, temperature=cfg.temperature)
-            raw = old_logp
-            if cfg.temperature != 1:  # the record's mean log-prob is the raw policy's
-                raw = prefix_logprobs(model, inputs, roll.tokens, roll.mask, g)
-        roll = dataclasses.replace(roll, logprobs=torch.where(roll.mask, raw, torch.zeros_like(raw)))
-    return RolloutBatch(
-        examples=list(examples),
-        tokens=roll.tokens,
-        mask=roll.mask,
-        finished=roll.finished,
-        rewards=stats[..., 0].to(device),
-        iou=stats[..., 1].to(device),
-        fmt=stats[..., 2].to(device),
-        ref_logp=ref_logp,
-        old_logp=old_logp,
-        mean_logp=roll.mean_logprobs(),
-        sampler_logp=sampler_logp,
-        answers=answers,
-        inputs=inputs,
-    )
-
-
-def set_advantages(batch: RolloutBatch, cfg: GRPOConfig) -> None:
-    """Each answer's reward against its group's: (r - mean) / (std + eps), 0 without spread."""
-    adv, zero = losses.group_advantages(batch.rewards.cpu(), scale=cfg.scale_rewards)  # [B, G], [B]
-    batch.advantages = adv.reshape(-1).to(batch.rewards.device)
-    batch.zero_spread = zero.to(batch.rewards.device)
-
-
-def collect(
-    acc, backend, ref_model, prompts: list[Example], step: int, cfg, autocast, engine=None
-) -> list[RolloutBatch]:
-    """This process's share of the step's prompts, rolled out ``prompts_per_rollout`` at a time
-    (one generation call and one reference pass each) and cut into micro-batches for the loss;
-    ``engine``: this process's vLLM rollout engine (``rollout``)."""
-    per_rank = len(prompts) // acc.num_processes
-    first = acc.process_index * per_rank
-    mine = prompts[first : first + per_rank]
-    per_roll = cfg.prompts_per_rollout
-
-    def prepare(examples):
-        return backend.prepare(requests_for(examples))[0]
-
-    out, failure = [], None
-    ref = distributed.view(acc, ref_model)
-    # under FSDP the whole weights for the rollout: decoding then needs no collectives
-    with distributed.gathered(acc, backend.model) as policy:
-        for i in range(0, per_rank, per_roll):
-            try:
-                batch = rollout(
-                    backend, ref, mine[i : i + per_roll], step, first + i, cfg, autocast, policy, engine
-                )
-            except (RuntimeError, ValueError, BackendError) as e:  # e.g. NaN probabilities in multinomial
-                failure = f"step {step + 1} batch {i // per_roll + 1}: rollout failed: {_line(e)}"
-                break
-            out.extend(batch.split(cfg.prompts_per_micro, cfg.group_size, prepare))
-    if _agree(acc, failure is not None):
-        raise TrainingError(failure or f"step {step + 1}: a rollout failed on another process")
-    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -440,7 +159,7 @@ def accumulate(
                     call=distributed.view(acc, wrapped),
                 )
                 bad = not bool(torch.isfinite(out.loss))
-                if _agree(acc, bad):
+                if agree(acc, bad):
                     where = f"batch {m + 1}" if bad else "a batch of another process"
                     ids = ", ".join(e.sample_id for e in part.examples)
                     raise TrainingError(
@@ -461,14 +180,6 @@ def accumulate(
     return outs, total, ((float(unit_sq), n_units) if measure else None)
 
 
-def _agree(acc, bad: bool) -> bool:
-    """Whether any process hit a problem (every process must stop together, or the others hang)."""
-    if acc.num_processes == 1:
-        return bad
-    t = torch.tensor([1.0 if bad else 0.0], device=acc.device)
-    return bool(acc.reduce(t, reduction="sum").item() > 0)
-
-
 # ----------------------------------------------------------------------------------------------
 # the run
 @dataclass
@@ -483,38 +194,35 @@ def build_curriculum(cfg: GRPOConfig) -> Curriculum:
     return load_curriculum(cfg.plan, cfg.manifests, cfg.max_steps)  # the SFT baseline reads it alike
 
 
-def train_grpo(
-    cfg: GRPOConfig,
-    *,
-    resume: bool = False,
-    stop_at: int | None = None,
-    log: Callable[[str], None] = print,
-    progress: bool = True,
-    console=None,
-) -> RunResult:
-    """Run (or resume) GRPO as ``cfg`` says. ``stop_at``: end this invocation after that step (a
-    checkpoint is written) so that a later ``resume`` continues it."""
-    hf_logging.disable_progress_bar()
-    # DDP notes that one vision weight's gradient is not laid out like its bucket: harmless, and
-    # printed on every backward otherwise.
-    warnings.filterwarnings("ignore", message="Grad strides do not match bucket view strides")
-    # cpu= when there is no GPU: `accelerate launch --multi_gpu` then runs gloo processes on CPU.
-    acc = distributed.make_accelerator()  # FSDP when the accelerate config says so (train/distributed.py)
-    rank, world, main = acc.process_index, acc.num_processes, acc.is_main_process
-    say = log if main else (lambda *_: None)
-    per_micro = cfg.prompts_per_micro
-    if cfg.prompts_per_step % world or (cfg.prompts_per_step // world) % per_micro:
-        raise ValueError(
-            f"{cfg.prompts_per_step} prompts a step (batch_size {cfg.batch_size} / group_size {cfg.group_size}) "
-            f"must split evenly over {world} processes into micro-batches of {per_micro}"
-        )
+@dataclass
+class Session:
+    """What one invocation of ``train_grpo`` holds: the processes, the models, the optimizer, the
+    data, the sampler and where the run is written (``open_session`` builds it)."""
 
-    # ---- data first: a bad manifest fails before any model loads
-    curriculum = build_curriculum(cfg)
+    cfg: GRPOConfig
+    acc: Any  # accelerate.Accelerator
+    run_dir: Path
+    curriculum: Curriculum
+    backend: TransformersBackend
+    bare: torch.nn.Module  # the policy itself
+    wrapped: Any  # the policy as the processes train it (DDP, FSDP or itself)
+    ref_model: Any  # the frozen reference (None when beta = 0)
+    opt: torch.optim.Optimizer
+    sampler: OnlineSampler
+    autocast: Callable[[], Any]
+    say: Callable[[str], None]  # process 0's log
+    engine: VLLMRollout | None = None
+    record: Recorder | None = None
 
-    # ---- run folder: process 0 names it, the others follow
+    def prepare(self, examples: list) -> Any:
+        """The processor batch of some prompts (a part of a rollout batch)."""
+        return self.backend.prepare(requests_for(examples))[0]
+
+
+def _name_run(cfg: GRPOConfig, acc, resume: bool) -> tuple[GRPOConfig, Path, Path | None]:
+    """Process 0 names the run folder and the others follow; the checkpoint to resume from."""
     names = [cfg.run_id or datetime.now().strftime("grpo-%Y%m%d-%H%M%S")]
-    if world > 1:
+    if acc.num_processes > 1:
         broadcast_object_list(names, from_process=0)
     run_dir = Path(cfg.runs_dir) / names[0]
     latest = checkpoints(run_dir)[-1] if resume and checkpoints(run_dir) else None
@@ -522,9 +230,12 @@ def train_grpo(
         raise ValueError(f"run {names[0]} has no checkpoint to resume from")
     if not resume and (run_dir / "metrics.jsonl").exists():
         raise ValueError(f"run {names[0]} exists ({run_dir}): pass --resume, or another --run-id")
-    cfg = dataclasses.replace(cfg, run_id=names[0])
+    return dataclasses.replace(cfg, run_id=names[0]), run_dir, latest
 
-    # ---- models: the policy (float32 master weights) and the frozen reference
+
+def _load_models(cfg: GRPOConfig, acc, latest: Path | None):
+    """(backend, policy, reference or None, autocast): the policy (float32 master weights) and the
+    frozen reference, loaded alike."""
     device = acc.device
     use_bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and device.type == "cuda")
 
@@ -542,11 +253,28 @@ def train_grpo(
     ref_model = None
     if cfg.beta > 0:  # the model the run started from, also when resuming
         ref_model = load_backend(cfg.model, **kw).model.eval().requires_grad_(False)
-    bare = backend.model.train()
+    return backend, backend.model.train(), ref_model, autocast
 
-    def backend_prepare(examples):  # the processor batch of a part of a rollout batch
-        return backend.prepare(requests_for(examples))[0]
 
+def open_session(
+    cfg: GRPOConfig, resume: bool, log: Callable[[str], None]
+) -> tuple[Session, int, list[RolloutBatch] | None]:
+    """Everything a run needs, fresh or from its last checkpoint: (session, the step to start
+    from, the rollout batch still in use or None). The data is read first, so a bad manifest fails
+    before any model loads; the run's files are written last, so nothing that fails leaves any."""
+    # cpu= when there is no GPU: `accelerate launch --multi_gpu` then runs gloo processes on CPU.
+    acc = distributed.make_accelerator()  # FSDP when the accelerate config says so (train/distributed.py)
+    rank, world, main = acc.process_index, acc.num_processes, acc.is_main_process
+    say = log if main else (lambda *_: None)
+    per_micro = cfg.prompts_per_micro
+    if cfg.prompts_per_step % world or (cfg.prompts_per_step // world) % per_micro:
+        raise ValueError(
+            f"{cfg.prompts_per_step} prompts a step (batch_size {cfg.batch_size} / group_size {cfg.group_size}) "
+            f"must split evenly over {world} processes into micro-batches of {per_micro}"
+        )
+    curriculum = build_curriculum(cfg)
+    cfg, run_dir, latest = _name_run(cfg, acc, resume)
+    backend, bare, ref_model, autocast = _load_models(cfg, acc, latest)
     opt = torch.optim.AdamW(
         [p for p in bare.parameters() if p.requires_grad],
         lr=cfg.lr,
@@ -558,6 +286,7 @@ def train_grpo(
     wrapped, opt = distributed.prepare(acc, bare, opt)
     ref_model = distributed.prepare_frozen(acc, ref_model) if ref_model is not None else None
     sampler = OnlineSampler(curriculum, cfg)  # --curriculum offline: CurriculumSampler's draws
+    s = Session(cfg, acc, run_dir, curriculum, backend, bare, wrapped, ref_model, opt, sampler, autocast, say)
 
     # ---- state: fresh, or the checkpoint's
     torch.manual_seed(cfg.seed + rank)
@@ -565,22 +294,98 @@ def train_grpo(
     random.seed(cfg.seed + rank)
     start, buffer = 0, None
     if latest is not None:
-        start, states = load_checkpoint(acc, latest, opt, sampler, device)
-        buffer = [RolloutBatch.from_state(d, device) for d in states] if states is not None else None
+        start, states = load_checkpoint(acc, latest, opt, sampler, acc.device)
+        buffer = [RolloutBatch.from_state(d, acc.device) for d in states] if states is not None else None
         say(f"resumed {run_dir.name} from {latest.name} (step {start})")
-    engine = None  # before the run's files: a worker that cannot start leaves none
     if cfg.engine == "vllm":  # a vLLM worker per process samples (train/vllm_rollout.py)
-        engine = VLLMRollout(cfg, backend.pad_id, run_dir.name, acc)
+        s.engine = VLLMRollout(cfg, backend.pad_id, run_dir.name, acc)
         if start > 0:  # it starts from the start model: give it the resumed weights
-            engine.sync(acc, wrapped)
+            s.engine.sync(acc, wrapped)
     if main:
         start_run_files(run_dir, config_toml(cfg), curriculum.describe(), start if resume else None)
     acc.wait_for_everyone()
-    record = Recorder(run_dir, cfg, acc, sampler, start, resume=latest is not None)  # train_rollouts
+    s.record = Recorder(run_dir, cfg, acc, sampler, start, resume=latest is not None)  # train_rollouts
     for note in curriculum.notes:
         say(f"note: {note}")
+    return s, start, buffer
 
-    # ---- the loop: rollout -> reward -> advantage -> loss -> step
+
+def train_step(
+    s: Session, step: int, buffer: list[RolloutBatch] | None, end: int
+) -> tuple[dict[str, Any], list[RolloutBatch] | None]:
+    """One step: rollout -> reward -> advantage (a fresh batch every num_iterations steps) -> loss
+    -> backward -> clipped AdamW step. Returns (its metrics without the times, the rollout batch
+    the next step reuses or None)."""
+    cfg, acc = s.cfg, s.acc
+    t0 = time.perf_counter()
+    stage, _ = s.curriculum.at(step)
+    lr = losses.lr_at(step, cfg.max_steps, cfg.lr, cfg.warmup, cfg.min_lr_ratio)
+    for group in s.opt.param_groups:
+        group["lr"] = lr
+
+    if buffer is None:
+        prompts = s.sampler.draw(step, cfg.prompts_per_step)  # the same on every process
+        buffer = collect(acc, s.backend, s.ref_model, prompts, step, cfg, s.autocast, s.engine)
+        for b in buffer:
+            set_advantages(b, cfg)  # within each group: (r - mean) / (std + eps)
+        s.record.step(step + 1, buffer)  # the groups as data; the online state updated
+    for b in buffer:
+        if b.inputs is None:  # restored from a checkpoint: rebuild the processor batch
+            b.inputs = s.prepare(b.examples)
+    t_roll = time.perf_counter() - t0
+
+    measure = cfg.grad_var_every > 0 and (step + 1) % cfg.grad_var_every == 0
+    measure = measure and not distributed.is_fsdp(acc)  # not measured under FSDP
+    outs, loss, units = accumulate(
+        acc, s.wrapped, s.bare, buffer, step, cfg, s.autocast, measure, prepare=s.prepare
+    )  # measured: one gradient unit per prompt
+    grad_norm = float(acc.clip_grad_norm_(s.bare.parameters(), cfg.max_grad_norm))
+    grad_var, grad_var_n = policy_gradient_variance(acc, units, grad_norm)
+    if not np.isfinite(grad_norm):
+        raise TrainingError(f"step {step + 1}: non-finite gradient norm ({grad_norm}) after all batches")
+    s.opt.step()
+    s.opt.zero_grad(set_to_none=True)
+    batches = buffer
+    if (step + 1) % cfg.num_iterations == 0:
+        buffer = None  # spent: the next step samples afresh (and checkpoints carry none)
+    if s.engine is not None and buffer is None and step + 1 < end:
+        s.engine.sync(acc, s.wrapped)  # the next rollout samples with the weights just stepped
+    dt = time.perf_counter() - t0
+    metrics = {
+        "step": step + 1,
+        "stage": stage.index,
+        "lr": lr,
+        **step_metrics(acc, batches, outs, loss, cfg),
+        **(mismatch_metrics(acc, batches, cfg) if s.engine is not None else {}),
+        "grad_norm": grad_norm,
+        "grad_var": grad_var,
+        "grad_var_rel": grad_var / grad_norm**2 if grad_var is not None and grad_norm > 0 else None,
+        "grad_var_n": grad_var_n,
+        "samples_per_s": cfg.batch_size / dt,
+        "rollout_s": t_roll,
+        "update_s": dt - t_roll,
+    }
+    return metrics, buffer
+
+
+def train_grpo(
+    cfg: GRPOConfig,
+    *,
+    resume: bool = False,
+    stop_at: int | None = None,
+    log: Callable[[str], None] = print,
+    progress: bool = True,
+    console=None,
+) -> RunResult:
+    """Run (or resume) GRPO as ``cfg`` says. ``stop_at``: end this invocation after that step (a
+    checkpoint is written) so that a later ``resume`` continues it."""
+    hf_logging.disable_progress_bar()
+    # DDP notes that one vision weight's gradient is not laid out like its bucket: harmless, and
+    # printed on every backward otherwise.
+    warnings.filterwarnings("ignore", message="Grad strides do not match bucket view strides")
+    s, start, buffer = open_session(cfg, resume, log)
+    cfg, acc, run_dir, main = s.cfg, s.acc, s.run_dir, s.acc.is_main_process
+
     end = cfg.max_steps if stop_at is None else max(start, min(cfg.max_steps, stop_at))
     metrics = open(run_dir / "metrics.jsonl", "a") if main else None
     bar = progress_bar(console, enabled=progress and main)
@@ -589,63 +394,8 @@ def train_grpo(
     try:
         with bar:
             for step in range(start, end):
-                t0 = time.perf_counter()
-                stage, _ = curriculum.at(step)
-                lr = losses.lr_at(step, cfg.max_steps, cfg.lr, cfg.warmup, cfg.min_lr_ratio)
-                for group in opt.param_groups:
-                    group["lr"] = lr
-
-                # rollout -> reward -> advantage, a fresh batch every num_iterations steps
-                if buffer is None:
-                    prompts = sampler.draw(step, cfg.prompts_per_step)  # the same on every process
-                    buffer = collect(acc, backend, ref_model, prompts, step, cfg, autocast, engine)
-                    for b in buffer:
-                        set_advantages(b, cfg)  # within each group: (r - mean) / (std + eps)
-                    record.step(step + 1, buffer)  # the groups as data; the online state updated
-                for b in buffer:
-                    if b.inputs is None:  # restored from a checkpoint: rebuild the processor batch
-                        b.inputs, _ = backend.prepare(requests_for(b.examples))
-                t_roll = time.perf_counter() - t0
-
-                # loss -> backward -> clipped AdamW step
-                measure = cfg.grad_var_every > 0 and (step + 1) % cfg.grad_var_every == 0
-                measure = measure and not distributed.is_fsdp(acc)  # not measured under FSDP
-                outs, loss, units = accumulate(
-                    acc, wrapped, bare, buffer, step, cfg, autocast, measure, prepare=backend_prepare
-                )  # measured: one gradient unit per prompt
-                grad_norm = float(acc.clip_grad_norm_(bare.parameters(), cfg.max_grad_norm))
-                grad_var, grad_var_n = policy_gradient_variance(acc, units, grad_norm)
-                if not np.isfinite(grad_norm):
-                    raise TrainingError(
-                        f"step {step + 1}: non-finite gradient norm ({grad_norm}) after all batches"
-                    )
-                opt.step()
-                opt.zero_grad(set_to_none=True)
-                batches = buffer
-                if (step + 1) % cfg.num_iterations == 0:
-                    buffer = None  # spent: the next step samples afresh (and checkpoints carry none)
-                if engine is not None and buffer is None and step + 1 < end:
-                    engine.sync(acc, wrapped)  # the next rollout samples with the weights just stepped
-
-                # metrics, progress, checkpoint
-                dt = time.perf_counter() - t0
-                last = {
-                    "step": step + 1,
-                    "stage": stage.index,
-                    "lr": lr,
-                    **step_metrics(acc, batches, outs, loss, cfg),
-                    **(mismatch_metrics(acc, batches, cfg) if engine is not None else {}),
-                    "grad_norm": grad_norm,
-                    "grad_var": grad_var,
-                    "grad_var_rel": grad_var / grad_norm**2
-                    if grad_var is not None and grad_norm > 0
-                    else None,
-                    "grad_var_n": grad_var_n,
-                    "samples_per_s": cfg.batch_size / dt,
-                    "rollout_s": t_roll,
-                    "update_s": dt - t_roll,
-                    "time_s": time.perf_counter() - t_run,
-                }
+                last, buffer = train_step(s, step, buffer, end)
+                last["time_s"] = time.perf_counter() - t_run
                 if main:
                     metrics.write(json.dumps(last) + "\n")
                     metrics.flush()
@@ -660,14 +410,14 @@ def train_grpo(
                         acc,
                         run_dir,
                         step + 1,
-                        wrapped,
-                        backend.processor,
-                        opt,
-                        sampler,
+                        s.wrapped,
+                        s.backend.processor,
+                        s.opt,
+                        s.sampler,
                         states,
                         cfg.keep_checkpoints,
                     )
-                    record.fold(step + 1, config_toml(cfg), say)  # the record, queryable in `curate sql`
+                    s.record.fold(step + 1, config_toml(cfg), s.say)  # the record, queryable in `curate sql`
     except TrainingError as e:
         kept = checkpoints(run_dir)
         raise TrainingError(
@@ -676,20 +426,15 @@ def train_grpo(
     finally:
         if metrics is not None:
             metrics.close()
-        if engine is not None:
-            engine.close()
+        if s.engine is not None:
+            s.engine.close()
 
     # ---- the end: the final policy as a model folder, and the curves
     if end == cfg.max_steps and end > start:
-        save_final(acc, wrapped, backend.processor, run_dir / "model")  # every process (FSDP gathers)
+        save_final(acc, s.wrapped, s.backend.processor, run_dir / "model")  # every process (FSDP gathers)
         if main:
             plot_metrics(run_dir / "metrics.jsonl", run_dir / "plots")
     if end == start:
-        say(f"run {run_dir.name} is at step {start} of {cfg.max_steps}: nothing to do")
+        s.say(f"run {run_dir.name} is at step {start} of {cfg.max_steps}: nothing to do")
     acc.wait_for_everyone()
     return RunResult(run_dir, end, last, main)
-
-
-def _line(e: BaseException) -> str:
-    text = str(e).strip()
-    return text.splitlines()[0] if text else type(e).__name__

@@ -105,7 +105,7 @@ DEFAULT_LABEL_CHECK: LabelCheck = AgreementRule()
 
 def group_rows(batches, first_slot: int, step: int, run_id: str, cfg) -> tuple[pa.Table, list[Group]]:
     """This process's answers of one step as ``train_rollouts`` rows, and one ``Group`` per prompt.
-    ``batches``: the step's micro-batches (train.grpo.RolloutBatch, advantages set), in slot order."""
+    ``batches``: the step's micro-batches (train.rollout.RolloutBatch, advantages set), in slot order."""
     g = cfg.group_size
     rows: dict[str, list] = {n: [] for n in ds.TRAIN_ROLLOUTS.names}
     seen: dict[str, int] = {}

@@ -1,7 +1,7 @@
 """Model output fuzzing: arbitrary text, numbers and bytes into every parser and reward.
 
 Properties (hypothesis): the answer parser, ``sanitize``, IoU, the reward of scoring and of GRPO
-(``train.grpo.score_group`` with every model family's coordinate map), the difficulty summary, and
+(``train.rollout.score_group`` with every model family's coordinate map), the difficulty summary, and
 the untrusted-input readers (VLM-R1 answers, VOC XML, pickles) never raise on any input; rewards are
 always finite and within [0, alpha + beta], IoU within [0, 1], S_diff within [0, 1].
 """
@@ -25,7 +25,7 @@ from curate.convert.cctsdb import ImageIndex, read_voc_file
 from curate.convert.core import Collector
 from curate.convert.vlmr1 import extract_expression, parse_box
 from curate.safe_pickle import BadPickleError, UnsafePickleError, safe_loads
-from train.grpo import score_group
+from train.rollout import score_group
 
 # ----------------------------------------------------------------------------------------------
 # the parser and the rewards (moved here from tests/test_rewards.py)
