@@ -13,6 +13,7 @@ import tarfile
 import pytest
 
 from bench import bench_gpu_train as bench
+from bench import device_wheels
 
 
 @pytest.mark.parametrize("size", sorted(bench.SIZES))
@@ -51,7 +52,7 @@ def test_the_wheels_travel_in_parts_that_fit_a_device_call_and_join_back(tmp_pat
         (wheels / f"pkg{i}-1.0-py3-none-any.whl").write_bytes(bytes(range(256)) * (size // 256) + b"x" * i)
     out = tmp_path / "stage"
     out.mkdir()
-    parts = bench.split_parts(sorted(wheels.glob("*.whl")), out, chunk=4096)
+    parts = device_wheels.split_parts(sorted(wheels.glob("*.whl")), out, chunk=4096)
     assert len(parts) > 1 and all(p.stat().st_size <= 4096 for d in parts for p in d.iterdir())
     joined = b"".join(p.read_bytes() for d in parts for p in sorted(d.iterdir()))
     with tarfile.open(fileobj=io.BytesIO(joined)) as tar:
@@ -60,7 +61,7 @@ def test_the_wheels_travel_in_parts_that_fit_a_device_call_and_join_back(tmp_pat
             tar.extractfile("pkg1-1.0-py3-none-any.whl").read()
             == (wheels / "pkg1-1.0-py3-none-any.whl").read_bytes()
         )
-    calls = bench.device_calls([f".w/{i}" for i in range(1, len(parts) + 1)], "--size 1b --steps 5")
+    calls = device_wheels.device_calls([f".w/{i}" for i in range(1, len(parts) + 1)], "--size 1b --steps 5")
     assert [c["carry"] for c in calls] == [[f".w/{i}"] for i in range(1, len(parts) + 1)]
     assert all(len(c["command"]) <= 2000 for c in calls)  # the device tool's limit
     assert "bench.bench_gpu_train --size 1b --steps 5 --out $OUT" in calls[-1]["command"]
