@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import tempfile
 from dataclasses import replace
 from pathlib import Path
@@ -20,14 +19,14 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
+from test_vllm import _engine_or_skip
 from typer.testing import CliRunner
 
 import data_schemas as ds
 from core.models.backend import load_backend
 from core.models.budget import batch_budget
-from core.models.protocol import BackendError
 from core.models.sampling import completion_logprobs, sample
-from core.models.vllm_engine import PYTHON_ENV, worker_python
+from core.models.vllm_engine import PYTHON_ENV
 from core.samples import requests_for
 from train.cli import app
 from train.config import GRPOConfig
@@ -38,15 +37,6 @@ from train.vllm_rollout import VLLMRollout, mismatch_metrics
 
 TOL = 1e-4  # both engines float32 on the CPU
 runner = CliRunner()
-
-
-def _engine_or_skip():
-    try:
-        worker_python()
-    except BackendError as e:
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"CI must run the vLLM engine: {e}")
-        pytest.skip(str(e))
 
 
 def _cfg(**kw) -> GRPOConfig:

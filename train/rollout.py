@@ -306,8 +306,9 @@ def collect(
 
 
 def agree(acc, bad: bool) -> bool:
-    """Whether any process hit a problem (every process must stop together, or the others hang)."""
-    if acc.num_processes == 1:
+    """Whether any process hit a problem (every process must stop together, or the others hang);
+    ``acc`` None: one process."""
+    if acc is None or acc.num_processes == 1:
         return bad
     t = torch.tensor([1.0 if bad else 0.0], device=acc.device)
     return bool(acc.reduce(t, reduction="sum").item() > 0)

@@ -29,6 +29,7 @@ import torch
 from core.models.protocol import BackendError, GenConfig
 from core.models.sampling import Rollout
 from train import losses
+from train.rollout import agree
 
 SYNC_DIR_ENV = "CURATE_VLLM_SYNC_DIR"  # where the weights travel (default /dev/shm when it has room)
 
@@ -41,13 +42,6 @@ def _broadcast(acc, value):
     box = [value]
     broadcast_object_list(box, from_process=0)
     return box[0]
-
-
-def _any(acc, bad: bool) -> bool:
-    if acc is None or acc.num_processes == 1:
-        return bad
-    t = torch.tensor([1.0 if bad else 0.0], device=acc.device)
-    return bool(acc.reduce(t, reduction="sum").item() > 0)
 
 
 def _sync_root(nbytes: int) -> str | None:
@@ -135,7 +129,7 @@ class VLLMRollout:
                 info = self.engine.load_weights(target)
             except BackendError as e:
                 error = str(e)
-        if _any(acc, error is not None or target is None):
+        if agree(acc, error is not None or target is None):
             raise BackendError(error or "the weights for the vLLM workers could not be written or loaded")
         self.loaded = Path(target)
         acc.wait_for_everyone()  # every worker has read it: process 0 may remove it at the next sync

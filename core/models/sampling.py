@@ -406,29 +406,13 @@ def prefix_logprobs(
     t = _check_completions(ids, completions, group_size)
     if t == 0:
         return torch.zeros(completions.shape, dtype=torch.float32, device=completions.device)
-    pos, nxt = prompt_positions(model, inputs)  # [B, L] or [3, B, L]; [B]
-    mm = encode_images(model, inputs)
-    extra = {} if mm is not None else _pixel_kwargs(model, inputs, 1)
-    out = _forward(
-        model,
-        mm,
-        input_ids=ids,
-        attention_mask=pmask,
-        position_ids=pos,
-        use_cache=True,
-        logits_to_keep=1,
-        **extra,
-    )
-    first = (
-        out.logits[:, -1].float().repeat_interleave(group_size, 0)
-    )  # [B*G, V]: predicts completion token 0
-    cache = out.cache
-    cache.batch_repeat_interleave(group_size)  # [B, ...] -> [B*G, ...], differentiable
+    # [B*G, V] first: predicts completion token 0; the cache repeated to B*G rows, differentiable
+    cache, first, pmask_g, nxt_g = _prefill(model, inputs, group_size)
     steps = torch.arange(t, device=ids.device)
     rest = (call or model)(
         input_ids=completions,
-        attention_mask=torch.cat([pmask.repeat_interleave(group_size, 0), mask.to(pmask.dtype)], -1),
-        position_ids=_step_positions(nxt.repeat_interleave(group_size, 0), steps, _uses_mrope(model)),
+        attention_mask=torch.cat([pmask_g, mask.to(pmask.dtype)], -1),
+        position_ids=_step_positions(nxt_g, steps, _uses_mrope(model)),
         cache=cache,
         use_cache=True,
         logits_to_keep=t,
