@@ -62,7 +62,6 @@ from transformers.utils import logging as hf_logging
 from core.models.backend import load_backend
 from core.models.hf import TransformersBackend
 from core.models.protocol import BackendError
-from core.samples import requests_for
 from train import distributed, losses
 from train.checkpoint import checkpoints, load_checkpoint, save_checkpoint, save_final, start_run_files
 from train.config import GRPOConfig, config_toml
@@ -70,7 +69,7 @@ from train.curriculum import Curriculum, load_curriculum
 from train.metrics import policy_gradient_variance, progress_bar, step_metrics, summary_line
 from train.online import OnlineSampler, Recorder
 from train.plots import plot_metrics
-from train.rollout import RolloutBatch, TrainingError, agree, collect, set_advantages
+from train.rollout import RolloutBatch, TrainingError, agree, collect, processor_batch, set_advantages
 from train.vllm_rollout import VLLMRollout, mismatch_metrics
 
 
@@ -216,7 +215,7 @@ class Session:
 
     def prepare(self, examples: list) -> Any:
         """The processor batch of some prompts (a part of a rollout batch)."""
-        return self.backend.prepare(requests_for(examples))[0]
+        return processor_batch(self.backend, examples)
 
 
 def _name_run(cfg: GRPOConfig, acc, resume: bool) -> tuple[GRPOConfig, Path, Path | None]:

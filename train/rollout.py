@@ -148,6 +148,11 @@ class RolloutBatch:
         return cls(examples=[Example(**e) for e in d["examples"]], **t)
 
 
+def processor_batch(backend, examples: list[Example]) -> Any:
+    """The processor batch of some prompts (a micro-batch, or a part of one)."""
+    return backend.prepare(requests_for(examples))[0]
+
+
 def generation_seed(seed: int, step: int, index: int) -> int:
     """A 63-bit seed per (run seed, step, prompt position in the global batch): the answers of a
     step do not depend on how prompts are split over processes or on a resume in between."""
@@ -285,7 +290,7 @@ def collect(
     per_roll = cfg.prompts_per_rollout
 
     def prepare(examples):
-        return backend.prepare(requests_for(examples))[0]
+        return processor_batch(backend, examples)
 
     out, failure = [], None
     ref = distributed.view(acc, ref_model)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -245,14 +245,27 @@ def arm_scores(
     """{method: [seeds, n] per-sample IoU on the driving (CODA + BDD100K) ``which`` samples}, the
     columns in one sample order for every arm: what the paired bootstrap of the verdicts resamples.
     A method with no finished run is left out."""
+
+    def row(r: dict[str, Any]) -> np.ndarray | None:
+        if which not in r.get("evals", {}):
+            return None
+        df = per_sample(r["evals"][which]).filter(pl.col("dataset").is_in(["coda", "bdd100k"]))
+        return df.sort("sample_id")["iou"].to_numpy()
+
+    return _stack_runs(results, methods, row)
+
+
+def _stack_runs(
+    results: dict[str, dict[str, Any]],
+    methods: Sequence[str],
+    row: Callable[[dict[str, Any]], np.ndarray | None],
+) -> dict[str, np.ndarray]:
+    """{method: [seeds, n]}: ``row`` of each finished run of the method (None: the run has none),
+    stacked in run-name order; a method without rows, or whose rows differ in length, is left out."""
     out = {}
     for meth in methods:
-        rows = []
-        for name, r in sorted(results.items()):
-            if "error" in r or method_of(name) != meth or which not in r.get("evals", {}):
-                continue
-            df = per_sample(r["evals"][which]).filter(pl.col("dataset").is_in(["coda", "bdd100k"]))
-            rows.append(df.sort("sample_id")["iou"].to_numpy())
+        rows = [row(r) for name, r in sorted(results.items()) if "error" not in r and method_of(name) == meth]
+        rows = [x for x in rows if x is not None]
         if rows and len({len(x) for x in rows}) == 1:
             out[meth] = np.stack(rows)
     return out
@@ -262,18 +275,14 @@ def grad_var_series(results: dict[str, dict[str, Any]], methods: Sequence[str]) 
     """{method: [seeds, steps] relative policy-gradient variance (``grad_var_rel``: the trace of
     the covariance of a step's per-prompt gradient estimates over the squared norm of their mean)
     at every measured step}, for the arms whose runs measured it on equal steps."""
-    out = {}
-    for meth in methods:
-        rows = []
-        for name, r in sorted(results.items()):
-            if "error" in r or method_of(name) != meth or r.get("job", {}).get("kind") != "grpo":
-                continue
-            xs = [m["grad_var_rel"] for m in r.get("metrics", []) if m.get("grad_var_rel") is not None]
-            if xs:
-                rows.append(np.asarray(xs, dtype=float))
-        if rows and len({len(x) for x in rows}) == 1:
-            out[meth] = np.stack(rows)
-    return out
+
+    def row(r: dict[str, Any]) -> np.ndarray | None:
+        if r.get("job", {}).get("kind") != "grpo":
+            return None
+        xs = [m["grad_var_rel"] for m in r.get("metrics", []) if m.get("grad_var_rel") is not None]
+        return np.asarray(xs, dtype=float) if xs else None
+
+    return _stack_runs(results, methods, row)
 
 
 def held_out_gains(
