@@ -198,6 +198,52 @@ def test_jobs_cover_methods_seeds_and_sweeps():
     assert all(j.plan == GROUNDING_RUN for j in g)
 
 
+def test_the_main_arms_run_first():
+    # a reproduction stopped part-way (it spans sessions at the gate's budget) has claims (a) and
+    # (b)'s runs before any other
+    names = [j.name for j in jobs(FULL)]
+    n_main = 3 * len(FULL.main_seeds)
+    assert {method_of(n) for n in names[:n_main]} == {"curriculum", "random", "sft"}
+    assert all(method_of(n) not in ("curriculum", "random", "sft") for n in names[n_main:])
+
+
+def _gate_record(path, model, **over):
+    budget = {"steps": 600, "prompts_per_step": 8, "group_size": 8, "lr": 2e-5, "temperature": 0.7}
+    rec = {"model": model, "budget": budget | {"beta": 0.0, "sft_lr": 5e-5} | over, "passed": True}
+    path.write_text(json.dumps(rec))
+    return path
+
+
+def test_the_full_edition_trains_at_the_budget_the_gate_chose(tmp_path):
+    from core.models.backend import embedded_folder
+    from core.models.fingerprint import fingerprint_dir
+    from pipelines.reproduce.run import gate_settings
+
+    fp = fingerprint_dir(embedded_folder(FULL.base_model))
+    s, line = gate_settings(FULL, _gate_record(tmp_path / "gate.json", fp, steps=300, prompts_per_step=4))
+    assert (s.steps, s.batch_size, s.group_size, s.prompts_per_step) == (300, 32, 8, 4)
+    assert (s.lr, s.temperature, s.beta, s.sft_lr) == (2e-5, 0.7, 0.0, 5e-5)
+    assert s.sweeps["lr"] == (5e-6, 2e-5, 8e-5) and s.sweeps["beta"] == FULL.sweeps["beta"]
+    assert "300 steps x 4 prompts" in line and "gate was met" in line
+    # the default point of every sweep is the curriculum run itself: no sweep job repeats it
+    assert not any(j.name == "sweep-lr-2e-05" for j in jobs(s))
+
+
+def test_the_full_edition_refuses_a_missing_or_foreign_gate_record(tmp_path):
+    from pipelines.reproduce.run import gate_settings, main
+
+    with pytest.raises(ValueError, match="run `make gate` first"):
+        gate_settings(FULL, tmp_path / "none.json")
+    with pytest.raises(ValueError, match="the gate ran on model 000000000000"):
+        gate_settings(FULL, _gate_record(tmp_path / "g.json", "0" * 64))
+    (tmp_path / "bad.json").write_text('{"budget": {"steps": 600}}')
+    with pytest.raises(ValueError, match="not a gate record"):
+        gate_settings(FULL, tmp_path / "bad.json")
+    # the command says so in one line and starts nothing
+    assert main(["--gate", str(tmp_path / "none.json"), "--work", str(tmp_path / "w")]) == 2
+    assert not (tmp_path / "w").exists()
+
+
 def test_the_verdict_rule_counts_a_gap_only_beyond_the_seed_spread():
     assert verdict(0.30, 0.20, 0.05) == "agrees"
     assert verdict(0.20, 0.30, 0.05) == "does not reproduce"

@@ -62,15 +62,10 @@ CANDIDATES: tuple[dict[str, Any], ...] = (
 )
 SFT_CANDIDATES: tuple[float, ...] = (5e-5, 2e-4)
 
-GATE = rp.Settings(
-    base_model="base-refer",
-    seeds=GATE_SEEDS,
-    steps=600,
-    batch_size=64,  # 8 prompts x G = 8 a step: 4,800 prompt visits a run
-    micro_batch_size=32,
-    rollout_batch_size=64,  # one generation call and one reference pass a step (bench_grpo_step)
-    grad_var_every=0,
-)
+# the reproduction's full step shape (rp.FULL): from base-refer, 600 steps of 8 prompts x G = 8
+# (4,800 prompt visits a run), micro-batches of 32, one generation call and one reference pass a
+# step (rollout_batch_size 64, bench_grpo_step)
+GATE = replace(rp.FULL, seeds=GATE_SEEDS, grad_var_every=0)
 QUICK = replace(
     rp.QUICK, base_model="tiny", seeds=(1,), steps=4, batch_size=16, micro_batch_size=16, grad_var_every=0
 )

@@ -2,6 +2,9 @@
 
     python -m pipelines.reproduce [--quick] [--out pipelines/results] [--work DIR] [--jobs N]
                                   [--seeds N] [--steps N] [--base-model PATH]
+                                  [--budget gate|settings] [--gate gate.json]
+
+The full edition trains at the budget ``make gate`` chose (``gate_settings``: its gate.json).
 
 Claims (shared docs/paper.txt): (a) GRPO beats SFT on grounding; (b) curriculum ordering beats
 random mixing, easy-only, hard-only and the full set from the start; (c) the multi-sample IoU
@@ -13,7 +16,7 @@ The order of work is the paper's (Fig. 2-1); every step is resumable (a rerun sk
 ``<work>`` defaults to ``workspace/reproduce``):
 
 1. data       write the benchmark and convert every split.
-2. grounding  GRPO from the starting model (the embedded ``base``, or ``--base-model``) on the
+2. grounding  GRPO from the starting model (the embedded ``base-refer``, or ``--base-model``) on the
               RefCOCO-family train splits for ``grounding_steps``: the grounding-stage checkpoint
               that every later run starts from. An SFT run on the same prompts and steps beside it
               is claim (a)'s control on RefCOCO.
@@ -22,7 +25,7 @@ The order of work is the paper's (Fig. 2-1); every step is resumable (a rerun sk
               only, their test splits; tiers by the model (S_diff) and by the heuristic; one
               manifest set per compared method under ``<work>/manifests/<name>``.
 4. train      at equal steps, from the grounding checkpoint, one process per run, ``--jobs`` at a
-              time: SFT and GRPO under each schedule and tiering, for every seed, then the four
+              time: the main arms first, SFT and GRPO under each schedule and tiering, for every seed, then the four
               sweeps of the paper's ablation (seed 0, curriculum). Every model is evaluated
               greedily on the test splits (methods) or the val splits (sweeps).
 5. report     ``<out>/report.md``, ``results.json``, ``summary.json``, tables and curves
@@ -152,7 +155,55 @@ class Settings:
         return self.batch_size // self.group_size
 
 
-FULL = Settings()
+# the full edition trains at the budget `make gate` chose (issue 33: the paper's order on a model
+# that learns): from base-refer, 600 steps of 8 prompts x G = 8 with the gate's step shape, and the
+# lr, temperature, KL beta and SFT lr its selection picked on val (``gate_settings``)
+FULL = Settings(
+    base_model="base-refer",
+    steps=600,
+    batch_size=64,
+    micro_batch_size=32,
+    rollout_batch_size=64,
+)
+GATE_RECORD = Path("pipelines") / "results" / "gate" / "gate.json"
+BUDGET_KNOBS = ("lr", "temperature", "beta", "sft_lr")
+
+
+def gate_settings(s: Settings, path: Path = GATE_RECORD) -> tuple[Settings, str]:
+    """``s`` at the budget ``make gate`` chose (``path``, its gate.json): its steps, prompts per
+    step, G, and the lr, temperature, KL beta and SFT lr its selection picked on val; the lr sweep
+    centred on the chosen lr (a quarter, itself, four times). Returns (settings, one line saying
+    where they came from and whether the gate was met). A ValueError naming the file where the
+    record is missing, unreadable, or made on another starting model."""
+    try:
+        rec = json.loads(path.read_text())
+        b = rec["budget"]
+        steps, group, prompts = int(b["steps"]), int(b["group_size"]), int(b["prompts_per_step"])
+        knobs = {k: float(b[k]) for k in BUDGET_KNOBS}
+    except FileNotFoundError:
+        raise ValueError(
+            f"{path}: no gate record; run `make gate` first (the full edition trains at its budget)"
+        ) from None
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: not a gate record ({type(e).__name__}: {e})") from None
+    start = embedded_folder(s.base_model) if s.base_model in EMBEDDED_HOW else Path(s.base_model)
+    mine = fingerprint_dir(start) if start.is_dir() else s.base_model
+    if rec.get("model") != mine:
+        raise ValueError(
+            f"{path}: the gate ran on model {str(rec.get('model'))[:12]}, this edition starts from "
+            f"{s.base_model} ({mine[:12]}); rerun `make gate`"
+        )
+    sweeps = {**s.sweeps, "lr": (knobs["lr"] / 4, knobs["lr"], knobs["lr"] * 4)}
+    out = replace(s, steps=steps, group_size=group, batch_size=prompts * group, sweeps=sweeps, **knobs)
+    met = {True: "met", False: "NOT met"}.get(rec.get("passed"), "not judged yet (--select-only)")
+    line = (
+        f"budget from {path}: {steps} steps x {prompts} prompts (G = {group}), "
+        + ", ".join(f"{k} {v:g}" for k, v in knobs.items())
+        + f"; the gate was {met}"
+    )
+    return out, line
+
+
 # the quick run shows that every phase runs and the report is complete, not that a claim holds: it
 # starts from the 1.5M-parameter tiny model (8x faster a step than base) and sweeps one value beside
 # each default
@@ -393,23 +444,28 @@ def grounding_jobs(s: Settings) -> list[Job]:
 
 
 def jobs(s: Settings) -> list[Job]:
-    """Every run on CODA / BDD100K: the methods for every seed, then the sweeps (seed 0)."""
-    out = []
+    """Every run on CODA / BDD100K, in the order they run: the main arms (``MAIN_ARMS``: the runs
+    claims (a) and (b) rest on) for every main seed first, so that a reproduction stopped part-way
+    has those; then the other methods for every seed; then the sweeps (seed 0)."""
+    main, rest = [], []
     first = s.seeds[0]
     for seed in sorted(set(s.seeds) | set(s.main_seeds)):
         # SFT follows the curriculum run's plan with its seed and prompts per step: the same prompts,
         # with their labels, at every step
-        evals = ("test", "val") if seed == first else ("test",)
+        both = ("test", "val") if seed == first else ("test",)
         if seed in s.main_seeds:
-            out.append(Job(f"sft-s{seed}", "sft", "curriculum", seed, evals=evals))
+            main.append(Job(f"sft-s{seed}", "sft", "curriculum", seed, evals=both))
         for meth in (*SCHEDULES, *ALTERNATIVES):
             if seed not in (s.main_seeds if meth in MAIN_ARMS else s.seeds):
                 continue
-            evals = ("test", "val") if meth == "curriculum" and seed == first else ("test",)
-            out.append(Job(f"{meth}-s{seed}", "grpo", meth, seed, evals=evals))
+            job = Job(
+                f"{meth}-s{seed}", "grpo", meth, seed, evals=both if meth == "curriculum" else ("test",)
+            )
+            (main if meth in MAIN_ARMS else rest).append(job)
         if seed in s.seeds:  # re-tiered as often as the plan recomposes its mix (curate's recompose_every)
             online = {"curriculum": "online", "retier_every": max(1, s.steps // 9), "record_rollouts": True}
-            out.append(Job(f"{ONLINE}-s{seed}", "grpo", "curriculum", seed, online))
+            rest.append(Job(f"{ONLINE}-s{seed}", "grpo", "curriculum", seed, online))
+    out = main + rest
     default = {"lr": s.lr, "iou_weight": s.iou_weight, "beta": s.beta, "stages": s.stages}
     for knob, values in s.sweeps.items():
         for v in values:
@@ -709,8 +765,25 @@ def command(
             "InternVL checkpoint on GPUs)"
         ),
     ] = None,
+    budget: Annotated[
+        str,
+        typer.Option(
+            help="the full edition's training budget: gate (the one `make gate` chose, read from --gate) "
+            "or settings (Settings' own, e.g. with --steps)"
+        ),
+    ] = "gate",
+    gate: Annotated[Path, typer.Option(help="the gate record the budget comes from")] = GATE_RECORD,
 ) -> int:
+    if budget not in ("gate", "settings"):
+        raise typer.BadParameter(f"{budget!r}: gate or settings", param_hint="--budget")
     s = QUICK if quick else FULL
+    if not quick and budget == "gate":
+        try:
+            s, line = gate_settings(s if base_model is None else replace(s, base_model=base_model), gate)
+        except ValueError as e:
+            Console(stderr=True).print(f"[red]{e}", highlight=False)
+            return 2
+        Console(stderr=True).print(line, highlight=False)
     if seeds is not None:
         s = replace(s, seeds=tuple(range(seeds)), main_seeds=tuple(range(max(seeds, len(s.main_seeds)))))
     if main_seeds is not None:
