@@ -28,7 +28,8 @@ sample whose answers scatter has clusters of low support, and so a high label qu
 IoU: hard is not the same as mislabelled.
 
 ``cleanlab_scores`` puts the same answers through cleanlab's object-detection label-quality scores
-(``pip install '.[noise]'``), for comparison.
+(``pip install '.[noise]'``), for comparison; ``noise_table(greedy=...)`` also puts a greedy score
+run's one answer per sample (temperature 0) through them, its exp(mean log-prob) as the confidence.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ from scipy.optimize import linear_sum_assignment
 
 from core.errors import CurateError
 from core.rewards import iou_matrix, match_iou
-from core.views import select_runs
+from core.views import Selection, select_runs
 from core.workspace import stored_label_quality
 
 ISSUES = ("location", "label", "missing")
@@ -56,6 +57,10 @@ FORMULA = (
 
 class CleanlabMissing(CurateError):
     """cleanlab is an optional extra: one line naming it."""
+
+
+class GreedyRunError(CurateError):
+    """``--greedy-run`` names no finished score run of one answer per sample at temperature 0."""
 
 
 @dataclass(frozen=True)
@@ -305,19 +310,69 @@ def cleanlab_scores(
 # the workspace side: `curate noise`
 
 
+GREEDY_HOW = "curate score --samples 1 --temperature 0 --run-id"  # how to make a greedy run
+ROLLOUT_COLUMNS = "r.sample_id, r.k, r.parsed_ok, r.boxes, r.mean_logprob, r.label_ok"
+
+
+def check_greedy_run(con, ws, run_id: str, sel: Selection | None = None) -> None:
+    """A one-line GreedyRunError unless ``run_id`` is a finished score run of one answer per sample
+    at temperature 0 (a greedy run), and not a run of the selection ``sel`` (the G answers)."""
+    rows = con.execute(
+        "SELECT finished_at, n_samples, temperature FROM score_runs WHERE run_id = ?", [run_id]
+    ).fetchall()
+    if not rows or rows[0][0] is None:
+        if rows or (ws.root / "scores" / run_id).is_dir():  # curate.score.Run.dir: started, not folded
+            raise GreedyRunError(
+                f"--greedy-run {run_id}: the score run is not finished (rerun its `curate score` to finish it)"
+            )
+        raise GreedyRunError(
+            f"--greedy-run {run_id}: no score run of that id (make it: {GREEDY_HOW} {run_id})"
+        )
+    _, g, temperature = rows[0]
+    if g != 1:
+        raise GreedyRunError(
+            f"--greedy-run {run_id}: the run has {g} answers per sample, not one (make a greedy run: "
+            f"{GREEDY_HOW} ID)"
+        )
+    if temperature != 0:
+        raise GreedyRunError(
+            f"--greedy-run {run_id}: the run sampled at temperature {temperature:g}, not greedy (0): "
+            f"{GREEDY_HOW} ID"
+        )
+    if sel is not None and run_id in sel.run_ids:
+        raise GreedyRunError(
+            f"--greedy-run {run_id}: the run selection reads it as the G-answer run too "
+            f"({sel.line()}): name the G-answer run with --run-id"
+        )
+
+
+def _rollouts_of(con, picked: str, run_id: str | None = None) -> pl.DataFrame:
+    """The rollouts of the samples ``picked`` (a query with run_id and sample_id) lists: from each
+    sample's own run, or from the run ``run_id`` (those it scored)."""
+    on = "p.run_id = r.run_id" if run_id is None else "r.run_id = $run"
+    sql = f"SELECT {ROLLOUT_COLUMNS} FROM rollouts r JOIN ({picked}) p ON {on} AND p.sample_id = r.sample_id"
+    return pl.from_arrow(con.sql(sql, params=None if run_id is None else {"run": run_id}).to_arrow_table())
+
+
 def noise_table(
     ws,
     run_ids: Sequence[str] = (),
     model: str | None = None,
     with_cleanlab: bool = False,
     confidence: str = "agreement",
+    greedy: str | None = None,
 ):
     """(selection, frame): one row per sample of the score runs the run-selection rule picks, with
     its label_quality and label_issue (computed from its rollouts where the run was folded before
     they were kept) and, ``with_cleanlab``, cleanlab's score and flag on the same answers; lowest
-    label quality first."""
+    label quality first. ``greedy``: a greedy run's id (``check_greedy_run``): cleanlab's score and
+    flag from its answer to each of the same samples, confidence ``logprob`` (with one answer,
+    ``agreement`` is always 1), as cleanlab_greedy_quality and cleanlab_greedy_issue (null for the
+    samples it did not score). The selection may not read the greedy run itself."""
     with ws.connect(read_only=True) as con:
         sel = select_runs(con, run_ids, model)
+        if greedy is not None:
+            check_greedy_run(con, ws, greedy, sel)
         sel.register(con)
         lq = stored_label_quality(con)
         picked = f"""
@@ -328,12 +383,8 @@ def noise_table(
         samples = pl.from_arrow(con.sql(picked).to_arrow_table())
         rollouts = None
         if with_cleanlab or samples["label_quality"].null_count():
-            rollouts = pl.from_arrow(
-                con.sql(
-                    f"SELECT r.sample_id, r.k, r.parsed_ok, r.boxes, r.mean_logprob, r.label_ok FROM rollouts r "
-                    f"JOIN ({picked}) p ON p.run_id = r.run_id AND p.sample_id = r.sample_id"
-                ).to_arrow_table()
-            )
+            rollouts = _rollouts_of(con, picked)
+        greedy_rollouts = None if greedy is None else _rollouts_of(con, picked, greedy)
     if rollouts is not None and samples["label_quality"].null_count():
         old = samples.filter(pl.col("label_quality").is_null())
         fresh = label_quality_frame(
@@ -342,4 +393,8 @@ def noise_table(
         samples = samples.update(fresh, on="sample_id", how="left", include_nulls=False)
     if with_cleanlab:
         samples = samples.join(cleanlab_scores(rollouts, samples, confidence), on="sample_id", how="left")
+    if greedy_rollouts is not None:
+        named = {"cleanlab_quality": "cleanlab_greedy_quality", "cleanlab_issue": "cleanlab_greedy_issue"}
+        greedy_scores = cleanlab_scores(greedy_rollouts, samples, "logprob").rename(named)
+        samples = samples.join(greedy_scores, on="sample_id", how="left")
     return sel, samples.drop("boxes").sort("label_quality", "sample_id", nulls_last=True)

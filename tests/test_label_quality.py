@@ -339,6 +339,118 @@ def test_curate_noise_puts_cleanlab_beside_it(oracle_world, monkeypatch):
     assert "cleanlab find_label_issues:" in res.output and "Spearman of the two scores" in res.output
 
 
+@pytest.fixture(scope="module")
+def greedy_world(oracle_world, tmp_path_factory):
+    """A copy of the oracle world (its other tests read the latest run) with, made by `curate score`
+    and the fake backend (answers near the *annotation*, not the truth), a G = 2 run ``g2`` and then
+    a greedy run ``greedy`` of the first GREEDY_LIMIT samples: (workspace, the G-answer run id)."""
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from curate.cli import app
+
+    ws, run_id, _ = oracle_world
+    copy = Workspace(tmp_path_factory.mktemp("greedy_world") / "ws")
+    shutil.copytree(ws.root, copy.root)
+    for rid, g, more in (("g2", "2", []), ("greedy", "1", ["--limit", str(GREEDY_LIMIT)])):
+        args = ["score", "-w", str(copy.root), "--model", "fake", "--dataset", "refcoco", "--samples", g]
+        res = CliRunner().invoke(app, [*args, "--temperature", "0", "--run-id", rid, *more])
+        assert res.exit_code == 0, res.output
+    return copy, run_id
+
+
+GREEDY_LIMIT = 10
+
+
+def _run_rows(ws: Workspace, run_id: str) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """(rollouts of ``run_id``, the samples its scores cover: sample_id, category, boxes)."""
+    with ws.connect(read_only=True) as con:
+        ro = con.sql(
+            "SELECT sample_id, k, parsed_ok, boxes, mean_logprob, label_ok FROM rollouts WHERE run_id = $r",
+            params={"r": run_id},
+        ).to_arrow_table()
+        samples = con.sql(
+            "SELECT s.sample_id, s.category, s.boxes FROM samples s JOIN scores sc USING (sample_id) "
+            "WHERE sc.run_id = $r",
+            params={"r": run_id},
+        ).to_arrow_table()
+    return pl.from_arrow(ro), pl.from_arrow(samples)
+
+
+@pytest.mark.slow
+def test_curate_noise_puts_cleanlab_on_the_greedy_answer_beside_it(greedy_world, tmp_path):
+    from typer.testing import CliRunner
+
+    from curate.cli import app
+
+    _need_cleanlab()
+    ws, run_id = greedy_world
+    args = ["noise", "-w", str(ws.root), "--run-id", run_id, "--cleanlab", "--greedy-run", "greedy"]
+    res = CliRunner().invoke(app, [*args, "--limit", "3", "-o", str(tmp_path / "n.parquet")])
+    assert res.exit_code == 0, res.output
+    rows = pl.read_parquet(tmp_path / "n.parquet")
+    greedy, _ = _run_rows(ws, "greedy")
+    g_answers, samples = _run_rows(ws, run_id)
+    assert greedy.group_by("sample_id").len()["len"].max() == 1 and greedy.height == GREEDY_LIMIT
+    n_missing = rows.height - GREEDY_LIMIT
+    assert n_missing > 0 and rows["cleanlab_greedy_quality"].null_count() == n_missing
+    assert "cleanlab on greedy run greedy (confidence logprob) find_label_issues:" in res.output
+    assert f"({n_missing} of {rows.height} samples not in that run: null)" in res.output
+    # the greedy columns: cleanlab on the greedy run's one answer per sample, confidence logprob
+    got = rows.drop_nulls("cleanlab_greedy_quality").sort("sample_id")
+    want = cleanlab_scores(greedy, samples, "logprob").sort("sample_id")
+    assert got["sample_id"].to_list() == want["sample_id"].to_list() == sorted(greedy["sample_id"])
+    assert np.allclose(got["cleanlab_greedy_quality"], want["cleanlab_quality"])
+    assert got["cleanlab_greedy_issue"].to_list() == want["cleanlab_issue"].to_list()
+    # which would not hold with the wrong confidence, or with the G answers in the greedy's place
+    mine = pl.col("sample_id").is_in(greedy["sample_id"].implode())
+    for wrong in (
+        cleanlab_scores(greedy, samples, "agreement"),
+        cleanlab_scores(g_answers.filter(mine), samples, "logprob"),
+    ):
+        assert not np.allclose(wrong.sort("sample_id")["cleanlab_quality"], want["cleanlab_quality"])
+    # the G-answer columns stay those of the G answers
+    assert np.allclose(
+        rows.sort("sample_id")["cleanlab_quality"],
+        cleanlab_scores(g_answers, samples).sort("sample_id")["cleanlab_quality"],
+    )
+
+
+@pytest.mark.slow
+def test_curate_noise_refuses_a_run_that_is_not_greedy_in_one_line(greedy_world):
+    from typer.testing import CliRunner
+
+    from curate.cli import app
+
+    _need_cleanlab()
+    ws, run_id = greedy_world
+    (ws.root / "scores" / "halfway").mkdir(parents=True, exist_ok=True)  # started, never folded
+    base = ["noise", "-w", str(ws.root), "--cleanlab"]
+    for args, why in (
+        (["--run-id", run_id, "--greedy-run", "nosuch"], "--greedy-run nosuch: no score run of that id"),
+        (
+            ["--run-id", run_id, "--greedy-run", "halfway"],
+            "--greedy-run halfway: the score run is not finished",
+        ),
+        (["--run-id", run_id, "--greedy-run", "g2"], "--greedy-run g2: the run has 2 answers per sample"),
+        (["--greedy-run", "greedy"], "--greedy-run greedy: the run selection reads it as the G-answer run"),
+    ):
+        res = CliRunner().invoke(app, [*base, *args])
+        assert res.exit_code == 1 and why in res.output, res.output
+        assert len(res.output.strip().splitlines()) == 1 and "Traceback" not in res.output
+
+
+def test_greedy_run_needs_cleanlab(tmp_path):
+    from typer.testing import CliRunner
+
+    from curate.cli import app
+
+    res = CliRunner().invoke(app, ["noise", "-w", str(tmp_path), "--greedy-run", "greedy"])
+    assert res.exit_code == 1 and "--greedy-run greedy: needs --cleanlab" in res.output
+    assert len(res.output.strip().splitlines()) == 1 and "Traceback" not in res.output
+
+
 @pytest.mark.slow
 def test_the_label_noise_page_draws_the_consensus_and_names_the_kind(oracle_world, tmp_path):
     from core.views import select_runs

@@ -150,6 +150,14 @@ def noise(
         str,
         typer.Option(help="cleanlab: a box's confidence, agreement (share of the G answers) or logprob."),
     ] = "agreement",
+    greedy_run: Annotated[
+        str | None,
+        typer.Option(
+            help="With --cleanlab: also cleanlab's verdict from this greedy score run's one answer per sample "
+            "(curate score --samples 1 --temperature 0 --run-id ID), confidence logprob (exp(mean log-prob); "
+            "with one answer, agreement is always 1); name the G-answer run with --run-id."
+        ),
+    ] = None,
     limit: Annotated[int, typer.Option(help="Rows to print (lowest label quality first).")] = 20,
     out: Annotated[
         Path | None, typer.Option("--out", "-o", help="Write every row to this .csv or .parquet file.")
@@ -171,9 +179,11 @@ def noise(
 
     if out is not None and out.suffix not in (".csv", ".parquet"):
         fail(f"--out {out}: a .csv or .parquet file")
+    if greedy_run is not None and not cleanlab:
+        fail(f"--greedy-run {escape(greedy_run)}: needs --cleanlab (the greedy answer is scored by cleanlab)")
     threshold = NOISE_QUALITY if noise_quality is None else noise_quality
     try:
-        sel, df = noise_table(Workspace(workspace), run_id or (), model, cleanlab, confidence)
+        sel, df = noise_table(Workspace(workspace), run_id or (), model, cleanlab, confidence, greedy_run)
     except CurateError as e:
         fail(escape(str(e)))  # "pip install '.[noise]'" is not rich markup
     console.print(sel.line(), highlight=False, soft_wrap=True)
@@ -187,13 +197,15 @@ def noise(
         "iou_mean",
         "s_diff",
     ]
-    if cleanlab:
-        cols += ["cleanlab_quality", "cleanlab_issue"]
+    pairs = ["cleanlab"] if cleanlab else []  # cleanlab's (quality, issue) columns: X_quality, X_issue
+    if greedy_run is not None:
+        pairs.append("cleanlab_greedy")
+    cols += [f"{p}_{c}" for p in pairs for c in ("quality", "issue")]
     t = Table(title=f"lowest label quality ({min(limit, df.height)} of {df.height})", title_justify="left")
     for c in cols:
         t.add_column(
             c,
-            justify="right" if c in ("label_quality", "iou_mean", "s_diff", "cleanlab_quality") else "left",
+            justify="right" if c in ("iou_mean", "s_diff") or c.endswith("_quality") else "left",
             no_wrap=c == "sample_id",  # the id `curate show` takes, whole
             max_width=32 if c == "prompt_text" else None,
         )
@@ -207,14 +219,19 @@ def noise(
         f"{k} {n}" for k, n in flagged.group_by("label_issue").len().sort("label_issue").iter_rows()
     )
     line = f"label_quality < {threshold:g}: {flagged.height} of {df.height} ({kinds or 'none'})"
-    if cleanlab:
-        both = int((df["cleanlab_issue"].fill_null(False) & (df["label_quality"] < threshold)).sum())
-        rho = df.select(pl.corr("label_quality", "cleanlab_quality", method="spearman")).item()
-        line += (
-            f"; cleanlab find_label_issues: {int(df['cleanlab_issue'].fill_null(False).sum())}, both {both}; "
-            f"Spearman of the two scores {_num(rho)}"
+    for p in pairs:
+        issue = df[f"{p}_issue"].fill_null(False)
+        both = int((issue & (df["label_quality"] < threshold)).sum())
+        rho = df.select(pl.corr("label_quality", f"{p}_quality", method="spearman")).item()
+        what, vs = (
+            ("cleanlab", "of the two scores")
+            if p == "cleanlab"
+            else (f"cleanlab on greedy run {greedy_run} (confidence logprob)", "with label_quality")
         )
-    console.print(line, highlight=False)
+        line += f"; {what} find_label_issues: {int(issue.sum())}, both {both}; Spearman {vs} {_num(rho)}"
+        if p == "cleanlab_greedy" and df[f"{p}_quality"].null_count():
+            line += f" ({df[f'{p}_quality'].null_count()} of {df.height} samples not in that run: null)"
+    console.print(line, highlight=False, soft_wrap=True)
     if out is not None:
         buf = io.BytesIO()
         df.write_csv(buf) if out.suffix == ".csv" else df.write_parquet(buf)
