@@ -162,6 +162,7 @@ def noise_measures(
     truth: pl.DataFrame,
     noise_quality: float | None = None,
     with_cleanlab: bool = True,
+    greedy_rollouts: pl.DataFrame | None = None,
 ) -> tuple[dict[str, Any], pl.DataFrame]:
     """How well label quality, S_diff and cleanlab (on the same answers) find the corrupted
     samples. ``rollouts`` / ``samples``: ``answers``; ``truth``: sample_id, corrupted, noise (as
@@ -172,7 +173,9 @@ def noise_measures(
     auroc_noise_label_quality / auroc_noise_s_diff / auroc_noise_cleanlab (each {"all", shift,
     rescale, swap, lost}), noise_filter_precision, noise_filter_recall, noise_filter (counts and
     recall per kind), cleanlab_find_label_issues (the same for its defaults), label_issue_by_kind
-    (the suspected kind against the injected one, among the filter's flags)."""
+    (the suspected kind against the injected one, among the filter's flags); with
+    ``greedy_rollouts`` (a greedy score run's one answer per sample) also auroc_noise_cleanlab_greedy
+    and cleanlab_find_label_issues_greedy: cleanlab on that answer, confidence its exp(mean log-prob)."""
     noise_quality = TierConfig().noise_quality if noise_quality is None else noise_quality
     fresh = label_quality_frame(rollouts, samples)
     df = (
@@ -217,6 +220,13 @@ def noise_measures(
             out[f"cleanlab_find_label_issues{key}"] = _flag_stats(d, "cleanlab_issue")
             if conf == "agreement":
                 df = d.drop("_cl_evidence")
+        if greedy_rollouts is not None and greedy_rollouts.height:
+            g = cleanlab_scores(greedy_rollouts, samples, "logprob")
+            d = base.join(g, on="sample_id", how="inner").with_columns(
+                (1 - pl.col("cleanlab_quality")).alias("_cl_evidence")
+            )
+            out["auroc_noise_cleanlab_greedy"] = _auroc_by_kind(d, "_cl_evidence")
+            out["cleanlab_find_label_issues_greedy"] = _flag_stats(d, "cleanlab_issue")
     return out, df
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from itertools import product
 
@@ -372,6 +373,7 @@ def test_summary_has_exactly_the_tracked_keys():
         "auroc_noise_h_diff",
         "auroc_noise_label_quality",
         "auroc_noise_cleanlab",
+        "auroc_noise_cleanlab_greedy",
         "noise_filter_precision",
         "noise_filter_recall",
     }
@@ -419,6 +421,16 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
     assert "online-s0" in res["runs"] and "vs curriculum" in report  # the online-difficulty arm
     c = json.loads((work / "summary.json").read_text())["claim_c"]
     assert "label_quality" in report and c["auroc_noise_label_quality"] is not None
+    # cleanlab beside it on the scorer's greedy answers too: one answer per sample at temperature 0
+    greedy = res["curation"]["score_runs"]["greedy"]
+    assert greedy == ["bench-coda-train-greedy", "bench-bdd100k-train-greedy"]
+    with Workspace(work / "ws").connect(read_only=True) as con:
+        runs = con.execute(
+            "SELECT n_samples, temperature FROM score_runs WHERE list_contains(?, run_id)", [greedy]
+        ).fetchall()
+    assert runs == [(1, 0.0), (1, 0.0)]
+    if importlib.util.find_spec("cleanlab") is not None:
+        assert c["auroc_noise_cleanlab_greedy"] is not None and "cleanlab (greedy answer)" in report
     for csv in (
         "claim_a",
         "claim_b",

@@ -126,7 +126,9 @@ def noise_by_kind(df: pl.DataFrame) -> list[dict[str, Any]]:
     return rows
 
 
-def validity(ws: Workspace, truth: pl.DataFrame, run_ids: Sequence[str]) -> dict[str, Any]:
+def validity(
+    ws: Workspace, truth: pl.DataFrame, run_ids: Sequence[str], greedy_runs: Sequence[str] = ()
+) -> dict[str, Any]:
     """S_diff (model) and h_diff (heuristic) against the latent difficulty, the factors the
     heuristic does not read, and the injected noise, over the scored train samples."""
     df = scored(ws, truth, run_ids)
@@ -172,23 +174,29 @@ def validity(ws: Workspace, truth: pl.DataFrame, run_ids: Sequence[str]) -> dict
     out["share_all_below_0_1"] = float((df["iou_max"] < 0.1).mean()) if df.height else None
     out["filtered"] = {r: int(n) for r, n in df.group_by("filter_reason").len().iter_rows() if r is not None}
     out["rows"] = rows
-    out["label_quality"] = label_noise_claim(ws, truth, run_ids)
+    out["label_quality"] = label_noise_claim(ws, truth, run_ids, greedy_runs)
     return out
 
 
-def label_noise_claim(ws: Workspace, truth: pl.DataFrame, run_ids: Sequence[str]) -> dict[str, Any]:
+def label_noise_claim(
+    ws: Workspace, truth: pl.DataFrame, run_ids: Sequence[str], greedy_runs: Sequence[str] = ()
+) -> dict[str, Any]:
     """Claim (c)'s label-error half on the same G answers: AUROC of label quality, S_diff and
     cleanlab's object-detection score for corrupted vs clean (overall and per kind), the
     ``label_noise`` filter's precision and recall, and cleanlab's ``find_label_issues`` at its
-    defaults (``pipelines.label_threshold.noise_measures``). cleanlab is optional (``.[noise]``):
-    without it its entries are absent."""
+    defaults (``pipelines.label_threshold.noise_measures``), and cleanlab on the greedy answers of
+    ``greedy_runs`` for the same samples. cleanlab is optional (``.[noise]``): without it its
+    entries are absent."""
     import importlib.util
 
     from pipelines.label_threshold import answers, noise_measures
 
     rollouts, samples = answers(ws, run_ids)
     with_cleanlab = importlib.util.find_spec("cleanlab") is not None
-    measures, _ = noise_measures(rollouts, samples, truth, with_cleanlab=with_cleanlab)
+    greedy = answers(ws, greedy_runs)[0] if greedy_runs else None
+    measures, _ = noise_measures(
+        rollouts, samples, truth, with_cleanlab=with_cleanlab, greedy_rollouts=greedy
+    )
     return measures
 
 
@@ -536,6 +544,7 @@ def summary(
             "auroc_noise_h_diff": f(heur["auroc_noise"]),
             "auroc_noise_label_quality": f((lq.get("auroc_noise_label_quality") or {}).get("all")),
             "auroc_noise_cleanlab": f((lq.get("auroc_noise_cleanlab") or {}).get("all")),
+            "auroc_noise_cleanlab_greedy": f((lq.get("auroc_noise_cleanlab_greedy") or {}).get("all")),
             "noise_filter_precision": f(lq.get("noise_filter_precision")),
             "noise_filter_recall": f(lq.get("noise_filter_recall")),
         },

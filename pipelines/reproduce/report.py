@@ -220,7 +220,7 @@ def write(
     n_calls = sum(t["phase"] == "data" for t in timings)  # every invocation, a stopped one too
     used = ("data", "grounding stage", "curate", "train + evaluate")  # the phases this report's numbers need
     elapsed_s = sum(v for k, v in spent.items() if k in used)
-    val = validity(ws, truth, curation["score_runs"]["train"])
+    val = validity(ws, truth, curation["score_runs"]["train"], curation["score_runs"].get("greedy", ()))
     runs = collect(results, truth, base)
     claim_b_evals = {
         name: r["evals"]["test"]
@@ -741,16 +741,19 @@ def _label_errors(md: list[str], out: Path, lq: dict) -> None:
         "Label errors from the same G answers: AUROC for corrupted vs clean of `label_quality` (the "
         "confident consensus of the answers against the annotation; lower = likelier wrong), of S_diff, "
         "and of cleanlab's object-detection label quality score fed the same answers as predictions "
-        "(`curate noise --cleanlab`; absent where cleanlab is not installed).\n"
+        "(`curate noise --cleanlab`), and fed the scorer's greedy answer instead, confidence its "
+        "exp(mean log-prob) (`--greedy-run`); cleanlab's rows are absent where it is not installed.\n"
     )
     names = (
         ("label_quality", "auroc_noise_label_quality"),
         ("S_diff", "auroc_noise_s_diff"),
-        ("cleanlab", "auroc_noise_cleanlab"),
+        ("cleanlab (G answers)", "auroc_noise_cleanlab"),
+        ("cleanlab (greedy answer)", "auroc_noise_cleanlab_greedy"),
     )
     rows = [[name, *(_f((lq.get(key) or {}).get(k)) for k in kinds)] for name, key in names if key in lq]
     _table(md, out, "claim_c_label_errors", ["score", *(f"AUROC {k}" for k in kinds)], rows)
     fl, cl = lq.get("noise_filter") or {}, lq.get("cleanlab_find_label_issues")
+    gl = lq.get("cleanlab_find_label_issues_greedy")
     md.append(
         f"The `label_noise` filter ({lq.get('filter')}) flags {fl.get('flagged')} samples: precision "
         f"{_f(lq.get('noise_filter_precision'))}, recall {_f(lq.get('noise_filter_recall'))} (targets: "
@@ -759,6 +762,12 @@ def _label_errors(md: list[str], out: Path, lq: dict) -> None:
             f"; cleanlab's `find_label_issues` at its defaults flags {cl.get('flagged')}: precision "
             f"{_f(cl.get('precision'))}, recall {_f(cl.get('recall'))}"
             if cl
+            else ""
+        )
+        + (
+            f"; on the greedy answer {gl.get('flagged')}: precision {_f(gl.get('precision'))}, recall "
+            f"{_f(gl.get('recall'))}"
+            if gl
             else ""
         )
         + ".\n"
