@@ -47,14 +47,14 @@ def os_error(e: OSError) -> str:
 def job_main(app: typer.Typer, argv: list[str] | None = None) -> int:
     """Run a ``python -m`` job's typer app on ``argv`` (the process's arguments when None) and return
     its exit code instead of exiting, so that tests and other jobs can call it."""
-    import click
-
     try:
         rc = app(args=argv, standalone_mode=False)
-    except click.ClickException as e:  # a bad option or argument: click's one-line usage error
+    except typer.TyperException as e:  # a bad option or argument: the one usage line (typer's click)
+        if not hasattr(e, "show"):
+            raise
         e.show()
-        return e.exit_code
-    except click.exceptions.Abort:
+        return int(getattr(e, "exit_code", 2))
+    except typer.Abort:
         err.print("interrupted")
         return 130
     return rc if isinstance(rc, int) else 0

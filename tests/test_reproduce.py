@@ -208,6 +208,34 @@ def test_the_main_arms_run_first():
     assert all(method_of(n) not in ("curriculum", "random", "sft") for n in names[n_main:])
 
 
+def test_a_bad_option_of_a_python_m_job_is_one_usage_line(capsys):
+    # every `python -m` job (reproduce, gate, the base-model build, ...) runs through job_main
+    from pipelines.reproduce.run import main
+
+    assert main(["--bogus"]) == 2
+    err = capsys.readouterr().err
+    assert "No such option: --bogus" in err and "Traceback" not in err
+
+
+def test_a_reproduction_cut_to_some_methods_runs_only_theirs():
+    from pipelines.reproduce.run import main, parse_methods, pick_jobs
+
+    assert parse_methods(None) is None
+    assert parse_methods("main") == ("curriculum", "random", "sft")
+    names = [j.name for j in pick_jobs(FULL, parse_methods("main, hard-only,sweeps"))]
+    assert {method_of(n) for n in names if not n.startswith("sweep-")} == {
+        "curriculum",
+        "random",
+        "sft",
+        "hard-only",
+    }
+    assert len(names) == 15 + 3 + 8 and names == [j.name for j in jobs(FULL) if j.name in names]
+    assert len(pick_jobs(FULL, parse_methods("all"))) == len(jobs(FULL))
+    with pytest.raises(ValueError, match="curiculum: not a method"):
+        parse_methods("main,curiculum")
+    assert main(["--methods", "curiculum", "--budget", "settings"]) == 2  # click's one-line usage error
+
+
 def _gate_record(path, model, **over):
     budget = {"steps": 600, "prompts_per_step": 8, "group_size": 8, "lr": 2e-5, "temperature": 0.7}
     rec = {"model": model, "budget": budget | {"beta": 0.0, "sft_lr": 5e-5} | over, "passed": True}
@@ -449,6 +477,18 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
     # quick: summary.json in the work folder, not beside the report
     summ = json.loads((work / "summary.json").read_text())
     assert summ["quick"] is True and not (out / "summary.json").exists()
+    # cut to the main arms (--methods main): the same runs reused, a report on them alone
+    cut = tmp_path / "main-only"
+    rc = reproduce(
+        QUICK, work, cut, 2, Console(file=open(tmp_path / "log2.txt", "w")), ("curriculum", "random", "sft")
+    )
+    assert rc == 0, (tmp_path / "log2.txt").read_text()[-2000:]
+    res2 = json.loads((cut / "results.json").read_text())
+    assert {"curriculum-s0", "random-s0", "sft-s0"} <= set(res2["runs"]) and "hard-only-s0" not in res2[
+        "runs"
+    ]
+    report2 = (cut / "report.md").read_text()
+    assert "## Claim (a)" in report2 and "5 of 5 runs were reused" in report2  # grounding x 2 + the 3 arms
     assert summ["scorer"]["mean_iou"] is not None and summ["claim_b"]["curriculum_driving_miou"] is not None
     # the time of each run is recorded as it lands (a stopped invocation keeps what it finished)
     timings = json.loads((work / "timings.json").read_text())

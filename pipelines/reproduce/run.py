@@ -21,7 +21,8 @@ The order of work is the paper's (Fig. 2-1); every step is resumable (a rerun sk
               that every later run starts from. An SFT run on the same prompts and steps beside it
               is claim (a)'s control on RefCOCO.
 3. curate     that checkpoint scores the CODA / BDD100K train splits (G = 8, ``curate score``
-              under torchrun with ``--jobs`` processes) and, for claim (c)'s predictive validity
+              under torchrun with ``--jobs`` processes; and greedily, one answer, for cleanlab's
+              side of claim (c)) and, for claim (c)'s predictive validity
               only, their test splits; tiers by the model (S_diff) and by the heuristic; one
               manifest set per compared method under ``<work>/manifests/<name>``.
 4. train      at equal steps, from the grounding checkpoint, one process per run, ``--jobs`` at a
@@ -50,6 +51,7 @@ import os
 import shutil
 import sys
 import time
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -80,6 +82,7 @@ from pipelines import curation
 from pipelines.curation import convert_entries
 from pipelines.reproduce import data as repro_data
 from pipelines.reproduce import report as repro_report
+from pipelines.reproduce.metrics import method_of
 from train.checkpoint import checkpoints
 from train.config import load_config
 from train.curriculum import load_curriculum
@@ -319,17 +322,30 @@ def grounding_model(work: Path) -> Path:
 
 
 def score_split(
-    work: Path, s: Settings, n_procs: int, console: Console, model: str, dataset: str, split: str
+    work: Path,
+    s: Settings,
+    n_procs: int,
+    console: Console,
+    model: str,
+    dataset: str,
+    split: str,
+    greedy: bool = False,
 ) -> str:
-    """`curate score` of one dataset's split with ``model``, G answers each; with more than one
-    process under torchrun (the scorer deals its parts out by RANK / WORLD_SIZE)."""
-    run_id = f"bench-{dataset}-{split}-g{s.score_samples}"
+    """`curate score` of one dataset's split with ``model``, G answers each (``greedy``: one answer
+    at temperature 0, what cleanlab reads beside the G answers); with more than one process under
+    torchrun (the scorer deals its parts out by RANK / WORLD_SIZE)."""
+    run_id = f"bench-{dataset}-{split}-" + ("greedy" if greedy else f"g{s.score_samples}")
     ws = Workspace(work / "ws")
     with ws.connect(read_only=True) as con:
         if finished_score_run(con, run_id) is not None:
             return run_id  # a rerun: the split is scored already (no scorer processes started)
-    cfg = ScoreConfig(model=model, n_samples=s.score_samples, dataset=dataset, split=split, run_id=run_id)
-    console.print(f"scoring {dataset}/{split} ({n_procs} processes)", highlight=False)
+    g, temperature = (1, 0.0) if greedy else (s.score_samples, 1.0)
+    cfg = ScoreConfig(
+        model=model, n_samples=g, temperature=temperature, dataset=dataset, split=split, run_id=run_id
+    )
+    console.print(
+        f"scoring {dataset}/{split}{' greedily' if greedy else ''} ({n_procs} processes)", highlight=False
+    )
     curation.score_all(ws, console, model, [cfg], n_procs)
     return run_id
 
@@ -382,6 +398,10 @@ def curate(work: Path, s: Settings, n_procs: int, console: Console, truth: pl.Da
     ws = Workspace(work / "ws")
     t0 = time.perf_counter()
     scorer = str(grounding_model(work))
+    # the greedy answers first: every selection by "the latest run" then reads the G answers
+    greedy_runs = tuple(
+        score_split(work, s, n_procs, console, scorer, d, "train", greedy=True) for d in DRIVING
+    )
     train_runs = tuple(score_split(work, s, n_procs, console, scorer, d, "train") for d in DRIVING)
     test_runs = tuple(score_split(work, s, n_procs, console, scorer, d, "test") for d in DRIVING)
     tiers = {
@@ -408,11 +428,12 @@ def curate(work: Path, s: Settings, n_procs: int, console: Console, truth: pl.Da
         plans[how] = _keep(work, how, _retiered(ws, ManifestConfig(**common), how, truth))
     seconds = time.perf_counter() - t0
     console.print(
-        f"curated in {seconds:.1f} s: score runs {', '.join(train_runs + test_runs)}", highlight=False
+        f"curated in {seconds:.1f} s: score runs {', '.join(greedy_runs + train_runs + test_runs)}",
+        highlight=False,
     )
     return {
         "scorer": scorer,
-        "score_runs": {"train": list(train_runs), "test": list(test_runs)},
+        "score_runs": {"train": list(train_runs), "test": list(test_runs), "greedy": list(greedy_runs)},
         "tiers": tiers,
         "manifests": plans,
         "seconds": seconds,
@@ -475,6 +496,32 @@ def jobs(s: Settings) -> list[Job]:
             over = {} if knob == "stages" else {knob: v}
             out.append(Job(f"sweep-{knob}-{v:g}", "grpo", plan, first, over, evals=("val",)))
     return out
+
+
+SWEEPS = "sweeps"  # --methods: the four sweeps
+METHOD_GROUPS = {"main": MAIN_ARMS, "all": (*METHODS, SWEEPS)}
+
+
+def parse_methods(text: str | None) -> tuple[str, ...] | None:
+    """``--methods``: a comma list of METHODS, ``sweeps``, ``main`` (MAIN_ARMS) or ``all``; None: all.
+    A ValueError naming what is unknown."""
+    if text is None:
+        return None
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    unknown = [n for n in names if n not in (*METHODS, SWEEPS, *METHOD_GROUPS)]
+    if unknown or not names:
+        raise ValueError(
+            f"{', '.join(unknown) or repr(text)}: not a method (choose from {', '.join((*METHOD_GROUPS, *METHODS, SWEEPS))})"
+        )
+    return tuple(dict.fromkeys(m for n in names for m in METHOD_GROUPS.get(n, (n,))))
+
+
+def pick_jobs(s: Settings, methods: Sequence[str] | None = None) -> list[Job]:
+    """``jobs(s)`` of ``methods`` (``parse_methods``; None: every job): a reproduction cut to the
+    arms a CPU budget allows, which the report then shows as missing elsewhere."""
+    if methods is None:
+        return jobs(s)
+    return [j for j in jobs(s) if (SWEEPS if j.name.startswith("sweep-") else method_of(j.name)) in methods]
 
 
 def _start(work: Path, s: Settings, job: Job) -> str:
@@ -688,7 +735,9 @@ def train_all(
 # the command
 
 
-def reproduce(s: Settings, work: Path, out: Path, n_jobs: int, console: Console) -> int:
+def reproduce(
+    s: Settings, work: Path, out: Path, n_jobs: int, console: Console, methods: Sequence[str] | None = None
+) -> int:
     t0 = time.perf_counter()
     work.mkdir(parents=True, exist_ok=True)
     settings_file = work / "settings.json"
@@ -710,7 +759,7 @@ def reproduce(s: Settings, work: Path, out: Path, n_jobs: int, console: Console)
     record(work, "curate", cur["seconds"])
     with console.status("evaluating the starting model ..."):
         base = base_eval(work, s)
-    results |= train_all(work, s, jobs(s), n_jobs, console, "train + evaluate")
+    results |= train_all(work, s, pick_jobs(s, methods), n_jobs, console, "train + evaluate")
     failed = sorted(k for k, v in results.items() if "error" in v)
     elapsed = time.perf_counter() - t0
     timings = record(work, "invocation", elapsed)
@@ -773,7 +822,18 @@ def command(
         ),
     ] = "gate",
     gate: Annotated[Path, typer.Option(help="the gate record the budget comes from")] = GATE_RECORD,
+    methods: Annotated[
+        str | None,
+        typer.Option(
+            help="only these compared runs, a comma list: main (curriculum, random, sft), sweeps, all, or "
+            "method names (default: all)"
+        ),
+    ] = None,
 ) -> int:
+    try:
+        picked = parse_methods(methods)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint="--methods") from None
     if budget not in ("gate", "settings"):
         raise typer.BadParameter(f"{budget!r}: gate or settings", param_hint="--budget")
     s = QUICK if quick else FULL
@@ -796,7 +856,7 @@ def command(
         s = replace(s, base_model=base_model)
     work = work or Path("workspace") / ("reproduce-quick" if s.quick else "reproduce")
     out = out or (work / "results" if s.quick else Path("pipelines") / "results")
-    return reproduce(s, work, out, jobs, Console(stderr=True))
+    return reproduce(s, work, out, jobs, Console(stderr=True), picked)
 
 
 def main(argv: list[str] | None = None) -> int:
