@@ -256,6 +256,12 @@ def test_the_full_edition_trains_at_the_budget_the_gate_chose(tmp_path):
     assert "300 steps x 4 prompts" in line and "gate was met" in line
     # the default point of every sweep is the curriculum run itself: no sweep job repeats it
     assert not any(j.name == "sweep-lr-2e-05" for j in jobs(s))
+    # the budget is the compared runs'; the grounding stage they start from keeps the gate's own knobs
+    g, g_sft = grounding_jobs(s)
+    assert g.overrides == {"lr": 2e-4, "beta": 0.04, "temperature": 1.0} and g_sft.overrides == {
+        "sft_lr": 2e-4
+    }
+    assert all(j.overrides == {} for j in grounding_jobs(FULL))  # the gate's grounding job: its key unchanged
 
 
 def test_the_full_edition_refuses_a_missing_or_foreign_gate_record(tmp_path):

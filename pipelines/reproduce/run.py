@@ -2,7 +2,7 @@
 
     python -m pipelines.reproduce [--quick] [--out pipelines/results] [--work DIR] [--jobs N]
                                   [--seeds N] [--steps N] [--base-model PATH]
-                                  [--budget gate|settings] [--gate gate.json]
+                                  [--budget gate|settings] [--gate gate.json] [--methods main|...]
 
 The full edition trains at the budget ``make gate`` chose (``gate_settings``: its gate.json).
 
@@ -26,8 +26,9 @@ The order of work is the paper's (Fig. 2-1); every step is resumable (a rerun sk
               only, their test splits; tiers by the model (S_diff) and by the heuristic; one
               manifest set per compared method under ``<work>/manifests/<name>``.
 4. train      at equal steps, from the grounding checkpoint, one process per run, ``--jobs`` at a
-              time: the main arms first, SFT and GRPO under each schedule and tiering, for every seed, then the four
-              sweeps of the paper's ablation (seed 0, curriculum). Every model is evaluated
+              time: the main arms first (``--methods`` cuts the rest), SFT and GRPO under each
+              schedule and tiering, for every seed, then the four sweeps of the paper's ablation
+              (seed 0, curriculum). Every model is evaluated
               greedily on the test splits (methods) or the val splits (sweeps).
 5. report     ``<out>/report.md``, ``results.json``, ``summary.json``, tables and curves
               (``pipelines.reproduce.report`` over ``pipelines.reproduce.metrics`` and
@@ -455,12 +456,22 @@ class Job:
     start: str = GROUNDING_RUN  # "base" (the grounding stage) or the grounding checkpoint
 
 
+# the grounding stage's own knobs: what every edition's and the gate's grounding stage trained with.
+# The budget the gate chose (gate_settings) is the compared runs', never the stage they start from.
+GROUNDING_KNOBS = {"lr": 2e-4, "beta": 0.04, "temperature": 1.0, "sft_lr": 2e-4}
+
+
 def grounding_jobs(s: Settings) -> list[Job]:
-    """The grounding stage (its checkpoint starts every other run) and its SFT control."""
+    """The grounding stage (its checkpoint starts every other run) and its SFT control, at
+    ``GROUNDING_KNOBS`` (as overrides only where ``s`` holds other values, so that their job keys
+    stay those of the runs made before the knobs were pinned)."""
     first = s.seeds[0]
+    pinned = {k: v for k, v in GROUNDING_KNOBS.items() if getattr(s, k) != v}
+    grpo = {k: v for k, v in pinned.items() if k != "sft_lr"}
+    sft = {k: v for k, v in pinned.items() if k == "sft_lr"}
     return [
-        Job(GROUNDING_RUN, "grpo", GROUNDING_RUN, first, evals=("test", "val"), start="base"),
-        Job(GROUNDING_SFT, "sft", GROUNDING_RUN, first, evals=("test",), start="base"),
+        Job(GROUNDING_RUN, "grpo", GROUNDING_RUN, first, grpo, evals=("test", "val"), start="base"),
+        Job(GROUNDING_SFT, "sft", GROUNDING_RUN, first, sft, evals=("test",), start="base"),
     ]
 
 
@@ -608,7 +619,7 @@ def run_job(job: Job, s: Settings, work: Path, key: str | None = None) -> dict[s
                 out=str(run_dir),
                 steps=steps,
                 batch_size=s.prompts_per_step,
-                lr=s.sft_lr,
+                lr=job.overrides.get("sft_lr", s.sft_lr),
                 seed=job.seed,
             )
             model_dir = train_sft(schedule, cfg, log=log, overwrite=True)  # a rerun trains the job again
@@ -617,6 +628,7 @@ def run_job(job: Job, s: Settings, work: Path, key: str | None = None) -> dict[s
             # would take turns at the database's one writer for rows no report reads
             knobs = {"lr": s.lr, "iou_weight": s.iou_weight, "beta": s.beta, "record_rollouts": False}
             knobs |= job.overrides
+            temperature = knobs.pop("temperature", s.temperature)
             cfg = load_config(
                 None,
                 model=_start(work, s, job),
@@ -629,7 +641,7 @@ def run_job(job: Job, s: Settings, work: Path, key: str | None = None) -> dict[s
                 rollout_batch_size=s.rollout_batch_size,
                 group_size=s.group_size,
                 max_new_tokens=s.max_new_tokens,
-                temperature=s.temperature,
+                temperature=temperature,
                 format_weight=s.format_weight,
                 seed=job.seed,
                 grad_var_every=s.grad_var_every,
