@@ -132,26 +132,16 @@ def candidate_name(kind: str, knobs: dict[str, Any], seed: int) -> str:
     return f"gate-{kind}-" + "-".join(f"{k}{v:g}" for k, v in sorted(knobs.items())) + f"-s{seed}"
 
 
-def grpo_job(knobs: dict[str, Any], seed: int) -> rp.Job:
+def _differ(s: rp.Settings, knobs: dict[str, Any], names: tuple[str, ...]) -> dict[str, Any]:
+    """The knobs among ``names`` whose value is not ``s``'s: a run's overrides (``rp.run_job`` reads
+    temperature and sft_lr there too), so that every candidate runs under the one Settings."""
+    return {k: v for k, v in knobs.items() if k in names and getattr(s, k) != v}
+
+
+def grpo_job(knobs: dict[str, Any], seed: int, s: rp.Settings = GATE) -> rp.Job:
     over = {k: v for k, v in knobs.items() if k in ("lr", "beta", "iou_weight")}
+    over |= _differ(s, knobs, ("temperature",))
     return rp.Job(candidate_name("grpo", knobs, seed), "grpo", RANDOM_PLAN, seed, over, evals=("val",))
-
-
-def settings_for(s: rp.Settings, knobs: dict[str, Any]) -> rp.Settings:
-    """The run's settings: the knobs ``rp.run_job`` reads from Settings (temperature, SFT lr)."""
-    extra = {k: v for k, v in knobs.items() if k in ("temperature", "sft_lr")}
-    return replace(s, **extra)
-
-
-def run_jobs(work: Path, s: rp.Settings, todo: list[tuple[rp.Job, rp.Settings]], n_jobs: int, console, phase):
-    """Each (job, settings) through ``rp.train_all`` grouped by settings (its pool takes one)."""
-    out: dict[str, Any] = {}
-    groups: dict[str, tuple[rp.Settings, list[rp.Job]]] = {}
-    for job, js in todo:
-        groups.setdefault(json.dumps(asdict(js), sort_keys=True, default=str), (js, []))[1].append(job)
-    for js, jobs in groups.values():
-        out |= rp.train_all(work, js, jobs, n_jobs, console, phase)
-    return out
 
 
 def start_eval(work: Path, s: rp.Settings) -> str:
@@ -163,8 +153,9 @@ def start_eval(work: Path, s: rp.Settings) -> str:
     return str(path)
 
 
-def sft_job(knobs: dict[str, Any], seed: int) -> rp.Job:
-    return rp.Job(candidate_name("sft", knobs, seed), "sft", RANDOM_PLAN, seed, evals=("val",))
+def sft_job(knobs: dict[str, Any], seed: int, s: rp.Settings = GATE) -> rp.Job:
+    over = _differ(s, knobs, ("sft_lr",))
+    return rp.Job(candidate_name("sft", knobs, seed), "sft", RANDOM_PLAN, seed, over, evals=("val",))
 
 
 def gate(
@@ -198,9 +189,9 @@ def gate(
 
     # selection: seed 0 only, val only
     sft_knobs = [{"sft_lr": lr} for lr in sft_lrs]
-    grpo_sel = [(grpo_job(k, SELECTION_SEED), settings_for(s, k)) for k in candidates]
-    sft_sel = [(sft_job(k, SELECTION_SEED), settings_for(s, k)) for k in sft_knobs]
-    res = run_jobs(work, s, grpo_sel + sft_sel, n_jobs, console, "selection (seed 0, val)")
+    grpo_sel = [grpo_job(k, SELECTION_SEED, s) for k in candidates]
+    sft_sel = [sft_job(k, SELECTION_SEED, s) for k in sft_knobs]
+    res = rp.train_all(work, s, grpo_sel + sft_sel, n_jobs, console, "selection (seed 0, val)")
     failed = sorted(k for k, v in res.items() if "error" in v)
     if failed:
         console.print(f"[red]{len(failed)} selection run(s) failed: {', '.join(failed)}")
@@ -209,8 +200,8 @@ def gate(
     def miou(job: rp.Job) -> float:
         return float(driving_iou(res[job.name]["evals"]["val"])["iou"].mean())
 
-    grpo_rows = [{**k, "val_driving_miou": miou(j)} for (j, _), k in zip(grpo_sel, candidates, strict=True)]
-    sft_rows = [{**k, "val_driving_miou": miou(j)} for (j, _), k in zip(sft_sel, sft_knobs, strict=True)]
+    grpo_rows = [{**k, "val_driving_miou": miou(j)} for j, k in zip(grpo_sel, candidates, strict=True)]
+    sft_rows = [{**k, "val_driving_miou": miou(j)} for j, k in zip(sft_sel, sft_knobs, strict=True)]
     # the best on val; a tie goes to the earlier candidate
     chosen = candidates[max(range(len(grpo_rows)), key=lambda i: (grpo_rows[i]["val_driving_miou"], -i))]
     chosen_sft = sft_knobs[max(range(len(sft_rows)), key=lambda i: (sft_rows[i]["val_driving_miou"], -i))]
@@ -229,16 +220,17 @@ def gate(
         },
     }
     if not select_only:
-        todo = [(grpo_job(chosen, seed), settings_for(s, chosen)) for seed in s.seeds]
-        todo += [(sft_job(chosen_sft, seed), settings_for(s, chosen_sft)) for seed in s.seeds]
-        res = run_jobs(work, s, todo, n_jobs, console, "gate (fresh seeds, val)")
+        todo = [grpo_job(chosen, seed, s) for seed in s.seeds] + [
+            sft_job(chosen_sft, seed, s) for seed in s.seeds
+        ]
+        res = rp.train_all(work, s, todo, n_jobs, console, "gate (fresh seeds, val)")
         failed = sorted(k for k, v in res.items() if "error" in v)
         if failed:
             console.print(f"[red]{len(failed)} gate run(s) failed: {', '.join(failed)}")
             return 1
         arms = {}
         for kind in ("grpo", "sft"):
-            paths = [res[j.name]["evals"]["val"] for j, _ in todo if j.kind == kind]
+            paths = [res[j.name]["evals"]["val"] for j in todo if j.kind == kind]
             runs = _stack(start, paths)
             arms[kind] = verdict(start["iou"].to_numpy(), runs) | {"miou": float(runs.mean())}
         record |= {
