@@ -594,3 +594,21 @@ def test_gains_per_held_out_factor_are_measured_from_the_start(tmp_path):
     assert got["fog"]["random"]["seen"][0] == pytest.approx(0.1) and got["fog"]["random"]["seen"][1] == 0.0
     assert got["fog"]["easy-only"]["unseen"][0] is None  # no finished run
     assert held_out_gains(ws, truth, {}, ("curriculum",), "grounding") == {}
+
+
+def test_the_report_gives_the_scorers_temperature_not_the_compared_runs():
+    # the gate may choose another sampling temperature for the compared runs; the scorer's G answers
+    # stay at curate score's (run.SCORE_TEMPERATURE)
+    from pipelines.reproduce import report
+    from pipelines.reproduce.run import SCORE_TEMPERATURE
+
+    md: list[str] = []
+    val = {
+        "n": 10,
+        "model_iou_mean": 0.3,
+        "share_ever_right": 0.5,
+        "share_all_below_0_1": 0.1,
+        "filtered": {},
+    }
+    report._scorer(md, {"score_samples": 8, "temperature": 0.7}, val, SCORE_TEMPERATURE)
+    assert "(temperature 1)" in md[1] and "0.7" not in md[1]

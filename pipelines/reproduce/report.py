@@ -236,7 +236,7 @@ def write(
     sweeps = sweep_table(runs, settings)
     md: list[str] = []
     _intro(md, settings, truth, command, elapsed_s, n_calls, spread)
-    _scorer(md, settings, val)
+    _scorer(md, settings, val, curation.get("score_temperature", 1.0))
     _claim_a(md, out, runs, vd)
     _claim_b(md, out, runs, vd)
     held = held_out_gains(ws, truth, results, HELD_OUT_METHODS, "grounding")
@@ -328,10 +328,10 @@ def _intro(
     )
 
 
-def _scorer(md: list[str], settings: dict, val: dict) -> None:
+def _scorer(md: list[str], settings: dict, val: dict, temperature: float) -> None:
     md.append("## The scorer: the grounding-stage checkpoint on the driving train splits\n")
     md.append(
-        f"Its G = {settings['score_samples']} answers (temperature {settings['temperature']:g}) on the "
+        f"Its G = {settings['score_samples']} answers (temperature {temperature:g}) on the "
         f"{val['n']} CODA / BDD100K train samples: mean IoU {_f(val['model_iou_mean'])}; "
         f"{_f(val['share_ever_right'], True)}% of the samples get at least one answer at IoU >= 0.5, "
         f"{_f(val['share_all_below_0_1'], True)}% have all {settings['score_samples']} below 0.1. The filters set aside "

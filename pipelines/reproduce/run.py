@@ -322,6 +322,9 @@ def grounding_model(work: Path) -> Path:
 # 3. curate: the grounding checkpoint scores CODA / BDD100K, tiers, manifests
 
 
+SCORE_TEMPERATURE = 1.0  # the scorer's G answers, whatever temperature the compared runs sample at
+
+
 def score_split(
     work: Path,
     s: Settings,
@@ -340,7 +343,7 @@ def score_split(
     with ws.connect(read_only=True) as con:
         if finished_score_run(con, run_id) is not None:
             return run_id  # a rerun: the split is scored already (no scorer processes started)
-    g, temperature = (1, 0.0) if greedy else (s.score_samples, 1.0)
+    g, temperature = (1, 0.0) if greedy else (s.score_samples, SCORE_TEMPERATURE)
     cfg = ScoreConfig(
         model=model, n_samples=g, temperature=temperature, dataset=dataset, split=split, run_id=run_id
     )
@@ -434,6 +437,7 @@ def curate(work: Path, s: Settings, n_procs: int, console: Console, truth: pl.Da
     )
     return {
         "scorer": scorer,
+        "score_temperature": SCORE_TEMPERATURE,
         "score_runs": {"train": list(train_runs), "test": list(test_runs), "greedy": list(greedy_runs)},
         "tiers": tiers,
         "manifests": plans,
