@@ -211,22 +211,19 @@ def noise_measures(
     }
     if with_cleanlab:
         base = df
-        for conf in ("agreement", "logprob"):
-            d = base.join(cleanlab_scores(rollouts, samples, conf), on="sample_id", how="left").with_columns(
+        # (key suffix, answers, confidence, join): the G answers under both confidences, then the
+        # greedy answer on the samples its run scored
+        sides = [("", rollouts, "agreement", "left"), ("_logprob", rollouts, "logprob", "left")]
+        if greedy_rollouts is not None and greedy_rollouts.height:
+            sides.append(("_greedy", greedy_rollouts, "logprob", "inner"))
+        for key, given, conf, how in sides:
+            d = base.join(cleanlab_scores(given, samples, conf), on="sample_id", how=how).with_columns(
                 (1 - pl.col("cleanlab_quality")).alias("_cl_evidence")
             )
-            key = "" if conf == "agreement" else "_logprob"
             out[f"auroc_noise_cleanlab{key}"] = _auroc_by_kind(d, "_cl_evidence")
             out[f"cleanlab_find_label_issues{key}"] = _flag_stats(d, "cleanlab_issue")
-            if conf == "agreement":
+            if key == "":
                 df = d.drop("_cl_evidence")
-        if greedy_rollouts is not None and greedy_rollouts.height:
-            g = cleanlab_scores(greedy_rollouts, samples, "logprob")
-            d = base.join(g, on="sample_id", how="inner").with_columns(
-                (1 - pl.col("cleanlab_quality")).alias("_cl_evidence")
-            )
-            out["auroc_noise_cleanlab_greedy"] = _auroc_by_kind(d, "_cl_evidence")
-            out["cleanlab_find_label_issues_greedy"] = _flag_stats(d, "cleanlab_issue")
     return out, df
 
 

@@ -568,3 +568,64 @@ def test_a_database_from_before_label_quality_opens_and_gains_the_columns(tmp_pa
         cols = [r[0] for r in con.execute("DESCRIBE scores").fetchall()]
         view = {r[0] for r in con.execute("DESCRIBE difficulty").fetchall()}
     assert cols[-2:] == ["label_quality", "label_issue"] and {"label_quality", "label_issue"} <= view
+
+
+def test_noise_measures_put_cleanlab_on_the_greedy_answers_beside_the_g_answers():
+    # claim (c)'s measures (pipelines.label_threshold.noise_measures, what the reproduction reports):
+    # the same answers given as the greedy run's measure what the logprob-confidence G side does
+    _need_cleanlab()
+    from pipelines.label_threshold import noise_measures
+
+    rng = np.random.default_rng(0)
+    n = 24
+    sids = [f"s{i:02d}" for i in range(n)]
+    corrupted = [i % 4 == 0 for i in range(n)]
+    samples = pl.DataFrame(
+        {
+            "sample_id": sids,
+            "dataset": ["coda"] * n,
+            "task": ["rec"] * n,
+            "category": ["car"] * n,
+            "boxes": [[[10.0 + i, 10.0, 60.0 + i, 70.0]] for i in range(n)],
+            "s_diff": rng.random(n),
+            "iou_mean": rng.random(n),
+            "label_quality": [None] * n,
+            "filter_reason": [None] * n,
+        },
+        schema_overrides={"label_quality": pl.Float64, "filter_reason": pl.String},
+    )
+    rows = [
+        {
+            "sample_id": s,
+            "k": k,
+            "parsed_ok": True,
+            "boxes": [
+                [
+                    10.0 + i + 25.0 * corrupted[i] + rng.normal(0, 3),
+                    10.0,
+                    60.0 + i + 25.0 * corrupted[i],
+                    70.0,
+                ]
+            ],
+            "mean_logprob": -float(rng.random()),
+            "label_ok": True,
+        }
+        for i, s in enumerate(sids)
+        for k in range(8)
+    ]
+    rollouts = pl.DataFrame(rows)
+    truth = pl.DataFrame(
+        {"sample_id": sids, "corrupted": corrupted, "noise": ["shift" if c else None for c in corrupted]}
+    )
+    same, _ = noise_measures(rollouts, samples, truth, greedy_rollouts=rollouts)
+    assert same["auroc_noise_cleanlab_greedy"] == same["auroc_noise_cleanlab_logprob"]
+    assert same["cleanlab_find_label_issues_greedy"] == same["cleanlab_find_label_issues_logprob"]
+    # one answer per sample, one sample not scored: measured on that answer, over the samples it has
+    one = rollouts.filter((pl.col("k") == 0) & (pl.col("sample_id") != "s00"))
+    greedy, _ = noise_measures(rollouts, samples, truth, greedy_rollouts=one)
+    assert greedy["auroc_noise_cleanlab_greedy"] != greedy["auroc_noise_cleanlab_logprob"]
+    none, _ = noise_measures(rollouts, samples, truth)
+    assert (
+        "auroc_noise_cleanlab_greedy" not in none
+        and none["auroc_noise_cleanlab"] == same["auroc_noise_cleanlab"]
+    )

@@ -752,23 +752,19 @@ def _label_errors(md: list[str], out: Path, lq: dict) -> None:
     )
     rows = [[name, *(_f((lq.get(key) or {}).get(k)) for k in kinds)] for name, key in names if key in lq]
     _table(md, out, "claim_c_label_errors", ["score", *(f"AUROC {k}" for k in kinds)], rows)
-    fl, cl = lq.get("noise_filter") or {}, lq.get("cleanlab_find_label_issues")
-    gl = lq.get("cleanlab_find_label_issues_greedy")
+    fl = lq.get("noise_filter") or {}
+    cleanlab = (
+        ("cleanlab's `find_label_issues` at its defaults flags", lq.get("cleanlab_find_label_issues")),
+        ("on the greedy answer", lq.get("cleanlab_find_label_issues_greedy")),
+    )
     md.append(
         f"The `label_noise` filter ({lq.get('filter')}) flags {fl.get('flagged')} samples: precision "
         f"{_f(lq.get('noise_filter_precision'))}, recall {_f(lq.get('noise_filter_recall'))} (targets: "
         "precision >= 0.5 at recall >= 0.3)"
-        + (
-            f"; cleanlab's `find_label_issues` at its defaults flags {cl.get('flagged')}: precision "
-            f"{_f(cl.get('precision'))}, recall {_f(cl.get('recall'))}"
-            if cl
-            else ""
-        )
-        + (
-            f"; on the greedy answer {gl.get('flagged')}: precision {_f(gl.get('precision'))}, recall "
-            f"{_f(gl.get('recall'))}"
-            if gl
-            else ""
+        + "".join(
+            f"; {what} {x.get('flagged')}: precision {_f(x.get('precision'))}, recall {_f(x.get('recall'))}"
+            for what, x in cleanlab
+            if x
         )
         + ".\n"
     )

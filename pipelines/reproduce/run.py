@@ -173,6 +173,13 @@ GATE_RECORD = Path("pipelines") / "results" / "gate" / "gate.json"
 BUDGET_KNOBS = ("lr", "temperature", "beta", "sft_lr")
 
 
+def start_fingerprint(start: str) -> str:
+    """A starting model's fingerprint: its folder's (an embedded model's or a path's), else the
+    hub id itself."""
+    folder = embedded_folder(start) if start in EMBEDDED_HOW else Path(start)
+    return fingerprint_dir(folder) if folder.is_dir() else start
+
+
 def gate_settings(s: Settings, path: Path = GATE_RECORD) -> tuple[Settings, str]:
     """``s`` at the budget ``make gate`` chose (``path``, its gate.json): its steps, prompts per
     step, G, and the lr, temperature, KL beta and SFT lr its selection picked on val; the lr sweep
@@ -190,8 +197,7 @@ def gate_settings(s: Settings, path: Path = GATE_RECORD) -> tuple[Settings, str]
         ) from None
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise ValueError(f"{path}: not a gate record ({type(e).__name__}: {e})") from None
-    start = embedded_folder(s.base_model) if s.base_model in EMBEDDED_HOW else Path(s.base_model)
-    mine = fingerprint_dir(start) if start.is_dir() else s.base_model
+    mine = start_fingerprint(s.base_model)
     if rec.get("model") != mine:
         raise ValueError(
             f"{path}: the gate ran on model {str(rec.get('model'))[:12]}, this edition starts from "
@@ -570,8 +576,7 @@ def job_key(work: Path, s: Settings, job: Job, cache: dict | None = None) -> str
     cache = {} if cache is None else cache
     start = _start(work, s, job)
     if ("start", start) not in cache:
-        folder = embedded_folder(start) if start in EMBEDDED_HOW else Path(start)
-        cache["start", start] = fingerprint_dir(folder) if folder.is_dir() else start
+        cache["start", start] = start_fingerprint(start)
     if ("plan", job.plan) not in cache:
         cache["plan", job.plan] = _manifests_hash(_manifest_dir(work, job.plan))
     key = {
