@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from pipelines.reproduce import gate
+from pipelines.reproduce.data import HELD_OUT
 
 
 def test_gain_is_the_mean_paired_difference():
@@ -81,3 +82,64 @@ def test_quick_gate_writes_the_record_the_issue_names(tmp_path):
     assert len(rec["selection"]["grpo"]) == 2 and "passed" in rec
     md = (tmp_path / "out" / "gate.md").read_text()
     assert "grounding checkpoint (start)" in md and "gate: GRPO random" in md
+    # every run's curve: from the start to its own end, and the picture beside the table
+    assert len(rec["curves"]) == 2 + 1 + 2 * len(gate.QUICK.seeds)
+    for c in rec["curves"].values():
+        assert c["val"][0] == [0, rec["start_val_driving_miou"]] and c["val"][-1][0] == rec["budget"]["steps"]
+        if c["kind"] == "grpo":  # its kept checkpoint before the end is evaluated too
+            assert len(c["val"]) == 3 and 0 < c["val"][1][0] < rec["budget"]["steps"]
+    first = rec["curves"][gate.grpo_job(gate.CANDIDATES[0], gate.SELECTION_SEED).name]
+    assert first["val"][-1][1] == rec["selection"]["grpo"][0]["val_driving_miou"]
+    assert "Curves (`gate-curve.png`)" in md
+    # the gate arms' gains on what base-refer never saw, beside the rest
+    assert set(rec["held_out"]) == set(HELD_OUT)
+    for arms in rec["held_out"].values():
+        assert set(arms) == {"grpo", "sft"}
+        assert sum(arms["grpo"][side][2] for side in ("unseen", "seen")) == rec["n_val_driving"]
+    assert "Gain by held-out factor" in md
+    assert (tmp_path / "out" / "gate-curve.png").stat().st_size > 10_000
+
+
+def _metrics(path, rows):
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return path
+
+
+def test_train_curve_bins_by_100_steps_and_keeps_a_resumed_steps_last_value(tmp_path):
+    rows = [{"step": t, "iou": 0.1} for t in range(1, 151)] + [
+        {"step": t, "iou": 0.3} for t in range(101, 251)
+    ]
+    rows.insert(5, {"step": 5, "iou": None})  # a step without the key is skipped, not a zero
+    curve = gate.train_curve(_metrics(tmp_path / "m.jsonl", rows), "iou")
+    assert curve == pytest.approx([0.1, 0.3, 0.3])
+
+
+def test_curve_table_has_a_column_per_checkpoint_and_per_100_steps():
+    curves = {
+        "gate-grpo-a-s0": {
+            "kind": "grpo",
+            "val": [[0, 0.29], [450, 0.31], [600, 0.32]],
+            "rollout_iou_per_100": [0.2, 0.25],
+        },
+        "gate-sft-b-s0": {"kind": "sft", "val": [[0, 0.29], [600, 0.31]], "loss_per_100": [1.5]},
+    }
+    lines = gate.curve_table(curves)
+    header, rows = lines[2], lines[4:]
+    assert header.count("|") == 1 + 1 + 3 + 2
+    assert all(r.count("|") == header.count("|") for r in rows)
+    assert "| grpo-a-s0 | 29.0 | 31.0 | 32.0 | 20.0 | 25.0 |" == rows[0]
+    assert rows[1].startswith("| sft-b-s0 | 29.0 | - | 31.0 | 1.500 |")
+
+
+def test_held_out_table_says_gain_spread_and_count_per_side():
+    held = {
+        "fog": {
+            "grpo": {"unseen": [0.021, 0.004, 40], "seen": [0.035, 0.002, 361]},
+            "sft": {"unseen": [None, None, 0], "seen": [0.02, 0.0, 401]},
+        }
+    }
+    rows = gate.held_out_table(held)[4:]
+    assert rows == [
+        "| fog | GRPO | +2.1 ± 0.4 (40) | +3.5 ± 0.2 (361) |",
+        "| fog | SFT | - | +2.0 ± 0.0 (401) |",
+    ]

@@ -17,7 +17,10 @@ Order of work (every step resumable, as ``pipelines.reproduce``, whose phases it
 4. selection   one seed (0) per candidate budget (``CANDIDATES``: lr, temperature, KL beta, and the
                SFT lr), on val only; the best GRPO and the best SFT candidate by driving val mIoU;
 5. gate        the chosen budgets on fresh seeds (``GATE_SEEDS``: 1, 2, 3; never the selection's
-               seed 0), each evaluated on val; ``gate.json`` and ``gate.md``.
+               seed 0), each evaluated on val; ``gate.json`` and ``gate.md``;
+6. curves      every finished GRPO run's kept checkpoints before its last step evaluated on val too,
+               and its rollout IoU per 100 steps: ``gate.json``'s ``curves``, ``gate-curve.png``
+               (where a gate that is not met says which lever failed).
 
 Random mixing here is every driving train sample in one pool, drawn uniformly (no scoring, no
 tiers: the gate asks whether the trainer teaches, not whether the curriculum helps).
@@ -41,8 +44,10 @@ from core.cli_options import job_main
 from core.models.backend import load_backend
 from core.workspace import Workspace
 from pipelines.reproduce import run as rp
-from pipelines.reproduce.metrics import per_sample
+from pipelines.reproduce.metrics import held_out_gains, method_of, per_sample
+from pipelines.reproduce.report import moving_average, plt
 from pipelines.reproduce.verdicts import bootstrap_diff
+from train.checkpoint import checkpoints
 
 MIN_GAIN = 0.05  # driving val mIoU, a fraction: 5 points
 Z = 3.0  # standard errors the gain must exceed
@@ -158,6 +163,103 @@ def sft_job(knobs: dict[str, Any], seed: int, s: rp.Settings = GATE) -> rp.Job:
     return rp.Job(candidate_name("sft", knobs, seed), "sft", RANDOM_PLAN, seed, over, evals=("val",))
 
 
+# ----------------------------------------------------------------------------------------------
+# the curves and the held-out factors: where a gate that is not met says which lever failed
+
+
+def held_out(
+    work: Path, truth: pl.DataFrame, start_path: str, todo: list[rp.Job], done: dict
+) -> dict[str, Any]:
+    """{factor: {"grpo" | "sft": {"unseen": [mean, sd, n], "seen": ...}}}: each gate arm's gain in
+    driving val IoU on the samples that hold a factor ``base-refer`` never saw and on the others
+    (``metrics.held_out_gains``, the reproduction's table, on val)."""
+    results = {"start": {"evals": {"val": start_path}}} | {j.name: done[j.name] for j in todo}
+    kinds = {method_of(j.name): j.kind for j in todo}
+    held = held_out_gains(Workspace(work / "ws"), truth, results, list(kinds), "start", split="val")
+    return {factor: {kinds[m]: v for m, v in by.items()} for factor, by in held.items()}
+
+
+def train_curve(metrics: str | Path, key: str, every: int = 100) -> list[float]:
+    """The mean of ``key`` (``iou``: the rollouts' mean IoU, for GRPO; ``loss`` for SFT) over each
+    ``every`` steps of a run's ``metrics.jsonl`` (steps without the key are skipped)."""
+    by_step: dict[int, float] = {}
+    for line in Path(metrics).read_text().splitlines():
+        m = json.loads(line)
+        if isinstance(m.get(key), int | float):
+            by_step[int(m["step"])] = float(m[key])  # a resumed run's rewritten steps: the last
+    bins: dict[int, list[float]] = {}
+    for step, v in by_step.items():
+        bins.setdefault((step - 1) // every, []).append(v)
+    return [float(np.mean(bins[b])) for b in sorted(bins)]
+
+
+def val_curve(
+    work: Path, s: rp.Settings, job: rp.Job, final_eval: str, start_miou: float
+) -> list[list[float]]:
+    """[[step, driving val mIoU]]: the start (step 0), each kept checkpoint before the last step
+    (greedy evaluation on val, cached in ``evals/<run>-step<N>-val.json``) and the run's end."""
+    points = [[0, start_miou]]
+    for ckpt in checkpoints(work / "ws" / "runs" / job.name):
+        step = int(ckpt.name.split("-")[1])
+        if step >= s.steps:
+            continue
+        path = work / "evals" / f"{job.name}-step{step}-val.json"
+        if not path.exists():
+            backend = load_backend(str(ckpt / "model"), batch_size=s.eval_batch)
+            rp._evaluate(backend, Workspace(work / "ws"), s, "val", path)
+        points.append([step, float(driving_iou(path)["iou"].mean())])
+    return points + [[s.steps, float(driving_iou(final_eval)["iou"].mean())]]
+
+
+def curves(work: Path, s: rp.Settings, jobs: list[rp.Job], res: dict, start_miou: float) -> dict[str, Any]:
+    """Per finished run: its kind, its val curve and its training curve per 100 steps."""
+    out = {}
+    for job in jobs:
+        r = res.get(job.name) or {}
+        if "evals" not in r:
+            continue
+        metrics = work / "ws" / "runs" / job.name / "metrics.jsonl"
+        key = "iou" if job.kind == "grpo" else "loss"
+        out[job.name] = {
+            "kind": job.kind,
+            "val": val_curve(work, s, job, r["evals"]["val"], start_miou),
+            f"{'rollout_iou' if key == 'iou' else 'loss'}_per_100": train_curve(metrics, key),
+        }
+    return out
+
+
+def plot_curves(record: dict[str, Any], metrics_dir: Path, path: Path) -> Path:
+    """``gate-curve.png``: GRPO's rollout IoU and SFT's loss by step (moving average), and every
+    run's driving val mIoU at the start, its kept checkpoints and its end, against the gate's bar."""
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    start = record["start_val_driving_miou"]
+    bar = start + record["rule"]["min_gain"]
+    for name, c in record["curves"].items():
+        label = name.removeprefix("gate-")
+        m = [json.loads(x) for x in (metrics_dir / name / "metrics.jsonl").read_text().splitlines()]
+        key, ax = ("iou", axes[0]) if c["kind"] == "grpo" else ("loss", axes[1])
+        ys = {int(r["step"]): float(r[key]) for r in m if isinstance(r.get(key), int | float)}
+        steps = sorted(ys)
+        ax.plot(steps, moving_average(np.array([ys[t] for t in steps]), 25), label=label, lw=1)
+        v = np.array(c["val"])
+        axes[2].plot(v[:, 0], 100 * v[:, 1], marker="o", ls="-" if c["kind"] == "grpo" else "--", label=label)
+    axes[2].axhline(100 * bar, color="k", lw=0.8, ls=":", label="the gate's bar (start + 5)")
+    axes[2].axhline(100 * start, color="grey", lw=0.8)
+    for ax, title in zip(
+        axes,
+        ("GRPO: rollout mean IoU (its own temperature)", "SFT: loss", "driving val mIoU (greedy)"),
+        strict=True,
+    ):
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("step")
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def gate(
     s: rp.Settings,
     work: Path,
@@ -176,7 +278,7 @@ def gate(
         console.print(f"[red]{work}: made with other settings; remove it or pass another --work")
         return 2
     rp._write_json(settings_file, mine)
-    rp.prepare(work, s, console)
+    truth = rp.prepare(work, s, console)[1]
     rp.grounding_manifest(work, s)
     ground = rp.train_all(work, s, rp.grounding_jobs(s)[:1], n_jobs, console, "grounding stage")
     if "error" in ground[rp.GROUNDING_RUN]:
@@ -219,11 +321,13 @@ def gate(
             "sft_lr": chosen_sft["sft_lr"],
         },
     }
+    finished, done = grpo_sel + sft_sel, dict(res)
     if not select_only:
         todo = [grpo_job(chosen, seed, s) for seed in s.seeds] + [
             sft_job(chosen_sft, seed, s) for seed in s.seeds
         ]
         res = rp.train_all(work, s, todo, n_jobs, console, "gate (fresh seeds, val)")
+        finished, done = finished + todo, done | res
         failed = sorted(k for k, v in res.items() if "error" in v)
         if failed:
             console.print(f"[red]{len(failed)} gate run(s) failed: {', '.join(failed)}")
@@ -233,6 +337,7 @@ def gate(
             paths = [res[j.name]["evals"]["val"] for j in todo if j.kind == kind]
             runs = _stack(start, paths)
             arms[kind] = verdict(start["iou"].to_numpy(), runs) | {"miou": float(runs.mean())}
+        record["held_out"] = held_out(work, truth, start_path, todo, done)
         record |= {
             "grpo_val_driving_miou": arms["grpo"]["miou"],
             "sft_val_driving_miou": arms["sft"]["miou"],
@@ -241,10 +346,12 @@ def gate(
             "arms": arms,
             "passed": all(a["passed"] for a in arms.values()),
         }
+    record["curves"] = curves(work, s, finished, done, start_miou)
     record["seconds"] = time.perf_counter() - t0
     out.mkdir(parents=True, exist_ok=True)
     rp._write_json(out / "gate.json", record)
     (out / "gate.md").write_text(markdown(record))
+    plot_curves(record, work / "ws" / "runs", out / "gate-curve.png")
     console.print(markdown(record), highlight=False)
     return 0
 
@@ -284,7 +391,60 @@ def markdown(r: dict[str, Any]) -> str:
             )
     if "passed" in r:
         lines += ["", f"Gate {'met' if r['passed'] else 'not met'}."]
+    if r.get("held_out"):
+        lines += ["", *held_out_table(r["held_out"])]
+    if r.get("curves"):
+        lines += ["", *curve_table(r["curves"])]
     return "\n".join(lines) + "\n"
+
+
+def held_out_table(held: dict[str, Any]) -> list[str]:
+    """The gate arms' gains on what ``base-refer`` never saw and on the rest (driving val, points)."""
+
+    def cell(side) -> str:
+        mean, sd, n = side
+        return "-" if mean is None else f"{100 * mean:+.1f} ± {100 * sd:.1f} ({n})"
+
+    lines = [
+        "Gain by held-out factor (driving val, points, mean ± SD over the gate seeds, samples in brackets)",
+        "",
+        "| factor | arm | never seen | seen |",
+        "| --- | --- | ---: | ---: |",
+    ]
+    for factor, arms in held.items():
+        for kind, v in arms.items():
+            lines.append(f"| {factor} | {kind.upper()} | {cell(v['unseen'])} | {cell(v['seen'])} |")
+    return lines
+
+
+def curve_table(curves: dict[str, Any]) -> list[str]:
+    """The curves in ``gate.md``: each run's driving val mIoU by step and its training curve per
+    100 steps (GRPO: the rollouts' mean IoU at its own temperature; SFT: the loss)."""
+    steps = sorted({int(p[0]) for c in curves.values() for p in c["val"]})
+    n = max(len(c.get("rollout_iou_per_100") or c.get("loss_per_100") or []) for c in curves.values())
+    lines = [
+        "Curves (`gate-curve.png`): driving val mIoU at each kept checkpoint, and the training curve's "
+        "mean per 100 steps (GRPO: rollout IoU x 100; SFT: loss)",
+        "",
+        "| run | "
+        + " | ".join(f"val @{t}" for t in steps)
+        + " | "
+        + " | ".join(f"train {100 * i + 1}-{100 * (i + 1)}" for i in range(n))
+        + " |",
+        "| --- |" + " ---: |" * (len(steps) + n),
+    ]
+    for name, c in curves.items():
+        val = {int(p[0]): p[1] for p in c["val"]}
+        train = c.get("rollout_iou_per_100") or c.get("loss_per_100") or []
+        scale = 100 if c["kind"] == "grpo" else 1
+        lines.append(
+            f"| {name.removeprefix('gate-')} | "
+            + " | ".join(_pct(val.get(t)) for t in steps)
+            + " | "
+            + " | ".join(f"{scale * x:.{1 if scale == 100 else 3}f}" for x in train)
+            + " |" * (n - len(train) + 1)
+        )
+    return lines
 
 
 app = typer.Typer(add_completion=False, help=__doc__.splitlines()[0])

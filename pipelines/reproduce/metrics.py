@@ -294,15 +294,21 @@ def grad_var_series(results: dict[str, dict[str, Any]], methods: Sequence[str]) 
 
 
 def held_out_gains(
-    ws: Workspace, truth: pl.DataFrame, results: dict[str, dict[str, Any]], methods: Sequence[str], start: str
+    ws: Workspace,
+    truth: pl.DataFrame,
+    results: dict[str, dict[str, Any]],
+    methods: Sequence[str],
+    start: str,
+    split: str = "test",
 ) -> dict[str, dict[str, dict[str, Any]]]:
     """{factor: {method: {"unseen": (mean, sd, n), "seen": ...}}}: each method's gain in driving
-    test IoU over the run ``start`` (the checkpoint every run starts from) on the samples that hold
-    a factor the starting model never saw (``data.HELD_OUT``) and on those that do not; mean and
-    sample SD over seeds of each run's mean per-sample gain, and the samples counted."""
-    if start not in results or "error" in results[start] or "test" not in results[start].get("evals", {}):
+    IoU on ``split`` (the evaluation of that name: test, or the gate's val) over the run ``start``
+    (the checkpoint every run starts from) on the samples that hold a factor the starting model
+    never saw (``data.HELD_OUT``) and on those that do not; mean and sample SD over seeds of each
+    run's mean per-sample gain, and the samples counted."""
+    if start not in results or "error" in results[start] or split not in results[start].get("evals", {}):
         return {}
-    base = per_sample(results[start]["evals"]["test"]).filter(pl.col("dataset").is_in(["coda", "bdd100k"]))
+    base = per_sample(results[start]["evals"][split]).filter(pl.col("dataset").is_in(["coda", "bdd100k"]))
     with ws.connect(read_only=True) as con:
         cats = dict(con.execute("SELECT sample_id, category FROM samples").fetchall())
     fog = dict(zip(truth["sample_id"], truth["fog"], strict=True))
@@ -315,10 +321,10 @@ def held_out_gains(
     for meth in methods:
         gains: dict[str, dict[bool, list[float]]] = {name: {True: [], False: []} for name in HELD_OUT}
         for name, r in sorted(results.items()):
-            if "error" in r or method_of(name) != meth or "test" not in r.get("evals", {}):
+            if "error" in r or method_of(name) != meth or split not in r.get("evals", {}):
                 continue
             df = (
-                per_sample(r["evals"]["test"])
+                per_sample(r["evals"][split])
                 .join(base, on="sample_id")
                 .with_columns(gain=pl.col("iou") - pl.col("start"))
             )

@@ -79,7 +79,8 @@ def fmt_ms(m: float | None, s: float | None, pct: bool = True) -> str:
 # pictures
 
 
-def _smooth(y: np.ndarray, k: int) -> np.ndarray:
+def moving_average(y: np.ndarray, k: int) -> np.ndarray:
+    """The trailing mean over k points (the first k - 1: the mean so far)."""
     if len(y) < k or k < 2:
         return y
     c = np.cumsum(np.insert(y, 0, 0.0))
@@ -120,7 +121,7 @@ def plot_curves(results: dict[str, dict[str, Any]], path: Path) -> Path:
             if not have.any():
                 continue
             y = y[:, have].mean(0)
-            ax.plot(np.arange(1, n + 1)[have], _smooth(y, max(1, len(y) // 20)), label=METHOD_NAMES[meth])
+            ax.plot(np.arange(1, n + 1)[have], moving_average(y, max(1, len(y) // 20)), label=METHOD_NAMES[meth])
             ax.set_title(title)
             ax.set_xlabel("step")
     axes[0].legend(fontsize=8)
