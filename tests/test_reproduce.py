@@ -254,6 +254,14 @@ def test_the_full_edition_trains_at_the_budget_the_gate_chose(tmp_path):
     assert (s.lr, s.temperature, s.beta, s.sft_lr) == (2e-5, 0.7, 0.0, 5e-5)
     assert s.sweeps["lr"] == (5e-6, 2e-5, 8e-5) and s.sweeps["beta"] == FULL.sweeps["beta"]
     assert "300 steps x 4 prompts" in line and "gate was met" in line
+    # a judged gate's gains travel with the budget into the report
+    arms = {"grpo": {"gain": 0.031, "se": 0.004}, "sft": {"gain": 0.022, "se": 0.003}}
+    rule = {"min_gain": 0.05, "z": 3.0}
+    rec = _gate_record(tmp_path / "judged.json", fp)
+    rec.write_text(json.dumps(json.loads(rec.read_text()) | {"passed": False, "arms": arms, "rule": rule}))
+    line = gate_settings(FULL, rec)[1]
+    assert "gate was NOT met (driving val mIoU gain GRPO +3.1 ± 0.4 SE, SFT +2.2 ± 0.3 SE" in line
+    assert "bar 5 points and 3 SE" in line
     # the default point of every sweep is the curriculum run itself: no sweep job repeats it
     assert not any(j.name == "sweep-lr-2e-05" for j in jobs(s))
     # the budget is the compared runs'; the grounding stage they start from keeps the gate's own knobs
@@ -424,9 +432,13 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
     from pipelines.reproduce.run import reproduce
 
     work, out = tmp_path / "work", tmp_path / "results"
-    rc = reproduce(QUICK, work, out, 2, Console(file=open(tmp_path / "log.txt", "w")))
+    line = "budget from the test's gate record; the gate was NOT met"
+    rc = reproduce(QUICK, work, out, 2, Console(file=open(tmp_path / "log.txt", "w")), budget_source=line)
     assert rc == 0, (tmp_path / "log.txt").read_text()[-2000:]
     report = (out / "report.md").read_text()
+    # where the budget came from and the gate's verdict, in the report and its results
+    assert f"Budget: {line}." in report
+    assert json.loads((out / "results.json").read_text())["budget_source"] == line
     for heading in (
         "## Claim (a)",
         "## Claim (b)",

@@ -121,7 +121,9 @@ def plot_curves(results: dict[str, dict[str, Any]], path: Path) -> Path:
             if not have.any():
                 continue
             y = y[:, have].mean(0)
-            ax.plot(np.arange(1, n + 1)[have], moving_average(y, max(1, len(y) // 20)), label=METHOD_NAMES[meth])
+            ax.plot(
+                np.arange(1, n + 1)[have], moving_average(y, max(1, len(y) // 20)), label=METHOD_NAMES[meth]
+            )
             ax.set_title(title)
             ax.set_xlabel("step")
     axes[0].legend(fontsize=8)
@@ -211,6 +213,7 @@ def write(
     command: str,
     jobs: int = 1,
     summary_dir: Path | None = None,
+    budget_source: str | None = None,
 ) -> Path:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -237,6 +240,8 @@ def write(
     sweeps = sweep_table(runs, settings)
     md: list[str] = []
     _intro(md, settings, truth, command, elapsed_s, n_calls, spread)
+    if budget_source:  # where the budget came from and the gate's verdict (run.gate_settings)
+        md.append(f"Budget: {budget_source}.\n")
     _scorer(md, settings, val, curation.get("score_temperature", 1.0))
     _claim_a(md, out, runs, vd)
     _claim_b(md, out, runs, vd)
@@ -266,6 +271,7 @@ def write(
     )
     payload = {
         "command": command,
+        "budget_source": budget_source,
         "elapsed_s": elapsed_s,
         "timings": timings,
         "settings": settings,

@@ -206,6 +206,16 @@ def gate_settings(s: Settings, path: Path = GATE_RECORD) -> tuple[Settings, str]
     sweeps = {**s.sweeps, "lr": (knobs["lr"] / 4, knobs["lr"], knobs["lr"] * 4)}
     out = replace(s, steps=steps, group_size=group, batch_size=prompts * group, sweeps=sweeps, **knobs)
     met = {True: "met", False: "NOT met"}.get(rec.get("passed"), "not judged yet (--select-only)")
+    arms = rec.get("arms") or {}
+    if arms:  # the gains the gate measured, against its bar
+        met += (
+            " (driving val mIoU gain "
+            + ", ".join(
+                f"{k.upper()} {100 * a['gain']:+.1f} ± {100 * a['se']:.1f} SE"
+                for k, a in sorted(arms.items())
+            )
+            + f"; bar {100 * rec['rule']['min_gain']:g} points and {rec['rule']['z']:g} SE)"
+        )
     line = (
         f"budget from {path}: {steps} steps x {prompts} prompts (G = {group}), "
         + ", ".join(f"{k} {v:g}" for k, v in knobs.items())
@@ -757,7 +767,13 @@ def train_all(
 
 
 def reproduce(
-    s: Settings, work: Path, out: Path, n_jobs: int, console: Console, methods: Sequence[str] | None = None
+    s: Settings,
+    work: Path,
+    out: Path,
+    n_jobs: int,
+    console: Console,
+    methods: Sequence[str] | None = None,
+    budget_source: str | None = None,
 ) -> int:
     t0 = time.perf_counter()
     work.mkdir(parents=True, exist_ok=True)
@@ -796,6 +812,7 @@ def reproduce(
         timings=timings,
         jobs=n_jobs,
         command=" ".join(["python -m pipelines.reproduce", *sys.argv[1:]]),
+        budget_source=budget_source,
     )
     console.print(f"report: {report} ({elapsed / 60:.1f} min)", highlight=False)
     if failed:
@@ -857,7 +874,7 @@ def command(
         raise typer.BadParameter(str(e), param_hint="--methods") from None
     if budget not in ("gate", "settings"):
         raise typer.BadParameter(f"{budget!r}: gate or settings", param_hint="--budget")
-    s = QUICK if quick else FULL
+    s, line = (QUICK if quick else FULL), None
     if not quick and budget == "gate":
         try:
             s, line = gate_settings(s if base_model is None else replace(s, base_model=base_model), gate)
@@ -877,7 +894,7 @@ def command(
         s = replace(s, base_model=base_model)
     work = work or Path("workspace") / ("reproduce-quick" if s.quick else "reproduce")
     out = out or (work / "results" if s.quick else Path("pipelines") / "results")
-    return reproduce(s, work, out, jobs, Console(stderr=True), picked)
+    return reproduce(s, work, out, jobs, Console(stderr=True), picked, line)
 
 
 def main(argv: list[str] | None = None) -> int:
