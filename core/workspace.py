@@ -49,6 +49,10 @@ class Workspace:
     def table_path(self, dataset: str, table: str) -> Path:
         return self.parquet_dir(dataset) / f"{table}.parquet"
 
+    def score_dir(self, run_id: str) -> Path:
+        """A score run's parts and config (``curate score``), until they are folded into the tables."""
+        return self.root / "scores" / run_id
+
     @contextmanager
     def connect(self, read_only: bool = False) -> Iterator[duckdb.DuckDBPyConnection]:
         if read_only and not self.db_path.exists():

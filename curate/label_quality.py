@@ -321,7 +321,7 @@ def check_greedy_run(con, ws, run_id: str, sel: Selection | None = None) -> None
         "SELECT finished_at, n_samples, temperature FROM score_runs WHERE run_id = ?", [run_id]
     ).fetchall()
     if not rows or rows[0][0] is None:
-        if rows or (ws.root / "scores" / run_id).is_dir():  # curate.score.Run.dir: started, not folded
+        if rows or ws.score_dir(run_id).is_dir():  # started, not folded
             raise GreedyRunError(
                 f"--greedy-run {run_id}: the score run is not finished (rerun its `curate score` to finish it)"
             )

@@ -244,7 +244,7 @@ class Run:
 
     @property
     def dir(self) -> Path:
-        return self.ws.root / "scores" / self.run_id
+        return self.ws.score_dir(self.run_id)
 
     def part(self, chunk: int) -> Path:
         return self.dir / f"part-{chunk:06d}.parquet"
