@@ -234,20 +234,26 @@ def plot_curves(record: dict[str, Any], metrics_dir: Path, path: Path) -> Path:
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
     start = record["start_val_driving_miou"]
     bar = start + record["rule"]["min_gain"]
-    for name, c in record["curves"].items():
-        label = name.removeprefix("gate-")
+    colours = plt.cm.tab20(np.linspace(0, 1, 20))
+    for i, (name, c) in enumerate(record["curves"].items()):
+        label, colour = name.removeprefix("gate-"), colours[i % 20]  # one colour per run in every panel
         m = [json.loads(x) for x in (metrics_dir / name / "metrics.jsonl").read_text().splitlines()]
         key, ax = ("iou", axes[0]) if c["kind"] == "grpo" else ("loss", axes[1])
         ys = {int(r["step"]): float(r[key]) for r in m if isinstance(r.get(key), int | float)}
         steps = sorted(ys)
-        ax.plot(steps, moving_average(np.array([ys[t] for t in steps]), 25), label=label, lw=1)
+        ax.plot(steps, moving_average(np.array([ys[t] for t in steps]), 50), label=label, lw=1, color=colour)
         v = np.array(c["val"])
-        axes[2].plot(v[:, 0], 100 * v[:, 1], marker="o", ls="-" if c["kind"] == "grpo" else "--", label=label)
+        ls = "-" if c["kind"] == "grpo" else "--"
+        axes[2].plot(v[:, 0], 100 * v[:, 1], marker="o", ls=ls, label=label, color=colour)
     axes[2].axhline(100 * bar, color="k", lw=0.8, ls=":", label="the gate's bar (start + 5)")
     axes[2].axhline(100 * start, color="grey", lw=0.8)
     for ax, title in zip(
         axes,
-        ("GRPO: rollout mean IoU (its own temperature)", "SFT: loss", "driving val mIoU (greedy)"),
+        (
+            "GRPO: rollout mean IoU (its own temperature; moving average of 50 steps)",
+            "SFT: loss (the same)",
+            "driving val mIoU (greedy; SFT dashed)",
+        ),
         strict=True,
     ):
         ax.set_title(title, fontsize=9)
