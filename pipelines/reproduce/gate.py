@@ -179,16 +179,22 @@ def held_out(
     return {factor: {kinds[m]: v for m, v in by.items()} for factor, by in held.items()}
 
 
-def train_curve(metrics: str | Path, key: str, every: int = 100) -> list[float]:
-    """The mean of ``key`` (``iou``: the rollouts' mean IoU, for GRPO; ``loss`` for SFT) over each
-    ``every`` steps of a run's ``metrics.jsonl`` (steps without the key are skipped)."""
+def metric_by_step(metrics: str | Path, key: str) -> dict[int, float]:
+    """{step: value of ``key``} from a run's ``metrics.jsonl``, in step order; steps without the key
+    are skipped, and a step a resumed run wrote again keeps its last value."""
     by_step: dict[int, float] = {}
     for line in Path(metrics).read_text().splitlines():
         m = json.loads(line)
         if isinstance(m.get(key), int | float):
-            by_step[int(m["step"])] = float(m[key])  # a resumed run's rewritten steps: the last
+            by_step[int(m["step"])] = float(m[key])
+    return dict(sorted(by_step.items()))
+
+
+def train_curve(metrics: str | Path, key: str, every: int = 100) -> list[float]:
+    """The mean of ``key`` (``iou``: the rollouts' mean IoU, for GRPO; ``loss`` for SFT) over each
+    ``every`` steps of a run's ``metrics.jsonl`` (``metric_by_step``)."""
     bins: dict[int, list[float]] = {}
-    for step, v in by_step.items():
+    for step, v in metric_by_step(metrics, key).items():
         bins.setdefault((step - 1) // every, []).append(v)
     return [float(np.mean(bins[b])) for b in sorted(bins)]
 
@@ -237,11 +243,9 @@ def plot_curves(record: dict[str, Any], metrics_dir: Path, path: Path) -> Path:
     colours = plt.cm.tab20(np.linspace(0, 1, 20))
     for i, (name, c) in enumerate(record["curves"].items()):
         label, colour = name.removeprefix("gate-"), colours[i % 20]  # one colour per run in every panel
-        m = [json.loads(x) for x in (metrics_dir / name / "metrics.jsonl").read_text().splitlines()]
         key, ax = ("iou", axes[0]) if c["kind"] == "grpo" else ("loss", axes[1])
-        ys = {int(r["step"]): float(r[key]) for r in m if isinstance(r.get(key), int | float)}
-        steps = sorted(ys)
-        ax.plot(steps, moving_average(np.array([ys[t] for t in steps]), 50), label=label, lw=1, color=colour)
+        ys = metric_by_step(metrics_dir / name / "metrics.jsonl", key)
+        ax.plot(list(ys), moving_average(np.array(list(ys.values())), 50), label=label, lw=1, color=colour)
         v = np.array(c["val"])
         ls = "-" if c["kind"] == "grpo" else "--"
         axes[2].plot(v[:, 0], 100 * v[:, 1], marker="o", ls=ls, label=label, color=colour)
