@@ -97,6 +97,18 @@ def test_quick_gate_writes_the_record_the_issue_names(tmp_path):
         assert set(arms) == {"grpo", "sft"}
         assert sum(arms["grpo"][side][2] for side in ("unseen", "seen")) == rec["n_val_driving"]
     assert "Gain by held-out factor" in md
+    # a confirmation gate: the knobs this record chose, at another budget, on fresh seeds
+    argv = ["--quick", "--budget-from", str(tmp_path / "out" / "gate.json"), "--steps", "2", "--seeds", "5"]
+    rc = gate.main([*argv, "--work", str(tmp_path / "c"), "--out", str(tmp_path / "c-out"), "--jobs", "1"])
+    assert rc == 0
+    conf = json.loads((tmp_path / "c-out" / "gate.json").read_text())
+    assert conf["selection"] == {"from": str(tmp_path / "out" / "gate.json"), "grpo": [], "sft": []}
+    assert conf["budget"] == rec["budget"] | {"steps": 2}
+    assert conf["arms"]["grpo"]["seeds"] == 1 and "passed" in conf
+    knobs = {k: rec["budget"][k] for k in ("lr", "temperature", "beta")}
+    names = {gate.grpo_job(knobs, 5).name, gate.sft_job({"sft_lr": rec["budget"]["sft_lr"]}, 5).name}
+    assert set(conf["curves"]) == names  # its two runs, no selection runs
+    assert "A confirmation gate" in (tmp_path / "c-out" / "gate.md").read_text()
     assert (tmp_path / "out" / "gate-curve.png").stat().st_size > 10_000
 
 
@@ -143,3 +155,42 @@ def test_held_out_table_says_gain_spread_and_count_per_side():
         "| fog | GRPO | +2.1 ± 0.4 (40) | +3.5 ± 0.2 (361) |",
         "| fog | SFT | - | +2.0 ± 0.0 (401) |",
     ]
+
+
+def test_a_confirmation_gate_takes_the_records_knobs_and_fresh_seeds_only(tmp_path):
+    import typer
+
+    fixed = gate.fixed_budget(gate.rp.GATE_RECORD)  # the committed record
+    rec = json.loads(gate.rp.GATE_RECORD.read_text())["budget"]
+    assert {k: fixed[k] for k in ("lr", "temperature", "beta", "sft_lr")} == {
+        k: rec[k] for k in ("lr", "temperature", "beta", "sft_lr")
+    }
+    s, name = gate.confirmation_settings(gate.GATE, 2400, "4,5,6")
+    assert (s.steps, s.seeds, name) == (2400, (4, 5, 6), "gate-confirm-2400")
+    assert s.prompts_per_step == gate.GATE.prompts_per_step and s.group_size == gate.GATE.group_size
+    for steps, seeds in ((2400, "3,4,5"), (2400, "0"), (2400, ""), (None, "4"), (0, "4"), (2400, "a")):
+        with pytest.raises(typer.BadParameter):
+            gate.confirmation_settings(gate.GATE, steps, seeds)
+    with pytest.raises(ValueError, match="no gate record"):
+        gate.fixed_budget(tmp_path / "none.json")
+    # the command says so in one line and starts nothing
+    work = tmp_path / "w"
+    argv = ["--budget-from", str(gate.rp.GATE_RECORD), "--steps", "2400", "--work", str(work)]
+    assert gate.main([*argv, "--seeds", "2,4"]) == 2
+    assert gate.main(["--steps", "2400", "--work", str(work)]) == 2
+    assert (
+        gate.main(
+            [
+                "--budget-from",
+                str(tmp_path / "none.json"),
+                "--steps",
+                "9",
+                "--seeds",
+                "4",
+                "--work",
+                str(work),
+            ]
+        )
+        == 2
+    )
+    assert not work.exists()

@@ -270,6 +270,51 @@ def plot_curves(record: dict[str, Any], metrics_dir: Path, path: Path) -> Path:
     return path
 
 
+def select(
+    work: Path,
+    s: rp.Settings,
+    n_jobs: int,
+    console: Console,
+    candidates: tuple[dict[str, Any], ...],
+    sft_lrs: tuple[float, ...],
+) -> tuple[dict, dict, dict, list[rp.Job], dict] | None:
+    """The selection: one run (seed 0) per candidate, judged on val; (the GRPO knobs chosen, the
+    SFT knobs chosen, the record's selection rows, the runs, their results), or None when a run
+    failed (said on ``console``). The best on val wins; a tie goes to the earlier candidate."""
+    sft_knobs = [{"sft_lr": lr} for lr in sft_lrs]
+    grpo_sel = [grpo_job(k, SELECTION_SEED, s) for k in candidates]
+    sft_sel = [sft_job(k, SELECTION_SEED, s) for k in sft_knobs]
+    res = rp.train_all(work, s, grpo_sel + sft_sel, n_jobs, console, "selection (seed 0, val)")
+    failed = sorted(k for k, v in res.items() if "error" in v)
+    if failed:
+        console.print(f"[red]{len(failed)} selection run(s) failed: {', '.join(failed)}")
+        return None
+
+    def miou(job: rp.Job) -> float:
+        return float(driving_iou(res[job.name]["evals"]["val"])["iou"].mean())
+
+    grpo_rows = [{**k, "val_driving_miou": miou(j)} for j, k in zip(grpo_sel, candidates, strict=True)]
+    sft_rows = [{**k, "val_driving_miou": miou(j)} for j, k in zip(sft_sel, sft_knobs, strict=True)]
+    chosen = candidates[max(range(len(grpo_rows)), key=lambda i: (grpo_rows[i]["val_driving_miou"], -i))]
+    chosen_sft = sft_knobs[max(range(len(sft_rows)), key=lambda i: (sft_rows[i]["val_driving_miou"], -i))]
+    selection = {"seed": SELECTION_SEED, "grpo": grpo_rows, "sft": sft_rows}
+    return chosen, chosen_sft, selection, grpo_sel + sft_sel, dict(res)
+
+
+def fixed_budget(path: Path) -> dict[str, Any]:
+    """The knobs an earlier gate record chose (lr, temperature, beta, sft_lr) and where they came
+    from: what a confirmation gate (``--budget-from``) trains with instead of selecting. A
+    ValueError naming the file where it is missing or not a gate record."""
+    try:
+        b = json.loads(Path(path).read_text())["budget"]
+        knobs = {k: float(b[k]) for k in ("lr", "temperature", "beta", "sft_lr")}
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no gate record (run `make gate` first)") from None
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: not a gate record ({type(e).__name__}: {e})") from None
+    return knobs | {"from": str(path)}
+
+
 def gate(
     s: rp.Settings,
     work: Path,
@@ -279,10 +324,15 @@ def gate(
     select_only: bool = False,
     candidates: tuple[dict[str, Any], ...] = CANDIDATES,
     sft_lrs: tuple[float, ...] = SFT_CANDIDATES,
+    fixed: dict[str, Any] | None = None,
 ) -> int:
+    """The gate's phases (module docstring); ``fixed`` (``fixed_budget``): skip the selection and
+    train the gate runs at those knobs, a confirmation of an earlier gate's choice at another
+    budget or on other seeds."""
     t0 = time.perf_counter()
     work.mkdir(parents=True, exist_ok=True)
-    mine = json.loads(json.dumps({"settings": asdict(s), "candidates": candidates, "sft_lrs": sft_lrs}))
+    mine = {"settings": asdict(s), "candidates": candidates, "sft_lrs": sft_lrs}
+    mine = json.loads(json.dumps(mine if fixed is None else mine | {"fixed": fixed}))
     settings_file = work / "gate-settings.json"
     if settings_file.exists() and json.loads(settings_file.read_text()) != mine:
         console.print(f"[red]{work}: made with other settings; remove it or pass another --work")
@@ -299,30 +349,21 @@ def gate(
     start = driving_iou(start_path)
     start_miou = float(start["iou"].mean())
 
-    # selection: seed 0 only, val only
-    sft_knobs = [{"sft_lr": lr} for lr in sft_lrs]
-    grpo_sel = [grpo_job(k, SELECTION_SEED, s) for k in candidates]
-    sft_sel = [sft_job(k, SELECTION_SEED, s) for k in sft_knobs]
-    res = rp.train_all(work, s, grpo_sel + sft_sel, n_jobs, console, "selection (seed 0, val)")
-    failed = sorted(k for k, v in res.items() if "error" in v)
-    if failed:
-        console.print(f"[red]{len(failed)} selection run(s) failed: {', '.join(failed)}")
-        return 1
-
-    def miou(job: rp.Job) -> float:
-        return float(driving_iou(res[job.name]["evals"]["val"])["iou"].mean())
-
-    grpo_rows = [{**k, "val_driving_miou": miou(j)} for j, k in zip(grpo_sel, candidates, strict=True)]
-    sft_rows = [{**k, "val_driving_miou": miou(j)} for j, k in zip(sft_sel, sft_knobs, strict=True)]
-    # the best on val; a tie goes to the earlier candidate
-    chosen = candidates[max(range(len(grpo_rows)), key=lambda i: (grpo_rows[i]["val_driving_miou"], -i))]
-    chosen_sft = sft_knobs[max(range(len(sft_rows)), key=lambda i: (sft_rows[i]["val_driving_miou"], -i))]
+    if fixed is None:  # selection: seed 0 only, val only
+        picked = select(work, s, n_jobs, console, candidates, sft_lrs)
+        if picked is None:
+            return 1
+        chosen, chosen_sft, selection, finished, done = picked
+    else:  # a confirmation gate: the knobs an earlier gate chose, no selection of its own
+        chosen = {k: fixed[k] for k in ("lr", "temperature", "beta")}
+        chosen_sft = {"sft_lr": fixed["sft_lr"]}
+        selection, finished, done = {"from": fixed["from"], "grpo": [], "sft": []}, [], {}
     record: dict[str, Any] = {
         "model": load_backend(s.base_model).fingerprint,
         "start_val_driving_miou": start_miou,
         "n_val_driving": start.height,
         "rule": {"min_gain": MIN_GAIN, "z": Z, "se": "paired bootstrap over val samples and seeds"},
-        "selection": {"seed": SELECTION_SEED, "grpo": grpo_rows, "sft": sft_rows},
+        "selection": selection,
         "budget": {
             "steps": s.steps,
             "prompts_per_step": s.prompts_per_step,
@@ -331,7 +372,6 @@ def gate(
             "sft_lr": chosen_sft["sft_lr"],
         },
     }
-    finished, done = grpo_sel + sft_sel, dict(res)
     if not select_only:
         todo = [grpo_job(chosen, seed, s) for seed in s.seeds] + [
             sft_job(chosen_sft, seed, s) for seed in s.seeds
@@ -377,6 +417,13 @@ def markdown(r: dict[str, Any]) -> str:
         f"{b['steps']} steps x {b['prompts_per_step']} prompts (G = {b['group_size']}); passes at a gain of "
         f">= {_pct(r['rule']['min_gain'])} points and > {r['rule']['z']:g} SE",
         "",
+    ]
+    if r["selection"].get("from"):
+        lines += [
+            f"A confirmation gate: the knobs of `{r['selection']['from']}`, no selection of its own.",
+            "",
+        ]
+    lines += [
         "| run | lr | temperature | beta | driving val mIoU | gain | SE | passed |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
         f"| grounding checkpoint (start) | | | | {_pct(r['start_val_driving_miou'])} | | | |",
@@ -469,12 +516,58 @@ def command(
     ] = None,
     jobs: Annotated[int, typer.Option(help="runs at a time")] = 2,
     select_only: Annotated[bool, typer.Option(help="stop after the selection runs")] = False,
+    budget_from: Annotated[
+        Path | None,
+        typer.Option(
+            help="a confirmation gate: train at the knobs this gate record chose, no selection "
+            "(with --steps and --seeds)"
+        ),
+    ] = None,
+    steps: Annotated[int | None, typer.Option(help="the confirmation gate's steps")] = None,
+    seeds: Annotated[
+        str | None, typer.Option(help="the confirmation gate's seeds, a comma list, none of 0-3")
+    ] = None,
 ) -> int:
     s = QUICK if quick else GATE
-    work = work or Path("workspace") / ("gate-quick" if quick else "gate")
-    out = out or (work / "results" if quick else Path("pipelines") / "results" / "gate")
     cands = (CANDIDATES[:2], SFT_CANDIDATES[:1]) if quick else (CANDIDATES, SFT_CANDIDATES)
-    return gate(s, work, out, jobs, Console(stderr=True), select_only, *cands)
+    if budget_from is None:
+        if steps is not None or seeds is not None:
+            raise typer.BadParameter(
+                "--steps and --seeds belong to a confirmation gate", param_hint="--budget-from"
+            )
+        work = work or Path("workspace") / ("gate-quick" if quick else "gate")
+        out = out or (work / "results" if quick else Path("pipelines") / "results" / "gate")
+        return gate(s, work, out, jobs, Console(stderr=True), select_only, *cands)
+    s, name = confirmation_settings(s, steps, seeds)
+    try:
+        fixed = fixed_budget(budget_from)
+    except ValueError as e:
+        Console(stderr=True).print(f"[red]{e}", highlight=False)
+        return 2
+    work = work or Path("workspace") / (f"{name}-quick" if quick else name)
+    out = out or (work / "results" if quick else Path("pipelines") / "results" / name)
+    return gate(s, work, out, jobs, Console(stderr=True), False, *cands, fixed=fixed)
+
+
+def confirmation_settings(s: rp.Settings, steps: int | None, seeds: str | None) -> tuple[rp.Settings, str]:
+    """A confirmation gate's settings (``s`` at ``steps``, on ``seeds``) and its folder name; a
+    typer.BadParameter (one usage line) where either is missing, or a seed is one the selection or
+    the first gate used: a confirmation runs on fresh seeds."""
+    if steps is None or seeds is None:
+        raise typer.BadParameter("a confirmation gate needs --steps and --seeds", param_hint="--budget-from")
+    if steps < 1:
+        raise typer.BadParameter(f"{steps}: at least 1", param_hint="--steps")
+    try:
+        picked = tuple(int(x) for x in seeds.split(",") if x.strip())
+    except ValueError:
+        raise typer.BadParameter(f"{seeds!r}: a comma list of integers", param_hint="--seeds") from None
+    used = sorted(set(picked) & {SELECTION_SEED, *GATE_SEEDS})
+    if not picked or used:
+        raise typer.BadParameter(
+            f"{seeds!r}: fresh seeds only (the selection used {SELECTION_SEED}, the gate {GATE_SEEDS})",
+            param_hint="--seeds",
+        )
+    return replace(s, steps=steps, seeds=picked), f"gate-confirm-{steps}"
 
 
 def main(argv: list[str] | None = None) -> int:
