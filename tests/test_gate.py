@@ -160,7 +160,7 @@ def test_held_out_table_says_gain_spread_and_count_per_side():
 def test_a_confirmation_gate_takes_the_records_knobs_and_fresh_seeds_only(tmp_path):
     import typer
 
-    fixed = gate.fixed_budget(gate.rp.GATE_RECORD)  # the committed record
+    fixed = gate.fixed_budget(gate.rp.GATE_RECORD, gate.GATE)  # the committed record
     rec = json.loads(gate.rp.GATE_RECORD.read_text())["budget"]
     assert {k: fixed[k] for k in ("lr", "temperature", "beta", "sft_lr")} == {
         k: rec[k] for k in ("lr", "temperature", "beta", "sft_lr")
@@ -172,7 +172,12 @@ def test_a_confirmation_gate_takes_the_records_knobs_and_fresh_seeds_only(tmp_pa
         with pytest.raises(typer.BadParameter):
             gate.confirmation_settings(gate.GATE, steps, seeds)
     with pytest.raises(ValueError, match="no gate record"):
-        gate.fixed_budget(tmp_path / "none.json")
+        gate.fixed_budget(tmp_path / "none.json", gate.GATE)
+    # knobs chosen for another starting model are refused
+    foreign = tmp_path / "foreign.json"
+    foreign.write_text(json.dumps({**json.loads(gate.rp.GATE_RECORD.read_text()), "model": "0" * 64}))
+    with pytest.raises(ValueError, match="the gate ran on model 000000000000"):
+        gate.fixed_budget(foreign, gate.GATE)
     # the command says so in one line and starts nothing
     work = tmp_path / "w"
     argv = ["--budget-from", str(gate.rp.GATE_RECORD), "--steps", "2400", "--work", str(work)]

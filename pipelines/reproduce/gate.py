@@ -302,17 +302,24 @@ def select(
     return chosen, chosen_sft, selection, grpo_sel + sft_sel, dict(res)
 
 
-def fixed_budget(path: Path) -> dict[str, Any]:
+def fixed_budget(path: Path, s: rp.Settings) -> dict[str, Any]:
     """The knobs an earlier gate record chose (lr, temperature, beta, sft_lr) and where they came
     from: what a confirmation gate (``--budget-from``) trains with instead of selecting. A
-    ValueError naming the file where it is missing or not a gate record."""
+    ValueError naming the file where it is missing, not a gate record, or made on another starting
+    model than ``s``'s (its knobs were chosen for that one)."""
     try:
-        b = json.loads(Path(path).read_text())["budget"]
-        knobs = {k: float(b[k]) for k in ("lr", "temperature", "beta", "sft_lr")}
+        rec = json.loads(Path(path).read_text())
+        knobs = {k: float(rec["budget"][k]) for k in ("lr", "temperature", "beta", "sft_lr")}
     except FileNotFoundError:
         raise ValueError(f"{path}: no gate record (run `make gate` first)") from None
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise ValueError(f"{path}: not a gate record ({type(e).__name__}: {e})") from None
+    mine = rp.start_fingerprint(s.base_model)
+    if rec.get("model") != mine:
+        raise ValueError(
+            f"{path}: the gate ran on model {str(rec.get('model'))[:12]}, this one starts from "
+            f"{s.base_model} ({mine[:12]})"
+        )
     return knobs | {"from": str(path)}
 
 
@@ -541,7 +548,7 @@ def command(
         return gate(s, work, out, jobs, Console(stderr=True), select_only, *cands)
     s, name = confirmation_settings(s, steps, seeds)
     try:
-        fixed = fixed_budget(budget_from)
+        fixed = fixed_budget(budget_from, s)
     except ValueError as e:
         Console(stderr=True).print(f"[red]{e}", highlight=False)
         return 2
