@@ -182,6 +182,7 @@ def test_a_confirmation_gate_takes_the_records_knobs_and_fresh_seeds_only(tmp_pa
     work = tmp_path / "w"
     argv = ["--budget-from", str(gate.rp.GATE_RECORD), "--steps", "2400", "--work", str(work)]
     assert gate.main([*argv, "--seeds", "2,4"]) == 2
+    assert gate.main([*argv, "--seeds", "4", "--select-only"]) == 2
     assert gate.main(["--steps", "2400", "--work", str(work)]) == 2
     assert (
         gate.main(

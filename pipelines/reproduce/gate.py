@@ -546,6 +546,10 @@ def command(
         work = work or Path("workspace") / ("gate-quick" if quick else "gate")
         out = out or (work / "results" if quick else Path("pipelines") / "results" / "gate")
         return gate(s, work, out, jobs, Console(stderr=True), select_only, *cands)
+    if select_only:
+        raise typer.BadParameter(
+            "a confirmation gate has no selection to stop after", param_hint="--select-only"
+        )
     s, name = confirmation_settings(s, steps, seeds)
     try:
         fixed = fixed_budget(budget_from, s)
