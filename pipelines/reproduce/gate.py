@@ -305,22 +305,10 @@ def select(
 def fixed_budget(path: Path, s: rp.Settings) -> dict[str, Any]:
     """The knobs an earlier gate record chose (lr, temperature, beta, sft_lr) and where they came
     from: what a confirmation gate (``--budget-from``) trains with instead of selecting. A
-    ValueError naming the file where it is missing, not a gate record, or made on another starting
-    model than ``s``'s (its knobs were chosen for that one)."""
-    try:
-        rec = json.loads(Path(path).read_text())
-        knobs = {k: float(rec["budget"][k]) for k in ("lr", "temperature", "beta", "sft_lr")}
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no gate record (run `make gate` first)") from None
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise ValueError(f"{path}: not a gate record ({type(e).__name__}: {e})") from None
-    mine = rp.start_fingerprint(s.base_model)
-    if rec.get("model") != mine:
-        raise ValueError(
-            f"{path}: the gate ran on model {str(rec.get('model'))[:12]}, this one starts from "
-            f"{s.base_model} ({mine[:12]})"
-        )
-    return knobs | {"from": str(path)}
+    ValueError as ``rp.read_gate_record``'s: the record missing, not a gate record, or made on
+    another starting model than ``s``'s (its knobs were chosen for that one)."""
+    budget = rp.read_gate_record(Path(path), s)[1]
+    return {k: budget[k] for k in rp.BUDGET_KNOBS} | {"from": str(path)}
 
 
 def gate(

@@ -180,17 +180,17 @@ def start_fingerprint(start: str) -> str:
     return fingerprint_dir(folder) if folder.is_dir() else start
 
 
-def gate_settings(s: Settings, path: Path = GATE_RECORD) -> tuple[Settings, str]:
-    """``s`` at the budget ``make gate`` chose (``path``, its gate.json): its steps, prompts per
-    step, G, and the lr, temperature, KL beta and SFT lr its selection picked on val; the lr sweep
-    centred on the chosen lr (a quarter, itself, four times). Returns (settings, one line saying
-    where they came from and whether the gate was met). A ValueError naming the file where the
-    record is missing, unreadable, or made on another starting model."""
+def read_gate_record(path: Path, s: Settings) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(the gate record at ``path``, its budget: steps, group_size and prompts_per_step as ints,
+    ``BUDGET_KNOBS`` as floats), checked to be made on ``s``'s starting model: what the full
+    edition (``gate_settings``) and a confirmation gate (``gate.fixed_budget``) train at. A
+    ValueError naming the file where the record is missing, unreadable, or made on another
+    starting model."""
     try:
         rec = json.loads(path.read_text())
         b = rec["budget"]
-        steps, group, prompts = int(b["steps"]), int(b["group_size"]), int(b["prompts_per_step"])
-        knobs = {k: float(b[k]) for k in BUDGET_KNOBS}
+        budget = {k: int(b[k]) for k in ("steps", "group_size", "prompts_per_step")}
+        budget |= {k: float(b[k]) for k in BUDGET_KNOBS}
     except FileNotFoundError:
         raise ValueError(
             f"{path}: no gate record; run `make gate` first (the full edition trains at its budget)"
@@ -203,6 +203,17 @@ def gate_settings(s: Settings, path: Path = GATE_RECORD) -> tuple[Settings, str]
             f"{path}: the gate ran on model {str(rec.get('model'))[:12]}, this edition starts from "
             f"{s.base_model} ({mine[:12]}); rerun `make gate`"
         )
+    return rec, budget
+
+
+def gate_settings(s: Settings, path: Path = GATE_RECORD) -> tuple[Settings, str]:
+    """``s`` at the budget ``make gate`` chose (``path``, its gate.json): its steps, prompts per
+    step, G, and the lr, temperature, KL beta and SFT lr its selection picked on val; the lr sweep
+    centred on the chosen lr (a quarter, itself, four times). Returns (settings, one line saying
+    where they came from and whether the gate was met). A ValueError as ``read_gate_record``'s."""
+    rec, b = read_gate_record(path, s)
+    steps, group, prompts = b["steps"], b["group_size"], b["prompts_per_step"]
+    knobs = {k: b[k] for k in BUDGET_KNOBS}
     sweeps = {**s.sweeps, "lr": (knobs["lr"] / 4, knobs["lr"], knobs["lr"] * 4)}
     out = replace(s, steps=steps, group_size=group, batch_size=prompts * group, sweeps=sweeps, **knobs)
     met = {True: "met", False: "NOT met"}.get(rec.get("passed"), "not judged yet (--select-only)")
