@@ -431,9 +431,10 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
 
     from pipelines.reproduce.run import reproduce
 
-    work, out = tmp_path / "work", tmp_path / "results"
+    work, out, store = tmp_path / "work", tmp_path / "results", tmp_path / "store"
     line = "budget from the test's gate record; the gate was NOT met"
-    rc = reproduce(QUICK, work, out, 2, Console(file=open(tmp_path / "log.txt", "w")), budget_source=line)
+    log = Console(file=open(tmp_path / "log.txt", "w"))
+    rc = reproduce(QUICK, work, out, 2, log, budget_source=line, store=store)
     assert rc == 0, (tmp_path / "log.txt").read_text()[-2000:]
     report = (out / "report.md").read_text()
     # where the budget came from and the gate's verdict, in the report and its results
@@ -522,35 +523,62 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
     again = json.loads((work / "timings.json").read_text())
     assert [t for t in again if t["phase"] == "train + evaluate"] == runs_timed
     assert "scoring " not in (tmp_path / "log2.txt").read_text()  # no scorer restarted for a scored split
+    # another session or clone: a new work folder, the same store; every run is restored from it
+    # (the grounding checkpoint with its weights, so the curate phase makes the same manifests and
+    # every compared run's key is the one it was kept under), and nothing trains
+    work2, out2 = tmp_path / "clone", tmp_path / "clone-results"
+    assert reproduce(QUICK, work2, out2, 2, Console(file=open(tmp_path / "log3.txt", "w")), store=store) == 0
+    assert not (work2 / "logs").exists()  # run_job, which trains, never ran
+    res3 = json.loads((out2 / "results.json").read_text())
+    assert res3["runs"] == res["runs"]  # every run's curve and evaluations, the starting model's too
+    n = len(grounding_jobs(QUICK)) + len(jobs(QUICK))
+    assert f"{n} of {n} runs were reused" in (out2 / "report.md").read_text()
+
+
+def _work_folder(work, weights=b"weights-1", rows=("a.jpg",), written="2026-01-01"):
+    """A work folder with a grounding checkpoint and a curriculum manifest set, as run leaves it:
+    the manifest rows' image paths are absolute, under ``work``."""
+    start = work / "ws" / "runs" / GROUNDING_RUN / "model"
+    start.mkdir(parents=True, exist_ok=True)
+    (start / "config.json").write_text("{}")
+    (start / "model.safetensors").write_bytes(weights)
+    plans = work / "manifests" / "curriculum"
+    plans.mkdir(parents=True, exist_ok=True)
+    paths = [str(work.resolve() / "data" / r) for r in rows]
+    pl.DataFrame({"sample_id": list(range(len(rows))), "image_path": paths}).write_parquet(
+        plans / "stage1.parquet"
+    )
+    stage = {"file": "stage1.parquet", "rows": len(rows), "sha256": f"hash-of-{written}"}
+    source = {
+        "score_runs": [{"model": str(work.resolve() / "ws" / "runs" / "grounding"), "started_at": written}]
+    }
+    plan = {"stages": [stage], "created_at": written, "source": source}
+    (plans / "plan.json").write_text(json.dumps(plan))
 
 
 def test_a_job_is_keyed_by_its_start_data_and_config(tmp_path):
     """A finished job is reused only while its starting model, its manifests and its settings are
     the same: another base model's weights, a retiered manifest or another lr rerun it; more seeds
-    (which add jobs) and a plan's new write time do not."""
+    (which add jobs), a plan's new write time and a work folder elsewhere (a clone's, restoring
+    from the store) do not."""
     from dataclasses import replace
 
     from pipelines.reproduce.run import job_key
 
     work = tmp_path / "work"
-    start = work / "ws" / "runs" / GROUNDING_RUN / "model"
-    start.mkdir(parents=True)
-    (start / "config.json").write_text("{}")
-    (start / "model.safetensors").write_bytes(b"weights-1")
-    plans = work / "manifests" / "curriculum"
-    plans.mkdir(parents=True)
-    (plans / "stage1.parquet").write_bytes(b"rows-1")
-    (plans / "plan.json").write_text(json.dumps({"stages": [1], "created_at": "2026-01-01"}))
+    _work_folder(work)
     job = next(j for j in jobs(QUICK) if j.name == "curriculum-s0")
     key = job_key(work, QUICK, job)
     assert job_key(work, replace(QUICK, seeds=(0, 1), main_seeds=(0, 1, 2)), job) == key
-    (plans / "plan.json").write_text(json.dumps({"stages": [1], "created_at": "2026-02-02"}))
+    _work_folder(work, written="2026-02-02")
     assert job_key(work, QUICK, job) == key
+    _work_folder(tmp_path / "elsewhere" / "work")
+    assert job_key(tmp_path / "elsewhere" / "work", QUICK, job) == key
     assert job_key(work, replace(QUICK, lr=1e-3), job) != key
-    (plans / "stage1.parquet").write_bytes(b"rows-2")
+    _work_folder(work, rows=("a.jpg", "b.jpg"))
     key2 = job_key(work, QUICK, job)
     assert key2 != key
-    (start / "model.safetensors").write_bytes(b"weights-2")
+    _work_folder(work, weights=b"weights-2", rows=("a.jpg", "b.jpg"))
     assert job_key(work, QUICK, job) not in (key, key2)
     other = next(j for j in jobs(QUICK) if j.name == "random-s0")
     assert job_key(work, QUICK, other) != job_key(work, QUICK, job)

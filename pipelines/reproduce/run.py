@@ -3,6 +3,7 @@
     python -m pipelines.reproduce [--quick] [--out pipelines/results] [--work DIR] [--jobs N]
                                   [--seeds N] [--steps N] [--base-model PATH]
                                   [--budget gate|settings] [--gate gate.json] [--methods main|...]
+                                  [--store DIR | --no-keep]
 
 The full edition trains at the budget ``make gate`` chose (``gate_settings``: its gate.json).
 
@@ -33,6 +34,10 @@ The order of work is the paper's (Fig. 2-1); every step is resumable (a rerun sk
 5. report     ``<out>/report.md``, ``results.json``, ``summary.json``, tables and curves
               (``pipelines.reproduce.report`` over ``pipelines.reproduce.metrics`` and
               ``pipelines.reproduce.verdicts``).
+
+Each finished run of the full edition is also kept in ``<out>/runs`` (``carry``: its record and
+evaluations, and the grounding checkpoint's model folder), committed with the report: a new
+session or clone restores every run whose key is unchanged and trains only the rest.
 
 Over 500 lines because it holds the whole job graph in one place (settings, the five phases, the
 job keys that decide what reruns): split, the order of work would have to be read across files.
@@ -81,6 +86,7 @@ from curate.score import ScoreConfig
 from curate.tier import TierConfig, assign_tiers, filter_reason, run_tier
 from pipelines import curation
 from pipelines.curation import convert_entries
+from pipelines.reproduce import carry
 from pipelines.reproduce import data as repro_data
 from pipelines.reproduce import report as repro_report
 from pipelines.reproduce.metrics import method_of
@@ -599,7 +605,7 @@ def job_key(work: Path, s: Settings, job: Job, cache: dict | None = None) -> str
     if ("start", start) not in cache:
         cache["start", start] = start_fingerprint(start)
     if ("plan", job.plan) not in cache:
-        cache["plan", job.plan] = _manifests_hash(_manifest_dir(work, job.plan))
+        cache["plan", job.plan] = _manifests_hash(_manifest_dir(work, job.plan), work)
     key = {
         "job": asdict(job),
         "settings": {k: v for k, v in asdict(s).items() if k not in _NOT_IN_JOB_KEY},
@@ -609,14 +615,32 @@ def job_key(work: Path, s: Settings, job: Job, cache: dict | None = None) -> str
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def _manifests_hash(folder: Path) -> str:
-    """sha256 of a manifest folder's files, plan.json by its content (not when it was written)."""
-    h = hashlib.sha256()
+def _plan_content(x: Any) -> Any:
+    """A plan.json without what says when its inputs were made (every ``*_at`` key, at any depth)
+    or which bytes its files hold (``sha256``: the rows stand in for them)."""
+    if isinstance(x, dict):
+        return {k: _plan_content(v) for k, v in x.items() if not k.endswith("_at") and k != "sha256"}
+    return [_plan_content(v) for v in x] if isinstance(x, list) else x
+
+
+def _manifests_hash(folder: Path, work: Path) -> str:
+    """sha256 of a manifest folder's content, wherever ``work`` lies and whenever it was written:
+    the rows of each manifest and plan.json (``_plan_content``), with the work folder's prefix cut
+    from their paths (image paths and the scorer's model path are absolute). So a run kept in the
+    store (``carry``) is reused by a clone elsewhere or by the next session."""
+    prefix = str(work.resolve()) + os.sep
+    h = hashlib.sha256(b"manifests-v2\0")
     for f in sorted(p for p in folder.rglob("*") if p.is_file()):
-        data = f.read_bytes()
-        if f.name == "plan.json":
-            plan = {k: v for k, v in json.loads(data).items() if k != "created_at"}
-            data = json.dumps(plan, sort_keys=True).encode()
+        if f.suffix == ".parquet":
+            rows = pl.read_parquet(f).with_columns(
+                pl.col(pl.String).str.replace_all(prefix, "", literal=True)
+            )
+            data = rows.write_json().encode()
+        elif f.name == "plan.json":
+            plan = _plan_content(json.loads(f.read_bytes()))
+            data = json.dumps(plan, sort_keys=True).replace(prefix, "").encode()
+        else:
+            data = f.read_bytes()
         h.update(f.name.encode() + b"\0" + data)
     return h.hexdigest()
 
@@ -723,18 +747,39 @@ def base_eval(work: Path, s: Settings) -> dict[str, str]:
     return out
 
 
+def _kept_model(work: Path, job: Job) -> Path | None:
+    """The model folder a store keeps with a job's bundle: the grounding checkpoint's only (every
+    compared run starts from it, and their keys hold its fingerprint)."""
+    return grounding_model(work) if job.name == GROUNDING_RUN else None
+
+
 def train_all(
-    work: Path, s: Settings, todo_jobs: list[Job], n_jobs: int, console: Console, phase: str
+    work: Path,
+    s: Settings,
+    todo_jobs: list[Job],
+    n_jobs: int,
+    console: Console,
+    phase: str,
+    store: Path | None = None,
 ) -> dict[str, dict[str, Any]]:
     """``todo_jobs``, ``n_jobs`` processes at a time; a finished job whose ``job_key`` is unchanged is
-    reused (marked ``reused``), any other runs (again).
+    reused (marked ``reused``), any other runs (again). With ``store`` (``carry``), a job not
+    finished in ``work`` is first restored from the store where it was kept under the same key, and
+    each job that finishes is kept there, so that another session or clone reuses it.
     Each finished job records the wall time since the last one under ``phase`` in ``timings.json``,
     so an invocation stopped midway still accounts for the runs it finished."""
     todo, results, cache = [], {}, {}
-    keys = {job.name: job_key(work, s, job, cache) for job in todo_jobs}
+    keys = {}
     for job in todo_jobs:
+        keys[job.name] = job_key(work, s, job, cache)
         done = work / "jobs" / f"{job.name}.json"
         prev = json.loads(done.read_text()) if done.exists() else None
+        if store is not None and (prev is None or prev.get("key") != keys[job.name]):
+            try:
+                if carry.restore(work, store, job.name, keys[job.name], _kept_model(work, job)):
+                    prev = json.loads(done.read_text())
+            except ValueError as e:  # a damaged bundle: the job runs, and its new bundle replaces it
+                console.print(f"[red]{e}; {job.name} runs again")
         if prev is not None and prev.get("key") == keys[job.name]:
             results[job.name] = prev | {"reused": True}
             continue
@@ -767,6 +812,11 @@ def train_all(
                 first = (str(e).splitlines() or [type(e).__name__])[0]
                 results[job.name] = {"job": asdict(job), "error": f"{type(e).__name__}: {first}"}
                 console.print(f"[red]job {job.name} failed: {first} (log: {work / 'logs' / job.name}.log)")
+            if store is not None and "error" not in results[job.name]:
+                try:
+                    carry.save(work, store, job.name, _kept_model(work, job))
+                except OSError as e:  # the run itself is done and in ``work``
+                    console.print(f"[red]{job.name}: not kept in {store}: {e}")
             bar.update(task, advance=1, last=job.name)
             record(work, phase, time.perf_counter() - mark)
             mark = time.perf_counter()
@@ -785,7 +835,10 @@ def reproduce(
     console: Console,
     methods: Sequence[str] | None = None,
     budget_source: str | None = None,
+    store: Path | None = None,
 ) -> int:
+    """The five phases into ``work`` and the report into ``out``; with ``store``, finished runs
+    are restored from and kept in it (``carry``): what lets a full edition span sessions."""
     t0 = time.perf_counter()
     work.mkdir(parents=True, exist_ok=True)
     settings_file = work / "settings.json"
@@ -798,7 +851,7 @@ def reproduce(
     counts, truth = prepare(work, s, console)
     record(work, "data", time.perf_counter() - t)
     grounding_manifest(work, s)
-    results = train_all(work, s, grounding_jobs(s), n_jobs, console, "grounding stage")
+    results = train_all(work, s, grounding_jobs(s), n_jobs, console, "grounding stage", store)
     if "error" in results[GROUNDING_RUN]:
         console.print(f"[red]the grounding stage failed: {results[GROUNDING_RUN]['error']}")
         return 1
@@ -807,7 +860,7 @@ def reproduce(
     record(work, "curate", cur["seconds"])
     with console.status("evaluating the starting model ..."):
         base = base_eval(work, s)
-    results |= train_all(work, s, pick_jobs(s, methods), n_jobs, console, "train + evaluate")
+    results |= train_all(work, s, pick_jobs(s, methods), n_jobs, console, "train + evaluate", store)
     failed = sorted(k for k, v in results.items() if "error" in v)
     elapsed = time.perf_counter() - t0
     timings = record(work, "invocation", elapsed)
@@ -878,6 +931,14 @@ def command(
             "method names (default: all)"
         ),
     ] = None,
+    store: Annotated[
+        Path | None,
+        typer.Option(
+            help="finished runs kept across sessions and clones, reused where their key is the same "
+            "(default <out>/runs for the full edition, none with --quick)"
+        ),
+    ] = None,
+    keep: Annotated[bool, typer.Option(help="restore from and keep in --store (--no-keep: neither)")] = True,
 ) -> int:
     try:
         picked = parse_methods(methods)
@@ -905,7 +966,9 @@ def command(
         s = replace(s, base_model=base_model)
     work = work or Path("workspace") / ("reproduce-quick" if s.quick else "reproduce")
     out = out or (work / "results" if s.quick else Path("pipelines") / "results")
-    return reproduce(s, work, out, jobs, Console(stderr=True), picked, line)
+    if keep and store is None and not s.quick:
+        store = out / "runs"
+    return reproduce(s, work, out, jobs, Console(stderr=True), picked, line, store if keep else None)
 
 
 def main(argv: list[str] | None = None) -> int:
