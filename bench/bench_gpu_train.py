@@ -432,7 +432,7 @@ def summary(result: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", choices=list(SIZES), default="1b")
     ap.add_argument("--steps", type=int, default=5)
@@ -459,6 +459,60 @@ def main(argv: list[str] | None = None) -> int:
         "parts that fit a device call each, and print the calls (docs/scale-out.md)",
     )
     ap.add_argument("--child", nargs=2, metavar=("SPEC", "OUT"), help=argparse.SUPPRESS)
+    return ap
+
+
+def _result(
+    a, argv, path: Path, device: str, results: list, spec: dict, params, build_s: float, vllm
+) -> dict:
+    """The record `main` writes: the model, the settings, the machine and each engine's run."""
+    import torch
+    import transformers
+
+    ran = [r for r in results if r["status"] == "ok"]
+    return {
+        "benchmark": "gpu_train",
+        "command": "python -m bench.bench_gpu_train " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "size": a.size,
+        "model": {
+            "from": "the embedded base model's architecture, tokenizer and processor; random weights",
+            "language_model": SIZES[a.size],
+            "vocab_size": model_config(a.size).text_config.vocab_size,
+            "vision_tower": "the base's (hidden 192, 4 layers, one 224 px tile, 64 image tokens)",
+            "seed": a.seed,
+            "build_s": round(build_s, 1),
+        },
+        "parameters": params,
+        "device": ran[0]["device"] if ran else device,
+        "torch": torch.__version__,
+        "transformers": transformers.__version__,
+        "vllm": vllm,
+        "settings": {
+            "steps": a.steps,
+            "prompts": a.prompts,
+            "group_size": a.group_size,
+            "completions_per_step": a.prompts * a.group_size,
+            "micro_batch_size": a.micro_batch_size,
+            "rollout_batch_size": a.prompts * a.group_size,
+            "max_new_tokens": a.max_new_tokens,
+            "precision": "auto (bf16 autocast on CUDA, float32 on the CPU)",
+            "beta": 0.04,
+            "rows": a.rows,
+            "threads": spec["threads"] or None,
+        },
+        "timing": "steps/s = 1 / the median step over steps 2..N (metrics.jsonl: batch / samples_per_s)",
+        "machine": {
+            "cpu_count": os.cpu_count(),
+            "platform": platform.platform(),
+            "load_average": [round(x, 2) for x in os.getloadavg()],
+        },
+        "engines": results,
+        "written": _shown(path),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = _parser()
     a = ap.parse_args(argv)
     if a.child:  # one engine's run, spawned by the parent below
         from core.workspace import write_file_atomic
@@ -481,7 +535,6 @@ def main(argv: list[str] | None = None) -> int:
     if a.steps < 1:
         ap.error("--steps must be >= 1")
     import torch
-    import transformers
 
     from core.workspace import write_file_atomic
 
@@ -521,48 +574,9 @@ def main(argv: list[str] | None = None) -> int:
         if owned:
             shutil.rmtree(work, ignore_errors=True)
 
-    ran = [r for r in results if r["status"] == "ok"]
     a.out.mkdir(parents=True, exist_ok=True)
     path = a.out / f"{'gpu' if device == 'cuda' else 'cpu'}-train-{a.size}.json"
-    result = {
-        "benchmark": "gpu_train",
-        "command": "python -m bench.bench_gpu_train " + " ".join(argv if argv is not None else sys.argv[1:]),
-        "size": a.size,
-        "model": {
-            "from": "the embedded base model's architecture, tokenizer and processor; random weights",
-            "language_model": SIZES[a.size],
-            "vocab_size": model_config(a.size).text_config.vocab_size,
-            "vision_tower": "the base's (hidden 192, 4 layers, one 224 px tile, 64 image tokens)",
-            "seed": a.seed,
-            "build_s": round(build_s, 1),
-        },
-        "parameters": params,
-        "device": ran[0]["device"] if ran else device,
-        "torch": torch.__version__,
-        "transformers": transformers.__version__,
-        "vllm": vllm,
-        "settings": {
-            "steps": a.steps,
-            "prompts": a.prompts,
-            "group_size": a.group_size,
-            "completions_per_step": a.prompts * a.group_size,
-            "micro_batch_size": a.micro_batch_size,
-            "rollout_batch_size": a.prompts * a.group_size,
-            "max_new_tokens": a.max_new_tokens,
-            "precision": "auto (bf16 autocast on CUDA, float32 on the CPU)",
-            "beta": 0.04,
-            "rows": a.rows,
-            "threads": spec["threads"] or None,
-        },
-        "timing": "steps/s = 1 / the median step over steps 2..N (metrics.jsonl: batch / samples_per_s)",
-        "machine": {
-            "cpu_count": os.cpu_count(),
-            "platform": platform.platform(),
-            "load_average": [round(x, 2) for x in os.getloadavg()],
-        },
-        "engines": results,
-        "written": _shown(path),
-    }
+    result = _result(a, argv, path, device, results, spec, params, build_s, vllm)
     write_file_atomic(path, json.dumps(result, indent=2) + "\n")
     print(summary(result))
     return 1 if any(r["status"] == "failed" for r in results) else 0

@@ -523,9 +523,17 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
     again = json.loads((work / "timings.json").read_text())
     assert [t for t in again if t["phase"] == "train + evaluate"] == runs_timed
     assert "scoring " not in (tmp_path / "log2.txt").read_text()  # no scorer restarted for a scored split
-    # another session or clone: a new work folder, the same store; every run is restored from it
-    # (the grounding checkpoint with its weights, so the curate phase makes the same manifests and
-    # every compared run's key is the one it was kept under), and nothing trains
+    _a_clone_restores_every_run(tmp_path, store, res)
+
+
+def _a_clone_restores_every_run(tmp_path, store, res):
+    """Another session or clone: a new work folder, the same store; every run is restored from it
+    (the grounding checkpoint with its weights, so the curate phase makes the same manifests and
+    every compared run's key is the one it was kept under), and nothing trains."""
+    from rich.console import Console
+
+    from pipelines.reproduce.run import reproduce
+
     work2, out2 = tmp_path / "clone", tmp_path / "clone-results"
     assert reproduce(QUICK, work2, out2, 2, Console(file=open(tmp_path / "log3.txt", "w")), store=store) == 0
     assert not (work2 / "logs").exists()  # run_job, which trains, never ran

@@ -135,6 +135,46 @@ def _num(v) -> str:
     return "-" if v is None else f"{v:.3f}"
 
 
+def _noise_rows(df: pl.DataFrame, cols: list[str], limit: int) -> Table:
+    """`curate noise`'s table: the ``limit`` lowest label qualities, ``cols`` of each."""
+    t = Table(title=f"lowest label quality ({min(limit, df.height)} of {df.height})", title_justify="left")
+    for c in cols:
+        t.add_column(
+            c,
+            justify="right" if c in ("iou_mean", "s_diff") or c.endswith("_quality") else "left",
+            no_wrap=c == "sample_id",  # the id `curate show` takes, whole
+            max_width=32 if c == "prompt_text" else None,
+        )
+    for r in df.head(limit).iter_rows(named=True):
+        t.add_row(
+            *(_num(r[c]) if isinstance(r[c], float) else "" if r[c] is None else str(r[c]) for c in cols)
+        )
+    return t
+
+
+def _noise_counts(df: pl.DataFrame, pairs: list[str], threshold: float, greedy_run: str | None) -> str:
+    """`curate noise`'s last line: how many samples the threshold flags, by kind, and beside them
+    cleanlab's ``find_label_issues`` on each of ``pairs`` (its G-answer and greedy verdicts)."""
+    flagged = df.filter(pl.col("label_quality") < threshold)
+    kinds = ", ".join(
+        f"{k} {n}" for k, n in flagged.group_by("label_issue").len().sort("label_issue").iter_rows()
+    )
+    line = f"label_quality < {threshold:g}: {flagged.height} of {df.height} ({kinds or 'none'})"
+    for p in pairs:
+        issue = df[f"{p}_issue"].fill_null(False)
+        both = int((issue & (df["label_quality"] < threshold)).sum())
+        rho = df.select(pl.corr("label_quality", f"{p}_quality", method="spearman")).item()
+        what, vs = (
+            ("cleanlab", "of the two scores")
+            if p == "cleanlab"
+            else (f"cleanlab on greedy run {greedy_run} (confidence logprob)", "with label_quality")
+        )
+        line += f"; {what} find_label_issues: {int(issue.sum())}, both {both}; Spearman {vs} {_num(rho)}"
+        if p == "cleanlab_greedy" and df[f"{p}_quality"].null_count():
+            line += f" ({df[f'{p}_quality'].null_count()} of {df.height} samples not in that run: null)"
+    return line
+
+
 def noise(
     run_id: RunIdsOpt = None,
     model: ModelOpt = None,
@@ -201,37 +241,8 @@ def noise(
     if greedy_run is not None:
         pairs.append("cleanlab_greedy")
     cols += [f"{p}_{c}" for p in pairs for c in ("quality", "issue")]
-    t = Table(title=f"lowest label quality ({min(limit, df.height)} of {df.height})", title_justify="left")
-    for c in cols:
-        t.add_column(
-            c,
-            justify="right" if c in ("iou_mean", "s_diff") or c.endswith("_quality") else "left",
-            no_wrap=c == "sample_id",  # the id `curate show` takes, whole
-            max_width=32 if c == "prompt_text" else None,
-        )
-    for r in df.head(limit).iter_rows(named=True):
-        t.add_row(
-            *(_num(r[c]) if isinstance(r[c], float) else "" if r[c] is None else str(r[c]) for c in cols)
-        )
-    console.print(t)
-    flagged = df.filter(pl.col("label_quality") < threshold)
-    kinds = ", ".join(
-        f"{k} {n}" for k, n in flagged.group_by("label_issue").len().sort("label_issue").iter_rows()
-    )
-    line = f"label_quality < {threshold:g}: {flagged.height} of {df.height} ({kinds or 'none'})"
-    for p in pairs:
-        issue = df[f"{p}_issue"].fill_null(False)
-        both = int((issue & (df["label_quality"] < threshold)).sum())
-        rho = df.select(pl.corr("label_quality", f"{p}_quality", method="spearman")).item()
-        what, vs = (
-            ("cleanlab", "of the two scores")
-            if p == "cleanlab"
-            else (f"cleanlab on greedy run {greedy_run} (confidence logprob)", "with label_quality")
-        )
-        line += f"; {what} find_label_issues: {int(issue.sum())}, both {both}; Spearman {vs} {_num(rho)}"
-        if p == "cleanlab_greedy" and df[f"{p}_quality"].null_count():
-            line += f" ({df[f'{p}_quality'].null_count()} of {df.height} samples not in that run: null)"
-    console.print(line, highlight=False, soft_wrap=True)
+    console.print(_noise_rows(df, cols, limit))
+    console.print(_noise_counts(df, pairs, threshold, greedy_run), highlight=False, soft_wrap=True)
     if out is not None:
         buf = io.BytesIO()
         df.write_csv(buf) if out.suffix == ".csv" else df.write_parquet(buf)

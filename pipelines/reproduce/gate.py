@@ -25,6 +25,9 @@ Order of work (every step resumable, as ``pipelines.reproduce``, whose phases it
 
 Random mixing here is every driving train sample in one pool, drawn uniformly (no scoring, no
 tiers: the gate asks whether the trainer teaches, not whether the curriculum helps).
+
+Over 500 lines because the rule, the selection, the confirmation and the curves that explain a
+verdict are one pre-registered procedure: split, a reader would check the rule across files.
 """
 
 from __future__ import annotations

@@ -8,6 +8,9 @@ is the share of ``rec`` samples with IoU >= 0.5; mIoU is the mean over every sam
 standard deviation over seeds.
 
 The verdicts, their rules fixed before any number, are ``pipelines.reproduce.verdicts``.
+
+Over 500 lines because every number the report prints is defined here, each by a short function
+over the same per-sample tables; split by claim, those shared readers would be written twice.
 """
 
 from __future__ import annotations
