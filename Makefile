@@ -43,6 +43,7 @@ bench: $(STAMP)
 	$(PY) -m bench.bench_sql
 	$(PY) -m bench.bench_grpo
 	$(PY) -m bench.bench_grpo_step
+	$(PY) -m bench.bench_compile
 	$(PY) -m bench.bench_train_rollouts
 	$(PY) -m bench.bench_grad_var
 	$(PY) -m bench.bench_curate_score
