@@ -540,7 +540,10 @@ def _a_clone_restores_every_run(tmp_path, store, res):
     res3 = json.loads((out2 / "results.json").read_text())
     assert res3["runs"] == res["runs"]  # every run's curve and evaluations, the starting model's too
     n = len(grounding_jobs(QUICK)) + len(jobs(QUICK))
-    assert f"{n} of {n} runs were reused" in (out2 / "report.md").read_text()
+    assert (
+        f"{n} of {n} runs were restored from the store of finished runs (`{store}`"
+        in (out2 / "report.md").read_text()
+    )
 
 
 def _work_folder(work, weights=b"weights-1", rows=("a.jpg",), written="2026-01-01"):

@@ -666,12 +666,24 @@ def _cost(
         f"process with one thread, {jobs} at a time).\n"
     )
     reused = sorted(k for k, v in results.items() if v.get("reused"))
-    if reused:
+    carried = [k for k in reused if results[k].get("carried")]
+    here = [k for k in reused if k not in carried]
+
+    def when(names: list[str]) -> str:
+        return ", ".join(f"{k} ({results[k].get('finished_at') or 'before job keys'})" for k in names)
+
+    if here:
         md.append(
-            f"{len(reused)} of {len(results)} runs were reused from earlier invocations (their starting "
-            "model, manifests and settings unchanged, `run.job_key`): "
-            + ", ".join(f"{k} ({results[k].get('finished_at') or 'before job keys'})" for k in reused)
-            + ".\n"
+            f"{len(here)} of {len(results)} runs were reused from earlier invocations in this work folder "
+            f"(their starting model, manifests and settings unchanged, `run.job_key`): {when(here)}.\n"
+        )
+    if carried:
+        stores = sorted({str(Path(results[k]["carried"]).parent) for k in carried})
+        md.append(
+            f"{len(carried)} of {len(results)} runs were restored from the store of finished runs "
+            f"({', '.join(f'`{x}`' for x in stores)}: kept by earlier sessions or clones under the same "
+            "`run.job_key`; their training time is in the sum above, their wall time is in the "
+            f"timings.json of the folder that ran them, not this one's): {when(carried)}.\n"
         )
 
 
