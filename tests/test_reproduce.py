@@ -498,14 +498,25 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
     assert summ["quick"] is True and not (out / "summary.json").exists()
     # cut to the main arms (--methods main): the same runs reused, a report on them alone
     cut = tmp_path / "main-only"
+    backfill = tmp_path / "store-2"  # a store that did not exist when they ran: the reused runs go in
     rc = reproduce(
-        QUICK, work, cut, 2, Console(file=open(tmp_path / "log2.txt", "w")), ("curriculum", "random", "sft")
+        QUICK,
+        work,
+        cut,
+        2,
+        Console(file=open(tmp_path / "log2.txt", "w")),
+        ("curriculum", "random", "sft"),
+        store=backfill,
     )
     assert rc == 0, (tmp_path / "log2.txt").read_text()[-2000:]
     res2 = json.loads((cut / "results.json").read_text())
     assert {"curriculum-s0", "random-s0", "sft-s0"} <= set(res2["runs"]) and "hard-only-s0" not in res2[
         "runs"
     ]
+    assert sorted(p.name for p in backfill.iterdir()) == sorted(
+        [f"{n}.json.gz" for n in ("grounding", "grounding-sft", "curriculum-s0", "random-s0", "sft-s0")]
+        + ["grounding-model"]
+    )
     report2 = (cut / "report.md").read_text()
     assert "## Claim (a)" in report2 and "5 of 5 runs were reused" in report2  # grounding x 2 + the 3 arms
     assert summ["scorer"]["mean_iou"] is not None and summ["claim_b"]["curriculum_driving_miou"] is not None

@@ -753,6 +753,19 @@ def _kept_model(work: Path, job: Job) -> Path | None:
     return grounding_model(work) if job.name == GROUNDING_RUN else None
 
 
+def _store_run(work: Path, store: Path, job: Job, key: str | None, console: Console) -> None:
+    """Keep a finished job of ``work`` in ``store`` (``carry.save``), unless ``key`` is given and
+    the store already holds it under that key; a failure is one line, the run stays in ``work``."""
+    try:
+        if key is not None:
+            kept = carry.read(store, job.name)
+            if kept is not None and kept["record"]["key"] == key:
+                return
+        carry.save(work, store, job.name, _kept_model(work, job))
+    except (OSError, ValueError) as e:
+        console.print(f"[red]{job.name}: not kept in {store}: {e}")
+
+
 def train_all(
     work: Path,
     s: Settings,
@@ -782,6 +795,8 @@ def train_all(
                 console.print(f"[red]{e}; {job.name} runs again")
         if prev is not None and prev.get("key") == keys[job.name]:
             results[job.name] = prev | {"reused": True}
+            if store is not None and not prev.get("carried"):
+                _store_run(work, store, job, keys[job.name], console)  # one finished before the store had it
             continue
         if prev is not None:
             console.print(f"{job.name}: its start, data or config changed since it ran: it runs again")
@@ -813,10 +828,7 @@ def train_all(
                 results[job.name] = {"job": asdict(job), "error": f"{type(e).__name__}: {first}"}
                 console.print(f"[red]job {job.name} failed: {first} (log: {work / 'logs' / job.name}.log)")
             if store is not None and "error" not in results[job.name]:
-                try:
-                    carry.save(work, store, job.name, _kept_model(work, job))
-                except OSError as e:  # the run itself is done and in ``work``
-                    console.print(f"[red]{job.name}: not kept in {store}: {e}")
+                _store_run(work, store, job, None, console)
             bar.update(task, advance=1, last=job.name)
             record(work, phase, time.perf_counter() - mark)
             mark = time.perf_counter()
