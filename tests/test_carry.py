@@ -81,3 +81,18 @@ def test_a_damaged_bundle_is_one_error_naming_its_file(tmp_path):
     carry.bundle_path(store, "sft-s1").write_bytes(gzip.compress(json.dumps({"format": 99}).encode()))
     with pytest.raises(ValueError, match=r"sft-s1\.json\.gz: not a kept run .*format 99"):
         carry.read(store, "sft-s1")
+
+
+def test_the_full_edition_keeps_runs_beside_its_report_and_the_quick_one_nowhere(monkeypatch, tmp_path):
+    """`python -m pipelines.reproduce`: the store is <out>/runs for the full edition, none with
+    --quick unless --store names one, and --no-keep turns it off."""
+    from pipelines.reproduce import run
+
+    seen = []
+    monkeypatch.setattr(run, "reproduce", lambda *a, **k: seen.append(a[7]) or 0)
+    out = tmp_path / "results"
+    assert run.main(["--budget", "settings", "--out", str(out)]) == 0
+    assert run.main(["--budget", "settings", "--out", str(out), "--no-keep"]) == 0
+    assert run.main(["--quick"]) == 0
+    assert run.main(["--quick", "--store", str(tmp_path / "s")]) == 0
+    assert seen == [out / "runs", None, None, tmp_path / "s"]
