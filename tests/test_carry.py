@@ -96,3 +96,25 @@ def test_the_full_edition_keeps_runs_beside_its_report_and_the_quick_one_nowhere
     assert run.main(["--quick"]) == 0
     assert run.main(["--quick", "--store", str(tmp_path / "s")]) == 0
     assert seen == [out / "runs", None, None, tmp_path / "s"]
+
+
+def test_a_kept_grounding_run_without_its_model_folder_is_kept_again(tmp_path):
+    """The next invocation's backfill (``run._store_run``) keeps a finished run once per key, and
+    again where the grounding checkpoint's folder is missing from the store."""
+    from rich.console import Console
+
+    from pipelines.reproduce import run
+
+    work, store = tmp_path / "work", tmp_path / "store"
+    _finished(work, "grounding")
+    model = run.grounding_model(work)
+    model.mkdir(parents=True)
+    (model / "model.safetensors").write_bytes(b"weights-1")
+    job = run.grounding_jobs(run.QUICK)[0]
+    console = Console(file=open(tmp_path / "log.txt", "w"))
+    carry.save(work, store, "grounding")  # a bundle, but no model folder
+    run._store_run(work, store, job, "k1", console)
+    assert (carry.model_path(store, "grounding") / "model.safetensors").read_bytes() == b"weights-1"
+    bundle = carry.bundle_path(store, "grounding").stat().st_mtime_ns
+    run._store_run(work, store, job, "k1", console)  # kept under that key: nothing written
+    assert carry.bundle_path(store, "grounding").stat().st_mtime_ns == bundle

@@ -47,14 +47,17 @@ def save(work: Path, store: Path, name: str, model_dir: Path | None = None) -> P
         dest = model_path(store, name)
         store.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=store))
+        old = store / f".{dest.name}.old"
         try:
             for f in sorted(p for p in model_dir.iterdir() if p.is_file()):
                 shutil.copy2(f, tmp / f.name)
+            shutil.rmtree(old, ignore_errors=True)
             if dest.exists():
-                shutil.rmtree(dest)
+                dest.rename(old)  # a crash from here on leaves the old folder or the new one
             tmp.rename(dest)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
+            shutil.rmtree(old, ignore_errors=True)
     return write_file_atomic(bundle_path(store, name), data)
 
 

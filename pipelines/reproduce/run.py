@@ -758,9 +758,10 @@ def _store_run(work: Path, store: Path, job: Job, key: str | None, console: Cons
     the store already holds it under that key; a failure is one line, the run stays in ``work``."""
     try:
         if key is not None:
-            kept = carry.read(store, job.name)
+            kept, model = carry.read(store, job.name), _kept_model(work, job)
             if kept is not None and kept["record"]["key"] == key:
-                return
+                if model is None or carry.model_path(store, job.name).is_dir():
+                    return
         carry.save(work, store, job.name, _kept_model(work, job))
     except (OSError, ValueError) as e:
         console.print(f"[red]{job.name}: not kept in {store}: {e}")
