@@ -5,7 +5,7 @@ A full edition takes longer than one session of its CPU machine, and a work fold
 a finished run is small: its record (``jobs/<name>.json``: job, key, per-step metrics) and its
 evaluations (``evals/<name>-<which>.json``). ``save`` bundles them into one gzip'd JSON file in
 the store (``pipelines/results/runs/<name>.json.gz``), and ``restore`` writes them back into a new
-work folder when the job's key (``run.job_key``: its start's fingerprint, its manifests' bytes, the
+work folder when the job's key (``run.job_key``: its start's fingerprint, its manifests' content, the
 settings) is the one the bundle was made with; any other key leaves the bundle unused, and the job
 runs. The grounding run also keeps its model folder (``<name>-model/``), the start every compared
 run's key is taken from: without it a new clone would retrain the grounding stage first.
@@ -78,17 +78,19 @@ def read(store: Path, name: str) -> dict[str, Any] | None:
     return payload
 
 
-def restore(work: Path, store: Path, name: str, key: str, model_dir: Path | None = None) -> bool:
+def restore(
+    work: Path, store: Path, name: str, key: str, model_dir: Path | None = None
+) -> dict[str, Any] | None:
     """Write the bundle of ``name`` back into ``work`` (record, key file, evaluations, and with
-    ``model_dir`` its kept model folder there) when it was made under ``key``; False, touching
-    nothing, where there is no bundle, it has another key, or ``model_dir`` is asked for and none
-    was kept. The record says where it came from (``carried``)."""
+    ``model_dir`` its kept model folder there) when it was made under ``key``, and return the
+    record as written; None, touching nothing, where there is no bundle, it has another key, or
+    ``model_dir`` is asked for and none was kept. The record says where it came from (``carried``)."""
     payload = read(store, name)
     if payload is None or payload["record"]["key"] != key:
-        return False
+        return None
     kept = model_path(store, name)
     if model_dir is not None and not kept.is_dir():
-        return False
+        return None
     rec = dict(payload["record"])
     paths = {}
     for which, result in sorted(payload["evals"].items()):
@@ -102,4 +104,4 @@ def restore(work: Path, store: Path, name: str, key: str, model_dir: Path | None
     rec["evals"], rec["carried"] = paths, str(bundle_path(store, name))
     write_file_atomic(work / "jobs" / f"{name}.key", key)
     write_file_atomic(work / "jobs" / f"{name}.json", json.dumps(rec, indent=1, allow_nan=False) + "\n")
-    return True
+    return rec

@@ -790,8 +790,7 @@ def train_all(
         prev = json.loads(done.read_text()) if done.exists() else None
         if store is not None and (prev is None or prev.get("key") != keys[job.name]):
             try:
-                if carry.restore(work, store, job.name, keys[job.name], _kept_model(work, job)):
-                    prev = json.loads(done.read_text())
+                prev = carry.restore(work, store, job.name, keys[job.name], _kept_model(work, job)) or prev
             except ValueError as e:  # a damaged bundle: the job runs, and its new bundle replaces it
                 console.print(f"[red]{e}; {job.name} runs again")
         if prev is not None and prev.get("key") == keys[job.name]:
