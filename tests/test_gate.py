@@ -109,6 +109,22 @@ def test_quick_gate_writes_the_record_the_issue_names(tmp_path):
     names = {gate.grpo_job(knobs, 5).name, gate.sft_job({"sft_lr": rec["budget"]["sft_lr"]}, 5).name}
     assert set(conf["curves"]) == names  # its two runs, no selection runs
     assert "A confirmation gate" in (tmp_path / "c-out" / "gate.md").read_text()
+    # a confirmation longer than a session: its finished runs kept in a store, and a new work
+    # folder (the next session) restores the grounding stage and every gate run instead of training
+    store, kept = tmp_path / "store", [*argv, "--jobs", "1", "--store", str(tmp_path / "store")]
+    assert gate.main([*kept, "--work", str(tmp_path / "k1"), "--out", str(tmp_path / "k1-out")]) == 0
+    assert {p.name for p in store.glob("*.json.gz")} == {f"{n}.json.gz" for n in [*names, "grounding"]}
+    assert gate.main([*kept, "--work", str(tmp_path / "k2"), "--out", str(tmp_path / "k2-out")]) == 0
+    # nothing trained again: no run wrote metrics, the grounding folder holds its restored model only
+    assert not list((tmp_path / "k2" / "ws" / "runs").rglob("metrics.jsonl"))
+    again = json.loads((tmp_path / "k2-out" / "gate.json").read_text())
+    first = json.loads((tmp_path / "k1-out" / "gate.json").read_text())
+    assert again["arms"] == first["arms"]
+    assert again["start_val_driving_miou"] == first["start_val_driving_miou"]
+    for name in names:  # the training curve read back from the restored record; the val curve's end
+        a, b = again["curves"][name], first["curves"][name]
+        assert {k: v for k, v in a.items() if k != "val"} == {k: v for k, v in b.items() if k != "val"}
+        assert a["val"][-1] == b["val"][-1]
     assert (tmp_path / "out" / "gate-curve.png").stat().st_size > 10_000
 
 
@@ -122,8 +138,20 @@ def test_train_curve_bins_by_100_steps_and_keeps_a_resumed_steps_last_value(tmp_
         {"step": t, "iou": 0.3} for t in range(101, 251)
     ]
     rows.insert(5, {"step": 5, "iou": None})  # a step without the key is skipped, not a zero
-    curve = gate.train_curve(_metrics(tmp_path / "m.jsonl", rows), "iou")
+    curve = gate.train_curve(rows, "iou")
     assert curve == pytest.approx([0.1, 0.3, 0.3])
+
+
+def test_run_rows_read_the_run_folder_else_the_restored_record(tmp_path):
+    rows = [{"step": 1, "iou": 0.1}, {"step": 2, "iou": 0.2}]
+    record = {"metrics": [{"step": 1, "iou": 0.5}]}
+    # a run restored from the store has no run folder: its record's copy of the metrics stands in
+    assert gate.run_rows(tmp_path, "gate-grpo-a-s4", record) == record["metrics"]
+    run = tmp_path / "ws" / "runs" / "gate-grpo-a-s4"
+    run.mkdir(parents=True)
+    _metrics(run / "metrics.jsonl", rows)
+    assert gate.run_rows(tmp_path, "gate-grpo-a-s4", record) == rows
+    assert gate.run_rows(tmp_path, "gate-sft-b-s4", {}) == []
 
 
 def test_curve_table_has_a_column_per_checkpoint_and_per_100_steps():

@@ -183,22 +183,30 @@ def held_out(
     return {factor: {kinds[m]: v for m, v in by.items()} for factor, by in held.items()}
 
 
-def metric_by_step(metrics: str | Path, key: str) -> dict[int, float]:
-    """{step: value of ``key``} from a run's ``metrics.jsonl``, in step order; steps without the key
-    are skipped, and a step a resumed run wrote again keeps its last value."""
+def run_rows(work: Path, name: str, result: dict[str, Any]) -> list[dict[str, Any]]:
+    """A finished run's per-step metrics: its ``metrics.jsonl`` where the run trained in ``work``,
+    else the copy its record holds (a run restored from the store, ``carry``, has no run folder)."""
+    path = work / "ws" / "runs" / name / "metrics.jsonl"
+    if path.is_file():
+        return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return list(result.get("metrics") or [])
+
+
+def metric_by_step(rows: list[dict[str, Any]], key: str) -> dict[int, float]:
+    """{step: value of ``key``} from a run's per-step metrics (``run_rows``), in step order; steps
+    without the key are skipped, and a step a resumed run wrote again keeps its last value."""
     by_step: dict[int, float] = {}
-    for line in Path(metrics).read_text().splitlines():
-        m = json.loads(line)
+    for m in rows:
         if isinstance(m.get(key), int | float):
             by_step[int(m["step"])] = float(m[key])
     return dict(sorted(by_step.items()))
 
 
-def train_curve(metrics: str | Path, key: str, every: int = 100) -> list[float]:
+def train_curve(rows: list[dict[str, Any]], key: str, every: int = 100) -> list[float]:
     """The mean of ``key`` (``iou``: the rollouts' mean IoU, for GRPO; ``loss`` for SFT) over each
-    ``every`` steps of a run's ``metrics.jsonl`` (``metric_by_step``)."""
+    ``every`` steps of a run's per-step metrics (``metric_by_step``)."""
     bins: dict[int, list[float]] = {}
-    for step, v in metric_by_step(metrics, key).items():
+    for step, v in metric_by_step(rows, key).items():
         bins.setdefault((step - 1) // every, []).append(v)
     return [float(np.mean(bins[b])) for b in sorted(bins)]
 
@@ -207,7 +215,8 @@ def val_curve(
     work: Path, s: rp.Settings, job: rp.Job, final_eval: str, start_miou: float
 ) -> list[list[float]]:
     """[[step, driving val mIoU]]: the start (step 0), each kept checkpoint before the last step
-    (greedy evaluation on val, cached in ``evals/<run>-step<N>-val.json``) and the run's end."""
+    (greedy evaluation on val, cached in ``evals/<run>-step<N>-val.json``) and the run's end. A run
+    restored from the store has no checkpoints left: its curve is the start and the end."""
     points = [[0, start_miou]]
     for ckpt in checkpoints(work / "ws" / "runs" / job.name):
         step = int(ckpt.name.split("-")[1])
@@ -228,19 +237,21 @@ def curves(work: Path, s: rp.Settings, jobs: list[rp.Job], res: dict, start_miou
         r = res.get(job.name) or {}
         if "evals" not in r:
             continue
-        metrics = work / "ws" / "runs" / job.name / "metrics.jsonl"
         key = "iou" if job.kind == "grpo" else "loss"
         out[job.name] = {
             "kind": job.kind,
             "val": val_curve(work, s, job, r["evals"]["val"], start_miou),
-            f"{'rollout_iou' if key == 'iou' else 'loss'}_per_100": train_curve(metrics, key),
+            f"{'rollout_iou' if key == 'iou' else 'loss'}_per_100": train_curve(
+                run_rows(work, job.name, r), key
+            ),
         }
     return out
 
 
-def plot_curves(record: dict[str, Any], metrics_dir: Path, path: Path) -> Path:
-    """``gate-curve.png``: GRPO's rollout IoU and SFT's loss by step (moving average), and every
-    run's driving val mIoU at the start, its kept checkpoints and its end, against the gate's bar."""
+def plot_curves(record: dict[str, Any], rows: dict[str, list[dict[str, Any]]], path: Path) -> Path:
+    """``gate-curve.png``: GRPO's rollout IoU and SFT's loss by step (moving average of each run's
+    per-step ``rows``), and every run's driving val mIoU at the start, its kept checkpoints and its
+    end, against the gate's bar."""
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
     start = record["start_val_driving_miou"]
     bar = start + record["rule"]["min_gain"]
@@ -248,7 +259,7 @@ def plot_curves(record: dict[str, Any], metrics_dir: Path, path: Path) -> Path:
     for i, (name, c) in enumerate(record["curves"].items()):
         label, colour = name.removeprefix("gate-"), colours[i % 20]  # one colour per run in every panel
         key, ax = ("iou", axes[0]) if c["kind"] == "grpo" else ("loss", axes[1])
-        ys = metric_by_step(metrics_dir / name / "metrics.jsonl", key)
+        ys = metric_by_step(rows.get(name, []), key)
         ax.plot(list(ys), moving_average(np.array(list(ys.values())), 50), label=label, lw=1, color=colour)
         v = np.array(c["val"])
         ls = "-" if c["kind"] == "grpo" else "--"
@@ -324,10 +335,13 @@ def gate(
     candidates: tuple[dict[str, Any], ...] = CANDIDATES,
     sft_lrs: tuple[float, ...] = SFT_CANDIDATES,
     fixed: dict[str, Any] | None = None,
+    store: Path | None = None,
 ) -> int:
     """The gate's phases (module docstring); ``fixed`` (``fixed_budget``): skip the selection and
     train the gate runs at those knobs, a confirmation of an earlier gate's choice at another
-    budget or on other seeds."""
+    budget or on other seeds. With ``store`` (``carry``, as the reproduction's), the grounding stage
+    and every finished gate run are kept there and restored where their key is unchanged: what lets
+    a gate longer than a session span sessions."""
     t0 = time.perf_counter()
     work.mkdir(parents=True, exist_ok=True)
     mine = {"settings": asdict(s), "candidates": candidates, "sft_lrs": sft_lrs}
@@ -339,7 +353,7 @@ def gate(
     rp._write_json(settings_file, mine)
     truth = rp.prepare(work, s, console)[1]
     rp.grounding_manifest(work, s)
-    ground = rp.train_all(work, s, rp.grounding_jobs(s)[:1], n_jobs, console, "grounding stage")
+    ground = rp.train_all(work, s, rp.grounding_jobs(s)[:1], n_jobs, console, "grounding stage", store)
     if "error" in ground[rp.GROUNDING_RUN]:
         console.print(f"[red]the grounding stage failed: {ground[rp.GROUNDING_RUN]['error']}")
         return 1
@@ -372,10 +386,11 @@ def gate(
         },
     }
     if not select_only:
-        todo = [grpo_job(chosen, seed, s) for seed in s.seeds] + [
-            sft_job(chosen_sft, seed, s) for seed in s.seeds
+        # the shorter SFT runs first: a session that ends mid-gate has kept the most finished runs
+        todo = [sft_job(chosen_sft, seed, s) for seed in s.seeds] + [
+            grpo_job(chosen, seed, s) for seed in s.seeds
         ]
-        res = rp.train_all(work, s, todo, n_jobs, console, "gate (fresh seeds, val)")
+        res = rp.train_all(work, s, todo, n_jobs, console, "gate (fresh seeds, val)", store)
         finished, done = finished + todo, done | res
         failed = sorted(k for k, v in res.items() if "error" in v)
         if failed:
@@ -400,7 +415,9 @@ def gate(
     out.mkdir(parents=True, exist_ok=True)
     rp._write_json(out / "gate.json", record)
     (out / "gate.md").write_text(markdown(record))
-    plot_curves(record, work / "ws" / "runs", out / "gate-curve.png")
+    plot_curves(
+        record, {n: run_rows(work, n, done.get(n) or {}) for n in record["curves"]}, out / "gate-curve.png"
+    )
     console.print(markdown(record), highlight=False)
     return 0
 
@@ -526,6 +543,14 @@ def command(
     seeds: Annotated[
         str | None, typer.Option(help="the confirmation gate's seeds, a comma list, none of 0-3")
     ] = None,
+    store: Annotated[
+        Path | None,
+        typer.Option(
+            help="the grounding stage and finished gate runs kept across sessions, reused where their "
+            "key is the same (default <out>/runs, none with --quick)"
+        ),
+    ] = None,
+    keep: Annotated[bool, typer.Option(help="restore from and keep in --store (--no-keep: neither)")] = True,
 ) -> int:
     s = QUICK if quick else GATE
     cands = (CANDIDATES[:2], SFT_CANDIDATES[:1]) if quick else (CANDIDATES, SFT_CANDIDATES)
@@ -536,7 +561,8 @@ def command(
             )
         work = work or Path("workspace") / ("gate-quick" if quick else "gate")
         out = out or (work / "results" if quick else Path("pipelines") / "results" / "gate")
-        return gate(s, work, out, jobs, Console(stderr=True), select_only, *cands)
+        kept = _store(store, keep, quick, out)
+        return gate(s, work, out, jobs, Console(stderr=True), select_only, *cands, store=kept)
     if select_only:
         raise typer.BadParameter(
             "a confirmation gate has no selection to stop after", param_hint="--select-only"
@@ -549,7 +575,16 @@ def command(
         return 2
     work = work or Path("workspace") / (f"{name}-quick" if quick else name)
     out = out or (work / "results" if quick else Path("pipelines") / "results" / name)
-    return gate(s, work, out, jobs, Console(stderr=True), False, *cands, fixed=fixed)
+    kept = _store(store, keep, quick, out)
+    return gate(s, work, out, jobs, Console(stderr=True), False, *cands, fixed=fixed, store=kept)
+
+
+def _store(store: Path | None, keep: bool, quick: bool, out: Path) -> Path | None:
+    """The store a gate keeps its finished runs in: ``--store``, else ``<out>/runs`` unless quick;
+    none with ``--no-keep`` (the reproduction's defaults)."""
+    if not keep:
+        return None
+    return store if store is not None or quick else out / "runs"
 
 
 def confirmation_settings(s: rp.Settings, steps: int | None, seeds: str | None) -> tuple[rp.Settings, str]:
