@@ -534,7 +534,24 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
     again = json.loads((work / "timings.json").read_text())
     assert [t for t in again if t["phase"] == "train + evaluate"] == runs_timed
     assert "scoring " not in (tmp_path / "log2.txt").read_text()  # no scorer restarted for a scored split
+    _compute_to_reach(work, tmp_path / "reach")
     _a_clone_restores_every_run(tmp_path, store, res)
+
+
+def _compute_to_reach(work, out):
+    """`python -m pipelines.reproduce.reach` on the finished work folder (issue 31): each arm's
+    kept checkpoints evaluated on val, and the steps it needs to reach the lowest arm's end."""
+    from pipelines.reproduce import reach
+
+    assert reach.main(["--work", str(work), "--out", str(out)]) == 0
+    r = json.loads((out / "reach.json").read_text())
+    assert set(r["arms"]) == {"curriculum", "random", "online"} and r["seeds"] == [0]
+    for a in r["arms"].values():  # from the start to the run's last step, through a kept checkpoint
+        assert a["curve"][0][0] == 0 and a["curve"][-1][0] == QUICK.steps and len(a["curve"]) >= 3
+    assert r["target_val_driving_miou"] == min(a["curve"][-1][1] for a in r["arms"].values())
+    assert all(a["steps"] is not None and a["steps"] <= QUICK.steps for a in r["arms"].values())
+    assert (work / "evals" / f"curriculum-s0-step{QUICK.steps}-val.json").exists()  # cached
+    assert "Compute to reach" in (out / "reach.md").read_text()
 
 
 def _a_clone_restores_every_run(tmp_path, store, res):

@@ -220,14 +220,19 @@ def val_curve(
     points = [[0, start_miou]]
     for ckpt in checkpoints(work / "ws" / "runs" / job.name):
         step = int(ckpt.name.split("-")[1])
-        if step >= s.steps:
-            continue
-        path = work / "evals" / f"{job.name}-step{step}-val.json"
-        if not path.exists():
-            backend = load_backend(str(ckpt / "model"), batch_size=s.eval_batch)
-            rp._evaluate(backend, Workspace(work / "ws"), s, "val", path)
-        points.append([step, float(driving_iou(path)["iou"].mean())])
+        if step < s.steps:
+            points.append([step, checkpoint_val(work, s, job.name, ckpt)])
     return points + [[s.steps, float(driving_iou(final_eval)["iou"].mean())]]
+
+
+def checkpoint_val(work: Path, s: rp.Settings, name: str, ckpt: Path) -> float:
+    """Driving val mIoU of run ``name``'s kept checkpoint ``ckpt`` (``step-<N>``), by greedy
+    evaluation on val, cached in ``evals/<name>-step<N>-val.json``."""
+    path = work / "evals" / f"{name}-step{int(ckpt.name.split('-')[1])}-val.json"
+    if not path.exists():
+        backend = load_backend(str(ckpt / "model"), batch_size=s.eval_batch)
+        rp._evaluate(backend, Workspace(work / "ws"), s, "val", path)
+    return float(driving_iou(path)["iou"].mean())
 
 
 def curves(work: Path, s: rp.Settings, jobs: list[rp.Job], res: dict, start_miou: float) -> dict[str, Any]:
