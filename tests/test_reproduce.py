@@ -519,6 +519,9 @@ def test_quick_reproduction_runs_and_the_report_is_complete(tmp_path):
     )
     report2 = (cut / "report.md").read_text()
     assert "## Claim (a)" in report2 and "5 of 5 runs were reused" in report2  # grounding x 2 + the 3 arms
+    cut_line = next(ln for ln in report2.splitlines() if ln.startswith("Not run in this edition"))
+    assert "hard-only" in cut_line and "online" in cut_line and "sweeps" in cut_line
+    assert "curriculum," not in cut_line and "Not run in this edition" not in report  # the full one ran all
     assert summ["scorer"]["mean_iou"] is not None and summ["claim_b"]["curriculum_driving_miou"] is not None
     # the time of each run is recorded as it lands (a stopped invocation keeps what it finished)
     timings = json.loads((work / "timings.json").read_text())

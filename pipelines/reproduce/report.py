@@ -34,6 +34,7 @@ from pipelines.reproduce.metrics import (
     grad_var_series,
     held_out_gains,
     mean_std,
+    method_of,
     method_table,
     predictive,
     summary,
@@ -240,6 +241,7 @@ def write(
     sweeps = sweep_table(runs, settings)
     md: list[str] = []
     _intro(md, settings, truth, command, elapsed_s, n_calls, spread)
+    _not_run(md, results)
     if budget_source:  # where the budget came from and the gate's verdict (run.gate_settings)
         md.append(f"Budget: {budget_source}.\n")
     _scorer(md, settings, val, curation.get("score_temperature", 1.0))
@@ -299,7 +301,12 @@ def write(
 def _intro(
     md: list[str], settings: dict, truth: pl.DataFrame, command: str, elapsed_s: float, n_calls: int, spread
 ) -> None:
-    seeds = len(settings["seeds"])
+    seeds, main_seeds = len(settings["seeds"]), len(settings["main_seeds"])
+    seed_text = (
+        f"{seeds} seed(s)"
+        if main_seeds == seeds
+        else f"{main_seeds} seeds for the main arms (curriculum, random mixing, SFT), {seeds} for the others"
+    )
     md.append("# Miniature reproduction of the paper's claims\n")
     if settings["quick"]:
         md.append(
@@ -318,7 +325,7 @@ def _intro(
         f"{settings['batch_size'] // settings['group_size']} prompts on CODA / BDD100K (GRPO: "
         f"G = {settings['group_size']} answers each; SFT: the same prompts with their labels), AdamW, 10% "
         f"warm-up then cosine, lr {settings['lr']:g} (SFT {settings['sft_lr']:g}), KL beta {settings['beta']:g}, "
-        f"reward {settings['iou_weight']:g} x IoU + {settings['format_weight']:g} x format; {seeds} seed(s). "
+        f"reward {settings['iou_weight']:g} x IoU + {settings['format_weight']:g} x format; {seed_text}. "
         "Test numbers: greedy answers on the test splits; sweeps: val splits. ± is the standard deviation "
         "over seeds.\n"
     )
@@ -333,6 +340,21 @@ def _intro(
         + (" (one seed: no spread could be measured, so every gap counts)" if seeds == 1 else "")
         + ".\n"
     )
+
+
+def _not_run(md: list[str], results: dict[str, dict[str, Any]]) -> None:
+    """One line naming the compared methods (and the sweeps) this edition did not run (``--methods``
+    cut them), whose rows read "—" or "missing" and whose verdicts read "not measured"."""
+    ran = {method_of(name) for name in results}
+    compared = [m for m in METHOD_NAMES if m not in ("base", "grounding", "grounding-sft")]
+    missing = [m for m in compared if m not in ran]
+    if not any(name.startswith("sweep-") for name in results):
+        missing.append("the four sweeps (their default point is the curriculum run of the first seed)")
+    if missing:
+        md.append(
+            f"Not run in this edition (cut with `--methods`): {', '.join(missing)}. Their rows read "
+            '"—" or "missing" and their verdicts "not measured".\n'
+        )
 
 
 def _scorer(md: list[str], settings: dict, val: dict, temperature: float) -> None:
