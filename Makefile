@@ -49,9 +49,12 @@ bench: $(STAMP)
 	$(PY) -m bench.bench_curate_score
 	$(PY) -m bench.bench_vllm
 
-# the paper's claims on the synthetic benchmark (pipelines/reproduce/run.py); QUICK=1 for the CI-sized run
+# the paper's claims on the synthetic benchmark (pipelines/reproduce/run.py); QUICK=1 for the CI-sized run.
+# METHODS: the compared arms; the default (the main arms, 5 seeds, and the online arm) is the committed
+# edition, about 3.5 h on the 2-vCPU CPU; METHODS=all is the full edition (47 runs, about 21 h there)
+METHODS ?= main,online
 reproduce: $(STAMP)
-	$(PY) -m pipelines.reproduce $(if $(QUICK),--quick,)
+	$(PY) -m pipelines.reproduce $(if $(QUICK),--quick,--methods $(METHODS))
 
 # issue 27's gate: from base-refer's grounding checkpoint, GRPO (random mixing) and SFT must each
 # lift driving val mIoU by >= 5 points and > 3 SE (pipelines/reproduce/gate.py; QUICK=1 for the tiny run)

@@ -96,26 +96,24 @@ def collect_curves(
     work: Path, s: rp.Settings, arms: tuple[str, ...], console: Console
 ) -> dict[str, dict[int, list[list[float]]]]:
     """{arm: {seed: curve}} over the seeds for which every arm has a finished run with checkpoints
-    in ``work``; what is left out is said on ``console``."""
+    in ``work`` (only those are evaluated); what is left out is said on ``console``."""
     start = float(gate.driving_iou(work / "evals" / f"{rp.GROUNDING_RUN}-val.json")["iou"].mean())
-    seeds = sorted(set(s.seeds) | set(s.main_seeds))
-    found: dict[str, dict[int, list[list[float]]]] = {arm: {} for arm in arms}
+    usable: dict[str, set[int]] = {arm: set() for arm in arms}
     for arm in arms:
-        for seed in seeds:
+        for seed in sorted(set(s.seeds) | set(s.main_seeds)):
             name = f"{arm}-s{seed}"
             if not (work / "jobs" / f"{name}.json").exists():
                 continue
-            curve = run_curve(work, s, name, start)
-            if curve is None:
-                console.print(f"{name}: no checkpoint in {work} (restored from the store?): left out")
+            if checkpoints(work / "ws" / "runs" / name):
+                usable[arm].add(seed)
             else:
-                found[arm][seed] = curve
-    common = sorted(set.intersection(*(set(by) for by in found.values())))
+                console.print(f"{name}: no checkpoint in {work} (restored from the store?): left out")
+    common = sorted(set.intersection(*usable.values()))
     if not common:
         raise ValueError(
             f"{work}: no seed with a finished run of every arm ({', '.join(arms)}) and its checkpoints"
         )
-    return {arm: {seed: by[seed] for seed in common} for arm, by in found.items()}
+    return {arm: {seed: run_curve(work, s, f"{arm}-s{seed}", start) for seed in common} for arm in arms}
 
 
 def markdown(r: dict[str, Any], seeds: list[int]) -> str:
