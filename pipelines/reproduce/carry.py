@@ -27,6 +27,14 @@ from core.workspace import write_file_atomic
 FORMAT = 1
 
 
+def store_folder(store: Path | None, keep: bool, quick: bool, out: Path) -> Path | None:
+    """Where a command (the reproduction, the gate) keeps its finished runs: ``store`` where given,
+    else ``<out>/runs`` unless ``quick``; none with ``keep`` off (``--no-keep``)."""
+    if not keep:
+        return None
+    return store if store is not None or quick else out / "runs"
+
+
 def bundle_path(store: Path, name: str) -> Path:
     return store / f"{name}.json.gz"
 

@@ -47,6 +47,7 @@ from rich.console import Console
 from core.cli_options import job_main
 from core.models.backend import load_backend
 from core.workspace import Workspace
+from pipelines.reproduce import carry
 from pipelines.reproduce import run as rp
 from pipelines.reproduce.metrics import held_out_gains, method_of, per_sample
 from pipelines.reproduce.report import moving_average, plt
@@ -548,14 +549,8 @@ def command(
     seeds: Annotated[
         str | None, typer.Option(help="the confirmation gate's seeds, a comma list, none of 0-3")
     ] = None,
-    store: Annotated[
-        Path | None,
-        typer.Option(
-            help="the grounding stage and finished gate runs kept across sessions, reused where their "
-            "key is the same (default <out>/runs, none with --quick)"
-        ),
-    ] = None,
-    keep: Annotated[bool, typer.Option(help="restore from and keep in --store (--no-keep: neither)")] = True,
+    store: rp.StoreOption = None,
+    keep: rp.KeepOption = True,
 ) -> int:
     s = QUICK if quick else GATE
     cands = (CANDIDATES[:2], SFT_CANDIDATES[:1]) if quick else (CANDIDATES, SFT_CANDIDATES)
@@ -566,7 +561,7 @@ def command(
             )
         work = work or Path("workspace") / ("gate-quick" if quick else "gate")
         out = out or (work / "results" if quick else Path("pipelines") / "results" / "gate")
-        kept = _store(store, keep, quick, out)
+        kept = carry.store_folder(store, keep, quick, out)
         return gate(s, work, out, jobs, Console(stderr=True), select_only, *cands, store=kept)
     if select_only:
         raise typer.BadParameter(
@@ -580,16 +575,8 @@ def command(
         return 2
     work = work or Path("workspace") / (f"{name}-quick" if quick else name)
     out = out or (work / "results" if quick else Path("pipelines") / "results" / name)
-    kept = _store(store, keep, quick, out)
+    kept = carry.store_folder(store, keep, quick, out)
     return gate(s, work, out, jobs, Console(stderr=True), False, *cands, fixed=fixed, store=kept)
-
-
-def _store(store: Path | None, keep: bool, quick: bool, out: Path) -> Path | None:
-    """The store a gate keeps its finished runs in: ``--store``, else ``<out>/runs`` unless quick;
-    none with ``--no-keep`` (the reproduction's defaults)."""
-    if not keep:
-        return None
-    return store if store is not None or quick else out / "runs"
 
 
 def confirmation_settings(s: rp.Settings, steps: int | None, seeds: str | None) -> tuple[rp.Settings, str]:

@@ -50,12 +50,9 @@ def steps_to_reach(curve: list[list[float]], target: float) -> float | None:
     return None
 
 
-def run_curve(work: Path, s: rp.Settings, name: str, start: float) -> list[list[float]] | None:
-    """[[step, driving val mIoU]] of run ``name``: the start, then each kept checkpoint of its run
-    folder (``gate.checkpoint_val``); None where the run has no checkpoint in ``work``."""
-    kept = checkpoints(work / "ws" / "runs" / name)
-    if not kept:
-        return None
+def run_curve(work: Path, s: rp.Settings, name: str, start: float, kept: list[Path]) -> list[list[float]]:
+    """[[step, driving val mIoU]] of run ``name``: the start, then each of its ``kept`` checkpoints
+    (``train.checkpoint.checkpoints`` of its run folder), evaluated by ``gate.checkpoint_val``."""
     return [[0, start]] + [[int(c.name.split("-")[1]), gate.checkpoint_val(work, s, name, c)] for c in kept]
 
 
@@ -98,22 +95,26 @@ def collect_curves(
     """{arm: {seed: curve}} over the seeds for which every arm has a finished run with checkpoints
     in ``work`` (only those are evaluated); what is left out is said on ``console``."""
     start = float(gate.driving_iou(work / "evals" / f"{rp.GROUNDING_RUN}-val.json")["iou"].mean())
-    usable: dict[str, set[int]] = {arm: set() for arm in arms}
+    usable: dict[str, dict[int, list[Path]]] = {arm: {} for arm in arms}
     for arm in arms:
         for seed in sorted(set(s.seeds) | set(s.main_seeds)):
             name = f"{arm}-s{seed}"
             if not (work / "jobs" / f"{name}.json").exists():
                 continue
-            if checkpoints(work / "ws" / "runs" / name):
-                usable[arm].add(seed)
+            kept = checkpoints(work / "ws" / "runs" / name)
+            if kept:
+                usable[arm][seed] = kept
             else:
                 console.print(f"{name}: no checkpoint in {work} (restored from the store?): left out")
-    common = sorted(set.intersection(*usable.values()))
+    common = sorted(set.intersection(*(set(by) for by in usable.values())))
     if not common:
         raise ValueError(
             f"{work}: no seed with a finished run of every arm ({', '.join(arms)}) and its checkpoints"
         )
-    return {arm: {seed: run_curve(work, s, f"{arm}-s{seed}", start) for seed in common} for arm in arms}
+    return {
+        arm: {seed: run_curve(work, s, f"{arm}-s{seed}", start, usable[arm][seed]) for seed in common}
+        for arm in arms
+    }
 
 
 def markdown(r: dict[str, Any], seeds: list[int]) -> str:

@@ -757,12 +757,13 @@ def _store_run(work: Path, store: Path, job: Job, key: str | None, console: Cons
     """Keep a finished job of ``work`` in ``store`` (``carry.save``), unless ``key`` is given and
     the store already holds it under that key; a failure is one line, the run stays in ``work``."""
     try:
+        model = _kept_model(work, job)
         if key is not None:
-            kept, model = carry.read(store, job.name), _kept_model(work, job)
+            kept = carry.read(store, job.name)
             if kept is not None and kept["record"]["key"] == key:
                 if model is None or carry.model_path(store, job.name).is_dir():
                     return
-        carry.save(work, store, job.name, _kept_model(work, job))
+        carry.save(work, store, job.name, model)
     except (OSError, ValueError) as e:
         console.print(f"[red]{job.name}: not kept in {store}: {e}")
 
@@ -899,6 +900,16 @@ def reproduce(
 
 app = typer.Typer(add_completion=False, help=__doc__.splitlines()[0])
 
+# --store / --keep, of this command and of the gate's (carry.store_folder decides the default)
+StoreOption = Annotated[
+    Path | None,
+    typer.Option(
+        help="finished runs (and the grounding checkpoint) kept across sessions and clones, reused where "
+        "their key is the same (default <out>/runs, none with --quick)"
+    ),
+]
+KeepOption = Annotated[bool, typer.Option(help="restore from and keep in --store (--no-keep: neither)")]
+
 
 @app.command()
 def command(
@@ -943,14 +954,8 @@ def command(
             "method names (default: all)"
         ),
     ] = None,
-    store: Annotated[
-        Path | None,
-        typer.Option(
-            help="finished runs kept across sessions and clones, reused where their key is the same "
-            "(default <out>/runs for the full edition, none with --quick)"
-        ),
-    ] = None,
-    keep: Annotated[bool, typer.Option(help="restore from and keep in --store (--no-keep: neither)")] = True,
+    store: StoreOption = None,
+    keep: KeepOption = True,
 ) -> int:
     try:
         picked = parse_methods(methods)
@@ -978,9 +983,8 @@ def command(
         s = replace(s, base_model=base_model)
     work = work or Path("workspace") / ("reproduce-quick" if s.quick else "reproduce")
     out = out or (work / "results" if s.quick else Path("pipelines") / "results")
-    if keep and store is None and not s.quick:
-        store = out / "runs"
-    return reproduce(s, work, out, jobs, Console(stderr=True), picked, line, store if keep else None)
+    kept = carry.store_folder(store, keep, s.quick, out)
+    return reproduce(s, work, out, jobs, Console(stderr=True), picked, line, kept)
 
 
 def main(argv: list[str] | None = None) -> int:
