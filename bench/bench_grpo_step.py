@@ -8,12 +8,15 @@ shares), one torch thread, G = 8, KL beta 0.04 with a reference model, temperatu
 
     before  the fourth edition's step: 4 prompts x 8 answers, micro-batches of 16 completions, one
             generation call and one reference pass per micro-batch
-    after   the gate's step: 8 prompts x 8 answers, micro-batches of 32, one generation call and
-            one reference pass over the whole step (``rollout_batch_size`` = ``batch_size``)
+    after   the gate's step: 8 prompts x 8 answers, micro-batches of 32, one generation call over
+            the whole step (``rollout_batch_size`` = ``batch_size``) and one reference pass per
+            micro-batch, each cut to its own longest answer
 
 The breakdown wraps the functions the loop calls (``sample``: generation; ``prefix_logprobs``
 without grad: the reference; with grad: the policy forward, whose backward is the rest of the
-update; ``score_group``: the reward). Timing: the median step over steps 2..N of ``--rounds``
+update; ``score_group``: the reward). ``reference_pass`` then times the one change between the
+gate's runs and today's step on the same rollouts: the reference over the whole rollout (as the gate
+ran it) against the reference per micro-batch (as ``train.rollout.collect`` runs it now). Timing: the median step over steps 2..N of ``--rounds``
 alternating rounds (before, after, before, ...), so that load on a shared machine hits both
 alike. The ratio is prompt visits per CPU-second, after over before (one thread: CPU-seconds =
 wall seconds). bf16 autocast is left out: on this CPU (AVX-512 BF16, no AMX) a policy forward +
@@ -36,6 +39,8 @@ from pathlib import Path
 
 import torch
 
+from core.models import sampling
+from core.models.backend import load_backend
 from core.workspace import Workspace
 from pipelines.curation import convert_entries
 from pipelines.reproduce import data as repro_data
@@ -44,6 +49,7 @@ from pipelines.reproduce import run as rp
 from train import grpo
 from train import rollout as grpo_rollout
 from train.config import GRPOConfig
+from train.curriculum import from_plan
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "bench" / "results"
@@ -73,19 +79,24 @@ class Clock:
 
 @contextlib.contextmanager
 def instrumented(clock: Clock):
-    saved = {k: getattr(grpo_rollout, k) for k in ("sample", "prefix_logprobs", "score_group")}
-    grpo_rollout.sample = clock.wrap("generation", saved["sample"])
-    grpo_rollout.prefix_logprobs = clock.wrap(
-        "logprobs",
-        saved["prefix_logprobs"],
-        label=lambda a, kw: "policy forward" if torch.is_grad_enabled() else "reference",
-    )
-    grpo_rollout.score_group = clock.wrap("reward", saved["score_group"])
+    """Every call the step makes to the timed functions: the rollout module's, and the sampling
+    module's ``prefix_logprobs`` that the loss reaches through ``train.distributed``."""
+    names = {grpo_rollout: ("sample", "prefix_logprobs", "score_group"), sampling: ("prefix_logprobs",)}
+    saved = {(mod, k): getattr(mod, k) for mod, ks in names.items() for k in ks}
+    label = {"sample": "generation", "score_group": "reward"}
+    for (mod, k), fn in saved.items():
+        if k == "prefix_logprobs":
+            timed = clock.wrap(
+                k, fn, label=lambda a, kw: "policy forward" if torch.is_grad_enabled() else "reference"
+            )
+        else:
+            timed = clock.wrap(label[k], fn)
+        setattr(mod, k, timed)
     try:
         yield
     finally:
-        for k, v in saved.items():
-            setattr(grpo_rollout, k, v)
+        for (mod, k), fn in saved.items():
+            setattr(mod, k, fn)
 
 
 def data(tmp: Path) -> Path:
@@ -131,6 +142,46 @@ def run_side(model: str, plan: Path, runs: Path, name: str, steps: int) -> dict:
     }
 
 
+def reference_pass(model: str, plan: Path, rollouts: int, rounds: int) -> dict:
+    """Seconds of the reference pass on the same ``rollouts`` rollouts of the gate's step (8 prompts
+    x 8 answers, temperature 1), over the whole rollout against per micro-batch of 4 prompts, in
+    alternating rounds."""
+    cfg = GRPOConfig(model=model, plan=str(plan), group_size=8, beta=0.04, temperature=1.0, **SIDES["after"])
+    backend = load_backend(model, device="cpu", dtype="float32")
+    ref = load_backend(model, device="cpu", dtype="float32").model.eval().requires_grad_(False)
+    examples = from_plan(plan).stages[0].examples
+    batches = []
+    for i in range(rollouts):
+        prompts = examples[i * cfg.prompts_per_step : (i + 1) * cfg.prompts_per_step]
+        batch = grpo_rollout.rollout(backend, None, prompts, i, 0, cfg, contextlib.nullcontext)
+        parts = batch.split(
+            cfg.prompts_per_micro, cfg.group_size, lambda ex: grpo_rollout.processor_batch(backend, ex)
+        )
+        batches.append((batch, parts))
+
+    def timed(pieces) -> float:
+        t = time.perf_counter()
+        for p in pieces:
+            grpo_rollout.reference_logp(ref, p.inputs, p.tokens, p.mask, cfg, contextlib.nullcontext)
+        return time.perf_counter() - t
+
+    whole, micro = [], []
+    for _ in range(rounds):
+        whole.append(sum(timed([b]) for b, _ in batches))
+        micro.append(sum(timed(parts) for _, parts in batches))
+    w, m = statistics.median(whole), statistics.median(micro)
+    filled = [float(b.mask.float().mean()) for b, _ in batches]
+    return {
+        "rollouts": rollouts,
+        "rounds": rounds,
+        "whole_rollout_s": [round(x, 3) for x in whole],
+        "per_micro_batch_s": [round(x, 3) for x in micro],
+        "seconds_per_rollout": {"whole": round(w / rollouts, 3), "per_micro_batch": round(m / rollouts, 3)},
+        "ratio_whole_over_per_micro_batch": round(w / m, 2),
+        "answer_columns_filled_whole": round(statistics.mean(filled), 3),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=5)
@@ -144,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         for _ in range(a.rounds):
             for name in SIDES:
                 out[name].append(run_side(a.model, plan, Path(tmp) / "runs", name, a.steps))
+        ref = reference_pass(a.model, plan, rollouts=4, rounds=3)
     summary = {}
     for name, runs in out.items():
         steady = [s for r in runs for s in r["step_s"][1:]]
@@ -173,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
         "rounds": a.rounds,
         "sides": summary,
         "ratio_prompt_visits_per_cpu_minute": round(ratio, 2),
+        "reference_pass": ref,
         "runs": out,
     }
     RESULTS.mkdir(parents=True, exist_ok=True)
@@ -182,6 +235,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{name}: {s['step_s_median']} s a step, {s['prompt_visits_per_cpu_minute']} prompt visits / CPU-min, {s['breakdown_mean_s']}"
         )
     print(f"ratio after / before: {ratio:.2f}x")
+    print(f"reference pass, whole rollout / per micro-batch: {ref['ratio_whole_over_per_micro_batch']}x")
     return 0
 
 

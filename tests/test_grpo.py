@@ -741,6 +741,27 @@ def test_one_rollout_over_the_step_trains_like_one_per_micro_batch(refcoco_rows,
             assert ra[k] == want, (ra["step"], k, ra[k], rb[k])
 
 
+@pytest.mark.slow
+def test_one_rollout_over_the_step_runs_the_reference_per_micro_batch(refcoco_rows, tmp_path, monkeypatch):
+    # One pass over the whole rollout would run all 16 answers to the longest of them; each
+    # micro-batch's pass runs its 8 to their own longest. (That the numbers stay those of a pass per
+    # rollout is the test above: the KL it compares comes from these log-probs.)
+    import train.rollout as ro
+
+    real, passes = ro.prefix_logprobs, []
+
+    def recording(model, inputs, tokens, mask, g, **kw):
+        if not torch.is_grad_enabled():  # the reference pass
+            passes.append(mask.clone())
+        return real(model, inputs, tokens, mask, g, **kw)
+
+    monkeypatch.setattr(ro, "prefix_logprobs", recording)
+    m = write_manifest(refcoco_rows[:4], tmp_path / "m.parquet")
+    train_grpo(small(tmp_path, m, max_steps=1, rollout_batch_size=16), progress=False, log=lambda *_: None)
+    assert [p.shape[0] for p in passes] == [8, 8]  # 2 micro-batches of 2 prompts x 4 answers
+    assert all(p[:, -1].any() for p in passes)  # each cut to its own longest answer
+
+
 def test_rollout_batch_size_must_fit_the_micro_batches():
     with pytest.raises(ValueError, match="rollout_batch_size"):
         GRPOConfig(manifests=("m",), batch_size=32, micro_batch_size=16, rollout_batch_size=24)

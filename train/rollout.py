@@ -241,10 +241,7 @@ def rollout(
     stats = torch.tensor(scored, dtype=torch.float32)  # [B, G, 3]: reward, IoU, format
     ref_logp = None
     if ref_model is not None:
-        with torch.no_grad(), autocast():
-            ref_logp = prefix_logprobs(
-                ref_model, inputs, roll.tokens, roll.mask, g, temperature=cfg.temperature
-            )  # [B*G, T]
+        ref_logp = reference_logp(ref_model, inputs, roll.tokens, roll.mask, cfg, autocast)
     old_logp = sampler_logp = None
     if engine is not None:  # the sampler is never the trainer: the trainer's own log-probs (TRL's)
         sampler_logp = roll.logprobs  # [B*G, T] at the sampling temperature
@@ -271,6 +268,12 @@ def rollout(
     )
 
 
+def reference_logp(ref_model, inputs, tokens, mask, cfg, autocast) -> torch.Tensor:
+    """[B*G, T] the frozen reference's log-probs of some answers at the sampling temperature."""
+    with torch.no_grad(), autocast():
+        return prefix_logprobs(ref_model, inputs, tokens, mask, cfg.group_size, temperature=cfg.temperature)
+
+
 def set_advantages(batch: RolloutBatch, cfg: GRPOConfig) -> None:
     """Each answer's reward against its group's: (r - mean) / (std + eps), 0 without spread."""
     adv, zero = losses.group_advantages(batch.rewards.cpu(), scale=cfg.scale_rewards)  # [B, G], [B]
@@ -282,7 +285,7 @@ def collect(
     acc, backend, ref_model, prompts: list[Example], step: int, cfg, autocast, engine=None
 ) -> list[RolloutBatch]:
     """This process's share of the step's prompts, rolled out ``prompts_per_rollout`` at a time
-    (one generation call and one reference pass each) and cut into micro-batches for the loss;
+    (one generation call each), cut into micro-batches for the loss, with one reference pass each;
     ``engine``: this process's vLLM rollout engine (``rollout``)."""
     per_rank = len(prompts) // acc.num_processes
     first = acc.process_index * per_rank
@@ -299,12 +302,17 @@ def collect(
         for i in range(0, per_rank, per_roll):
             try:
                 batch = rollout(
-                    backend, ref, mine[i : i + per_roll], step, first + i, cfg, autocast, policy, engine
+                    backend, None, mine[i : i + per_roll], step, first + i, cfg, autocast, policy, engine
                 )
+                parts = batch.split(cfg.prompts_per_micro, cfg.group_size, prepare)
+                # the reference per micro-batch, each cut to its own longest answer: one pass over
+                # the whole rollout would run every row to the rollout's longest answer
+                for part in parts if ref is not None else ():
+                    part.ref_logp = reference_logp(ref, part.inputs, part.tokens, part.mask, cfg, autocast)
             except (RuntimeError, ValueError, BackendError) as e:  # e.g. NaN probabilities in multinomial
                 failure = f"step {step + 1} batch {i // per_roll + 1}: rollout failed: {_line(e)}"
                 break
-            out.extend(batch.split(cfg.prompts_per_micro, cfg.group_size, prepare))
+            out.extend(parts)
     if agree(acc, failure is not None):
         raise TrainingError(failure or f"step {step + 1}: a rollout failed on another process")
     return out
