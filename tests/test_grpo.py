@@ -762,6 +762,23 @@ def test_one_rollout_over_the_step_runs_the_reference_per_micro_batch(refcoco_ro
     assert all(p[:, -1].any() for p in passes)  # each cut to its own longest answer
 
 
+def test_the_step_time_breakdown_sees_every_part_of_a_step(refcoco_rows, tmp_path):
+    # bench_grpo_step's breakdown: a part the loop reaches by another module (the policy forward,
+    # through train.distributed) must still be timed, or the bench reports a step without it
+    from bench.bench_grpo_step import Clock, instrumented
+
+    m = write_manifest(refcoco_rows[:4], tmp_path / "m.parquet")
+    clock = Clock()
+    with instrumented(clock):
+        train_grpo(small(tmp_path, m, max_steps=1), progress=False, log=lambda *_: None)
+    assert set(clock.parts) == {"generation", "reference", "policy forward", "reward"}
+    assert all(v > 0 for v in clock.parts.values())
+    import train.rollout as ro
+    from core.models import sampling
+
+    assert ro.prefix_logprobs is sampling.prefix_logprobs is prefix_logprobs  # put back
+
+
 def test_rollout_batch_size_must_fit_the_micro_batches():
     with pytest.raises(ValueError, match="rollout_batch_size"):
         GRPOConfig(manifests=("m",), batch_size=32, micro_batch_size=16, rollout_batch_size=24)
