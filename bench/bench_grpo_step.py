@@ -109,22 +109,32 @@ def data(tmp: Path) -> Path:
     return work / "manifests" / gate.RANDOM_PLAN / "plan.json"
 
 
-def run_side(model: str, plan: Path, runs: Path, name: str, steps: int) -> dict:
-    knobs = SIDES[name]
-    cfg = GRPOConfig(
+def side_config(model: str, plan: Path, name: str, **run) -> GRPOConfig:
+    """Side ``name``'s step (G = 8, lr 5e-5, KL beta 0.04, temperature 1, float32), ``run``: where
+    and how long it trains."""
+    return GRPOConfig(
         model=model,
         plan=str(plan),
-        runs_dir=str(runs),
-        run_id=f"{name}-{time.monotonic_ns()}",
-        max_steps=steps,
         group_size=8,
         lr=5e-5,
         beta=0.04,
         temperature=1.0,
+        precision="fp32",
+        **SIDES[name],
+        **run,
+    )
+
+
+def run_side(model: str, plan: Path, runs: Path, name: str, steps: int) -> dict:
+    cfg = side_config(
+        model,
+        plan,
+        name,
+        runs_dir=str(runs),
+        run_id=f"{name}-{time.monotonic_ns()}",
+        max_steps=steps,
         checkpoint_every=10**6,
         grad_var_every=0,
-        precision="fp32",
-        **knobs,
     )
     clock = Clock()
     with instrumented(clock):
@@ -146,9 +156,8 @@ def reference_pass(model: str, plan: Path, rollouts: int, rounds: int) -> dict:
     """Seconds of the reference pass on the same ``rollouts`` rollouts of the gate's step (8 prompts
     x 8 answers, temperature 1), over the whole rollout against per micro-batch of 4 prompts, in
     alternating rounds."""
-    cfg = GRPOConfig(model=model, plan=str(plan), group_size=8, beta=0.04, temperature=1.0, **SIDES["after"])
+    cfg = side_config(model, plan, "after")
     backend = load_backend(model, device="cpu", dtype="float32")
-    ref = load_backend(model, device="cpu", dtype="float32").model.eval().requires_grad_(False)
     examples = from_plan(plan).stages[0].examples
     batches = []
     for i in range(rollouts):
@@ -158,6 +167,7 @@ def reference_pass(model: str, plan: Path, rollouts: int, rounds: int) -> dict:
             cfg.prompts_per_micro, cfg.group_size, lambda ex: grpo_rollout.processor_batch(backend, ex)
         )
         batches.append((batch, parts))
+    ref = backend.model.eval()  # the reference at step 0: the policy's own weights, as in a run
 
     def timed(pieces) -> float:
         t = time.perf_counter()
