@@ -247,3 +247,80 @@ def test_a_confirmation_gate_takes_the_records_knobs_and_fresh_seeds_only(tmp_pa
         == 2
     )
     assert not work.exists()
+
+
+def _eval_file(path, ious):
+    """An evaluation file as ``rp._evaluate`` writes it, its driving samples only."""
+    samples = [
+        {"sample_id": f"s{i}", "dataset": "coda", "split": "val", "task": "rec", "iou": x, "ok": True}
+        for i, x in enumerate(ious)
+    ]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"samples": samples}))
+    return str(path)
+
+
+def test_a_confirmation_can_choose_sfts_lr_again_on_a_seed_of_its_own(tmp_path, monkeypatch):
+    import typer
+
+    assert gate.SFT_RESELECTION_SEED not in (gate.SELECTION_SEED, *gate.GATE_SEEDS, 4, 5, 6)
+    assert gate.sft_lr_list(None, (4, 5, 6)) == ()
+    assert gate.sft_lr_list("5e-5, 2.5e-5", (4, 5, 6)) == (5e-5, 2.5e-5)
+    for text, seeds in (
+        ("5e-5", (4,)),
+        ("5e-5,5e-5", (4,)),
+        ("5e-5,-1", (4,)),
+        ("a,b", (4,)),
+        ("1,2", (4, 7)),
+    ):
+        with pytest.raises(typer.BadParameter):
+            gate.sft_lr_list(text, seeds)
+    assert gate.main(["--sft-lrs", "1e-5,2e-5", "--work", str(tmp_path / "w")]) == 2  # no --budget-from
+    assert not (tmp_path / "w").exists()
+
+    # the selection: one SFT run per lr on the selection's seed, with the confirmation's sigma; the
+    # best on driving val wins and a tie goes to the earlier lr (the incumbent, listed first)
+    trained = []
+    mious = {5e-5: 0.30, 2.5e-5: 0.32, 1.25e-5: 0.32}
+
+    def fake_train_all(work, s, jobs, n_jobs, console, title, store=None):
+        trained.extend(jobs)
+        return {
+            j.name: {
+                "evals": {"val": _eval_file(tmp_path / f"{j.name}.json", [mious[j.overrides["sft_lr"]]] * 3)}
+            }
+            for j in jobs
+        }
+
+    monkeypatch.setattr(gate.rp, "train_all", fake_train_all)
+    fixed = {"sft_lr": 5e-5, "sft_coord_sigma": 15.0, "sft_lrs": [5e-5, 2.5e-5, 1.25e-5]}
+    s = gate.confirmation_settings(gate.GATE, 2400, "4,5,6")[0]
+    chosen, rows, jobs, _ = gate.reselect_sft(tmp_path, s, 3, None, fixed, None)
+    assert chosen == {"sft_lr": 2.5e-5, "sft_coord_sigma": 15.0}
+    assert [r["val_driving_miou"] for r in rows] == pytest.approx([0.30, 0.32, 0.32])
+    assert {j.seed for j in trained} == {gate.SFT_RESELECTION_SEED} and all(j.kind == "sft" for j in trained)
+    assert all(j.overrides["sft_coord_sigma"] == 15.0 for j in jobs)
+    record = {
+        "model": "0" * 64,
+        "n_val_driving": 3,
+        "start_val_driving_miou": 0.28,
+        "rule": {"min_gain": gate.MIN_GAIN, "z": gate.Z},
+        "selection": {"from": "g.json", "grpo": [], "sft": rows, "sft_seed": gate.SFT_RESELECTION_SEED},
+        "budget": {"steps": 2400, "prompts_per_step": 8, "group_size": 8, "lr": 5e-5, "sft_lr": 2.5e-5},
+    }
+    md = gate.markdown(record)
+    assert "SFT's lr selected again at this budget" in md
+    assert md.count(f"| selection: SFT, seed {gate.SFT_RESELECTION_SEED} |") == 3
+
+
+def test_an_sft_runs_val_curve_reads_its_snapshots(tmp_path):
+    job = gate.sft_job({"sft_lr": 5e-5}, 4)
+    s = gate.confirmation_settings(gate.GATE, 2400, "4")[0]
+    run = tmp_path / "ws" / "runs" / job.name
+    for step in (600, 1200):
+        (run / "snapshots" / f"step-{step:06d}" / "model").mkdir(parents=True)
+        _eval_file(tmp_path / "evals" / f"{job.name}-step{step}-val.json", [0.3 + step / 1e5])
+    (run / "snapshots" / "step-001800.tmp").mkdir()  # a kill mid-write is no snapshot
+    end = _eval_file(tmp_path / "end.json", [0.35])
+    curve = gate.val_curve(tmp_path, s, job, end, 0.28)
+    assert curve == [[0, 0.28], [600, pytest.approx(0.306)], [1200, pytest.approx(0.312)], [2400, 0.35]]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import tomllib
+from dataclasses import replace
 
 import polars as pl
 import pyarrow as pa
@@ -23,7 +24,7 @@ from train.cli import app
 from train.curriculum import CurriculumSampler, from_examples, load_curriculum
 from train.data import DataError, from_workspace, load_manifest
 from train.losses import lr_at
-from train.sft import SFTConfig, sft_loss, train_sft
+from train.sft import SFTConfig, sft_loss, snapshots, train_sft
 
 
 def test_warmup_then_cosine_by_hand():
@@ -236,3 +237,26 @@ def test_soft_coordinate_sft_trains_base_refer_on_the_loss_it_was_built_with(sam
     assert tomllib.loads((out.parent / "config.toml").read_text())["coord_sigma"] == 15.0
     with pytest.raises(ValueError, match="writes each coordinate 0-1000 as one token"):
         coordinate_ids(load_backend("tiny").tokenizer)
+
+
+def test_sft_snapshots_hold_the_model_at_their_step_and_a_new_try_clears_old_ones(
+    sample_workspace, tiny_internvl, tmp_path
+):
+    """The gate's SFT val curve reads these: each snapshot is the model after its step, reloadable,
+    and differs from the end; a run trained again keeps none of the earlier try's."""
+    rows = from_workspace(sample_workspace, "refcoco", "train")[:4]
+    cfg = SFTConfig(
+        model=str(tiny_internvl), out=str(tmp_path / "sft"), steps=4, batch_size=4, lr=3e-3, snapshot_every=2
+    )
+    out = train_sft(rows, cfg, log=lambda *_: None)
+    kept = snapshots(tmp_path / "sft")
+    assert [p.name for p in kept] == ["step-000002"]  # none at the last step: that is model/
+    mid, end = load_backend(str(kept[0] / "model")), load_backend(str(out))
+    with torch.no_grad():
+        losses = [sft_loss(b, rows)[0].item() for b in (mid, end)]
+    assert losses[1] < losses[0]  # two more steps on the same batch fit it better
+    stale = tmp_path / "sft" / "snapshots" / "step-000003" / "model"
+    stale.mkdir(parents=True)
+    train_sft(rows, replace(cfg, snapshot_every=0), log=lambda *_: None, overwrite=True)
+    assert snapshots(tmp_path / "sft") == [] and not stale.exists()
+    assert snapshots(tmp_path / "none") == []

@@ -103,12 +103,18 @@ def sft(
             "many units wide (models that write a coordinate 0-1000 as one token, like the embedded ones)."
         ),
     ] = 0.0,
+    snapshot_every: Annotated[
+        int,
+        typer.Option(
+            help="Keep the model every N steps in snapshots/step-<N>/model/ (0: none), for a val curve."
+        ),
+    ] = 0,
     trust_remote_code: Annotated[bool, typer.Option(help="Allow the model repo's own code to run.")] = False,
     workspace: WorkspaceOpt = Path("workspace"),
 ):
     """Supervised fine-tuning on GRPO's schedule (the paper's SFT baseline): with the same --plan or
     --manifest, steps, seed and prompts per step it draws the prompts `train run` draws. Writes
-    <workspace>/runs/sft/<run-id>/ (config.toml, curriculum.json, metrics.jsonl, model/)."""
+    <workspace>/runs/sft/<run-id>/ (config.toml, curriculum.json, metrics.jsonl, snapshots/, model/)."""
     from train.sft import SFTConfig, train_sft
 
     ws = Workspace(workspace)
@@ -132,6 +138,7 @@ def sft(
             seed=seed,
             trust_remote_code=trust_remote_code,
             coord_sigma=coord_sigma,
+            snapshot_every=snapshot_every,
         )
         path = train_sft(data, cfg, log=console.print, overwrite=overwrite)
     except (CurateError, ValueError, FloatingPointError, OSError) as e:

@@ -15,8 +15,10 @@ prompts per step, rollouts used once) SFT draws exactly the prompts a GRPO run d
 labels: the same stages, dataset mix and easy weight m(t) at every step.
 
 Writes the run folder (``train sft``: ``<workspace>/runs/sft/<run_id>/``): config.toml (the
-resolved config, core/config.py), curriculum.json, metrics.jsonl, and last ``model/`` (renamed into
-place when complete: a run with ``model/`` is finished, and is not trained over unless asked).
+resolved config, core/config.py), curriculum.json, metrics.jsonl, with ``snapshot_every`` the model
+every that many steps in ``snapshots/step-<N>/model/`` (weights only, for a val curve; not a
+checkpoint to resume from), and last ``model/`` (renamed into place when complete: a run with
+``model/`` is finished, and is not trained over unless asked).
 
 Several processes (``accelerate launch``, DDP or FSDP2 by its config, train/distributed.py): every
 process draws the same batch and trains on its slice, each slice's token sum divided by the whole
@@ -69,6 +71,8 @@ class SFTConfig:
     # > 0: each coordinate token's target is a Gaussian this many units wide over the coordinate
     # tokens (soft_coordinate_nll); 0: one-hot cross-entropy on every answer token
     coord_sigma: float = 0.0
+    # > 0: the model every this many steps (before the last) in snapshots/step-<N>/model/
+    snapshot_every: int = 0
 
 
 def answer_tokens(backend, batch: list[Example], sizes) -> list[list[int]]:
@@ -167,6 +171,7 @@ def train_sft(
         call = distributed.RootForward(model, wrapped)
     if main:
         out.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(out / "snapshots", ignore_errors=True)  # an earlier, unfinished try's (no resume)
         write_file_atomic(out / "config.toml", config_toml(cfg, "resolved `train sft` config"))
         write_file_atomic(out / "curriculum.json", json.dumps(curriculum.describe(), indent=2, default=str))
     sampler = CurriculumSampler(curriculum, cfg.seed)  # GRPO's: the same seed draws the same rows
@@ -202,20 +207,39 @@ def train_sft(
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
             rate = (step + 1) / (time.perf_counter() - t0)
             log(f"step {step + 1}/{cfg.steps} loss {ema:.4f} lr {lr:.2e} {rate:.2f} steps/s")
+        if cfg.snapshot_every > 0 and (step + 1) % cfg.snapshot_every == 0 and step + 1 < cfg.steps:
+            folder = out / "snapshots" / f"step-{step + 1:06d}" / "model"
+            folder.parent.mkdir(parents=True, exist_ok=True)
+            _save_model(acc, multi, model, backend, folder)
     metrics.close()
     model.eval()
+    # only with overwrite does a model/ exist here: a finished run was refused above
+    _save_model(acc, multi, model, backend, out / "model")  # renamed last: a run with model/ is finished
+    return out / "model"
+
+
+def snapshots(run_dir: Path) -> list[Path]:
+    """A run's complete snapshots (``snapshot_every``), oldest first: ``snapshots/step-<N>/`` folders
+    holding a ``model/`` (renamed into place when whole, so a kill leaves none half-written)."""
+    root = Path(run_dir) / "snapshots"
+    found = [p for p in (root.glob("step-*") if root.is_dir() else []) if p.name[5:].isdigit()]
+    return sorted((p for p in found if (p / "model").is_dir()), key=lambda p: int(p.name[5:]))
+
+
+def _save_model(acc, multi: bool, model, backend, folder: Path) -> None:
+    """``model`` as one ordinary folder at ``folder``, written beside it and renamed into place
+    (gathered from the shards where several processes train)."""
     if multi:
-        distributed.save_full_model(acc, model, backend.processor, out / "model")  # gathered, renamed last
-        return out / "model"
-    tmp, final = out / "model.tmp", out / "model"
+        distributed.save_full_model(acc, model, backend.processor, folder)
+        return
+    tmp = folder.with_name(folder.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     model.save_pretrained(tmp, safe_serialization=True)
     backend.processor.save_pretrained(tmp)
     if model.generation_config is not None:
         model.generation_config.save_pretrained(tmp)
-    shutil.rmtree(final, ignore_errors=True)  # only with overwrite: a finished run was refused above
-    os.replace(tmp, final)  # last: a run with model/ is finished
-    return final
+    shutil.rmtree(folder, ignore_errors=True)
+    os.replace(tmp, folder)
 
 
 def _sharded_step(acc, backend, call, batch: list[Example], opt, cfg: SFTConfig, step: int, coord_ids=None):

@@ -4,6 +4,7 @@
                              [--quick] [--select-only]
     python -m pipelines.reproduce.gate --budget-from RECORD --steps N --seeds 4,5,6   # a confirmation
                              [--sft-coord-sigma 15]   # its SFT arm on soft coordinate targets
+                             [--sft-lrs 5e-5,2.5e-5,1e-4]   # SFT's lr chosen again, on seed 7
 
 From the grounding-stage checkpoint of the RefCOCO-pretrained ``base-refer`` (the paper's order:
 grounding stage on the RefCOCO family, then the driving data), GRPO with random mixing and SFT on
@@ -54,12 +55,15 @@ from pipelines.reproduce.metrics import held_out_gains, method_of, per_sample
 from pipelines.reproduce.report import moving_average, plt
 from pipelines.reproduce.verdicts import bootstrap_diff
 from train.checkpoint import checkpoints
+from train.sft import snapshots
 
 MIN_GAIN = 0.05  # driving val mIoU, a fraction: 5 points
 Z = 3.0  # standard errors the gain must exceed
 N_BOOT = 2000
 GATE_SEEDS = (1, 2, 3)
 SELECTION_SEED = 0
+# a confirmation's own SFT lr selection (--sft-lrs): a seed no gate, selection or confirmation used
+SFT_RESELECTION_SEED = 7
 RANDOM_PLAN = "random-mixing"
 # the GRPO candidates, one knob at a time from the first (the reproduction's default budget was
 # 120 steps x 4 prompts at lr 2e-4: issue 27 found its step too large and its budget too small)
@@ -218,11 +222,12 @@ def train_curve(rows: list[dict[str, Any]], key: str, every: int = 100) -> list[
 def val_curve(
     work: Path, s: rp.Settings, job: rp.Job, final_eval: str, start_miou: float
 ) -> list[list[float]]:
-    """[[step, driving val mIoU]]: the start (step 0), each kept checkpoint before the last step
-    (greedy evaluation on val, cached in ``evals/<run>-step<N>-val.json``) and the run's end. A run
-    restored from the store has no checkpoints left: its curve is the start and the end."""
+    """[[step, driving val mIoU]]: the start (step 0), each kept checkpoint (GRPO) or snapshot (SFT)
+    before the last step (greedy evaluation on val, cached in ``evals/<run>-step<N>-val.json``) and
+    the run's end. A run restored from the store has none left: its curve is the start and the end."""
     points = [[0, start_miou]]
-    for ckpt in checkpoints(work / "ws" / "runs" / job.name):
+    kept = snapshots if job.kind == "sft" else checkpoints
+    for ckpt in kept(work / "ws" / "runs" / job.name):
         step = int(ckpt.name.split("-")[1])
         if step < s.steps:
             points.append([step, checkpoint_val(work, s, job.name, ckpt)])
@@ -230,7 +235,7 @@ def val_curve(
 
 
 def checkpoint_val(work: Path, s: rp.Settings, name: str, ckpt: Path) -> float:
-    """Driving val mIoU of run ``name``'s kept checkpoint ``ckpt`` (``step-<N>``), by greedy
+    """Driving val mIoU of run ``name``'s kept checkpoint or snapshot ``ckpt`` (``step-<N>``), by greedy
     evaluation on val, cached in ``evals/<name>-step<N>-val.json``."""
     path = work / "evals" / f"{name}-step{int(ckpt.name.split('-')[1])}-val.json"
     if not path.exists():
@@ -314,15 +319,40 @@ def select(
         console.print(f"[red]{len(failed)} selection run(s) failed: {', '.join(failed)}")
         return None
 
-    def miou(job: rp.Job) -> float:
-        return float(driving_iou(res[job.name]["evals"]["val"])["iou"].mean())
-
-    grpo_rows = [{**k, "val_driving_miou": miou(j)} for j, k in zip(grpo_sel, candidates, strict=True)]
-    sft_rows = [{**k, "val_driving_miou": miou(j)} for j, k in zip(sft_sel, sft_knobs, strict=True)]
-    chosen = candidates[max(range(len(grpo_rows)), key=lambda i: (grpo_rows[i]["val_driving_miou"], -i))]
-    chosen_sft = sft_knobs[max(range(len(sft_rows)), key=lambda i: (sft_rows[i]["val_driving_miou"], -i))]
+    chosen, grpo_rows = best_on_val(res, grpo_sel, list(candidates))
+    chosen_sft, sft_rows = best_on_val(res, sft_sel, sft_knobs)
     selection = {"seed": SELECTION_SEED, "grpo": grpo_rows, "sft": sft_rows}
     return chosen, chosen_sft, selection, grpo_sel + sft_sel, dict(res)
+
+
+def best_on_val(
+    res: dict, jobs: list[rp.Job], knobs: list[dict[str, Any]]
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """(the knobs whose run has the highest driving val mIoU, a tie going to the earlier one; one
+    row per candidate: its knobs and ``val_driving_miou``)."""
+    rows = [
+        {**k, "val_driving_miou": float(driving_iou(res[j.name]["evals"]["val"])["iou"].mean())}
+        for j, k in zip(jobs, knobs, strict=True)
+    ]
+    return knobs[max(range(len(rows)), key=lambda i: (rows[i]["val_driving_miou"], -i))], rows
+
+
+def reselect_sft(
+    work: Path, s: rp.Settings, n_jobs: int, console: Console, fixed: dict[str, Any], store: Path | None
+) -> tuple[dict, list[dict], list[rp.Job], dict] | None:
+    """A confirmation's SFT lr chosen again at its own budget (``--sft-lrs``): one run per lr on
+    ``SFT_RESELECTION_SEED``, judged on val as the selection is (``best_on_val``); (the SFT knobs
+    chosen, the selection rows, the runs, their results), or None when a run failed."""
+    knobs = [{"sft_lr": lr} | sft_sigma(fixed) for lr in fixed["sft_lrs"]]
+    jobs = [sft_job(k, SFT_RESELECTION_SEED, s) for k in knobs]
+    title = f"SFT lr selection (seed {SFT_RESELECTION_SEED}, val)"
+    res = rp.train_all(work, s, jobs, n_jobs, console, title, store)
+    failed = sorted(k for k, v in res.items() if "error" in v)
+    if failed:
+        console.print(f"[red]{len(failed)} SFT selection run(s) failed: {', '.join(failed)}")
+        return None
+    chosen, rows = best_on_val(res, jobs, knobs)
+    return chosen, rows, jobs, dict(res)
 
 
 def fixed_budget(path: Path, s: rp.Settings) -> dict[str, Any]:
@@ -387,6 +417,12 @@ def gate(
         chosen = {k: fixed[k] for k in ("lr", "temperature", "beta")}
         chosen_sft = {"sft_lr": fixed["sft_lr"]} | sft_sigma(fixed)
         selection, finished, done = {"from": fixed["from"], "grpo": [], "sft": []}, [], {}
+        if fixed.get("sft_lrs"):  # but SFT's lr chosen again at this budget, on a seed of its own
+            picked = reselect_sft(work, s, n_jobs, console, fixed, store)
+            if picked is None:
+                return 1
+            chosen_sft, rows, finished, done = picked
+            selection |= {"sft": rows, "sft_seed": SFT_RESELECTION_SEED}
     record: dict[str, Any] = {
         "model": load_backend(s.base_model).fingerprint,
         "start_val_driving_miou": start_miou,
@@ -453,7 +489,12 @@ def markdown(r: dict[str, Any]) -> str:
     ]
     if r["selection"].get("from"):
         lines += [
-            f"A confirmation gate: the knobs of `{r['selection']['from']}`, no selection of its own.",
+            f"A confirmation gate: the knobs of `{r['selection']['from']}`"
+            + (
+                ", SFT's lr selected again at this budget."
+                if r["selection"]["sft"]
+                else ", no selection of its own."
+            ),
             "",
         ]
     lines += [
@@ -468,7 +509,8 @@ def markdown(r: dict[str, Any]) -> str:
         )
     for row in r["selection"]["sft"]:
         lines.append(
-            f"| selection: SFT, seed 0 | {row['sft_lr']:g} | | | {_pct(row['val_driving_miou'])} | "
+            f"| selection: SFT, seed {r['selection'].get('sft_seed', SELECTION_SEED)} | {row['sft_lr']:g} | | | "
+            f"{_pct(row['val_driving_miou'])} | "
             f"{_pct(row['val_driving_miou'] - r['start_val_driving_miou'])} | | |"
         )
     sigma = b.get("sft_coord_sigma") or 0.0
@@ -569,15 +611,22 @@ def command(
             "--coord-sigma; 0: the record's plain SFT)"
         ),
     ] = 0.0,
+    sft_lrs: Annotated[
+        str | None,
+        typer.Option(
+            help=f"a confirmation gate's SFT lr chosen again at its budget: a comma list, one run each on "
+            f"seed {SFT_RESELECTION_SEED}, the best on val trains the gate's SFT arm"
+        ),
+    ] = None,
     store: rp.StoreOption = None,
     keep: rp.KeepOption = True,
 ) -> int:
     s = QUICK if quick else GATE
     cands = (CANDIDATES[:2], SFT_CANDIDATES[:1]) if quick else (CANDIDATES, SFT_CANDIDATES)
     if budget_from is None:
-        if steps is not None or seeds is not None or sft_coord_sigma:
+        if steps is not None or seeds is not None or sft_coord_sigma or sft_lrs is not None:
             raise typer.BadParameter(
-                "--steps, --seeds and --sft-coord-sigma belong to a confirmation gate",
+                "--steps, --seeds, --sft-coord-sigma and --sft-lrs belong to a confirmation gate",
                 param_hint="--budget-from",
             )
         work = work or Path("workspace") / ("gate-quick" if quick else "gate")
@@ -593,12 +642,14 @@ def command(
             f"{sft_coord_sigma:g}: 0 or a width in coordinate units", param_hint="--sft-coord-sigma"
         )
     s, name = confirmation_settings(s, steps, seeds)
+    lrs = sft_lr_list(sft_lrs, s.seeds)
     try:
         fixed = fixed_budget(budget_from, s) | sft_sigma({"sft_coord_sigma": sft_coord_sigma})
     except ValueError as e:
         Console(stderr=True).print(f"[red]{e}", highlight=False)
         return 2
-    name += f"-sigma{sft_coord_sigma:g}" if sft_coord_sigma else ""
+    fixed |= {"sft_lrs": list(lrs)} if lrs else {}
+    name += (f"-sigma{sft_coord_sigma:g}" if sft_coord_sigma else "") + ("-sftlr" if lrs else "")
     work = work or Path("workspace") / (f"{name}-quick" if quick else name)
     out = out or (work / "results" if quick else Path("pipelines") / "results" / name)
     kept = carry.store_folder(store, keep, quick, out)
@@ -624,6 +675,29 @@ def confirmation_settings(s: rp.Settings, steps: int | None, seeds: str | None) 
             param_hint="--seeds",
         )
     return replace(s, steps=steps, seeds=picked), f"gate-confirm-{steps}"
+
+
+def sft_lr_list(text: str | None, seeds: tuple[int, ...]) -> tuple[float, ...]:
+    """``--sft-lrs`` as learning rates (() where not given); a typer.BadParameter where one is not
+    a positive number, fewer than two are given, or the gate's seeds hold the selection's seed."""
+    if text is None:
+        return ()
+    try:
+        lrs = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise typer.BadParameter(
+            f"{text!r}: a comma list of learning rates", param_hint="--sft-lrs"
+        ) from None
+    if len(lrs) < 2 or len(set(lrs)) < len(lrs) or min(lrs) <= 0:
+        raise typer.BadParameter(
+            f"{text!r}: two or more different positive learning rates", param_hint="--sft-lrs"
+        )
+    if SFT_RESELECTION_SEED in seeds:
+        raise typer.BadParameter(
+            f"seed {SFT_RESELECTION_SEED} is the SFT selection's: the gate's seeds must not hold it",
+            param_hint="--seeds",
+        )
+    return lrs
 
 
 def main(argv: list[str] | None = None) -> int:

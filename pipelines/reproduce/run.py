@@ -690,6 +690,7 @@ def run_job(job: Job, s: Settings, work: Path, key: str | None = None) -> dict[s
                 lr=job.overrides.get("sft_lr", s.sft_lr),
                 seed=job.seed,
                 coord_sigma=job.overrides.get("sft_coord_sigma", s.sft_coord_sigma),
+                snapshot_every=max(1, steps // 4),  # GRPO's checkpoints' cadence: the gate's val curves
             )
             model_dir = train_sft(schedule, cfg, log=log, overwrite=True)  # a rerun trains the job again
         else:
