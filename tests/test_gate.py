@@ -320,7 +320,7 @@ def test_an_sft_runs_val_curve_reads_its_snapshots(tmp_path):
     for step in (600, 1200):
         (run / "snapshots" / f"step-{step:06d}" / "model").mkdir(parents=True)
         _eval_file(tmp_path / "evals" / f"{job.name}-step{step}-val.json", [0.3 + step / 1e5])
-    (run / "snapshots" / "step-001800.tmp").mkdir()  # a kill mid-write is no snapshot
+    (run / "snapshots" / "step-001800" / "model.tmp").mkdir(parents=True)  # killed mid-write: none
     end = _eval_file(tmp_path / "end.json", [0.35])
     curve = gate.val_curve(tmp_path, s, job, end, 0.28)
     assert curve == [[0, 0.28], [600, pytest.approx(0.306)], [1200, pytest.approx(0.312)], [2400, 0.35]]

@@ -260,3 +260,5 @@ def test_sft_snapshots_hold_the_model_at_their_step_and_a_new_try_clears_old_one
     train_sft(rows, replace(cfg, snapshot_every=0), log=lambda *_: None, overwrite=True)
     assert snapshots(tmp_path / "sft") == [] and not stale.exists()
     assert snapshots(tmp_path / "none") == []
+    with pytest.raises(ValueError, match="snapshot_every -1"):
+        train_sft(rows, replace(cfg, snapshot_every=-1), backend=end, overwrite=True)

@@ -159,6 +159,8 @@ def train_sft(
         raise ValueError("train sft needs a transformers model (not the fake backend)")
     if cfg.coord_sigma < 0:
         raise ValueError(f"coord_sigma {cfg.coord_sigma}: 0 (one-hot) or a width in coordinate units")
+    if cfg.snapshot_every < 0:
+        raise ValueError(f"snapshot_every {cfg.snapshot_every}: 0 (none) or a number of steps")
     coord_ids = coordinate_ids(backend.tokenizer) if cfg.coord_sigma > 0 else None
     model = backend.model
     model.train()
