@@ -88,6 +88,8 @@ def test_quick_gate_writes_the_record_the_issue_names(tmp_path, capsys):
         assert c["val"][0] == [0, rec["start_val_driving_miou"]] and c["val"][-1][0] == rec["budget"]["steps"]
         if c["kind"] == "grpo":  # its kept checkpoint before the end is evaluated too
             assert len(c["val"]) == 3 and 0 < c["val"][1][0] < rec["budget"]["steps"]
+        else:  # an SFT run keeps a snapshot each quarter (here each of its 4 steps): all evaluated
+            assert [p[0] for p in c["val"]] == [0, 1, 2, 3, rec["budget"]["steps"]]
     first = rec["curves"][gate.grpo_job(gate.CANDIDATES[0], gate.SELECTION_SEED).name]
     assert first["val"][-1][1] == rec["selection"]["grpo"][0]["val_driving_miou"]
     assert "Curves (`gate-curve.png`)" in md
