@@ -11,6 +11,7 @@ import json
 import os
 import random
 import shutil
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -52,13 +53,16 @@ def set_rng_state(d: dict) -> None:
 
 def checkpoints(run_dir: Path) -> list[Path]:
     """Complete checkpoints, oldest first (a folder is complete once its state file exists)."""
-    root = run_dir / "checkpoints"
+    return step_folders(run_dir / "checkpoints", lambda p: p.is_dir() and (p / STATE).is_file())
+
+
+def step_folders(root: Path, complete: Callable[[Path], bool]) -> list[Path]:
+    """The ``step-<N>`` folders under ``root`` that ``complete`` accepts, oldest first (none where
+    ``root`` is missing): a run's checkpoints, or ``train sft``'s snapshots."""
     # exactly step-<digits>: a step-N.tmp folder left by a kill between its state file and the
     # rename is not a checkpoint (and its name does not parse as a step)
     found = [
-        p
-        for p in (root.glob("step-*") if root.is_dir() else [])
-        if p.name[5:].isdigit() and p.is_dir() and (p / STATE).is_file()
+        p for p in (root.glob("step-*") if root.is_dir() else []) if p.name[5:].isdigit() and complete(p)
     ]
     return sorted(found, key=lambda p: int(p.name.split("-")[1]))
 

@@ -49,7 +49,7 @@ from core.models.tinymodel import COORD_TOKENS
 from core.samples import requests_for
 from core.workspace import write_file_atomic
 from train import distributed
-from train.checkpoint import seed_everything
+from train.checkpoint import seed_everything, step_folders
 from train.curriculum import Curriculum, CurriculumSampler, from_examples
 from train.data import Example
 from train.losses import lr_at, soft_coordinate_nll
@@ -223,9 +223,7 @@ def train_sft(
 def snapshots(run_dir: Path) -> list[Path]:
     """A run's complete snapshots (``snapshot_every``), oldest first: ``snapshots/step-<N>/`` folders
     holding a ``model/`` (renamed into place when whole, so a kill leaves none half-written)."""
-    root = Path(run_dir) / "snapshots"
-    found = [p for p in (root.glob("step-*") if root.is_dir() else []) if p.name[5:].isdigit()]
-    return sorted((p for p in found if (p / "model").is_dir()), key=lambda p: int(p.name[5:]))
+    return step_folders(Path(run_dir) / "snapshots", lambda p: (p / "model").is_dir())
 
 
 def _save_model(acc, multi: bool, model, backend, folder: Path) -> None:
