@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import polars as pl
 import pytest
 
-from pipelines.reproduce import gate
+from pipelines.reproduce import fit, gate
 from pipelines.reproduce.data import HELD_OUT
 
 
@@ -99,6 +100,24 @@ def test_quick_gate_writes_the_record_the_issue_names(tmp_path, capsys):
         assert set(arms) == {"grpo", "sft"}
         assert sum(arms["grpo"][side][2] for side in ("unseen", "seen")) == rec["n_val_driving"]
     assert "Gain by held-out factor" in md
+    # does each arm learn its train prompts or the task (pipelines/reproduce/fit.py)
+    fit_argv = ["--gate", str(tmp_path / "out" / "gate.json"), "--work", str(tmp_path / "w")]
+    assert fit.main(fit_argv) == 0
+    f = json.loads((tmp_path / "out" / "fit.json").read_text())
+    pool = pl.read_parquet(tmp_path / "w" / "manifests" / gate.RANDOM_PLAN / "stage1.parquet")
+    assert f["n_train_driving"] == pool.height  # every sample random mixing draws from
+    assert f["n_val_driving"] == rec["n_val_driving"] and f["model"] == rec["model"]
+    for kind in ("grpo", "sft"):
+        a = f["arms"][kind]
+        assert a["seeds"] == len(gate.QUICK.seeds) and isinstance(a["learns_prompts_beyond_task"], bool)
+        assert a["val_gain"] == pytest.approx(rec["arms"][kind]["gain"])  # the gate's own val gain
+        assert a["train_gain"] == pytest.approx(a["train_driving_miou"] - f["start_train_driving_miou"])
+    cached = sorted((tmp_path / "w" / "evals").glob("*-train.json"))
+    assert len(cached) == 1 + 2 * len(gate.QUICK.seeds)  # the start and each arm's runs
+    stamps = [p.stat().st_mtime_ns for p in cached]
+    assert fit.main(fit_argv) == 0 and [p.stat().st_mtime_ns for p in cached] == stamps  # not again
+    assert "| SFT |" in (tmp_path / "out" / "fit.md").read_text()
+    assert (tmp_path / "out" / "fit.png").stat().st_size > 5_000
     # a confirmation gate: the knobs this record chose, at another budget, on fresh seeds
     argv = ["--quick", "--budget-from", str(tmp_path / "out" / "gate.json"), "--steps", "2", "--seeds", "5"]
     rc = gate.main([*argv, "--work", str(tmp_path / "c"), "--out", str(tmp_path / "c-out"), "--jobs", "1"])
@@ -120,6 +139,9 @@ def test_quick_gate_writes_the_record_the_issue_names(tmp_path, capsys):
     # nothing trained again: no run wrote metrics, the grounding folder holds its restored model only
     assert not list((tmp_path / "k2" / "ws" / "runs").rglob("metrics.jsonl"))
     again = json.loads((tmp_path / "k2-out" / "gate.json").read_text())
+    capsys.readouterr()  # a restored gate has no models to judge its fit on: said in one line
+    assert fit.main(["--gate", str(tmp_path / "k2-out" / "gate.json"), "--work", str(tmp_path / "k2")]) == 1
+    assert "nogatearmhasitsmodelshere" in "".join(capsys.readouterr().err.split())
     first = json.loads((tmp_path / "k1-out" / "gate.json").read_text())
     assert again["arms"] == first["arms"]
     assert again["start_val_driving_miou"] == first["start_val_driving_miou"]

@@ -120,6 +120,9 @@ TEST_SETS = (
     ("bdd100k", "test"),
 )
 VAL_SETS = (("refcoco", "val"), ("coda", "val"), ("bdd100k", "val"))
+# what ``_evaluate`` evaluates on; "train": the driving train samples, random mixing's pool
+# (``pipelines.reproduce.fit``: does an arm learn its prompts or the task?)
+EVAL_SETS = {"test": TEST_SETS, "val": VAL_SETS, "train": tuple((d, "train") for d in DRIVING)}
 
 
 @dataclass(frozen=True)
@@ -585,8 +588,9 @@ def _start(work: Path, s: Settings, job: Job) -> str:
 
 
 def _evaluate(backend, ws: Workspace, s: Settings, which: str, path: Path):
-    """Greedy evaluation of ``backend`` on the test or val sets, written to ``path``."""
-    examples = samples_of(ws, TEST_SETS if which == "test" else VAL_SETS)
+    """Greedy evaluation of ``backend`` on the test, val or driving train sets (``EVAL_SETS``),
+    written to ``path``."""
+    examples = samples_of(ws, EVAL_SETS[which])
     res = evaluate(
         backend,
         examples,
