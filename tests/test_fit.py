@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+import typer
 
 from pipelines.reproduce import fit, gate
 
@@ -58,3 +59,21 @@ def test_arm_runs_are_the_gates_own_run_names():
     assert arms["sft"] == [gate.sft_job(sft, seed).name for seed in (4, 5)]
     plain = fit.arm_runs({"budget": record["budget"] | {"sft_coord_sigma": 0.0}}, [4])["sft"]
     assert plain == [gate.sft_job({"sft_lr": 1e-4}, 4).name]  # plain SFT keeps its old names
+
+
+def test_pool_curve_reads_the_gain_per_doubling_and_the_pool_the_bar_needs():
+    points = [{"n_train": n, "val_gain": g} for n, g in ((500, 0.02), (1000, 0.03), (2000, 0.04))]
+    c = fit.pool_curve(points)
+    assert c["gain_per_doubling"] == pytest.approx(0.01)
+    assert c["pool_for_min_gain"] == pytest.approx(4000) and c["extrapolated"]
+    inside = fit.pool_curve([{"n_train": n, "val_gain": g} for n, g in ((500, 0.04), (1000, 0.06))])
+    assert inside["pool_for_min_gain"] == pytest.approx(707.1, abs=0.1) and not inside["extrapolated"]
+    flat = fit.pool_curve([{"n_train": n, "val_gain": g} for n, g in ((500, 0.04), (1000, 0.035))])
+    assert flat["pool_for_min_gain"] is None and not flat["extrapolated"]
+
+
+def test_pools_are_fractions_of_the_pool_in_one_line_else():
+    assert fit.fraction_list(None) == () and fit.fraction_list("0.5, 0.25,0.5") == (0.25, 0.5)
+    for bad in ("0.5,x", "1", "0", "", "0.5,1.5"):
+        with pytest.raises(typer.BadParameter):
+            fit.fraction_list(bad)

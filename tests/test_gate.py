@@ -9,6 +9,7 @@ import polars as pl
 import pytest
 
 from pipelines.reproduce import fit, gate
+from pipelines.reproduce import run as rp
 from pipelines.reproduce.data import HELD_OUT
 
 
@@ -118,6 +119,22 @@ def test_quick_gate_writes_the_record_the_issue_names(tmp_path, capsys):
     assert fit.main(fit_argv) == 0 and [p.stat().st_mtime_ns for p in cached] == stamps  # not again
     assert "| SFT |" in (tmp_path / "out" / "fit.md").read_text()
     assert (tmp_path / "out" / "fit.png").stat().st_size > 5_000
+    # and SFT trained again on half the pool: the share of each dataset, drawn once, nested in a
+    # smaller share, the full pool's run of that seed as the last point
+    assert fit.main([*fit_argv, "--pools", "0.5", "--jobs", "1"]) == 0
+    half = pl.read_parquet(tmp_path / "w" / "manifests" / fit.pool_plan(0.5) / "stage1.parquet")
+    by = {d: n for d, n in pool.group_by("dataset").len().iter_rows()}
+    assert {d: n for d, n in half.group_by("dataset").len().iter_rows()} == {
+        d: round(n / 2) for d, n in by.items()
+    }
+    rp.untiered_manifest(tmp_path / "w", "quarter", rp.DRIVING, "coda", 4, "test", fraction=0.25)
+    quarter = pl.read_parquet(tmp_path / "w" / "manifests" / "quarter" / "stage1.parquet")
+    assert set(quarter["sample_id"]) < set(half["sample_id"]) < set(pool["sample_id"])
+    f = json.loads((tmp_path / "out" / "fit.json").read_text())
+    assert [q["n_train"] for q in f["pools"]["points"]] == [half.height, pool.height]
+    assert f["pools"]["seed"] == gate.QUICK.seeds[0] and "arms" in f  # the fit is kept beside it
+    assert f["pools"]["points"][-1]["val_gain"] == pytest.approx(rec["arms"]["sft"]["gain"])
+    assert "SFT's val gain by the size of its train pool" in (tmp_path / "out" / "fit.md").read_text()
     # a confirmation gate: the knobs this record chose, at another budget, on fresh seeds
     argv = ["--quick", "--budget-from", str(tmp_path / "out" / "gate.json"), "--steps", "2", "--seeds", "5"]
     rc = gate.main([*argv, "--work", str(tmp_path / "c"), "--out", str(tmp_path / "c-out"), "--jobs", "1"])

@@ -17,6 +17,13 @@ arm's **train gain** beside its **val gain**, both by the gate's ``paired_gain``
 - otherwise it gains on new samples about what it gains on the ones it trained on: more of the same
   data is not the lever that would lift it.
 
+With ``--pools 0.25,0.5`` it also asks how much data the SFT arm would need: the arm's SFT run of
+one seed (``--pool-seed``, default the gate's first) trained again, at the same budget, on each
+fraction of the pool (each dataset's samples drawn with ``rp.POOL_SEED``), evaluated on val; the
+val gain against log2 of the pool's size, with the full pool's run of that seed, fitted by least
+squares (``pool_curve``), gives the gain per doubling and the pool size where the line reaches the
+gate's ``MIN_GAIN`` (beyond the pool: an extrapolation, said so).
+
 Writes ``fit.json``, ``fit.md`` and ``fit.png`` beside the gate record. An arm restored from a store
 has no model in the work folder: it is listed as skipped, with why.
 """
@@ -26,10 +33,12 @@ from __future__ import annotations
 import json
 import math
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
+import polars as pl
 import typer
 from rich.console import Console
 
@@ -37,7 +46,17 @@ from core.cli_options import job_main
 from core.models.backend import load_backend
 from core.workspace import Workspace, write_file_atomic
 from pipelines.reproduce import run as rp
-from pipelines.reproduce.gate import Z, _stack, candidate_name, driving_iou, paired_gain, sft_sigma
+from pipelines.reproduce.gate import (
+    MIN_GAIN,
+    RANDOM_PLAN,
+    Z,
+    _stack,
+    candidate_name,
+    driving_iou,
+    paired_gain,
+    sft_job,
+    sft_sigma,
+)
 from pipelines.reproduce.report import plt
 
 START = "start"
@@ -63,15 +82,83 @@ def verdict(
     }
 
 
-def arm_runs(record: dict[str, Any], seeds: list[int]) -> dict[str, list[str]]:
-    """{"grpo" | "sft": the run names of that gate arm}: the budget's knobs on each of ``seeds``, named
-    as ``gate.grpo_job`` and ``gate.sft_job`` name them."""
+def arm_knobs(record: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """{"grpo" | "sft": the knobs that gate arm trained with}, from the record's budget."""
     b = record["budget"]
-    knobs = {
+    return {
         "grpo": {k: b[k] for k in ("lr", "temperature", "beta")},
         "sft": {"sft_lr": b["sft_lr"]} | sft_sigma(b),
     }
-    return {kind: [candidate_name(kind, k, seed) for seed in seeds] for kind, k in knobs.items()}
+
+
+def arm_runs(record: dict[str, Any], seeds: list[int]) -> dict[str, list[str]]:
+    """{"grpo" | "sft": the run names of that gate arm}: the budget's knobs on each of ``seeds``, named
+    as ``gate.grpo_job`` and ``gate.sft_job`` name them."""
+    return {kind: [candidate_name(kind, k, seed) for seed in seeds] for kind, k in arm_knobs(record).items()}
+
+
+def pool_plan(fraction: float) -> str:
+    return f"{RANDOM_PLAN}-pool{fraction:g}"
+
+
+def pool_jobs(
+    record: dict[str, Any], s: rp.Settings, fractions: tuple[float, ...], seed: int
+) -> list[rp.Job]:
+    """The gate's SFT run of ``seed`` on each fraction of the pool (``pool_plan``): its knobs, its
+    seed, another manifest, a name of its own."""
+    job = sft_job(arm_knobs(record)["sft"], seed, s)
+    return [replace(job, name=f"{job.name}-pool{f:g}", plan=pool_plan(f)) for f in fractions]
+
+
+def pool_curve(points: list[dict[str, Any]]) -> dict[str, Any]:
+    """Least squares of val gain on log2(pool size) over ``points`` (``n_train``, ``val_gain``): the
+    gain per doubling of the pool and the pool size where the line reaches ``MIN_GAIN`` (None where
+    the gain does not grow with the pool), and whether that size lies beyond the largest pool."""
+    x = np.log2([p["n_train"] for p in points])
+    y = np.array([p["val_gain"] for p in points])
+    slope, intercept = np.polyfit(x, y, 1)
+    need = float(2 ** ((MIN_GAIN - intercept) / slope)) if slope > 0 else None
+    return {
+        "gain_per_doubling": float(slope),
+        "intercept": float(intercept),
+        "pool_for_min_gain": need,
+        "extrapolated": need is not None and need > max(p["n_train"] for p in points),
+    }
+
+
+def pool_gains(
+    work: Path,
+    s: rp.Settings,
+    record: dict[str, Any],
+    fractions: tuple[float, ...],
+    seed: int,
+    n_jobs: int,
+    console: Console,
+    store: Path | None,
+) -> dict[str, Any] | None:
+    """The SFT arm's val gain by pool size (module docstring), or None where a run failed (said on
+    ``console``) or the full pool's run of ``seed`` has no val evaluation in ``work``."""
+    full = candidate_name("sft", arm_knobs(record)["sft"], seed)
+    if not (work / "evals" / f"{full}-val.json").is_file():
+        console.print(f"[red]{work}: no val evaluation of {full} (is seed {seed} one of the gate's?)")
+        return None
+    for f in fractions:
+        note = f"none: random mixing over {f:g} of every dataset's driving train samples"
+        rp.untiered_manifest(work, pool_plan(f), rp.DRIVING, "coda", s.steps, note, fraction=f)
+    jobs = pool_jobs(record, s, fractions, seed)
+    res = rp.train_all(work, s, jobs, n_jobs, console, f"SFT on part of the pool (seed {seed}, val)", store)
+    failed = sorted(k for k, v in res.items() if "error" in v)
+    if failed:
+        console.print(f"[red]{len(failed)} pool run(s) failed: {', '.join(failed)}")
+        return None
+    start = driving_iou(work / "evals" / "start-val.json")
+    evals = [(f, res[j.name]["evals"]["val"], j.plan) for f, j in zip(fractions, jobs, strict=True)]
+    points = []
+    for f, path, plan in [*evals, (1.0, str(work / "evals" / f"{full}-val.json"), RANDOM_PLAN)]:
+        gain, se = paired_gain(start["iou"].to_numpy(), _stack(start, [path]))
+        n = pl.scan_parquet(work / "manifests" / plan / "*.parquet").select(pl.len()).collect().item()
+        points.append({"fraction": f, "n_train": n, "val_gain": gain, "se": se, "run": Path(path).stem})
+    return {"seed": seed, "points": sorted(points, key=lambda p: p["n_train"])} | pool_curve(points)
 
 
 def train_eval(work: Path, s: rp.Settings, name: str, model: Path) -> str:
@@ -84,17 +171,20 @@ def train_eval(work: Path, s: rp.Settings, name: str, model: Path) -> str:
     return str(path)
 
 
-def fit(work: Path, gate_record: Path, console: Console) -> dict[str, Any] | None:
+def gate_settings(work: Path) -> rp.Settings:
+    """The Settings the gate trained in ``work`` with (its ``gate-settings.json``)."""
+    return rp.settings_from_record(json.loads((work / "gate-settings.json").read_text())["settings"])
+
+
+def fit(work: Path, gate_record: Path) -> dict[str, Any] | None:
     """The fit record of the gate at ``gate_record`` trained in ``work`` (module docstring), or None
-    where no arm has its models there (said on ``console``)."""
+    where no arm has its models there."""
     record = json.loads(Path(gate_record).read_text())
-    settings = json.loads((work / "gate-settings.json").read_text())["settings"]
-    s = rp.Settings(**settings)
+    s = gate_settings(work)
     runs = work / "ws" / "runs"
     arms = arm_runs(record, list(s.seeds))
     missing = {k: [n for n in names if not (runs / n / "model").is_dir()] for k, names in arms.items()}
     if all(missing.values()):
-        console.print(f"[red]{work}: no gate arm has its models here (restored from a store?)")
         return None
     start_train = driving_iou(train_eval(work, s, START, rp.grounding_model(work)))
     start_val = driving_iou(work / "evals" / "start-val.json")
@@ -129,10 +219,19 @@ def _pts(x: float) -> str:
 
 
 def markdown(r: dict[str, Any]) -> str:
+    lines = [f"Fit of `{r['gate']}` (model {r['model'][:12]})", ""]
+    if "arms" in r:
+        lines += fit_table(r)
+    if "pools" in r:
+        lines += ["", *pool_table(r["pools"])] if "arms" in r else pool_table(r["pools"])
+    return "\n".join(lines) + "\n"
+
+
+def fit_table(r: dict[str, Any]) -> list[str]:
     lines = [
-        f"Fit of `{r['gate']}`: each arm's gain on the driving train samples it trained on "
-        f"({r['n_train_driving']}) beside its gain on driving val ({r['n_val_driving']}), greedy, points; "
-        f"it learns its prompts beyond the task when the gap is > {r['rule']['z']:g} SE",
+        f"Each arm's gain on the driving train samples it trained on ({r['n_train_driving']}) beside its "
+        f"gain on driving val ({r['n_val_driving']}), greedy, points; it learns its prompts beyond the "
+        f"task when the gap is > {r['rule']['z']:g} SE",
         "",
         "| arm | seeds | train mIoU | train gain | SE | val mIoU | val gain | SE | gap | SE | beyond the task |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
@@ -149,27 +248,87 @@ def markdown(r: dict[str, Any]) -> str:
             f"{100 * a['val_se']:.1f} | {_pts(a['gap'])} | {100 * a['gap_se']:.1f} | "
             f"{'yes' if a['learns_prompts_beyond_task'] else 'no'} |"
         )
-    return "\n".join(lines) + "\n"
+    return lines
+
+
+def pool_table(p: dict[str, Any]) -> list[str]:
+    need = p["pool_for_min_gain"]
+    said = (
+        "the gain does not grow with the pool"
+        if need is None
+        else f"the line reaches {100 * MIN_GAIN:.0f} points at a pool of {need:,.0f} samples"
+        + (" (an extrapolation beyond the pool)" if p["extrapolated"] else "")
+    )
+    lines = [
+        f"SFT's val gain by the size of its train pool (seed {p['seed']}, the same budget; points, SE over "
+        f"the val samples): {_pts(p['gain_per_doubling'])} per doubling; {said}",
+        "",
+        "| share of the pool | samples | val gain | SE |",
+        "| ---: | ---: | ---: | ---: |",
+    ]
+    for q in p["points"]:
+        lines.append(
+            f"| {q['fraction']:g} | {q['n_train']:,} | {_pts(q['val_gain'])} | {100 * q['se']:.1f} |"
+        )
+    return lines
 
 
 def plot(r: dict[str, Any], path: Path) -> Path:
-    """``fit.png``: each evaluated arm's train and val gain, with ±1 SE."""
-    arms = {k: a for k, a in r["arms"].items() if "skipped" not in a}
-    fig, ax = plt.subplots(figsize=(5, 3.5))
-    x = np.arange(len(arms))
-    for i, (side, colour) in enumerate((("train", "tab:blue"), ("val", "tab:orange"))):
-        ys = [100 * a[f"{side}_gain"] for a in arms.values()]
-        es = [100 * a[f"{side}_se"] for a in arms.values()]
-        ax.bar(x + (i - 0.5) * 0.38, ys, 0.38, yerr=es, capsize=3, color=colour, label=f"{side} (driving)")
-    ax.set_xticks(x, [k.upper() for k in arms])
-    ax.axhline(0, color="k", lw=0.8)
-    ax.set_ylabel("gain over the start, mIoU points")
-    ax.set_title("Gain on the samples trained on, and on new ones", fontsize=9)
-    ax.legend(fontsize=8)
+    """``fit.png``: each evaluated arm's train and val gain, with ±1 SE; and SFT's val gain by pool
+    size with its fitted line, where the record has them."""
+    arms = {k: a for k, a in (r.get("arms") or {}).items() if "skipped" not in a}
+    panels = [n for n, there in (("fit", arms), ("pools", "pools" in r)) if there]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.5), squeeze=False)
+    ax = dict(zip(panels, axes[0], strict=True))
+    if arms:
+        x = np.arange(len(arms))
+        for i, (side, colour) in enumerate((("train", "tab:blue"), ("val", "tab:orange"))):
+            ys = [100 * a[f"{side}_gain"] for a in arms.values()]
+            es = [100 * a[f"{side}_se"] for a in arms.values()]
+            ax["fit"].bar(
+                x + (i - 0.5) * 0.38, ys, 0.38, yerr=es, capsize=3, color=colour, label=f"{side} (driving)"
+            )
+        ax["fit"].set_xticks(x, [k.upper() for k in arms])
+        ax["fit"].axhline(0, color="k", lw=0.8)
+        ax["fit"].set_ylabel("gain over the start, mIoU points")
+        ax["fit"].set_title("Gain on the samples trained on, and on new ones", fontsize=9)
+        ax["fit"].legend(fontsize=8)
+    if "pools" in r:
+        p, a = r["pools"], ax["pools"]
+        n = np.array([q["n_train"] for q in p["points"]], dtype=float)
+        a.errorbar(
+            n, [100 * q["val_gain"] for q in p["points"]], [100 * q["se"] for q in p["points"]], fmt="o"
+        )
+        grid = np.geomspace(n.min(), max(n.max(), p["pool_for_min_gain"] or 0.0), 50)
+        a.plot(
+            grid, 100 * (p["intercept"] + p["gain_per_doubling"] * np.log2(grid)), lw=1, label="least squares"
+        )
+        a.axhline(100 * MIN_GAIN, color="k", lw=0.8, ls=":", label="the gate's bar")
+        a.set_xscale("log", base=2)
+        a.set_xlabel("driving train samples in the pool")
+        a.set_ylabel("SFT's val gain, mIoU points")
+        a.set_title(f"SFT's gain by pool size (seed {p['seed']})", fontsize=9)
+        a.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def fraction_list(text: str | None) -> tuple[float, ...]:
+    """``--pools`` as fractions in (0, 1), ascending (() where not given); a typer.BadParameter
+    where one is not."""
+    if text is None:
+        return ()
+    try:
+        fractions = tuple(sorted({float(x) for x in text.split(",") if x.strip()}))
+    except ValueError:
+        raise typer.BadParameter(f"{text!r}: a comma list of fractions", param_hint="--pools") from None
+    if not fractions or not all(0 < f < 1 for f in fractions):
+        raise typer.BadParameter(
+            f"{text!r}: fractions between 0 and 1 (the whole pool is the gate's)", param_hint="--pools"
+        )
+    return fractions
 
 
 app = typer.Typer(add_completion=False, help=__doc__.splitlines()[0])
@@ -182,16 +341,38 @@ def command(
         Path | None,
         typer.Option(help="the gate's work folder (default workspace/<the record's folder name>)"),
     ] = None,
+    pools: Annotated[
+        str | None,
+        typer.Option(help="SFT trained again on these fractions of the pool, a comma list (e.g. 0.25,0.5)"),
+    ] = None,
+    pool_seed: Annotated[
+        int | None, typer.Option(help="the seed of those runs (default the gate's first)")
+    ] = None,
+    jobs: Annotated[int, typer.Option(help="runs at a time")] = 2,
+    store: rp.StoreOption = None,
 ) -> int:
     console = Console(stderr=True)
+    fractions = fraction_list(pools)
     work = work or Path("workspace") / gate.parent.name
     for p, what in ((gate, "gate record"), (work / "gate-settings.json", "gate work folder")):
         if not p.is_file():
             console.print(f"[red]{p}: not found (the {what})", highlight=False)
             return 2
-    r = fit(work, gate, console)
-    if r is None:
+    record = json.loads(gate.read_text())
+    r = fit(work, gate)
+    if r is None and not fractions:
+        console.print(
+            f"[red]{work}: no gate arm has its models here (restored from a store?)", highlight=False
+        )
         return 1
+    r = r or {"gate": str(gate), "model": record["model"]}
+    if fractions:
+        s = gate_settings(work)
+        seed = s.seeds[0] if pool_seed is None else pool_seed
+        pooled = pool_gains(work, s, record, fractions, seed, jobs, console, store)
+        if pooled is None:
+            return 1
+        r["pools"] = pooled
     rp._write_json(gate.parent / "fit.json", r)
     write_file_atomic(gate.parent / "fit.md", markdown(r))
     plot(r, gate.parent / "fit.png")

@@ -159,7 +159,7 @@ def command(
         console.print(f"[red]{settings}: no reproduction settings (run `make reproduce` first)")
         return 2
     raw = json.loads(settings.read_text())
-    s = rp.Settings(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
+    s = rp.settings_from_record(raw)
     try:
         curves = collect_curves(work, s, picked, console)
     except (ValueError, FileNotFoundError) as e:

@@ -112,6 +112,7 @@ ONLINE = "online"
 METHODS = ("sft", *SCHEDULES, *ALTERNATIVES, ONLINE)
 MAIN_ARMS = ("curriculum", "random", "sft")  # claims (a) and (b) rest on these: Settings.main_seeds
 GROUNDING_RUN, GROUNDING_SFT = "grounding", "grounding-sft"
+POOL_SEED = 0  # the draw of an untiered manifest's share of the samples (``untiered_manifest``)
 TEST_SETS = (
     ("refcoco", "val"),
     ("refcoco", "testA"),
@@ -321,13 +322,23 @@ def prepare(work: Path, s: Settings, console: Console) -> tuple[dict[str, Any], 
 
 
 def untiered_manifest(
-    work: Path, name: str, datasets: tuple[str, ...], primary: str, steps: int, note: str
+    work: Path,
+    name: str,
+    datasets: tuple[str, ...],
+    primary: str,
+    steps: int,
+    note: str,
+    fraction: float = 1.0,
 ) -> dict[str, Any]:
     """Every train sample of ``datasets``, one stage of ``steps``, through the manifest writer's own
     ``build``, with nothing tiered (every row kept, in one pool per dataset; ``primary`` takes the
-    primary share of the draws); kept under ``<work>/manifests/<name>``."""
+    primary share of the draws); kept under ``<work>/manifests/<name>``. ``fraction`` < 1: only that
+    share of each dataset's samples (rounded), drawn with ``POOL_SEED``, in their order."""
     ws = Workspace(work / "ws")
     rows = pl.DataFrame([asdict(e) for e in samples_of(ws, [(d, "train") for d in datasets])])
+    if fraction < 1.0:
+        drawn = pl.int_range(pl.len()).shuffle(seed=POOL_SEED).over("dataset")
+        rows = rows.filter(drawn < (pl.len().over("dataset") * fraction).round())
     rows = rows.with_columns(
         tier=pl.lit("medium"),
         s_diff=pl.lit(0.5),
@@ -605,6 +616,11 @@ def _evaluate(backend, ws: Workspace, s: Settings, which: str, path: Path):
 
 # settings that decide which jobs exist, not what any one job does
 _NOT_IN_JOB_KEY = ("seeds", "main_seeds", "sweeps")
+
+
+def settings_from_record(raw: dict[str, Any]) -> Settings:
+    """The Settings a work folder's settings file holds (``settings_record``), lists read as tuples."""
+    return Settings(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
 
 
 def settings_record(s: Settings) -> dict[str, Any]:
