@@ -134,6 +134,8 @@ def test_quick_gate_writes_the_record_the_issue_names(tmp_path, capsys):
     assert [q["n_train"] for q in f["pools"]["points"]] == [half.height, pool.height]
     assert f["pools"]["seed"] == gate.QUICK.seeds[0] and "arms" in f  # the fit is kept beside it
     assert f["pools"]["points"][-1]["val_gain"] == pytest.approx(rec["arms"]["sft"]["gain"])
+    sft_seed = gate.sft_job({"sft_lr": rec["budget"]["sft_lr"]}, gate.QUICK.seeds[0]).name
+    assert [q["run"] for q in f["pools"]["points"]] == [f"{sft_seed}-pool0.5", sft_seed]
     assert "SFT's val gain by the size of its train pool" in (tmp_path / "out" / "fit.md").read_text()
     # a confirmation gate: the knobs this record chose, at another budget, on fresh seeds
     argv = ["--quick", "--budget-from", str(tmp_path / "out" / "gate.json"), "--steps", "2", "--seeds", "5"]

@@ -152,12 +152,12 @@ def pool_gains(
         console.print(f"[red]{len(failed)} pool run(s) failed: {', '.join(failed)}")
         return None
     start = driving_iou(work / "evals" / "start-val.json")
-    evals = [(f, res[j.name]["evals"]["val"], j.plan) for f, j in zip(fractions, jobs, strict=True)]
+    runs = [(f, j.name, res[j.name]["evals"]["val"], j.plan) for f, j in zip(fractions, jobs, strict=True)]
     points = []
-    for f, path, plan in [*evals, (1.0, str(work / "evals" / f"{full}-val.json"), RANDOM_PLAN)]:
+    for f, name, path, plan in [*runs, (1.0, full, str(work / "evals" / f"{full}-val.json"), RANDOM_PLAN)]:
         gain, se = paired_gain(start["iou"].to_numpy(), _stack(start, [path]))
         n = pl.scan_parquet(work / "manifests" / plan / "*.parquet").select(pl.len()).collect().item()
-        points.append({"fraction": f, "n_train": n, "val_gain": gain, "se": se, "run": Path(path).stem})
+        points.append({"fraction": f, "n_train": n, "val_gain": gain, "se": se, "run": name})
     return {"seed": seed, "points": sorted(points, key=lambda p: p["n_train"])} | pool_curve(points)
 
 
@@ -200,7 +200,8 @@ def fit(work: Path, gate_record: Path) -> dict[str, Any] | None:
     }
     for kind, names in arms.items():
         if missing[kind]:
-            out["arms"][kind] = {"skipped": f"no model in {runs} for {', '.join(missing[kind])}"}
+            lost = f"{len(missing[kind])} of its {len(names)} runs"
+            out["arms"][kind] = {"skipped": f"no model in {runs} for {lost} (restored from a store?)"}
             continue
         train = _stack(start_train, [train_eval(work, s, n, runs / n / "model") for n in names])
         val = _stack(start_val, [str(work / "evals" / f"{n}-val.json") for n in names])
