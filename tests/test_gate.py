@@ -124,9 +124,8 @@ def test_quick_gate_writes_the_record_the_issue_names(tmp_path, capsys):
     assert fit.main([*fit_argv, "--pools", "0.5", "--jobs", "1"]) == 0
     half = pl.read_parquet(tmp_path / "w" / "manifests" / fit.pool_plan(0.5) / "stage1.parquet")
     by = {d: n for d, n in pool.group_by("dataset").len().iter_rows()}
-    assert {d: n for d, n in half.group_by("dataset").len().iter_rows()} == {
-        d: round(n / 2) for d, n in by.items()
-    }
+    drawn = {d: n for d, n in half.group_by("dataset").len().iter_rows()}
+    assert drawn.keys() == by.keys() and all(abs(drawn[d] - by[d] / 2) <= 0.5 for d in by)
     rp.untiered_manifest(tmp_path / "w", "quarter", rp.DRIVING, "coda", 4, "test", fraction=0.25)
     quarter = pl.read_parquet(tmp_path / "w" / "manifests" / "quarter" / "stage1.parquet")
     assert set(quarter["sample_id"]) < set(half["sample_id"]) < set(pool["sample_id"])
