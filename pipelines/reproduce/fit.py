@@ -176,11 +176,9 @@ def gate_settings(work: Path) -> rp.Settings:
     return rp.settings_from_record(json.loads((work / "gate-settings.json").read_text())["settings"])
 
 
-def fit(work: Path, gate_record: Path) -> dict[str, Any] | None:
-    """The fit record of the gate at ``gate_record`` trained in ``work`` (module docstring), or None
-    where no arm has its models there."""
-    record = json.loads(Path(gate_record).read_text())
-    s = gate_settings(work)
+def fit(work: Path, s: rp.Settings, gate_record: Path, record: dict[str, Any]) -> dict[str, Any] | None:
+    """The fit record of the gate at ``gate_record`` (``record``, its contents) trained in ``work``
+    with ``s`` (module docstring), or None where no arm has its models there."""
     runs = work / "ws" / "runs"
     arms = arm_runs(record, list(s.seeds))
     missing = {k: [n for n in names if not (runs / n / "model").is_dir()] for k, names in arms.items()}
@@ -359,8 +357,8 @@ def command(
         if not p.is_file():
             console.print(f"[red]{p}: not found (the {what})", highlight=False)
             return 2
-    record = json.loads(gate.read_text())
-    r = fit(work, gate)
+    record, s = json.loads(gate.read_text()), gate_settings(work)
+    r = fit(work, s, gate, record)
     if r is None and not fractions:
         console.print(
             f"[red]{work}: no gate arm has its models here (restored from a store?)", highlight=False
@@ -368,7 +366,6 @@ def command(
         return 1
     r = r or {"gate": str(gate), "model": record["model"]}
     if fractions:
-        s = gate_settings(work)
         seed = s.seeds[0] if pool_seed is None else pool_seed
         pooled = pool_gains(work, s, record, fractions, seed, jobs, console, store)
         if pooled is None:
