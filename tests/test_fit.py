@@ -7,9 +7,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import polars as pl
 import pytest
 import typer
 
+from pipelines.reproduce import data as repro_data
 from pipelines.reproduce import fit, gate
 
 
@@ -72,8 +74,46 @@ def test_pool_curve_reads_the_gain_per_doubling_and_the_pool_the_bar_needs():
     assert flat["pool_for_min_gain"] is None and not flat["extrapolated"]
 
 
-def test_pools_are_fractions_of_the_pool_in_one_line_else():
+def test_pools_are_shares_of_the_pool_or_larger_pools_in_one_line_else():
     assert fit.fraction_list(None) == () and fit.fraction_list("0.5, 0.25,0.5") == (0.25, 0.5)
-    for bad in ("0.5,x", "1", "0", "", "0.5,1.5"):
+    assert fit.fraction_list("4,0.25,2") == (0.25, 2.0, 4.0)
+    for bad in ("0.5,x", "1", "0", "", "0.5,1", "-2"):
         with pytest.raises(typer.BadParameter):
             fit.fraction_list(bad)
+
+
+# the line of the pool's own points: +2 points per doubling, +4 at 1,000 samples
+LINE = fit.pool_curve([{"n_train": n, "val_gain": g} for n, g in ((250, 0.0), (500, 0.02), (1000, 0.04))])
+
+
+def test_a_larger_pool_on_the_line_within_two_se_and_its_bar():
+    b = fit.beyond(LINE, {"n_train": 2000, "val_gain": 0.05, "se": 0.006})
+    assert b["predicted"] == pytest.approx(0.06) and b["off_line"] == pytest.approx(-0.01)
+    assert b["line"] == "on" and b["reaches_bar"]  # 1.7 SE off the line; 5 points, > 3 SE
+    assert not fit.beyond(LINE, {"n_train": 2000, "val_gain": 0.05, "se": 0.02})["reaches_bar"]  # 2.5 SE
+
+
+def test_a_larger_pool_that_gains_less_than_the_line_says_is_below_it():
+    b = fit.beyond(LINE, {"n_train": 4000, "val_gain": 0.045, "se": 0.01})  # the line says 8
+    assert b["line"] == "below" and b["off_line"] == pytest.approx(-0.035)
+    assert b["reaches_bar"] is False  # 4.5 points: short of the bar, though on the bar's side of 3 SE
+    assert fit.beyond(LINE, {"n_train": 2000, "val_gain": 0.09, "se": 0.01})["line"] == "above"
+
+
+def test_a_larger_benchmark_whose_val_samples_differ_is_refused(tmp_path):
+    rows = {
+        "dataset": ["coda", "coda", "bdd100k", "refcoco"],
+        "split": ["train", "val", "train", "val"],
+        "bbox": [[1.0, 2, 3, 4], [5.0, 6, 7, 8], [0.0, 0, 9, 9], [2.0, 2, 4, 4]],
+    }
+    gate_latent, larger = tmp_path / "gate.parquet", tmp_path / "larger.parquet"
+    pl.DataFrame(rows).write_parquet(gate_latent)
+    more = pl.DataFrame(rows).vstack(pl.DataFrame({k: v[:1] for k, v in rows.items()}))
+    more.with_row_index().with_columns(
+        bbox=pl.when(pl.col("index") == 0).then([9.0, 9, 9, 9]).otherwise(pl.col("bbox"))
+    ).drop("index").write_parquet(larger)
+    fit.same_held_out(gate_latent, larger)  # other train samples, the same val samples: taken
+    moved = pl.DataFrame(rows).with_columns(split=pl.Series(["train", "val", "train", "test"]))
+    moved.write_parquet(larger)
+    with pytest.raises(repro_data.BenchmarkError, match="not those of"):
+        fit.same_held_out(gate_latent, larger)

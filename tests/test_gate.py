@@ -8,6 +8,7 @@ import numpy as np
 import polars as pl
 import pytest
 
+from pipelines import synth
 from pipelines.reproduce import fit, gate
 from pipelines.reproduce import run as rp
 from pipelines.reproduce.data import HELD_OUT
@@ -136,6 +137,34 @@ def test_quick_gate_writes_the_record_the_issue_names(tmp_path, capsys):
     sft_seed = gate.sft_job({"sft_lr": rec["budget"]["sft_lr"]}, gate.QUICK.seeds[0]).name
     assert [q["run"] for q in f["pools"]["points"]] == [f"{sft_seed}-pool0.5", sft_seed]
     assert "SFT's val gain by the size of its train pool" in (tmp_path / "out" / "fit.md").read_text()
+    # and on a pool twice the gate's: a larger benchmark, the same val samples, judged against the line
+    halved = f["pools"]["points"][0]
+    assert fit.main([*fit_argv, "--pools", "0.5,2", "--jobs", "1"]) == 0
+    f = json.loads((tmp_path / "out" / "fit.json").read_text())
+
+    def train_images(work):
+        latent = pl.read_parquet(work / "data" / "latent.parquet")
+        driving = latent.filter(pl.col("split") == "train", pl.col("dataset").is_in(list(rp.DRIVING)))
+        return {(d, f) for d, f in driving.select("dataset", "file_name").iter_rows()}
+
+    sizes = json.loads((tmp_path / "w" / "pool-x2" / "data" / synth.MARKER).read_text())["sizes"]
+    assert sizes == gate.QUICK.sizes | {k: 2 * gate.QUICK.sizes[k] for k in fit.TRAIN_SIZES}
+    assert train_images(tmp_path / "w") < train_images(
+        tmp_path / "w" / "pool-x2"
+    )  # the same scenes, and more
+    doubled = pl.read_parquet(tmp_path / "w" / "manifests" / fit.pool_plan(2) / "stage1.parquet")
+    assert [q["n_train"] for q in f["pools"]["points"]] == [half.height, pool.height, doubled.height]
+    assert doubled.height > pool.height and f["pools"]["points"][0] == halved  # the half pool: reused
+    two = f["pools"]["points"][-1]
+    assert two["run"] == f"{sft_seed}-pool2" and two["line"] in ("on", "below", "above")
+    curve = f["pools"]
+    assert two["predicted"] == pytest.approx(
+        curve["intercept"] + curve["gain_per_doubling"] * np.log2(two["n_train"])
+    )
+    assert curve["gain_per_doubling"] == pytest.approx(
+        fit.pool_curve([halved, f["pools"]["points"][1]])["gain_per_doubling"]
+    )
+    assert "Larger pools" in (tmp_path / "out" / "fit.md").read_text()
     # a confirmation gate: the knobs this record chose, at another budget, on fresh seeds
     argv = ["--quick", "--budget-from", str(tmp_path / "out" / "gate.json"), "--steps", "2", "--seeds", "5"]
     rc = gate.main([*argv, "--work", str(tmp_path / "c"), "--out", str(tmp_path / "c-out"), "--jobs", "1"])

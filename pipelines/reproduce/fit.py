@@ -24,6 +24,17 @@ val gain against log2 of the pool's size, with the full pool's run of that seed,
 squares (``pool_curve``), gives the gain per doubling and the pool size where the line reaches the
 gate's ``MIN_GAIN`` (beyond the pool: an extrapolation, said so).
 
+A share above 1 (``--pools 0.25,0.5,2,4``) tests that extrapolation: a benchmark like the gate's
+with that many times its driving train images (``larger_pool``; the generator's seed streams keep
+every other split's samples the gate's, which is checked, so the run is evaluated on the gate's own
+val samples), the same SFT run trained on its driving train samples. The rule (``beyond``), fixed
+with its tests before its first run: the line fitted on the shares up to 1 predicts each larger
+pool's val gain; the point is **on the line** when it lies within ``Z_LINE`` of its SE of that
+prediction, **below** (the gain grows more slowly than the line, or not at all) or **above** it
+otherwise; and it **reaches the gate's bar** (for one seed) when its gain is >= ``MIN_GAIN`` and
+more than ``Z`` SE. The record keeps the line of the pool's own points as its curve, and gives the
+line of every point beside it.
+
 Writes ``fit.json``, ``fit.md`` and ``fit.png`` beside the gate record. An arm restored from a store
 has no model in the work folder: it is listed as skipped, with why.
 """
@@ -45,6 +56,7 @@ from rich.console import Console
 from core.cli_options import job_main
 from core.models.backend import load_backend
 from core.workspace import Workspace, write_file_atomic
+from pipelines.reproduce import data as repro_data
 from pipelines.reproduce import run as rp
 from pipelines.reproduce.gate import (
     MIN_GAIN,
@@ -60,6 +72,8 @@ from pipelines.reproduce.gate import (
 from pipelines.reproduce.report import plt
 
 START = "start"
+Z_LINE = 2.0  # a larger pool's point is on the line within this many of its SE
+TRAIN_SIZES = ("coda_train", "bdd_train")  # what a larger pool multiplies
 
 
 def verdict(
@@ -126,6 +140,49 @@ def pool_curve(points: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def larger_pool(work: Path, s: rp.Settings, multiple: float) -> Workspace:
+    """``<work>/pool-x<multiple>/ws``: the driving train splits of a benchmark like the gate's (its
+    seed, noise and sizes) with ``multiple`` times its driving train images (rounded), written into
+    ``<work>/pool-x<multiple>/data``; a ``BenchmarkError`` where any other sample differs from the
+    gate's benchmark's (its val samples are the ones the run is evaluated on)."""
+    root = work / f"pool-x{multiple:g}"
+    sizes = dict(s.sizes) | {k: round(s.sizes[k] * multiple) for k in TRAIN_SIZES}
+    entries = repro_data.write_benchmark(root / "data", s.bench_seed, noise=s.noise, sizes=sizes)
+    same_held_out(work / "data" / "latent.parquet", root / "data" / "latent.parquet")
+    ws = Workspace(root / "ws")
+    rp._convert(ws, {f"{d}-train": entries[f"{d}-train"] for d in rp.DRIVING})
+    return ws
+
+
+def same_held_out(gate_latent: Path, larger_latent: Path) -> None:
+    """Refuse (``BenchmarkError``, one line) a larger benchmark whose samples outside the driving
+    train splits are not the gate's benchmark's, row for row."""
+
+    def rest(path: Path) -> pl.DataFrame:
+        train = pl.col("dataset").is_in(list(rp.DRIVING)) & (pl.col("split") == "train")
+        return pl.read_parquet(path).filter(~train)
+
+    if not rest(gate_latent).equals(rest(larger_latent)):
+        raise repro_data.BenchmarkError(
+            f"{larger_latent}: its samples outside the driving train splits are not those of "
+            f"{gate_latent}: its val gains would not be comparable"
+        )
+
+
+def beyond(curve: dict[str, Any], point: dict[str, Any], z_line: float = Z_LINE) -> dict[str, Any]:
+    """A larger pool's ``point`` (``n_train``, ``val_gain``, ``se``) against ``curve``'s prediction
+    (``pool_curve`` of the shares up to 1): on, below or above the line, and the gate's bar."""
+    predicted = curve["intercept"] + curve["gain_per_doubling"] * math.log2(point["n_train"])
+    off = point["val_gain"] - predicted
+    side = "on" if abs(off) <= z_line * point["se"] else ("below" if off < 0 else "above")
+    return {
+        "predicted": float(predicted),
+        "off_line": float(off),
+        "line": side,
+        "reaches_bar": bool(point["val_gain"] >= MIN_GAIN and point["val_gain"] > Z * point["se"]),
+    }
+
+
 def pool_gains(
     work: Path,
     s: rp.Settings,
@@ -143,8 +200,13 @@ def pool_gains(
         console.print(f"[red]{work}: no val evaluation of {full} (is seed {seed} one of the gate's?)")
         return None
     for f in fractions:
-        note = f"none: random mixing over {f:g} of every dataset's driving train samples"
-        rp.untiered_manifest(work, pool_plan(f), rp.DRIVING, "coda", s.steps, note, fraction=f)
+        if f < 1:
+            note = f"none: random mixing over {f:g} of every dataset's driving train samples"
+            rp.untiered_manifest(work, pool_plan(f), rp.DRIVING, "coda", s.steps, note, fraction=f)
+        else:
+            note = f"none: random mixing over a benchmark with {f:g} x the gate's driving train images"
+            ws = larger_pool(work, s, f)
+            rp.untiered_manifest(work, pool_plan(f), rp.DRIVING, "coda", s.steps, note, ws=ws)
     jobs = pool_jobs(record, s, fractions, seed)
     res = rp.train_all(work, s, jobs, n_jobs, console, f"SFT on part of the pool (seed {seed}, val)", store)
     failed = sorted(k for k, v in res.items() if "error" in v)
@@ -158,7 +220,15 @@ def pool_gains(
         gain, se = paired_gain(start["iou"].to_numpy(), _stack(start, [path]))
         n = pl.scan_parquet(work / "manifests" / plan / "*.parquet").select(pl.len()).collect().item()
         points.append({"fraction": f, "n_train": n, "val_gain": gain, "se": se, "run": name})
-    return {"seed": seed, "points": sorted(points, key=lambda p: p["n_train"])} | pool_curve(points)
+    points.sort(key=lambda p: p["n_train"])
+    inside = [p for p in points if p["fraction"] <= 1]
+    out = {"seed": seed, "points": points} | pool_curve(inside)
+    if len(inside) < len(points):  # the larger pools, judged against the line of the pool's own points
+        for p in points:
+            if p["fraction"] > 1:
+                p |= beyond(out, p)
+        out["all_points"] = pool_curve(points)
+    return out
 
 
 def train_eval(work: Path, s: rp.Settings, name: str, model: Path) -> str:
@@ -266,9 +336,29 @@ def pool_table(p: dict[str, Any]) -> list[str]:
         "| ---: | ---: | ---: | ---: |",
     ]
     for q in p["points"]:
-        lines.append(
-            f"| {q['fraction']:g} | {q['n_train']:,} | {_pts(q['val_gain'])} | {100 * q['se']:.1f} |"
-        )
+        if q["fraction"] <= 1:
+            lines.append(
+                f"| {q['fraction']:g} | {q['n_train']:,} | {_pts(q['val_gain'])} | {100 * q['se']:.1f} |"
+            )
+    larger = [q for q in p["points"] if q["fraction"] > 1]
+    if larger:
+        every = p["all_points"]
+        lines += [
+            "",
+            f"Larger pools (a benchmark with that many times the gate's driving train images, the same "
+            f"val samples), against the line of the pool's own points: on it within {Z_LINE:g} SE; the "
+            f"gate's bar for one seed: >= {100 * MIN_GAIN:.0f} points and > {Z:g} SE. The line through "
+            f"every point: {_pts(every['gain_per_doubling'])} per doubling",
+            "",
+            "| times the pool | samples | val gain | SE | the line's prediction | off the line | on the line | the gate's bar |",
+            "| ---: | ---: | ---: | ---: | ---: | ---: | --- | --- |",
+        ]
+        for q in larger:
+            lines.append(
+                f"| {q['fraction']:g} | {q['n_train']:,} | {_pts(q['val_gain'])} | {100 * q['se']:.1f} | "
+                f"{_pts(q['predicted'])} | {_pts(q['off_line'])} | {q['line']} | "
+                f"{'reached' if q['reaches_bar'] else 'not reached'} |"
+            )
     return lines
 
 
@@ -295,12 +385,22 @@ def plot(r: dict[str, Any], path: Path) -> Path:
     if "pools" in r:
         p, a = r["pools"], ax["pools"]
         n = np.array([q["n_train"] for q in p["points"]], dtype=float)
-        a.errorbar(
-            n, [100 * q["val_gain"] for q in p["points"]], [100 * q["se"] for q in p["points"]], fmt="o"
-        )
+        for larger, style, label in ((False, "o", "shares of the pool"), (True, "s", "larger pools")):
+            qs = [q for q in p["points"] if (q["fraction"] > 1) == larger]
+            if qs:
+                a.errorbar(
+                    [q["n_train"] for q in qs],
+                    [100 * q["val_gain"] for q in qs],
+                    [100 * q["se"] for q in qs],
+                    fmt=style,
+                    label=label,
+                )
         grid = np.geomspace(n.min(), max(n.max(), p["pool_for_min_gain"] or 0.0), 50)
         a.plot(
-            grid, 100 * (p["intercept"] + p["gain_per_doubling"] * np.log2(grid)), lw=1, label="least squares"
+            grid,
+            100 * (p["intercept"] + p["gain_per_doubling"] * np.log2(grid)),
+            lw=1,
+            label="least squares (shares of the pool)",
         )
         a.axhline(100 * MIN_GAIN, color="k", lw=0.8, ls=":", label="the gate's bar")
         a.set_xscale("log", base=2)
@@ -315,17 +415,17 @@ def plot(r: dict[str, Any], path: Path) -> Path:
 
 
 def fraction_list(text: str | None) -> tuple[float, ...]:
-    """``--pools`` as fractions in (0, 1), ascending (() where not given); a typer.BadParameter
-    where one is not."""
+    """``--pools`` as positive shares other than 1 (below 1: fractions of the pool; above: larger
+    pools), ascending (() where not given); a typer.BadParameter where one is not."""
     if text is None:
         return ()
     try:
         fractions = tuple(sorted({float(x) for x in text.split(",") if x.strip()}))
     except ValueError:
         raise typer.BadParameter(f"{text!r}: a comma list of fractions", param_hint="--pools") from None
-    if not fractions or not all(0 < f < 1 for f in fractions):
+    if not fractions or not all(f > 0 and f != 1 for f in fractions):
         raise typer.BadParameter(
-            f"{text!r}: fractions between 0 and 1 (the whole pool is the gate's)", param_hint="--pools"
+            f"{text!r}: positive shares other than 1 (the whole pool is the gate's)", param_hint="--pools"
         )
     return fractions
 
@@ -342,7 +442,9 @@ def command(
     ] = None,
     pools: Annotated[
         str | None,
-        typer.Option(help="SFT trained again on these fractions of the pool, a comma list (e.g. 0.25,0.5)"),
+        typer.Option(
+            help="SFT trained again on these shares of the pool, a comma list (e.g. 0.25,0.5; above 1: larger pools)"
+        ),
     ] = None,
     pool_seed: Annotated[
         int | None, typer.Option(help="the seed of those runs (default the gate's first)")
@@ -367,7 +469,11 @@ def command(
     r = r or {"gate": str(gate), "model": record["model"]}
     if fractions:
         seed = s.seeds[0] if pool_seed is None else pool_seed
-        pooled = pool_gains(work, s, record, fractions, seed, jobs, console, store)
+        try:
+            pooled = pool_gains(work, s, record, fractions, seed, jobs, console, store)
+        except repro_data.BenchmarkError as e:
+            console.print(f"[red]{e}", highlight=False)
+            return 1
         if pooled is None:
             return 1
         r["pools"] = pooled

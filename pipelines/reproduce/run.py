@@ -329,12 +329,14 @@ def untiered_manifest(
     steps: int,
     note: str,
     fraction: float = 1.0,
+    ws: Workspace | None = None,
 ) -> dict[str, Any]:
     """Every train sample of ``datasets``, one stage of ``steps``, through the manifest writer's own
     ``build``, with nothing tiered (every row kept, in one pool per dataset; ``primary`` takes the
     primary share of the draws); kept under ``<work>/manifests/<name>``. ``fraction`` < 1: only that
-    share of each dataset's samples (rounded), drawn with ``POOL_SEED``, in their order."""
-    ws = Workspace(work / "ws")
+    share of each dataset's samples (rounded), drawn with ``POOL_SEED``, in their order. ``ws``: the
+    workspace the samples come from (default ``<work>/ws``)."""
+    ws = ws or Workspace(work / "ws")
     rows = pl.DataFrame([asdict(e) for e in samples_of(ws, [(d, "train") for d in datasets])])
     if fraction < 1.0:
         drawn = pl.int_range(pl.len()).shuffle(seed=POOL_SEED).over("dataset")
