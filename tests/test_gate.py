@@ -11,7 +11,7 @@ import pytest
 from pipelines import synth
 from pipelines.reproduce import fit, gate
 from pipelines.reproduce import run as rp
-from pipelines.reproduce.data import HELD_OUT
+from pipelines.reproduce.data import HELD_OUT, TRAIN_SIZES
 
 
 def test_gain_is_the_mean_paired_difference():
@@ -148,7 +148,7 @@ def test_quick_gate_writes_the_record_the_issue_names(tmp_path, capsys):
         return {(d, f) for d, f in driving.select("dataset", "file_name").iter_rows()}
 
     sizes = json.loads((tmp_path / "w" / "pool-x2" / "data" / synth.MARKER).read_text())["sizes"]
-    assert sizes == gate.QUICK.sizes | {k: 2 * gate.QUICK.sizes[k] for k in fit.TRAIN_SIZES}
+    assert sizes == gate.QUICK.sizes | {k: 2 * gate.QUICK.sizes[k] for k in TRAIN_SIZES}
     assert train_images(tmp_path / "w") < train_images(
         tmp_path / "w" / "pool-x2"
     )  # the same scenes, and more
@@ -177,6 +177,39 @@ def test_quick_gate_writes_the_record_the_issue_names(tmp_path, capsys):
     names = {gate.grpo_job(knobs, 5).name, gate.sft_job({"sft_lr": rec["budget"]["sft_lr"]}, 5).name}
     assert set(conf["curves"]) == names  # its two runs, no selection runs
     assert "A confirmation gate" in (tmp_path / "c-out" / "gate.md").read_text()
+    # a confirmation on a benchmark with twice the driving train images: more to draw from, the same
+    # val samples to judge on
+    rc = gate.main(
+        [
+            *argv,
+            "--train-multiple",
+            "2",
+            "--work",
+            str(tmp_path / "c2"),
+            "--out",
+            str(tmp_path / "c2-out"),
+            "--jobs",
+            "1",
+        ]
+    )
+    assert rc == 0
+    twice = json.loads((tmp_path / "c2-out" / "gate.json").read_text())
+    assert twice["sizes"] == gate.QUICK.sizes | {k: 2 * gate.QUICK.sizes[k] for k in TRAIN_SIZES}
+    assert twice["train_multiple"] == 2 and conf["train_multiple"] == 1 and twice["budget"] == conf["budget"]
+
+    def val_ids(work):
+        return gate.driving_iou(work / "evals" / "start-val.json")["sample_id"].to_list()
+
+    assert (
+        val_ids(tmp_path / "c2") == val_ids(tmp_path / "c")
+        and twice["n_val_driving"] == conf["n_val_driving"]
+    )
+    drawn = {
+        w: pl.read_parquet(tmp_path / w / "manifests" / gate.RANDOM_PLAN / "stage1.parquet")
+        for w in ("c", "c2")
+    }
+    assert drawn["c2"].height > drawn["c"].height
+    assert "On a benchmark with 2 x the driving train images" in (tmp_path / "c2-out" / "gate.md").read_text()
     # a confirmation longer than a session: its finished runs kept in a store, and a new work
     # folder (the next session) restores the grounding stage and every gate run instead of training
     store, kept = tmp_path / "store", [*argv, "--jobs", "1", "--store", str(tmp_path / "store")]
@@ -302,6 +335,8 @@ def test_a_confirmation_gate_takes_the_records_knobs_and_fresh_seeds_only(tmp_pa
     assert gate.main([*argv, "--seeds", "2,4"]) == 2
     assert gate.main([*argv, "--seeds", "4", "--select-only"]) == 2
     assert gate.main(["--steps", "2400", "--work", str(work)]) == 2
+    assert gate.main(["--train-multiple", "2", "--work", str(work)]) == 2  # not without --budget-from
+    assert gate.main([*argv, "--seeds", "4", "--train-multiple", "0"]) == 2
     assert (
         gate.main(
             [

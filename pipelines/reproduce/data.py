@@ -74,6 +74,16 @@ LOST = "lost"  # a ground sample whose target was relabelled away (swap) into an
 BUCKETS = ("easy", "medium", "hard")
 
 
+TRAIN_SIZES = ("coda_train", "bdd_train")  # the driving train splits' image counts
+
+
+def with_train_multiple(sizes: dict[str, int], multiple: float) -> dict[str, int]:
+    """``sizes`` with ``multiple`` times the driving train images (rounded), every other split as it
+    is: each split draws from its own seed stream, so its samples stay the same ones (the scenes of
+    the smaller train split too; which train labels the noise corrupts is drawn again)."""
+    return dict(sizes) | {k: round(sizes[k] * multiple) for k in TRAIN_SIZES}
+
+
 class BenchmarkError(CurateError):
     """A benchmark that cannot be written or joined back to its samples (one line)."""
 

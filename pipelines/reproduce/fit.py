@@ -73,7 +73,6 @@ from pipelines.reproduce.report import plt
 
 START = "start"
 Z_LINE = 2.0  # a larger pool's point is on the line within this many of its SE
-TRAIN_SIZES = ("coda_train", "bdd_train")  # what a larger pool multiplies
 
 
 def verdict(
@@ -146,7 +145,7 @@ def larger_pool(work: Path, s: rp.Settings, multiple: float) -> Workspace:
     ``<work>/pool-x<multiple>/data``; a ``BenchmarkError`` where any other sample differs from the
     gate's benchmark's (its val samples are the ones the run is evaluated on)."""
     root = work / f"pool-x{multiple:g}"
-    sizes = dict(s.sizes) | {k: round(s.sizes[k] * multiple) for k in TRAIN_SIZES}
+    sizes = repro_data.with_train_multiple(s.sizes, multiple)
     entries = repro_data.write_benchmark(root / "data", s.bench_seed, noise=s.noise, sizes=sizes)
     same_held_out(work / "data" / "latent.parquet", root / "data" / "latent.parquet")
     ws = Workspace(root / "ws")

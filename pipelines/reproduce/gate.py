@@ -50,6 +50,7 @@ from core.cli_options import job_main
 from core.models.backend import load_backend
 from core.workspace import Workspace
 from pipelines.reproduce import carry
+from pipelines.reproduce import data as repro_data
 from pipelines.reproduce import run as rp
 from pipelines.reproduce.metrics import held_out_gains, method_of, per_sample
 from pipelines.reproduce.report import moving_average, plt
@@ -427,6 +428,8 @@ def gate(
         "model": load_backend(s.base_model).fingerprint,
         "start_val_driving_miou": start_miou,
         "n_val_driving": start.height,
+        "sizes": s.sizes,
+        "train_multiple": (fixed or {}).get("train_multiple", 1.0),
         "rule": {"min_gain": MIN_GAIN, "z": Z, "se": "paired bootstrap over val samples and seeds"},
         "selection": selection,
         "budget": {
@@ -495,6 +498,12 @@ def markdown(r: dict[str, Any]) -> str:
                 if r["selection"]["sft"]
                 else ", no selection of its own."
             ),
+            "",
+        ]
+    if r.get("train_multiple", 1.0) != 1.0:
+        lines += [
+            f"On a benchmark with {r['train_multiple']:g} x the driving train images (CODA "
+            f"{r['sizes']['coda_train']}, BDD100K {r['sizes']['bdd_train']}); the same val samples.",
             "",
         ]
     lines += [
@@ -618,15 +627,24 @@ def command(
             f"seed {SFT_RESELECTION_SEED}, the best on val trains the gate's SFT arm"
         ),
     ] = None,
+    train_multiple: Annotated[
+        float,
+        typer.Option(
+            help="a confirmation gate on a benchmark with this many times the driving train images, "
+            "its other splits the same (fit --pools above 1)"
+        ),
+    ] = 1.0,
     store: rp.StoreOption = None,
     keep: rp.KeepOption = True,
 ) -> int:
     s = QUICK if quick else GATE
     cands = (CANDIDATES[:2], SFT_CANDIDATES[:1]) if quick else (CANDIDATES, SFT_CANDIDATES)
     if budget_from is None:
-        if steps is not None or seeds is not None or sft_coord_sigma or sft_lrs is not None:
+        confirming = (steps, seeds, sft_lrs) != (None, None, None) or sft_coord_sigma or train_multiple != 1
+        if confirming:
             raise typer.BadParameter(
-                "--steps, --seeds, --sft-coord-sigma and --sft-lrs belong to a confirmation gate",
+                "--steps, --seeds, --sft-coord-sigma, --sft-lrs and --train-multiple belong to a "
+                "confirmation gate",
                 param_hint="--budget-from",
             )
         work = work or Path("workspace") / ("gate-quick" if quick else "gate")
@@ -641,6 +659,8 @@ def command(
         raise typer.BadParameter(
             f"{sft_coord_sigma:g}: 0 or a width in coordinate units", param_hint="--sft-coord-sigma"
         )
+    if train_multiple <= 0:
+        raise typer.BadParameter(f"{train_multiple:g}: a positive multiple", param_hint="--train-multiple")
     s, name = confirmation_settings(s, steps, seeds)
     lrs = sft_lr_list(sft_lrs, s.seeds)
     try:
@@ -650,6 +670,10 @@ def command(
         return 2
     fixed |= {"sft_lrs": list(lrs)} if lrs else {}
     name += (f"-sigma{sft_coord_sigma:g}" if sft_coord_sigma else "") + ("-sftlr" if lrs else "")
+    if train_multiple != 1:  # absent otherwise: earlier confirmations' settings stay what they were
+        s = replace(s, sizes=repro_data.with_train_multiple(s.sizes, train_multiple))
+        fixed |= {"train_multiple": train_multiple}
+        name += f"-train{train_multiple:g}x"
     work = work or Path("workspace") / (f"{name}-quick" if quick else name)
     out = out or (work / "results" if quick else Path("pipelines") / "results" / name)
     kept = carry.store_folder(store, keep, quick, out)
