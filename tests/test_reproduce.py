@@ -255,6 +255,13 @@ def test_the_full_edition_trains_at_the_budget_the_gate_chose(tmp_path):
     assert s.sft_coord_sigma == 0.0  # a record made before the knob existed: plain SFT
     assert s.sweeps["lr"] == (5e-6, 2e-5, 8e-5) and s.sweeps["beta"] == FULL.sweeps["beta"]
     assert "300 steps x 4 prompts" in line and "gate was met" in line
+    assert s.sizes == FULL.sizes and "driving train images" not in line
+    # a gate judged on more driving train images: the edition runs on that benchmark too
+    more = _gate_record(tmp_path / "more.json", fp)
+    more.write_text(json.dumps(json.loads(more.read_text()) | {"train_multiple": 2.0}))
+    s2, line2 = gate_settings(FULL, more)
+    assert s2.sizes == FULL.sizes | {k: 2 * FULL.sizes[k] for k in ("coda_train", "bdd_train")}
+    assert "on 2 x the driving train images" in line2
     # a judged gate's gains travel with the budget into the report
     arms = {"grpo": {"gain": 0.031, "se": 0.004}, "sft": {"gain": 0.022, "se": 0.003}}
     rule = {"min_gain": 0.05, "z": 3.0}

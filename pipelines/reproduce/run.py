@@ -226,13 +226,17 @@ def read_gate_record(path: Path, s: Settings) -> tuple[dict[str, Any], dict[str,
 def gate_settings(s: Settings, path: Path = GATE_RECORD) -> tuple[Settings, str]:
     """``s`` at the budget ``make gate`` chose (``path``, its gate.json): its steps, prompts per
     step, G, and the lr, temperature, KL beta and SFT lr its selection picked on val; the lr sweep
-    centred on the chosen lr (a quarter, itself, four times). Returns (settings, one line saying
-    where they came from and whether the gate was met). A ValueError as ``read_gate_record``'s."""
+    centred on the chosen lr (a quarter, itself, four times); and the gate's benchmark, where it had
+    more driving train images (``gate --train-multiple``). Returns (settings, one line saying where
+    they came from and whether the gate was met). A ValueError as ``read_gate_record``'s."""
     rec, b = read_gate_record(path, s)
     steps, group, prompts = b["steps"], b["group_size"], b["prompts_per_step"]
     knobs = {k: b[k] for k in (*BUDGET_KNOBS, *LATER_SETTINGS)}
     sweeps = {**s.sweeps, "lr": (knobs["lr"] / 4, knobs["lr"], knobs["lr"] * 4)}
     out = replace(s, steps=steps, group_size=group, batch_size=prompts * group, sweeps=sweeps, **knobs)
+    multiple = float(rec.get("train_multiple", 1.0))
+    if multiple != 1.0:  # the budget was judged on that benchmark: the edition runs on it too
+        out = replace(out, sizes=repro_data.with_train_multiple(s.sizes, multiple))
     met = {True: "met", False: "NOT met"}.get(rec.get("passed"), "not judged yet (--select-only)")
     arms = rec.get("arms") or {}
     if arms:  # the gains the gate measured, against its bar
@@ -247,6 +251,7 @@ def gate_settings(s: Settings, path: Path = GATE_RECORD) -> tuple[Settings, str]
     line = (
         f"budget from {path}: {steps} steps x {prompts} prompts (G = {group}), "
         + ", ".join(f"{k} {v:g}" for k, v in knobs.items())
+        + (f", on {multiple:g} x the driving train images" if multiple != 1.0 else "")
         + f"; the gate was {met}"
     )
     return out, line
