@@ -149,9 +149,8 @@ def test_quick_gate_writes_the_record_the_issue_names(tmp_path, capsys):
 
     sizes = json.loads((tmp_path / "w" / "pool-x2" / "data" / synth.MARKER).read_text())["sizes"]
     assert sizes == gate.QUICK.sizes | {k: 2 * gate.QUICK.sizes[k] for k in TRAIN_SIZES}
-    assert train_images(tmp_path / "w") < train_images(
-        tmp_path / "w" / "pool-x2"
-    )  # the same scenes, and more
+    # the gate's train scenes, and more
+    assert train_images(tmp_path / "w") < train_images(tmp_path / "w" / "pool-x2")
     doubled = pl.read_parquet(tmp_path / "w" / "manifests" / fit.pool_plan(2) / "stage1.parquet")
     assert [q["n_train"] for q in f["pools"]["points"]] == [half.height, pool.height, doubled.height]
     assert doubled.height > pool.height and f["pools"]["points"][0] == halved  # the half pool: reused
