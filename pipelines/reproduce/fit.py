@@ -220,12 +220,11 @@ def pool_gains(
         n = pl.scan_parquet(work / "manifests" / plan / "*.parquet").select(pl.len()).collect().item()
         points.append({"fraction": f, "n_train": n, "val_gain": gain, "se": se, "run": name})
     points.sort(key=lambda p: p["n_train"])
-    inside = [p for p in points if p["fraction"] <= 1]
-    out = {"seed": seed, "points": points} | pool_curve(inside)
-    if len(inside) < len(points):  # the larger pools, judged against the line of the pool's own points
-        for p in points:
-            if p["fraction"] > 1:
-                p |= beyond(out, p)
+    out = {"seed": seed, "points": points} | pool_curve([p for p in points if p["fraction"] <= 1])
+    larger = [p for p in points if p["fraction"] > 1]
+    for p in larger:  # judged against the line of the pool's own points
+        p |= beyond(out, p)
+    if larger:
         out["all_points"] = pool_curve(points)
     return out
 
